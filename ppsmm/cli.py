@@ -1,0 +1,83 @@
+"""`ppsmm` command line (DESIGN.md section 4). Each subcommand lives in `ppsmm/commands/<name>.py`."""
+from __future__ import annotations
+
+import argparse
+import difflib
+import importlib
+import os
+import re
+import sys
+from typing import NoReturn
+
+from ppsmm.registry import RegistryError
+from ppsmm.specs import SpecError
+
+# name -> (module under ppsmm.commands, one-line help). Modules are imported only when their command runs, so
+# `ppsmm --help` is fast and the core works where mujoco or lerobot are absent.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "tasks": ("listing", "list registered tasks with their sensors"),
+    "encoders": ("listing", "list registered sensor encoders"),
+    "methods": ("listing", "list registered methods"),
+}
+
+
+class CommandError(Exception):
+    """A user-facing failure: printed as one line, exit code 2."""
+
+
+def _set_threads() -> None:
+    # 2-core machines stall ~16 ms in OpenBLAS with its default threading (DESIGN.md section 2).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and 'did you mean' for a mistyped command."""
+
+    def error(self, message: str) -> "NoReturn":
+        match = re.search(r"invalid choice: '([^']*)'", message)
+        if match:
+            close = difflib.get_close_matches(match.group(1), list(COMMANDS), n=3, cutoff=0.5)
+            hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+            message = f"unknown command {match.group(1)!r}{hint} (see 'ppsmm --help')"
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="ppsmm", description="Cross-modality Proxy Policy Steering.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                       help="import a user module (registering encoders/tasks/methods) before anything is built")
+        _module(module).add_arguments(p, name)
+    return parser
+
+
+def _module(module: str):
+    return importlib.import_module(f"ppsmm.commands.{module}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    _set_threads()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    from ppsmm.plugins import PluginError, load_builtins, load_plugins
+
+    try:
+        load_builtins()
+        load_plugins(args.plugin)
+        return int(_module(COMMANDS[args.command][0]).run(args) or 0)
+    except (RegistryError, SpecError, PluginError, CommandError, FileExistsError, FileNotFoundError, ValueError) as err:
+        print(f"ppsmm {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ppsmm {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

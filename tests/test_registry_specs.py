@@ -1,0 +1,64 @@
+"""Registries and the (A1) spec check."""
+import pytest
+
+from ppsmm import ActionSpec, FlowSchedule, Registry, RegistryError, SensorSpec, SpecError, check_compatible
+from ppsmm.specs import modality_of, spec_from_dict
+
+
+def test_register_get_and_names():
+    reg = Registry("widget")
+
+    @reg.register("alpha")
+    class Alpha: ...
+
+    reg.register("alpine")(object)
+    assert reg.get("alpha") is Alpha
+    assert reg.names() == ["alpha", "alpine"] and reg.names("alph*") == ["alpha"]
+
+
+def test_duplicate_name_raises():
+    reg = Registry("widget")
+    reg.register("a")(int)
+    with pytest.raises(RegistryError, match="already registered"):
+        reg.register("a")(float)
+
+
+def test_unknown_name_lists_close_matches():
+    reg = Registry("task")
+    reg.register("marble")(int)
+    reg.register("phone")(int)
+    with pytest.raises(RegistryError) as err:
+        reg.get("marbel")
+    assert str(err.value).startswith("unknown task 'marbel'; did you mean 'marble'?")
+
+
+def test_temporary_registration_is_removed():
+    reg = Registry("widget")
+    with reg.temporary("tmp", int):
+        assert "tmp" in reg
+    assert "tmp" not in reg and len(reg) == 0
+
+
+def test_a1_mismatch_names_both_sides():
+    base = (ActionSpec(dim=4, horizon=15), FlowSchedule(denoising_steps=10))
+    with pytest.raises(SpecError, match=r"action horizon: base=15 vs task_proxy=10"):
+        check_compatible("base", *base, "task_proxy", ActionSpec(dim=4, horizon=10), FlowSchedule())
+    with pytest.raises(SpecError, match=r"denoising steps: base=10 vs ref=5"):
+        check_compatible("base", *base, "ref", ActionSpec(), FlowSchedule(denoising_steps=5))
+    with pytest.raises(SpecError, match=r"action dim: base=4 vs proxy=7"):
+        check_compatible("base", *base, "proxy", ActionSpec(dim=7), FlowSchedule())
+    check_compatible("base", *base, "proxy", ActionSpec(), FlowSchedule())
+
+
+def test_specs_round_trip_and_validate():
+    spec = SensorSpec("audio", (2, 3200), "float32", 16000)
+    assert SensorSpec.from_dict(spec.to_dict()) == spec
+    with pytest.raises(TypeError):
+        SensorSpec("rgb", (64, 64, 3), "uint9", 15)
+    with pytest.raises(SpecError, match="execute_steps"):
+        ActionSpec(horizon=15, execute_steps=16)
+    with pytest.raises(SpecError, match="unknown ActionSpec keys"):
+        spec_from_dict(ActionSpec, {"dim": 4, "horzon": 15})
+    assert modality_of("pointcloud/front") == "pointcloud"
+    with pytest.raises(SpecError, match="modality/name"):
+        modality_of("front")
