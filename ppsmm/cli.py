@@ -18,6 +18,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tasks": ("listing", "list registered tasks with their sensors"),
     "encoders": ("listing", "list registered sensor encoders"),
     "methods": ("listing", "list registered methods"),
+    "collect": ("collect", "run a task's scripted expert and write a LeRobotDataset"),
+    "train": ("train", "train a method (PPS, ablations, baselines) on demos; resumable"),
+    "eval": ("eval", "evaluate a trained run or the base alone on fixed seeds"),
+    "pretrain-base": ("pretrain_base", "reproduce the shipped base: collect the suite, train, export"),
 }
 
 

@@ -75,10 +75,12 @@ def to_tensors(obs: Mapping[str, Any], device: torch.device | str = "cpu",
                keys: Sequence[str] | None = None) -> dict[str, Any]:
     """numpy arrays -> torch tensors on `device` (dtype kept); tensors are moved; other values pass through.
 
-    `keys` limits the result to those keys (default: all of `obs`).
+    `keys` limits the result to those keys (default: all of `obs`); a key missing from `obs` raises SpecError.
     """
     out: dict[str, Any] = {}
     for key in keys if keys is not None else obs:
+        if key not in obs:
+            raise SpecError(f"obs is missing {key!r}; got keys {sorted(obs)}")
         value = obs[key]
         if isinstance(value, np.ndarray):
             value = torch.from_numpy(np.ascontiguousarray(value))

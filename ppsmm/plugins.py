@@ -5,7 +5,7 @@ import importlib
 import sys
 import warnings
 
-BUILTIN_PACKAGES = ("encoders", "tasks")
+BUILTIN_PACKAGES = ("encoders", "tasks", "ppsmm.methods")
 
 
 class PluginError(ImportError):

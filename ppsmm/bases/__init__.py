@@ -1,0 +1,5 @@
+"""Base policies behind the query-only interface: local checkpoints and a network client."""
+from ppsmm.bases.interface import BasePolicy, Context
+from ppsmm.bases.local import LocalBase, default_base_path
+
+__all__ = ["BasePolicy", "Context", "LocalBase", "default_base_path"]

@@ -1,0 +1,59 @@
+"""The query-only base contract (paper Sec. 3): velocities in, velocities out; no weights, no gradients."""
+from __future__ import annotations
+
+import abc
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ppsmm import flow
+from ppsmm.flow import VelocityFn
+from ppsmm.specs import ActionSpec, FlowSchedule, SensorSpec
+
+Context = Any
+"""What `encode` returns and `velocity` consumes: encoded observation tokens locally, a handle remotely."""
+
+
+class BasePolicy(abc.ABC):
+    """A frozen flow-matching policy queried for velocities in its normalised action space `(B, H, A)`.
+
+    Attributes:
+        action_spec, schedule: the shared action representation and flow schedule (assumption A1).
+        sensor_specs: the observation keys the base reads (RGB + state for ours).
+        action_mean, action_std: `(A,)` affine map from the normalised representation to physical actions; part of
+            the action representation every proxy must share, not of the weights.
+    """
+
+    action_spec: ActionSpec
+    schedule: FlowSchedule
+    sensor_specs: dict[str, SensorSpec]
+    action_mean: np.ndarray
+    action_std: np.ndarray
+
+    @abc.abstractmethod
+    def encode(self, obs: Mapping[str, np.ndarray | torch.Tensor], instruction: Sequence[str]) -> Context:
+        """Encode a batched observation `{key: (B, ...)}` and B instructions once per chunk."""
+
+    @abc.abstractmethod
+    def velocity_from(self, x: torch.Tensor, k: torch.Tensor, context: Context) -> torch.Tensor:
+        """`v_base(x (B, H, A), k (B,), context) -> (B, H, A)` float32."""
+
+    def velocity(self, x: torch.Tensor, k: torch.Tensor, obs: Mapping[str, Any], instruction: Sequence[str]) -> torch.Tensor:
+        """The DESIGN.md contract `velocity(x, k, obs)`: encodes `obs` on every call (prefer `velocity_fn`)."""
+        return self.velocity_from(x, k, self.encode(obs, instruction))
+
+    def velocity_fn(self, obs: Mapping[str, Any], instruction: Sequence[str]) -> VelocityFn:
+        """`v(x, k)` for one chunk's observations, encoding them once."""
+        context = self.encode(obs, instruction)
+        return lambda x, k: self.velocity_from(x, k, context)
+
+    def sample(self, obs: Mapping[str, Any], instruction: Sequence[str], noise: torch.Tensor) -> torch.Tensor:
+        """The base's own clean chunk `(B, H, A)` (normalised) for `noise`, with its own sampler."""
+        return flow.sample(self.velocity_fn(obs, instruction), noise, self.schedule.denoising_steps)
+
+    def to_physical(self, x: torch.Tensor) -> torch.Tensor:
+        return x * torch.as_tensor(self.action_std, dtype=x.dtype) + torch.as_tensor(self.action_mean, dtype=x.dtype)
+
+    def to_normalized(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - torch.as_tensor(self.action_mean, dtype=a.dtype)) / torch.as_tensor(self.action_std, dtype=a.dtype)

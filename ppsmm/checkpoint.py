@@ -1,0 +1,83 @@
+"""Weights as safetensors, configs as JSON; atomic writes, no pickle on load."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+
+class CheckpointError(ValueError):
+    """A missing, truncated or corrupted checkpoint; the message names the file."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write to a temporary file beside `path`, fsync, then rename: a crash never leaves a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def read_json(path: Path) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: file not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{path}: not valid JSON ({err})") from err
+
+
+def save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], dtype: torch.dtype | None = None) -> None:
+    """Save a flat tensor dict as safetensors (optionally casting floating tensors to `dtype`, e.g. bf16)."""
+    from safetensors.torch import save
+
+    out = {}
+    for name, t in tensors.items():
+        t = t.detach().cpu()
+        out[name] = (t.to(dtype) if dtype is not None and t.is_floating_point() else t).contiguous()
+    atomic_write_bytes(Path(path), save(out))
+
+
+def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """Load safetensors; a truncated or corrupted file raises CheckpointError naming it."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: file not found")
+    try:
+        return load(path.read_bytes())
+    except (SafetensorError, ValueError, RuntimeError) as err:
+        raise CheckpointError(f"{path}: not a valid safetensors file (truncated or corrupted?): {err}") from err
+
+
+def load_state(module: torch.nn.Module, path: Path) -> None:
+    """Load weights into `module`, casting to its dtypes; missing or unexpected names raise CheckpointError."""
+    tensors = load_tensors(path)
+    own = module.state_dict()
+    missing, unexpected = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: weights do not match the model: missing {missing[:5]}, "
+                              f"unexpected {unexpected[:5]}")
+    for name, t in tensors.items():
+        if own[name].shape != t.shape:
+            raise CheckpointError(f"{path}: {name}: expected shape {tuple(own[name].shape)}, got {tuple(t.shape)}")
+    module.load_state_dict({n: t.to(own[n].dtype) for n, t in tensors.items()})

@@ -1,0 +1,73 @@
+"""`ppsmm pretrain-base --out DIR`: collect the pretraining suite, train the base (resumable), export it."""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import multiprocessing
+import shlex
+import sys
+from pathlib import Path
+
+import torch
+
+from ppsmm.checkpoint import write_json
+from ppsmm.policy_io import save_policy
+from ppsmm.pretrain import load_suite, train_base
+from ppsmm.training import TrainConfig
+from ppsmm.versioning import git_commit
+
+SUITE_SEED = 100_000  # pretraining seeds never overlap the evaluation seeds (1000+) or demo seeds (0+)
+
+
+def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
+    parser.add_argument("--out", required=True, type=Path, help="work directory (data/, train/, model/)")
+    parser.add_argument("--episodes-per-task", type=int, default=400)
+    parser.add_argument("--steps", type=int, default=12_000)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--workers", type=int, default=2, help="parallel collection processes")
+    parser.add_argument("--tasks", default=None, help="comma-separated suite tasks (default: all pre-* tasks)")
+
+
+def _collect_one(task: str, episodes: int, out: Path, seed: int) -> str:
+    import os
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    from ppsmm.commands.collect import collect
+    tally = collect(task, episodes, out, seed=seed, progress=False,
+                    command=f"ppsmm collect --task {task} --episodes {episodes} --out {out} --seed {seed}")
+    return f"{task}: {tally.line()}"
+
+
+def collect_suite(data_dir: Path, names: list[str], episodes: int, workers: int) -> None:
+    """Each task's dataset is written atomically, so a killed collection redoes only unfinished tasks."""
+    todo = [(t, i) for i, t in enumerate(names) if not (data_dir / t).exists()]
+    if not todo:
+        return
+    ctx = multiprocessing.get_context("spawn")  # EGL contexts must be created inside each worker
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = [pool.submit(_collect_one, t, episodes, data_dir / t, SUITE_SEED + 10_000 * i) for t, i in todo]
+        for future in cf.as_completed(futures):
+            print(future.result(), flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    import tasks
+
+    torch.set_num_threads(2)
+    names = args.tasks.split(",") if args.tasks else list(tasks.PRETRAIN_TASKS)
+    for n in names:
+        tasks.TASKS.get(n)
+    collect_suite(args.out / "data", names, args.episodes_per_task, args.workers)
+    suite = load_suite(args.out / "data", names)
+    cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=500, checkpoint_every=200)
+    policy, normalizer, progress = train_base(suite, args.out / "train", cfg)
+    meta = {"command": shlex.join(["ppsmm", *sys.argv[1:]]), "commit": git_commit(), "tasks": names,
+            "episodes_per_task": args.episodes_per_task, "frames": suite.num_frames, "steps": cfg.steps,
+            "batch_size": cfg.batch_size, "train_seconds": progress["seconds"], "final_loss": progress["final_loss"],
+            "parameters": sum(p.numel() for p in policy.parameters())}
+    save_policy(args.out / "model", policy, normalizer, meta, dtype=torch.bfloat16)
+    write_json(args.out / "model" / "pretrain.json", meta)
+    print(f"base exported to {args.out / 'model'} ({meta['parameters'] / 1e6:.2f}M parameters, "
+          f"{progress['seconds'] / 60:.1f} min of training)")
+    return 0

@@ -1,0 +1,314 @@
+"""Demonstrations on disk as a lerobot `LeRobotDataset`, and in memory as `DemoData` (DESIGN.md sec. 3, 5).
+
+On disk: one lerobot feature per sensor stream, named `observation.<modality>.<name>` (lerobot forbids '/' in
+feature names), RGB as image features (lossless PNG frames), `action` float32 (A,), the instruction as each
+frame's `task`. A sidecar `ppsmm.json` at the dataset root maps feature names back to `modality/name` keys and
+holds the sensor specs, per-episode seeds and success, and whatever the writer adds (task name, collect command).
+
+In memory: lerobot's per-frame reads with `delta_timestamps` cost 14-33 ms a frame (DESIGN.md sec. 5), so
+`load_dataset` reads every column once into numpy and cuts action chunks itself.
+
+lerobot is imported inside functions only, so the training core runs where only torch exists.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+from ppsmm.specs import SensorSpec, SpecError, modality_of
+
+SIDECAR = "ppsmm.json"
+SIDECAR_VERSION = 1
+ACTION = "action"
+
+
+@dataclass
+class Episode:
+    """One demonstration: `observations[t]` is seen, then `actions[t]` is taken.
+
+    Attributes:
+        observations: T dicts keyed `modality/name` holding numpy arrays of the task's sensor shapes.
+        actions: (T, A) float32.
+        success: whether the task's success criterion held at the end.
+        instruction: the language instruction (lerobot's per-frame `task`).
+        seed: the seed that determined the initial state, if any.
+    """
+
+    observations: list[dict[str, np.ndarray]]
+    actions: np.ndarray
+    success: bool
+    instruction: str
+    seed: int | None = None
+
+
+def feature_name(key: str) -> str:
+    """`"rgb/front" -> "observation.rgb.front"`."""
+    modality_of(key)  # raises on a key without a slash
+    return "observation." + key.replace("/", ".")
+
+
+def _is_image(spec: SensorSpec) -> bool:
+    return spec.modality == "rgb" and spec.dtype == "uint8" and len(spec.shape) == 3 and spec.shape[-1] == 3
+
+
+def lerobot_features(sensor_specs: dict[str, SensorSpec], action_dim: int) -> dict[str, dict[str, Any]]:
+    """The lerobot `features` dict of a task: RGB as `image`, every other stream as a numeric array."""
+    features: dict[str, dict[str, Any]] = {}
+    for key, spec in sensor_specs.items():
+        if np.dtype(spec.dtype).kind not in "biuf":
+            raise SpecError(f"sensor {key!r}: dtype must be numeric to store it, got {spec.dtype!r}")
+        if _is_image(spec):
+            features[feature_name(key)] = {"dtype": "image", "shape": spec.shape,
+                                           "names": ["height", "width", "channel"]}
+        else:
+            features[feature_name(key)] = {"dtype": spec.dtype, "shape": spec.shape, "names": None}
+    features[ACTION] = {"dtype": "float32", "shape": (action_dim,), "names": None}
+    return features
+
+
+def _check_frame(obs: dict[str, np.ndarray], specs: dict[str, SensorSpec], where: str) -> None:
+    missing = sorted(set(specs) - set(obs))
+    if missing:
+        raise SpecError(f"{where}: observation lacks {missing}; it has {sorted(obs)}")
+    for key, spec in specs.items():
+        value = obs[key]
+        if not isinstance(value, np.ndarray) or value.shape != spec.shape or value.dtype != np.dtype(spec.dtype):
+            actual = (getattr(value, "shape", None), str(getattr(value, "dtype", type(value).__name__)))
+            raise SpecError(f"{where}: {key!r} must be {spec.dtype} {spec.shape}, got {actual[1]} {actual[0]}")
+
+
+def _episode_frames(ep: Episode, number: int, specs: dict[str, SensorSpec], action_dim: int
+                    ) -> Iterator[dict[str, Any]]:
+    actions = np.asarray(ep.actions, dtype=np.float32)
+    if actions.ndim != 2 or actions.shape != (len(ep.observations), action_dim):
+        raise SpecError(f"episode {number}: actions must be (T={len(ep.observations)}, A={action_dim}), "
+                        f"got {actions.shape}")
+    if len(actions) == 0:
+        raise SpecError(f"episode {number}: has no steps")
+    for t, obs in enumerate(ep.observations):
+        _check_frame(obs, specs, f"episode {number} step {t}")
+        frame = {feature_name(key): obs[key] for key in specs}
+        frame[ACTION] = actions[t]
+        frame["task"] = ep.instruction
+        yield frame
+
+
+@contextlib.contextmanager
+def _quiet_datasets() -> Iterator[None]:
+    """lerobot prints a `datasets` progress bar per saved episode; collect shows its own (tqdm) bar."""
+    import datasets
+
+    was_enabled = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            datasets.enable_progress_bars()
+
+
+def write_dataset(root: Path, repo_id: str, fps: int, sensor_specs: dict[str, SensorSpec], action_dim: int,
+                  episodes: Iterable[Episode], overwrite: bool = False, meta: dict[str, Any] | None = None) -> Path:
+    """Write `episodes` as a LeRobotDataset at `root` (offline), plus the `ppsmm.json` sidecar.
+
+    Atomic: everything goes to a hidden temporary sibling of `root`, renamed into place at the end, so a
+    collection that is killed or raises leaves `root` as it was (absent, or the old dataset).
+
+    Args:
+        meta: extra JSON-serialisable sidecar entries (e.g. `task`, `collect_command`).
+    Returns:
+        `root`.
+    """
+    root = Path(root)
+    if root.exists() and not overwrite:
+        raise FileExistsError(f"dataset directory {root} already exists; pass overwrite=True (--overwrite) "
+                              "to replace it")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
+    try:
+        summary = _write_lerobot(staging / "dataset", repo_id, fps, sensor_specs, action_dim, episodes)
+        sidecar = {"version": SIDECAR_VERSION, "repo_id": repo_id, "fps": fps, "action_dim": action_dim,
+                   "sensor_specs": {k: s.to_dict() for k, s in sensor_specs.items()},
+                   "features": {feature_name(k): k for k in sensor_specs}, **summary, **(meta or {})}
+        (staging / "dataset" / SIDECAR).write_text(json.dumps(sidecar, indent=2))
+        _swap_into_place(staging, root)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return root
+
+
+def _write_lerobot(path: Path, repo_id: str, fps: int, specs: dict[str, SensorSpec], action_dim: int,
+                   episodes: Iterable[Episode]) -> dict[str, Any]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    summary: dict[str, list] = {"episodes": []}
+    with _quiet_datasets():
+        dataset = LeRobotDataset.create(repo_id, fps, root=path, features=lerobot_features(specs, action_dim),
+                                        use_videos=False)
+        try:
+            for number, ep in enumerate(episodes):
+                for frame in _episode_frames(ep, number, specs, action_dim):
+                    dataset.add_frame(frame)
+                dataset.save_episode()
+                seed = None if ep.seed is None else int(ep.seed)
+                summary["episodes"].append({"seed": seed, "success": bool(ep.success),
+                                            "instruction": ep.instruction, "length": len(ep.actions)})
+        finally:
+            dataset.finalize()
+    if not summary["episodes"]:
+        raise ValueError("write_dataset got no episodes; a dataset needs at least one")
+    images = path / "images"  # lerobot's PNG staging folders, empty once the frames are embedded in parquet
+    if images.is_dir() and not any(p.is_file() for p in images.rglob("*")):
+        shutil.rmtree(images)
+    return summary
+
+
+def _swap_into_place(staging: Path, root: Path) -> None:
+    """Rename `staging/dataset` to `root`; an old `root` is moved into `staging` first (deleted with it)."""
+    if root.exists():
+        root.rename(staging / "old")
+    (staging / "dataset").rename(root)
+
+
+def load_dataset(root: Path) -> "DemoData":
+    """Read a dataset written by `write_dataset` fully into memory, offline. Raises FileNotFoundError if absent."""
+    root = Path(root)
+    sidecar_path = root / SIDECAR
+    if not sidecar_path.is_file():
+        raise FileNotFoundError(f"no ppsmm dataset at {root} (missing {SIDECAR}); create one with `ppsmm collect`")
+    sidecar = json.loads(sidecar_path.read_text())
+    if sidecar.get("version") != SIDECAR_VERSION:
+        raise ValueError(f"{sidecar_path}: version must be {SIDECAR_VERSION}, got {sidecar.get('version')!r}")
+    return DemoData.from_columns(_read_columns(root, sidecar["repo_id"]), sidecar)
+
+
+def _read_columns(root: Path, repo_id: str) -> dict[str, np.ndarray]:
+    """Every column of the dataset as one numpy array (N, *shape), rows in global frame order."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(repo_id, root=root)
+    # numpy format decodes the PNG frames to (H, W, 3) uint8 and stacks fixed-shape arrays.
+    columns = dataset.hf_dataset.with_format("numpy")[:]
+    order = np.argsort(columns["index"], kind="stable")
+    return {k: np.asarray(v)[order] for k, v in columns.items() if k != "task"}
+
+
+class DemoData:
+    """All frames of a demo dataset in memory.
+
+    Attributes:
+        obs: `modality/name` -> (N, *shape) arrays in the sensor spec's dtype (uint8 for RGB).
+        actions: (N, A) float32.
+        episode_index, frame_index: (N,) int64.
+        episode_bounds: (E, 2) int64, [start, stop) frame rows of each episode.
+        episode_success: (E,) bool.
+        instructions: E strings, one per episode.
+        sensor_specs: `modality/name` -> SensorSpec, from the sidecar.
+        meta: the whole sidecar (task name, collect command, seeds, ...).
+    """
+
+    def __init__(self, obs: dict[str, np.ndarray], actions: np.ndarray, episode_index: np.ndarray,
+                 frame_index: np.ndarray, meta: dict[str, Any]):
+        self.obs, self.actions, self.meta = obs, actions, meta
+        self.episode_index, self.frame_index = episode_index, frame_index
+        self.sensor_specs = {k: SensorSpec.from_dict(d) for k, d in meta["sensor_specs"].items()}
+        self.fps = int(meta["fps"])
+        episodes = meta["episodes"]
+        self.episode_success = np.array([e["success"] for e in episodes], dtype=bool)
+        self.instructions = [e["instruction"] for e in episodes]
+        starts = np.flatnonzero(np.r_[True, np.diff(episode_index) != 0])
+        self.episode_bounds = np.stack([starts, np.r_[starts[1:], len(actions)]], axis=1).astype(np.int64)
+        if len(self.episode_bounds) != len(episodes):
+            raise ValueError(f"dataset holds {len(self.episode_bounds)} episodes but its {SIDECAR} lists "
+                             f"{len(episodes)}")
+        # Exclusive end row of each frame's episode, for chunk padding.
+        self._episode_stop = np.repeat(self.episode_bounds[:, 1], np.diff(self.episode_bounds, axis=1)[:, 0])
+
+    @classmethod
+    def from_columns(cls, columns: dict[str, np.ndarray], meta: dict[str, Any]) -> "DemoData":
+        """Restore `modality/name` keys and spec dtypes from lerobot columns; shapes must match the specs."""
+        obs = {}
+        for feature, key in meta["features"].items():
+            spec = SensorSpec.from_dict(meta["sensor_specs"][key])
+            if feature not in columns:
+                raise SpecError(f"dataset lacks column {feature!r} for sensor {key!r}")
+            array = columns[feature].astype(spec.dtype, copy=False)
+            if array.shape[1:] != spec.shape:
+                raise SpecError(f"column {feature!r}: frames must have shape {spec.shape}, got {array.shape[1:]}")
+            obs[key] = array
+        actions = columns[ACTION].astype(np.float32, copy=False)
+        return cls(obs, actions, columns["episode_index"].astype(np.int64),
+                   columns["frame_index"].astype(np.int64), meta)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.actions)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_bounds)
+
+    @property
+    def action_dim(self) -> int:
+        return self.actions.shape[1]
+
+    @property
+    def instruction(self) -> str:
+        """The single instruction of a one-task dataset; a multi-instruction dataset raises."""
+        unique = sorted(set(self.instructions))
+        if len(unique) != 1:
+            raise ValueError(f"dataset has {len(unique)} instructions, not one: {unique[:5]}; use .instructions")
+        return unique[0]
+
+    def require_keys(self, keys: Iterable[str]) -> None:
+        """Raise SpecError naming each key a caller needs that the dataset lacks, and the keys it has."""
+        missing = [k for k in keys if k not in self.obs]
+        if missing:
+            raise SpecError(f"dataset lacks observation keys {missing}; it has {sorted(self.obs)}")
+
+    def observation(self, idx: np.ndarray, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """Batched observations at frame rows `idx` (B,): key -> (B, *shape)."""
+        keys = list(self.obs) if keys is None else list(keys)
+        self.require_keys(keys)
+        return {k: self.obs[k][idx] for k in keys}
+
+    def action_chunks(self, idx: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """The action chunk starting at each frame row `idx` (B,).
+
+        Returns:
+            chunks (B, H, A) float32; past the episode's end the last action is repeated.
+            valid (B, H) bool, False where a step is such padding.
+        """
+        idx = np.asarray(idx, dtype=np.int64)
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        if idx.size and (idx.min() < 0 or idx.max() >= self.num_frames):
+            raise IndexError(f"frame rows must be in [0, {self.num_frames}), got [{idx.min()}, {idx.max()}]")
+        steps = idx[:, None] + np.arange(horizon)[None, :]  # (B, H)
+        stop = self._episode_stop[idx][:, None]
+        valid = steps < stop
+        return self.actions[np.minimum(steps, stop - 1)], valid
+
+    def stats(self, key: str) -> dict[str, np.ndarray]:
+        """mean/std/min/max over every axis but the last (lerobot's convention), float32 (D,)."""
+        if key != ACTION:
+            self.require_keys([key])
+        values = (self.actions if key == ACTION else self.obs[key]).astype(np.float64)
+        flat = values.reshape(-1, values.shape[-1])
+        return {name: fn(flat, axis=0).astype(np.float32)
+                for name, fn in (("mean", np.mean), ("std", np.std), ("min", np.min), ("max", np.max))}
+
+    def action_stats(self) -> dict[str, np.ndarray]:
+        """mean/std/min/max of the actions, each (A,)."""
+        return self.stats(ACTION)
+
+    def __repr__(self) -> str:
+        keys = ", ".join(f"{k} {v.dtype}{tuple(v.shape[1:])}" for k, v in self.obs.items())
+        return f"DemoData({self.num_episodes} episodes, {self.num_frames} frames, {keys})"

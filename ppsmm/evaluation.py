@@ -1,0 +1,132 @@
+"""Closed-loop evaluation: episode i uses seed `seed_start + i` for every method (identical initial states and
+identical initial noise), chunks of H actions of which the first `execute_steps` run, results streamed to JSONL
+so a killed evaluation resumes where it stopped."""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ppsmm.checkpoint import write_json
+from ppsmm.policies import ChunkPolicy
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score 95% interval for a binomial proportion (well behaved at 0% and 100%)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def chunk_noise(seed: int, chunk: int, horizon: int, dim: int) -> torch.Tensor:
+    """The initial noise of chunk `chunk` of the episode with `seed`: the same for every method."""
+    g = torch.Generator().manual_seed(seed * 10_007 + chunk)
+    return torch.randn(horizon, dim, generator=g)
+
+
+@dataclass
+class EpisodeHooks:
+    """Optional per-step hooks: `perturb_at` step index (robustness runs), `on_frame(env_index, obs)` (videos)."""
+
+    perturb_at: int | None = None
+    on_frame: Callable[[int, int, dict], None] | None = None
+
+
+def _read_done(jsonl: Path | None) -> dict[int, dict]:
+    if jsonl is None or not jsonl.exists():
+        return {}
+    done = {}
+    for line in jsonl.read_text().splitlines():
+        if line.strip():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill: that episode is rerun
+            done[int(row["seed"])] = row
+    return done
+
+
+def run_episodes(make_env: Callable[[], Any], policy: ChunkPolicy, seeds: Sequence[int], num_envs: int = 1,
+                 jsonl: Path | None = None, hooks: EpisodeHooks = EpisodeHooks(), desc: str = "eval") -> list[dict]:
+    """Run one episode per seed with `num_envs` environments in lockstep (policy queries batched over them).
+
+    Returns per-episode rows `{seed, success, steps}` in seed order; rows already in `jsonl` are not rerun.
+    """
+    done = _read_done(jsonl)
+    todo = [s for s in seeds if s not in done]
+    sink = jsonl.open("a") if jsonl is not None else None
+    envs = [make_env() for _ in range(min(num_envs, len(todo)))]
+    bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=desc, dynamic_ncols=True, leave=False)
+    try:
+        slots: list[dict | None] = [None] * len(envs)
+        queue = list(todo)
+        while queue or any(slots):
+            for i, env in enumerate(envs):
+                if slots[i] is None and queue:
+                    seed = queue.pop(0)
+                    obs, _ = env.reset(seed=seed)
+                    slots[i] = {"seed": seed, "obs": obs, "steps": 0, "chunk": 0, "success": False}
+            active = [i for i, s in enumerate(slots) if s is not None]
+            chunks = _act(policy, [slots[i] for i in active])
+            for row, i in enumerate(active):
+                finished = _execute(envs[i], i, slots[i], chunks[row], policy.action_spec.execute_steps, hooks)
+                if finished:
+                    result = {k: slots[i][k] for k in ("seed", "success", "steps")}
+                    done[result["seed"]] = result
+                    if sink is not None:
+                        sink.write(json.dumps(result) + "\n")
+                        sink.flush()
+                    bar.update(1)
+                    slots[i] = None
+    finally:
+        bar.close()
+        for env in envs:
+            env.close()
+        if sink is not None:
+            sink.close()
+    return [done[s] for s in seeds]
+
+
+def _act(policy: ChunkPolicy, slots: list[dict]) -> np.ndarray:
+    spec = policy.action_spec
+    obs = {k: np.stack([s["obs"][k] for s in slots]) for k in slots[0]["obs"]}
+    noise = torch.stack([chunk_noise(s["seed"], s["chunk"], spec.horizon, spec.dim) for s in slots])
+    for s in slots:
+        s["chunk"] += 1
+    return policy.act(obs, noise)
+
+
+def _execute(env, env_index: int, slot: dict, chunk: np.ndarray, execute_steps: int, hooks: EpisodeHooks) -> bool:
+    for action in chunk[:execute_steps]:
+        if hooks.perturb_at is not None and slot["steps"] == hooks.perturb_at:
+            env.perturb()
+        obs, _, terminated, truncated, info = env.step(action)
+        slot["steps"] += 1
+        slot["obs"] = obs
+        if hooks.on_frame is not None:
+            hooks.on_frame(env_index, slot["seed"], obs)
+        if info.get("success"):
+            slot["success"] = True
+        if terminated or truncated:
+            return True
+    return False
+
+
+def summarize(rows: list[dict], **fields: Any) -> dict:
+    """The eval JSON of DESIGN.md section 4 (success rate with a Wilson 95% interval, per-episode rows)."""
+    n, k = len(rows), sum(bool(r["success"]) for r in rows)
+    return {**fields, "episodes": n, "successes": k, "success_rate": k / n if n else 0.0,
+            "ci95": list(wilson_interval(k, n)), "seeds": [r["seed"] for r in rows], "per_episode": rows}
+
+
+def write_result(path: Path, result: dict) -> None:
+    write_json(path, result)

@@ -1,0 +1,104 @@
+"""A flow-matching policy over the shared observation interface: encoders -> tokens -> action expert -> velocity.
+
+The same class is the base (RGB + state + instruction) and every proxy (any sensors, no instruction); only the
+config differs. Velocities live in the *normalised* action space of the base (see `ActionNormalizer`), which is the
+shared action representation assumption (A1) asks for.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import torch
+from torch import nn
+
+from ppsmm.fusion import DEFAULT_ENCODERS, ObservationEncoder
+from ppsmm.models.action_expert import ActionExpert, ExpertConfig
+from ppsmm.registry import ENCODERS
+from ppsmm.specs import ActionSpec, FlowSchedule, SensorSpec, SpecError
+
+Observation = Mapping[str, torch.Tensor]
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Attributes:
+        encoders: modality or `modality/name` key -> encoder name (key entries win).
+        keys: sensor keys to condition on (None: every key of the specs with an encoder).
+        token_dim: width of the conditioning and action tokens.
+        expert: the transformer action expert.
+        use_instruction: add a frozen-MiniLM instruction token (the base; proxies are single-task, paper Sec. 4.2).
+        encoder_kwargs: modality or key -> encoder options.
+    """
+
+    encoders: Mapping[str, str] = field(default_factory=lambda: dict(DEFAULT_ENCODERS))
+    keys: tuple[str, ...] | None = None
+    token_dim: int = 128
+    expert: ExpertConfig = ExpertConfig()
+    use_instruction: bool = False
+    encoder_kwargs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PolicyConfig":
+        d = dict(d)
+        d["expert"] = ExpertConfig(**d.get("expert", {}))
+        d["keys"] = tuple(d["keys"]) if d.get("keys") is not None else None
+        return cls(**d)
+
+
+class ActionNormalizer(nn.Module):
+    """Affine map between physical actions `(..., A)` and the normalised representation the flow runs in."""
+
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor):
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32).clone())
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32).clamp_min(1e-6).clone())
+
+    def normalize(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - self.mean) / self.std
+
+    def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.std + self.mean
+
+
+class FlowPolicy(nn.Module):
+    """`condition(obs, instruction) -> cond (B, T, D)`, then `velocity(x (B, H, A), k (B,), cond) -> (B, H, A)`.
+
+    Encoding once per chunk and reusing `cond` across the denoising steps halves the cost of a chunk
+    (DESIGN.md section 5).
+    """
+
+    def __init__(self, specs: Mapping[str, SensorSpec], action_spec: ActionSpec, config: PolicyConfig,
+                 schedule: FlowSchedule = FlowSchedule()):
+        super().__init__()
+        if config.expert.width != config.token_dim:
+            raise SpecError(f"policy config: expert.width must equal token_dim, got {config.expert.width} vs "
+                            f"{config.token_dim}")
+        self.config, self.action_spec, self.schedule = config, action_spec, schedule
+        self.obs_encoder = ObservationEncoder(specs, config.encoders, config.keys, config.token_dim,
+                                              config.encoder_kwargs)
+        self.specs = dict(self.obs_encoder.specs)
+        self.instruction_encoder = ENCODERS.get("text")((), out_dim=config.token_dim) if config.use_instruction else None
+        self.expert = ActionExpert(action_spec.dim, action_spec.horizon, config.expert)
+
+    def condition(self, obs: Observation, instruction: Sequence[str] | None = None) -> torch.Tensor:
+        """Batched observation tensors (and B instruction strings for the base) -> tokens `(B, T, D)`."""
+        tokens = self.obs_encoder(obs)
+        if self.instruction_encoder is not None:
+            if instruction is None or len(instruction) != tokens.shape[0]:
+                got = None if instruction is None else len(instruction)
+                raise SpecError(f"instruction: expected {tokens.shape[0]} strings, got {got}")
+            tokens = torch.cat([tokens, self.instruction_encoder(list(instruction))[:, None].to(tokens.dtype)], 1)
+        return tokens
+
+    def velocity(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        if tuple(x.shape[1:]) != (self.action_spec.horizon, self.action_spec.dim):
+            raise SpecError(f"x: expected (B, {self.action_spec.horizon}, {self.action_spec.dim}), got {tuple(x.shape)}")
+        return self.expert(x, k, cond)
+
+    def trainable_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)

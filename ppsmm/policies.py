@@ -1,0 +1,101 @@
+"""Chunk policies: every method, the base alone included, maps a batched observation and initial noise to a
+physical action chunk. This is the one interface evaluation sees (DESIGN.md section 3)."""
+from __future__ import annotations
+
+import abc
+import contextlib
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from ppsmm import flow
+from ppsmm.bases.interface import BasePolicy
+from ppsmm.fusion import to_tensors
+from ppsmm.models.flow_policy import FlowPolicy
+from ppsmm.steering import check_strength, steer_pair
+from ppsmm.specs import ActionSpec
+
+Obs = Mapping[str, np.ndarray]
+
+
+class ChunkPolicy(abc.ABC):
+    """`act(obs {key: (B, ...)}, noise (B, H, A)) -> (B, H, A)` physical actions (float32 numpy)."""
+
+    action_spec: ActionSpec
+
+    @abc.abstractmethod
+    def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray: ...
+
+
+def _autocast(enabled: bool):
+    return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
+
+
+class BaseAlone(ChunkPolicy):
+    """The frozen base with its own sampler."""
+
+    def __init__(self, base: BasePolicy, instruction: str):
+        self.base, self.instruction, self.action_spec = base, instruction, base.action_spec
+
+    @torch.no_grad()
+    def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
+        x = self.base.sample(obs, [self.instruction] * noise.shape[0], noise)
+        return self.base.to_physical(x).numpy()
+
+
+class ProxyAlone(ChunkPolicy):
+    """A proxy-architecture policy sampled on its own (Specialist), in the base's action representation."""
+
+    def __init__(self, policy: FlowPolicy, mean: np.ndarray, std: np.ndarray, bf16: bool = True):
+        self.policy, self.mean, self.std, self.bf16 = policy.eval(), mean, std, bf16
+        self.action_spec = policy.action_spec
+
+    @torch.no_grad()
+    def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
+        with _autocast(self.bf16):
+            cond = self.policy.condition(to_tensors(obs, keys=self.policy.obs_encoder.keys))
+            x = flow.sample(lambda x, k: self.policy.velocity(x, k, cond).float(), noise,
+                            self.policy.schedule.denoising_steps)
+        return (x.numpy() * self.std + self.mean).astype(np.float32)
+
+
+class Steered(ChunkPolicy):
+    """PPS: `v_base + gamma (v_task - v_ref)` at every denoising step (paper Eq. 4, Alg. 2).
+
+    `reference=None` uses the base itself as the reference (the `pps-no-ref` ablation). Observations are encoded
+    once per chunk; the proxies run under bf16 autocast (their velocities are returned as float32).
+    """
+
+    def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
+                 gamma: float, bf16: bool = True):
+        self.base, self.instruction = base, instruction
+        self.task_proxy, self.reference = task_proxy.eval(), (reference.eval() if reference is not None else None)
+        self.gamma, self.bf16, self.action_spec = check_strength(gamma), bf16, base.action_spec
+
+    def _pair_fn(self, obs: Obs, base_fn):
+        keys = self.task_proxy.obs_encoder.keys
+        tensors = to_tensors(obs, keys=keys)
+        with _autocast(self.bf16):
+            cond_task = self.task_proxy.condition(tensors)
+            cond_ref = self.reference.condition(tensors) if self.reference is not None else None
+
+        def pair(x: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            with _autocast(self.bf16):
+                v_task = self.task_proxy.velocity(x, k, cond_task).float()
+                v_ref = self.reference.velocity(x, k, cond_ref).float() if cond_ref is not None else base_fn(x, k)
+            return v_task, v_ref
+
+        return pair
+
+    @torch.no_grad()
+    def velocity_fn(self, obs: Obs) -> flow.VelocityFn:
+        base_fn = self.base.velocity_fn(obs, [self.instruction] * next(iter(obs.values())).shape[0])
+        if self.gamma == 0:
+            return base_fn
+        return steer_pair(base_fn, self._pair_fn(obs, base_fn), self.gamma)
+
+    @torch.no_grad()
+    def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
+        x = flow.sample(self.velocity_fn(obs), noise, self.base.schedule.denoising_steps)
+        return self.base.to_physical(x).numpy()
