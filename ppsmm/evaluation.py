@@ -63,6 +63,8 @@ def run_episodes(make_env: Callable[[], Any], policy: ChunkPolicy, seeds: Sequen
     """
     done = _read_done(jsonl)
     todo = [s for s in seeds if s not in done]
+    if jsonl is not None:
+        jsonl.parent.mkdir(parents=True, exist_ok=True)
     sink = jsonl.open("a") if jsonl is not None else None
     envs = [make_env() for _ in range(min(num_envs, len(todo)))]
     bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=desc, dynamic_ncols=True, leave=False)

@@ -9,6 +9,7 @@ import pytest
 
 from ppsmm.commands import collect
 from ppsmm.data import SIDECAR, load_dataset
+from ppsmm.overrides import parse_sets
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -27,11 +28,11 @@ def a_task_name() -> str:
     return "marble" if "marble" in names else names[0]
 
 
-def test_parse_overrides_reads_json_values():
-    assert collect.parse_overrides(["num_marbles=2", "name=red", "lo=[0, 1]", "flag=true"]) == {
+def test_set_overrides_read_json_values():
+    assert parse_sets(["num_marbles=2", "name=red", "lo=[0, 1]", "flag=true"]) == {
         "num_marbles": 2, "name": "red", "lo": [0, 1], "flag": True}
     with pytest.raises(ValueError, match="KEY=VALUE.*'num_marbles'"):
-        collect.parse_overrides(["num_marbles"])
+        parse_sets(["num_marbles"])
 
 
 def test_refuses_existing_out_before_simulating(tmp_path):

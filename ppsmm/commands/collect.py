@@ -7,7 +7,6 @@ S..S+N-1 are stored, each with its success flag. The expert success rate over al
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
 from dataclasses import dataclass, field
@@ -16,6 +15,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from ppsmm.overrides import parse_sets
 from ppsmm.data import Episode, write_dataset
 
 EXPERT_STREAM = 0xE1
@@ -34,20 +34,6 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="store seeds S..S+N-1 whatever their outcome (default: only successes)")
     parser.add_argument("--max-attempts", type=int, default=None, metavar="M",
                         help="give up after M seeds when collecting successes (default 3N)")
-
-
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """`["num_marbles=2", "name=red"] -> {"num_marbles": 2, "name": "red"}`; JSON values where they parse."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw
-    return out
 
 
 @dataclass
@@ -159,7 +145,7 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    tally = collect(args.task, args.episodes, args.out, args.seed, parse_overrides(args.overrides),
+    tally = collect(args.task, args.episodes, args.out, args.seed, parse_sets(args.overrides),
                     only_success=not args.keep_failures, max_attempts=args.max_attempts,
                     overwrite=args.overwrite, command=command_line(args))
     stored = len(tally.seeds) if args.keep_failures else sum(tally.successes)

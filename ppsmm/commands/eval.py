@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 
 
 def evaluate(task: str, policy, method: str, episodes: int, seed_start: int, out: Path, gamma: float,
-             num_envs: int = 4, task_overrides: dict | None = None, perturb_at: int | None = None) -> dict:
+             num_envs: int = 4, task_overrides: dict | None = None, perturb_at: int | None = None,
+             on_frame=None) -> dict:
     """Run and write one evaluation (resuming from `out` + `.jsonl`); returns the result dict."""
     import tasks
 
@@ -42,7 +43,7 @@ def evaluate(task: str, policy, method: str, episodes: int, seed_start: int, out
     seeds = list(range(seed_start, seed_start + episodes))
     make_env = functools.partial(tasks.make, task, **(task_overrides or {}))
     rows = run_episodes(make_env, policy, seeds, num_envs, out.with_suffix(".jsonl"),
-                        EpisodeHooks(perturb_at=perturb_at), desc=f"{task}/{method}")
+                        EpisodeHooks(perturb_at=perturb_at, on_frame=on_frame), desc=f"{task}/{method}")
     result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
                        task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=git_commit())
     write_result(out, result)

@@ -1,0 +1,84 @@
+"""`ppsmm demo`: the main job for a newcomer, on defaults, in minutes on a laptop CPU.
+
+On Phone (three identical phones, one rings; only the proxies hear it): collect 50 scripted demos, train the two
+PPS proxies against the shipped RGB-only base, evaluate the base alone and PPS on the same seeds, print the table,
+and save a bar chart and a short video of a PPS episode with every sensor stream.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from ppsmm.bases import LocalBase, default_base_path
+from ppsmm.cli import CommandError
+from ppsmm.commands.collect import collect
+from ppsmm.commands.eval import evaluate
+from ppsmm.data import load_dataset
+from ppsmm.methods import RunContext, load_run, train_run
+from ppsmm.policies import BaseAlone
+from ppsmm.report.figures import success_bars
+from ppsmm.report.frames import observation_frame, write_video
+from ppsmm.steering import DEFAULT_STEERING_STRENGTH
+from ppsmm.training import TrainConfig
+from ppsmm.versioning import git_commit
+
+
+def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
+    parser.add_argument("--out", type=Path, default=Path("demo_out"), help="work directory (resumable)")
+    parser.add_argument("--task", default="phone", help="cross-modality task (phone or marble)")
+    parser.add_argument("--base", type=Path, default=None, help="base checkpoint (default: the shipped base)")
+    parser.add_argument("--demos", type=int, default=50)
+    parser.add_argument("--steps", type=int, default=600, help="gradient steps per PPS stage")
+    parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")
+    parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH)
+
+
+class _VideoRecorder:
+    """Keeps the frames of the first seed's episode (environment 0)."""
+
+    def __init__(self, seed: int):
+        self.seed, self.frames = seed, []
+
+    def __call__(self, env_index: int, seed: int, obs: dict) -> None:
+        if seed == self.seed:
+            self.frames.append(observation_frame(obs))
+
+
+def run(args: argparse.Namespace) -> int:
+    start = time.time()
+    base_path = args.base or default_base_path()
+    if not (base_path / "config.json").exists():
+        raise CommandError(f"no base checkpoint at {base_path}; pass --base or run `ppsmm pretrain-base`")
+    out = args.out
+    data_dir, run_dir = out / "data" / args.task, out / "runs" / f"{args.task}-pps"
+    if not data_dir.exists():
+        print(collect(args.task, args.demos, data_dir, seed=0, command="ppsmm demo").line())
+    base = LocalBase(base_path, bf16=True)
+    data = load_dataset(data_dir)
+    if not (run_dir / "run.json").exists() or "done" not in (run_dir / "run.json").read_text():
+        ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, train=TrainConfig(steps=args.steps))
+        train_run("pps", ctx, {"instruction": data.instruction, "data": str(data_dir), "base": str(base_path),
+                               "command": "ppsmm demo", "commit": git_commit()})
+    pps, _ = load_run(run_dir, base, args.gamma, task=args.task)
+    seeds_from = 1000
+    results = []
+    for method, policy in (("base", BaseAlone(base, data.instruction)), ("pps", pps)):
+        video = _VideoRecorder(seeds_from)
+        results.append(evaluate(args.task, policy, method, args.episodes, seeds_from, out / "eval" / f"{method}.json",
+                                args.gamma, num_envs=8, on_frame=video if method == "pps" else None))
+        if video.frames:
+            write_video(out / f"{args.task}-pps-episode.mp4", video.frames)
+    success_bars(results, f"{args.task}: base vs PPS (gamma {args.gamma}), seeds {seeds_from}+", out / "demo.png")
+    _print_table(args.task, results)
+    print(f"figure: {out / 'demo.png'}  video: {out / f'{args.task}-pps-episode.mp4'}  "
+          f"total {time.time() - start:.0f} s")
+    return 0
+
+
+def _print_table(task: str, results: list[dict]) -> None:
+    print(f"\n{'task':<8} {'method':<8} {'success':>8}  95% CI")
+    for r in results:
+        lo, hi = r["ci95"]
+        print(f"{task:<8} {r['method']:<8} {100 * r['success_rate']:>7.0f}%  [{100 * lo:.0f}, {100 * hi:.0f}]"
+              f"  ({r['successes']}/{r['episodes']})")
