@@ -14,7 +14,7 @@ from ppsmm.bases.interface import BasePolicy
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.steering import check_strength, steer_pair
-from ppsmm.specs import ActionSpec
+from ppsmm.specs import ActionSpec, check_compatible
 
 Obs = Mapping[str, np.ndarray]
 
@@ -69,6 +69,9 @@ class Steered(ChunkPolicy):
 
     def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
                  gamma: float, bf16: bool = True):
+        for name, proxy in (("task_proxy", task_proxy), ("reference_proxy", reference)):
+            if proxy is not None:  # assumption (A1): velocities are only addable in a shared representation
+                check_compatible("base", base.action_spec, base.schedule, name, proxy.action_spec, proxy.schedule)
         self.base, self.instruction = base, instruction
         self.task_proxy, self.reference = task_proxy.eval(), (reference.eval() if reference is not None else None)
         self.gamma, self.bf16, self.action_spec = check_strength(gamma), bf16, base.action_spec

@@ -8,3 +8,27 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_base(tmp_path_factory):
+    """A real base from `ppsmm pretrain-base` on tiny settings (2 demos of one suite task, 3 steps): the same
+    architecture and code path as the shipped base, in ~15 s."""
+    from ppsmm.cli import main
+
+    out = tmp_path_factory.mktemp("tiny_base")
+    assert main(["pretrain-base", "--out", str(out), "--episodes-per-task", "2", "--steps", "3",
+                 "--tasks", "pre-phone-lift-blue", "--workers", "1"]) == 0
+    return out / "model"
+
+
+@pytest.fixture(scope="session")
+def phone_demos(tmp_path_factory):
+    """Two scripted Phone demos written by `ppsmm collect`."""
+    from ppsmm.cli import main
+
+    out = tmp_path_factory.mktemp("phone_demos") / "phone"
+    assert main(["collect", "--task", "phone", "--episodes", "2", "--out", str(out)]) == 0
+    return out

@@ -5,17 +5,7 @@ form, not that anything is learned (a few gradient steps).
 """
 import json
 
-import pytest
-
 from ppsmm.cli import main
-
-
-@pytest.fixture(scope="module")
-def tiny_base(tmp_path_factory):
-    out = tmp_path_factory.mktemp("base")
-    assert main(["pretrain-base", "--out", str(out), "--episodes-per-task", "2", "--steps", "3",
-                 "--tasks", "pre-phone-lift-blue", "--workers", "1"]) == 0
-    return out / "model"
 
 
 def test_collect_train_eval_end_to_end(tiny_base, tmp_path, capsys):

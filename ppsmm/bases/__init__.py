@@ -1,5 +1,6 @@
 """Base policies behind the query-only interface: local checkpoints and a network client."""
 from ppsmm.bases.interface import BasePolicy, Context
 from ppsmm.bases.local import LocalBase, default_base_path
+from ppsmm.bases.remote import RemoteBase
 
-__all__ = ["BasePolicy", "Context", "LocalBase", "default_base_path"]
+__all__ = ["BasePolicy", "Context", "LocalBase", "RemoteBase", "default_base_path"]

@@ -1,0 +1,325 @@
+"""Serve a base policy for velocity queries over websockets (`ppsmm serve-base`, DESIGN.md section 3).
+
+One connection = one client. On connect the server sends the metadata (`wire.metadata_of`); then each binary
+message is one request, answered by exactly one reply `{"ok": True, ...}` or `{"ok": False, "error": "..."}`:
+
+    {"type": "encode", "obs": {key: (B, ...)}, "instruction": [str] * B}        -> {"context_id": str}
+    {"type": "velocity", "x": (B, H, A) f32, "k": (B,) f32, "context_id": str}   -> {"v": (B, H, A) f32}
+    {"type": "velocity_obs", "x", "k", "obs", "instruction"}                     -> {"v": (B, H, A) f32}
+
+Encoded contexts stay on the server, per connection, in a small LRU, so a chunk's observations are encoded once
+and its 10 denoising steps send only `x` and `k` (as `LocalBase.velocity_fn` does locally). A malformed request of
+any kind gets an error reply; the connection and the server keep going. The torch work runs in worker threads under
+one lock, so the event loop keeps answering other clients (and websocket pings) while a forward pass runs.
+"""
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures as cf
+import logging
+import math
+import secrets
+import signal
+import threading
+from collections import OrderedDict
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+
+from ppsmm.bases import wire
+from ppsmm.bases.interface import BasePolicy, Context
+from ppsmm.fusion import validate_observation
+from ppsmm.specs import SpecError
+
+log = logging.getLogger(__name__)
+
+MAX_INSTRUCTION_CHARS = 1000
+ENVELOPE_BYTES = 64 * 1024  # keys, headers and the instruction list's framing, on top of the array payload
+
+
+@dataclass(frozen=True)
+class ServerLimits:
+    """Limits sent to every client in the metadata.
+
+    Attributes:
+        max_batch: most rows (B) one request may carry.
+        max_message_bytes: largest request accepted; the default fits one `encode` at `max_batch`.
+        max_contexts: encoded contexts kept per connection (least recently used is dropped first).
+        max_instruction_chars: longest instruction string accepted.
+    """
+
+    max_batch: int
+    max_message_bytes: int
+    max_contexts: int = 16
+    max_instruction_chars: int = MAX_INSTRUCTION_CHARS
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"ServerLimits.{name}: expected an int >= 1, got {value!r}")
+
+    @classmethod
+    def for_base(cls, base: BasePolicy, max_batch: int = 256, max_contexts: int = 16,
+                 max_message_bytes: int | None = None) -> "ServerLimits":
+        """Derive the message limit from the base's sensor specs, so a full batch always fits (and no more)."""
+        if max_message_bytes is None:
+            obs = sum(math.prod(s.shape) * np.dtype(s.dtype).itemsize for s in base.sensor_specs.values())
+            chunk = base.action_spec.horizon * base.action_spec.dim * 4 + 4
+            text = 4 * MAX_INSTRUCTION_CHARS  # utf-8: at most 4 bytes a character
+            max_message_bytes = max_batch * (obs + chunk + text) + ENVELOPE_BYTES
+        return cls(max_batch, max_message_bytes, max_contexts)
+
+
+class RequestError(ValueError):
+    """A request the server refuses; `code` lets a client tell "re-encode" (`wire.UNKNOWN_CONTEXT`) from misuse."""
+
+    def __init__(self, message: str, code: str = "bad_request"):
+        super().__init__(message)
+        self.code = code
+
+
+REQUEST_KEYS = {"encode": ("obs", "instruction"), "velocity": ("x", "k", "context_id"),
+                "velocity_obs": ("x", "k", "obs", "instruction")}
+assert tuple(REQUEST_KEYS) == wire.REQUEST_TYPES
+
+
+def check_request(request: Any, base: BasePolicy, limits: ServerLimits) -> str:
+    """Validate a decoded request against the base's specs and the limits; returns its type, raises RequestError."""
+    if not isinstance(request, dict):
+        raise RequestError(f"request: expected a map with a 'type' key, got {type(request).__name__}")
+    kind = request.get("type")
+    if kind not in REQUEST_KEYS:
+        raise RequestError(f"request type: expected one of {list(REQUEST_KEYS)}, got {kind!r}")
+    expected = sorted({"type", *REQUEST_KEYS[kind]})
+    got = sorted(str(key) for key in request)
+    missing = [key for key in expected if key not in request]
+    if missing:
+        raise RequestError(f"{kind} request is missing key {missing[0]!r}: expected keys {expected}, got {got}")
+    if len(got) != len(expected):
+        raise RequestError(f"{kind} request has unknown keys {sorted(set(got) - set(expected))}: "
+                           f"expected keys {expected}")
+    batch = _check_obs(request["obs"], request["instruction"], base, limits) if "obs" in request else None
+    if "x" in request:
+        _check_chunk(request["x"], request["k"], base, limits, batch)
+    if "context_id" in request and not isinstance(request["context_id"], str):
+        raise RequestError(f"context_id: expected a string, got {type(request['context_id']).__name__}")
+    return kind
+
+
+def _check_batch(name: str, size: int, limits: ServerLimits) -> None:
+    if not 1 <= size <= limits.max_batch:
+        raise RequestError(f"{name}: expected batch size in [1, max_batch={limits.max_batch}], got {size}")
+
+
+def _check_obs(obs: Any, instruction: Any, base: BasePolicy, limits: ServerLimits) -> int:
+    """Observation and instructions; returns their batch size B."""
+    if not isinstance(obs, dict):
+        raise RequestError(f"obs: expected a map of arrays, got {type(obs).__name__}")
+    if not isinstance(instruction, list) or not all(isinstance(s, str) for s in instruction):
+        raise RequestError(f"instruction: expected a list of strings, got {type(instruction).__name__}")
+    batch = len(instruction)
+    _check_batch("instruction", batch, limits)
+    longest = max(len(s) for s in instruction)
+    if longest > limits.max_instruction_chars:
+        raise RequestError(f"instruction: expected at most {limits.max_instruction_chars} characters, got {longest}")
+    try:
+        validate_observation(obs, base.sensor_specs, batched=True)
+    except SpecError as err:
+        raise RequestError(str(err)) from None
+    for key in base.sensor_specs:
+        if obs[key].shape[0] != batch:
+            raise RequestError(f"obs[{key!r}]: expected batch size {batch} (len(instruction)), got {obs[key].shape[0]}")
+    return batch
+
+
+def _check_array(name: str, value: Any, shape: tuple[int, ...]) -> None:
+    """A float32 array of exactly `shape` with finite values."""
+    if not isinstance(value, np.ndarray):
+        raise RequestError(f"{name}: expected a float32 array, got {type(value).__name__}")
+    if value.shape != shape:
+        raise RequestError(f"{name}: expected shape {shape}, got {value.shape}")
+    if value.dtype != np.float32:
+        raise RequestError(f"{name}: expected dtype float32, got {value.dtype.name}")
+    bad = int((~np.isfinite(value)).sum())
+    if bad:
+        raise RequestError(f"{name}: expected finite values, got {bad} NaN/Inf of {value.size}")
+
+
+def _check_chunk(x: Any, k: Any, base: BasePolicy, limits: ServerLimits, batch: int | None) -> None:
+    """`x (B, H, A)` and `k (B,)` in [0, 1]; B matches the observation's batch when one is sent along."""
+    spec = base.action_spec
+    if not isinstance(x, np.ndarray) or x.ndim != 3:
+        got = f"shape {x.shape}" if isinstance(x, np.ndarray) else type(x).__name__
+        raise RequestError(f"x: expected a float32 array of shape (B, {spec.horizon}, {spec.dim}), got {got}")
+    size = x.shape[0]
+    _check_batch("x", size, limits)
+    _check_array("x", x, (size, spec.horizon, spec.dim))
+    if batch is not None and size != batch:
+        raise RequestError(f"x: expected batch size {batch} (as obs), got {size}")
+    _check_array("k", k, (size,))
+    if k.min() < 0.0 or k.max() > 1.0:
+        raise RequestError(f"k: expected flow times in [0, 1], got [{k.min():.4g}, {k.max():.4g}]")
+
+
+class BaseServer:
+    """Answers requests for one `BasePolicy`; `handler` is the websockets connection handler."""
+
+    def __init__(self, base: BasePolicy, limits: ServerLimits, workers: int = 4):
+        self.base, self.limits = base, limits
+        self._metadata = wire.pack(wire.metadata_of(base, asdict(limits)))
+        self._model_lock = threading.Lock()
+        threads = torch.get_num_threads()
+        # Worker threads get the caller's torch thread count, so served results match local ones bit for bit.
+        self._executor = cf.ThreadPoolExecutor(workers, thread_name_prefix="ppsmm-base",
+                                               initializer=torch.set_num_threads, initargs=(threads,))
+
+    async def handler(self, connection: ServerConnection) -> None:
+        contexts: OrderedDict[str, tuple[int, Context]] = OrderedDict()
+        loop = asyncio.get_running_loop()
+        try:
+            await connection.send(self._metadata)
+            async for message in connection:
+                # Requests of one connection are answered in order, so `contexts` is never touched concurrently.
+                reply = await loop.run_in_executor(self._executor, self.answer, message, contexts)
+                await connection.send(reply)
+        except ConnectionClosed:
+            pass  # the client went away (mid-request or abnormally); its contexts go with it
+
+    def answer(self, message: bytes | str, contexts: OrderedDict[str, tuple[int, Context]]) -> bytes:
+        """One request message -> one packed reply; never raises."""
+        try:
+            return wire.pack({"ok": True, **self._dispatch(message, contexts)})
+        except RequestError as err:
+            return wire.pack({"ok": False, "error": str(err), "code": err.code})
+        except Exception as err:  # a bug or a base failure: report it to the client, keep serving
+            log.exception("base server: request failed")
+            return wire.pack({"ok": False, "error": f"internal error: {type(err).__name__}: {err}", "code": "internal"})
+
+    def _dispatch(self, message: bytes | str, contexts: OrderedDict[str, tuple[int, Context]]) -> dict[str, Any]:
+        if isinstance(message, str):
+            raise RequestError(f"message: expected binary msgpack, got a text frame of {len(message)} characters")
+        if len(message) > self.limits.max_message_bytes:
+            raise RequestError(f"message: expected at most max_message_bytes={self.limits.max_message_bytes} "
+                               f"bytes, got {len(message)}")
+        try:
+            request = wire.unpack(message)
+        except wire.WireError as err:
+            raise RequestError(str(err)) from None
+        kind = check_request(request, self.base, self.limits)
+        if kind == "encode":
+            return {"context_id": self._encode(request, contexts)}
+        if kind == "velocity":
+            batch, context = self._context(request, contexts)
+            return {"v": self._velocity(request, context, batch)}
+        context = self._model(self.base.encode, request["obs"], request["instruction"])
+        return {"v": self._velocity(request, context, len(request["instruction"]))}
+
+    def _model(self, fn: Callable[..., Any], *args: Any) -> Any:
+        with self._model_lock:
+            return fn(*args)
+
+    def _encode(self, request: dict[str, Any], contexts: OrderedDict[str, tuple[int, Context]]) -> str:
+        context = self._model(self.base.encode, request["obs"], request["instruction"])
+        # Random ids: an id from an older connection or server run can never name another client's context.
+        context_id = secrets.token_hex(8)
+        contexts[context_id] = (len(request["instruction"]), context)
+        while len(contexts) > self.limits.max_contexts:
+            contexts.popitem(last=False)
+        return context_id
+
+    def _context(self, request: dict[str, Any], contexts: OrderedDict[str, tuple[int, Context]]) -> tuple[int, Context]:
+        context_id = request["context_id"]
+        if context_id not in contexts:
+            raise RequestError(f"context_id: expected one of this connection's {len(contexts)} live contexts "
+                               f"(the last {self.limits.max_contexts} encoded), got {context_id!r}",
+                               code=wire.UNKNOWN_CONTEXT)
+        contexts.move_to_end(context_id)
+        return contexts[context_id]
+
+    def _velocity(self, request: dict[str, Any], context: Context, batch: int) -> np.ndarray:
+        x, k = request["x"], request["k"]
+        if x.shape[0] != batch:
+            raise RequestError(f"x: expected batch size {batch} (as the encoded observation), got {x.shape[0]}")
+        v = self._model(self.base.velocity_from, torch.from_numpy(x), torch.from_numpy(k), context)
+        return v.detach().to(torch.float32).cpu().numpy()
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+async def serve_until(server: BaseServer, host: str, port: int, stop: asyncio.Event,
+                      on_ready: Callable[[int], None] | None = None) -> None:
+    """Serve on `host:port` (port 0: any free port, reported to `on_ready`) until `stop` is set, then close
+    every connection and return."""
+    # The websockets size cap is a hard backstop (it drops the connection); below it, the app-level check in
+    # `BaseServer.answer` replies with an error instead, which is what a client can act on.
+    async with serve(server.handler, host, port, max_size=2 * server.limits.max_message_bytes,
+                     compression=None) as ws_server:
+        if on_ready is not None:
+            on_ready(ws_server.sockets[0].getsockname()[1])
+        await stop.wait()
+        ws_server.close()
+        await ws_server.wait_closed()
+
+
+def serve_forever(server: BaseServer, host: str, port: int, on_ready: Callable[[int], None] | None = None) -> None:
+    """Block serving until SIGINT or SIGTERM, then shut down gracefully (main thread only)."""
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await serve_until(server, host, port, stop, on_ready)
+
+    try:
+        asyncio.run(main())
+    finally:
+        server.close()
+
+
+class ServerThread:
+    """A base server on a background thread (tests, notebooks, `ppsmm.bases.latency`): `url`, then `stop()`."""
+
+    def __init__(self, base: BasePolicy, host: str = "127.0.0.1", port: int = 0, limits: ServerLimits | None = None,
+                 start_timeout: float = 10.0):
+        self.server = BaseServer(base, limits or ServerLimits.for_base(base))
+        self.host, self._ready = host, threading.Event()
+        self._failure: BaseException | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread = threading.Thread(target=self._run, args=(port,), name="ppsmm-base-server", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(start_timeout):
+            raise TimeoutError(f"base server on {host}:{port} did not start within {start_timeout} s")
+        if self._failure is not None:
+            raise self._failure
+
+    def _run(self, port: int) -> None:
+        async def main() -> None:
+            self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+            await serve_until(self.server, self.host, port, self._stop, self._started)
+
+        try:
+            asyncio.run(main())
+        except BaseException as err:  # reported to the constructor (e.g. port in use)
+            self._failure = err
+            self._ready.set()
+
+    def _started(self, port: int) -> None:
+        self.port = port
+        self._ready.set()
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Close every connection and the listening socket; the port is free again afterwards."""
+        if self._loop is not None and self._stop is not None and self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(timeout)
+        self.server.close()

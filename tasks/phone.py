@@ -1,0 +1,86 @@
+"""Phone: N visually identical phones, one rings; pick up the ringing one. Only `audio/mics` tells which.
+
+The ringing index comes from its own generator stream (`default_rng([seed, 3])`), drawn after and apart from the
+layout, so for one seed "phone A rings" and "phone B rings" render identical RGB (DESIGN.md sec. 2). Audio: the
+physical model of tasks/audio.py with two cardioid mics on the palm, 6 cm apart, pointing outward and down.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ppsmm.registry import TASKS
+from ppsmm.specs import SensorSpec, SpecError
+from tasks import scene
+from tasks.audio import AudioConfig, AudioSimulator
+from tasks.base import ObjectHandle, TaskConfig
+from tasks.expert import ScriptedExpert
+from tasks.objects import GRASP_DZ, ObjectTask, PickExpert
+from tasks.render import Frame
+
+PHONE_RGB = scene.COLORS["black"]
+
+
+@dataclass(frozen=True)
+class PhoneConfig(TaskConfig):
+    num_phones: int = 3
+    ringing_index: int | None = None
+    """which phone rings; None draws it from the seed's ringing stream."""
+    audio: AudioConfig = AudioConfig()
+    max_steps: int = 90
+
+
+@TASKS.register("phone")
+class PhoneTask(ObjectTask):
+    """Pick up the ringing phone; sensors rgb/front, rgb/wrist, state/ee, audio/mics."""
+
+    Config = PhoneConfig
+    instruction = "pick up the ringing phone"
+
+    def __init__(self, config: PhoneConfig | None = None):
+        config = config if config is not None else self.Config()
+        if config.num_phones < 2:
+            raise SpecError(f"num_phones must be >= 2 (one rings, the others are decoys), got {config.num_phones}")
+        if config.ringing_index is not None and not 0 <= config.ringing_index < config.num_phones:
+            raise SpecError(f"ringing_index must be in [0, {config.num_phones}) or None, got {config.ringing_index}")
+        super().__init__(config)
+        self.ringing = 0
+
+    @classmethod
+    def specs_for(cls, config: PhoneConfig) -> dict[str, SensorSpec]:
+        specs = super().specs_for(config)
+        specs["audio/mics"] = SensorSpec("audio", (2, config.audio.n_samples), "float32",
+                                         float(config.audio.sample_rate))
+        return specs
+
+    def object_list(self) -> list[tuple[str, str, str]]:
+        return [(f"phone{i}", "phone", "phone_mat") for i in range(self.config.num_phones)]
+
+    def material_list(self) -> str:
+        return scene.material_xml("phone_mat", PHONE_RGB)
+
+    def sample_layout(self, rng: np.random.Generator) -> None:
+        self.place(rng, list(self.objects))
+        ring_rng = np.random.default_rng([self.seed, 3])
+        drawn = int(ring_rng.integers(self.config.num_phones))
+        self.ringing = drawn if self.config.ringing_index is None else self.config.ringing_index
+        self.audio = AudioSimulator(self.config.audio, np.random.default_rng([self.seed, 4]))
+
+    def ringing_phone(self) -> ObjectHandle:
+        return self.objects[f"phone{self.ringing}"]
+
+    def is_success(self) -> bool:
+        return self.lifted(self.ringing_phone())
+
+    def perturb_target(self) -> ObjectHandle:
+        return self.ringing_phone()
+
+    def expert(self, rng: np.random.Generator) -> ScriptedExpert:
+        return PickExpert(rng, self.config.perturb_prob, lambda t: t.ringing_phone(), lambda t: None,
+                          GRASP_DZ["phone"])
+
+    def extra_observations(self, front: Frame) -> dict[str, np.ndarray]:
+        mic_pos, mic_axis = self.gripper.mics(self.data)
+        source = self.ringing_phone().pos(self.data)
+        return {"audio/mics": self.audio.window(float(self.data.time), source, mic_pos, mic_axis, scene.TABLE_Z)}

@@ -1,0 +1,110 @@
+"""PPS on a real (tiny) base and trained proxies: the exactness properties of the steered sampler, the
+reference distillation and the bad inputs of issue 6."""
+import numpy as np
+import pytest
+import torch
+
+from ppsmm import flow
+from ppsmm.bases import LocalBase
+from ppsmm.data import load_dataset
+from ppsmm.methods import RunContext, load_run, train_run
+from ppsmm.policies import BaseAlone, Steered
+from ppsmm.pps.proxy import build_proxy, copy_proxy
+from ppsmm.pps.stages import base_trajectories, distillation_loss
+from ppsmm.specs import ActionSpec, FlowSchedule, SpecError
+from ppsmm.training import TrainConfig, train
+
+TINY = TrainConfig(steps=4, batch_size=8, warmup=1, checkpoint_every=2, log_every=2, bf16=False)
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_base, phone_demos, tmp_path_factory):
+    base = LocalBase(tiny_base)
+    data = load_dataset(phone_demos)
+    run = tmp_path_factory.mktemp("pps_run")
+    train_run("pps", RunContext("phone", data, base, run, TINY), {"instruction": data.instruction})
+    return base, data, run
+
+
+def _obs(data, n=3):
+    return data.observation(np.arange(n))
+
+
+def test_gamma_zero_gives_exactly_the_base(setup):
+    base, data, run = setup
+    policy, _ = load_run(run, base, gamma=0.0)
+    noise = torch.randn(3, 15, 4, generator=torch.Generator().manual_seed(0))
+    expected = BaseAlone(base, data.instruction).act(_obs(data), noise)
+    assert np.array_equal(policy.act(_obs(data), noise), expected)
+
+
+def test_identical_proxies_give_exactly_the_base(setup):
+    base, data, run = setup
+    policy, _ = load_run(run, base, gamma=0.4)
+    same = Steered(base, data.instruction, policy.reference, copy_proxy(policy.reference).eval(), 0.4)
+    noise = torch.randn(3, 15, 4, generator=torch.Generator().manual_seed(1))
+    assert np.array_equal(same.act(_obs(data), noise), BaseAlone(base, data.instruction).act(_obs(data), noise))
+
+
+def test_steering_changes_actions_when_the_proxies_differ(setup):
+    base, data, run = setup
+    policy, _ = load_run(run, base, gamma=0.4)
+    noise = torch.randn(3, 15, 4, generator=torch.Generator().manual_seed(2))
+    steered, plain = policy.act(_obs(data), noise), BaseAlone(base, data.instruction).act(_obs(data), noise)
+    assert steered.shape == (3, 15, 4) and np.isfinite(steered).all()
+    assert np.abs(steered - plain).max() > 1e-4
+
+
+def test_base_trajectories_are_cached_and_on_policy(setup, tmp_path):
+    base, data, _ = setup
+    cache = tmp_path / "traj.safetensors"
+    traj = base_trajectories(base, data, cache, seed=0)
+    n = data.num_frames
+    assert traj["x"].shape == (n, 10, 15, 4) and traj["k"].shape == (n, 10)
+    # the recorded velocity is the base's at the recorded state: the path is the base's own sampler
+    frame = 0
+    v = base.velocity(traj["x"][frame:frame + 1, 3], traj["k"][frame:frame + 1, 3], data.observation(np.array([0])),
+                      [data.instruction])
+    assert torch.allclose(v, traj["v"][frame:frame + 1, 3], atol=1e-5)
+    assert torch.equal(base_trajectories(base, data, cache, seed=99)["x"], traj["x"])  # computed once
+
+
+def test_distillation_brings_the_reference_to_the_base(setup, tmp_path):
+    """Velocity error on held-out frames after distillation vs an untrained proxy (the issue asks for the ratio)."""
+    base, data, _ = setup
+    traj = base_trajectories(base, data, tmp_path / "traj.safetensors", seed=0)
+    ref = build_proxy(data.sensor_specs, base)
+    held_out = data.num_frames - 8
+    train_data_loss = distillation_loss(ref, data, {k: v[:held_out] for k, v in traj.items()}, 16)
+
+    def error():
+        with torch.no_grad():
+            frames = torch.arange(held_out, data.num_frames)
+            cond = ref.condition({k: torch.from_numpy(v) for k, v in data.observation(frames.numpy(),
+                                                                                      ref.obs_encoder.keys).items()})
+            errs = [((ref.velocity(traj["x"][frames, i], traj["k"][frames, i], cond) - traj["v"][frames, i]) ** 2)
+                    .mean() for i in range(10)]
+            return torch.stack(errs).mean().item()
+
+    before = error()
+    train(ref, train_data_loss, TrainConfig(steps=150, batch_size=16, lr=1e-3, warmup=10, checkpoint_every=150,
+                                            log_every=50, bf16=False), tmp_path / "distill")
+    after = error()
+    assert after < 0.25 * before, (before, after)
+
+
+def test_bad_inputs_are_clear_errors(setup, tmp_path):
+    base, data, run = setup
+    with pytest.raises(ValueError, match="gamma"):
+        load_run(run, base, gamma=-0.1)
+    with pytest.raises(SpecError, match="trained for task 'phone', got --task 'marble'"):
+        load_run(run, base, gamma=0.4, task="marble")
+    with pytest.raises(SpecError, match="lacks observation keys"):
+        data.require_keys(["pointcloud/front"])
+
+    class OtherBase:
+        action_spec, schedule = ActionSpec(dim=4, horizon=10), FlowSchedule()
+
+    policy, _ = load_run(run, base, gamma=0.4)
+    with pytest.raises(SpecError, match=r"\(A1\).*action horizon: base=10 vs task_proxy=15"):
+        Steered(OtherBase(), data.instruction, policy.task_proxy, policy.reference, 0.4)

@@ -1,0 +1,297 @@
+"""The served base (`ppsmm serve-base`) and its client `RemoteBase`, against the local base on a tiny checkpoint.
+
+Servers run on free loopback ports, in a background thread (`ServerThread`) or, for the signal test, a subprocess.
+"""
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+from websockets.sync.client import connect
+from websockets.sync.server import serve as sync_serve
+
+from ppsmm.bases import LocalBase, RemoteBase, wire
+from ppsmm.bases.latency import fake_obs
+from ppsmm.bases.server import ServerLimits, ServerThread
+from ppsmm.cli import main
+from ppsmm.registry import BASES
+
+INSTRUCTION = "pick up the blue phone"
+
+
+@pytest.fixture(scope="module")
+def base_path(tmp_path_factory):
+    out = tmp_path_factory.mktemp("base")
+    assert main(["pretrain-base", "--out", str(out), "--episodes-per-task", "2", "--steps", "3",
+                 "--tasks", "pre-phone-lift-blue", "--workers", "1"]) == 0
+    return out / "model"
+
+
+@pytest.fixture(scope="module")
+def local(base_path):
+    return LocalBase(base_path, bf16=False)
+
+
+@pytest.fixture(scope="module")
+def server(local):
+    running = ServerThread(local)
+    yield running
+    running.stop()
+
+
+@pytest.fixture(scope="module")
+def small_server(local):
+    """Tight limits, so oversized batches and messages are cheap to provoke."""
+    running = ServerThread(local, limits=ServerLimits.for_base(local, max_batch=4, max_contexts=2))
+    yield running
+    running.stop()
+
+
+def chunk(batch: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(batch, 15, 4, generator=g), torch.rand(batch, generator=g)
+
+
+def test_registered_as_remote():
+    assert BASES.get("remote") is RemoteBase
+
+
+def test_metadata_matches_local(server, local):
+    with RemoteBase(server.url, timeout=10.0) as remote:
+        assert remote.action_spec == local.action_spec and remote.schedule == local.schedule
+        assert remote.sensor_specs == local.sensor_specs
+        np.testing.assert_array_equal(remote.action_mean, local.action_mean)
+        np.testing.assert_array_equal(remote.action_std, local.action_std)
+        assert remote.limits["max_batch"] == 256
+
+
+def test_served_velocities_equal_local_bit_for_bit(server, local):
+    obs, instruction = fake_obs(local.sensor_specs, 5, seed=1), [INSTRUCTION] * 5
+    with RemoteBase(server.url, timeout=10.0) as remote:
+        served_fn, local_fn = remote.velocity_fn(obs, instruction), local.velocity_fn(obs, instruction)
+        for seed in range(3):
+            x, k = chunk(5, seed)
+            assert torch.equal(served_fn(x, k), local_fn(x, k))
+            assert torch.equal(remote.velocity(x, k, obs, instruction), local.velocity(x, k, obs, instruction))
+        noise = chunk(5, 9)[0]
+        assert torch.equal(remote.sample(obs, instruction, noise), local.sample(obs, instruction, noise))
+
+
+@pytest.mark.parametrize("requests", [20, pytest.param(200, marks=pytest.mark.slow)])  # 200: ~20 s on 2 cores
+def test_concurrent_clients_all_correct(server, local, requests):
+    clients = 8
+    cases = []
+    for c in range(clients):
+        obs, instruction = fake_obs(local.sensor_specs, 2, seed=100 + c), [INSTRUCTION] * 2
+        xs = [chunk(2, 10 * c + i) for i in range(3)]
+        fn = local.velocity_fn(obs, instruction)
+        cases.append((obs, instruction, xs, [fn(x, k) for x, k in xs]))
+    failures: list[str] = []
+
+    def client(c: int) -> None:
+        obs, instruction, xs, expected = cases[c]
+        try:
+            with RemoteBase(server.url, timeout=30.0) as remote:
+                fn = remote.velocity_fn(obs, instruction)
+                for i in range(requests):
+                    x, k = xs[i % len(xs)]
+                    if not torch.equal(fn(x, k), expected[i % len(xs)]):
+                        failures.append(f"client {c} request {i}: wrong velocity")
+        except Exception as err:  # collected: an assert inside a thread would not fail the test
+            failures.append(f"client {c}: {type(err).__name__}: {err}")
+
+    threads = [threading.Thread(target=client, args=(c,)) for c in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not any(t.is_alive() for t in threads), "clients still running after 120 s"
+    assert failures == []
+
+
+def _valid_velocity_obs(local, batch: int = 2) -> dict:
+    x, k = chunk(batch, 0)
+    return {"type": "velocity_obs", "x": x.numpy(), "k": k.numpy(),
+            "obs": fake_obs(local.sensor_specs, batch), "instruction": [INSTRUCTION] * batch}
+
+
+def _malformed(local, case: str) -> bytes | str:
+    request = _valid_velocity_obs(local)
+    if case == "garbage":
+        return b"\xc1\x00not msgpack\xff"
+    if case == "text frame":
+        return "hello"
+    if case == "oversized message":
+        return wire.pack({"type": "encode", "pad": bytes(ServerLimits.for_base(local, max_batch=4).max_message_bytes)})
+    if case == "unknown type":
+        request["type"] = "teleport"
+    elif case == "missing key":
+        del request["k"]
+    elif case == "wrong shape":
+        request["x"] = request["x"][:, :7]
+    elif case == "nan in x":
+        request["x"][0, 3, 1] = np.nan
+    elif case == "oversized batch":
+        request = _valid_velocity_obs(local, batch=5)
+    elif case == "wrong dtype":
+        request["k"] = request["k"].astype(np.float64)
+    elif case == "bad obs":
+        request["obs"]["rgb/front"] = request["obs"]["rgb/front"][:, :32]
+    elif case == "unknown context":
+        request = {"type": "velocity", "x": request["x"], "k": request["k"], "context_id": "deadbeef"}
+    return wire.pack(request)
+
+
+MALFORMED = {  # case -> words the error must contain
+    "garbage": "not valid msgpack", "text frame": "expected binary msgpack",
+    "oversized message": "max_message_bytes", "unknown type": "'teleport'", "missing key": "missing key 'k'",
+    "wrong shape": "x: expected shape (2, 15, 4), got (2, 7, 4)", "nan in x": "x: expected finite values, got 1",
+    "oversized batch": "max_batch=4], got 5", "wrong dtype": "k: expected dtype float32, got float64",
+    "bad obs": "obs['rgb/front']: expected shape", "unknown context": "'deadbeef'",
+}
+
+
+@pytest.mark.parametrize("case", list(MALFORMED))
+def test_malformed_request_gets_error_reply_and_server_keeps_serving(small_server, local, case):
+    with connect(small_server.url, open_timeout=5, compression=None, proxy=None, max_size=None) as ws:
+        wire.unpack(ws.recv(timeout=5))  # metadata
+        ws.send(_malformed(local, case))
+        reply = wire.unpack(ws.recv(timeout=10))
+        assert reply["ok"] is False and MALFORMED[case] in reply["error"], reply
+        ws.send(wire.pack(_valid_velocity_obs(local)))
+        reply = wire.unpack(ws.recv(timeout=10))
+        assert reply["ok"] is True and reply["v"].shape == (2, 15, 4)
+
+
+def test_server_error_is_a_value_error_naming_the_key(server, local):
+    obs = fake_obs(local.sensor_specs, 2)
+    obs["state/ee"] = obs["state/ee"].astype(np.float64)
+    with RemoteBase(server.url, timeout=10.0) as remote:
+        with pytest.raises(ValueError, match=r"obs\['state/ee'\]: expected dtype float32, got float64"):
+            remote.encode(obs, [INSTRUCTION] * 2)
+
+
+def test_evicted_context_is_reencoded_transparently(small_server, local):
+    """max_contexts=2: the first of three handles is evicted on the server and must still answer correctly."""
+    with RemoteBase(small_server.url, timeout=10.0) as remote:
+        obs = [fake_obs(local.sensor_specs, 1, seed=s) for s in range(3)]
+        handles = [remote.encode(o, [INSTRUCTION]) for o in obs]
+        x, k = chunk(1, 3)
+        expected = local.velocity_from(x, k, local.encode(obs[0], [INSTRUCTION]))
+        first_id = handles[0].context_id
+        assert torch.equal(remote.velocity_from(x, k, handles[0]), expected)
+        assert handles[0].context_id != first_id
+
+
+def test_client_reconnects_after_server_restart(local):
+    first = ServerThread(local)
+    port = first.port
+    obs, instruction = fake_obs(local.sensor_specs, 2, seed=7), [INSTRUCTION] * 2
+    x, k = chunk(2, 7)
+    expected = local.velocity_fn(obs, instruction)(x, k)
+    with RemoteBase(first.url, timeout=10.0) as remote:
+        fn = remote.velocity_fn(obs, instruction)
+        assert torch.equal(fn(x, k), expected)
+        first.stop()
+        second = ServerThread(local, port=port)
+        try:
+            assert torch.equal(fn(x, k), expected)  # the old context id died with the first server
+            assert torch.equal(remote.velocity(x, k, obs, instruction), expected)
+        finally:
+            second.stop()
+
+
+def test_no_server_is_a_connection_error(local):
+    probe = ServerThread(local)
+    url = probe.url
+    probe.stop()
+    with pytest.raises(ConnectionError, match="no base server"):
+        RemoteBase(url, timeout=0.5)
+
+
+class SilentServer:
+    """A websockets server that reads every message and never answers (optionally after sending `greeting`)."""
+
+    def __init__(self, greeting: bytes | None = None, port: int = 0):
+        def handler(ws) -> None:
+            if greeting is not None:
+                ws.send(greeting)
+            for _ in ws:
+                pass
+
+        self.server = sync_serve(handler, "127.0.0.1", port, compression=None)
+        self.url = f"ws://127.0.0.1:{self.server.socket.getsockname()[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def __enter__(self) -> "SilentServer":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.shutdown()
+        self.thread.join(5)
+
+
+def test_client_times_out_on_a_silent_server():
+    with SilentServer() as silent:
+        start = time.monotonic()
+        with pytest.raises(TimeoutError, match="sent no metadata within 0.5 s"):
+            RemoteBase(silent.url, timeout=0.5)
+        assert time.monotonic() - start < 2.0
+
+
+def test_request_times_out_when_server_stops_answering(local):
+    metadata = wire.pack(wire.metadata_of(local, vars(ServerLimits.for_base(local))))
+    with SilentServer(greeting=metadata) as silent:
+        remote = RemoteBase(silent.url, timeout=0.5)
+        start = time.monotonic()
+        with pytest.raises(TimeoutError, match="did not answer a encode request within 0.5 s"):
+            remote.encode(fake_obs(local.sensor_specs, 1), [INSTRUCTION])
+        assert time.monotonic() - start < 2.0
+        remote.close()
+
+
+SERVE_SCRIPT = """
+import argparse, sys
+from ppsmm.plugins import load_builtins
+from ppsmm.commands import serve_base
+load_builtins()
+parser = argparse.ArgumentParser()
+serve_base.add_arguments(parser, "serve-base")
+sys.exit(serve_base.run(parser.parse_args(sys.argv[1:])))
+"""
+
+
+def test_serve_base_command_prints_address_and_stops_on_sigterm(base_path, local):
+    process = subprocess.Popen([sys.executable, "-c", SERVE_SCRIPT, "--base", str(base_path), "--port", "0"],
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = process.stdout.readline()  # blocks until the server is up (bounded by the test timeout)
+        assert line.startswith("serving base") and "ws://127.0.0.1:" in line, line
+        url = line.split(" at ", 1)[1].split()[0]
+        obs, x, k = fake_obs(local.sensor_specs, 1), *chunk(1, 0)
+        with RemoteBase(url, timeout=10.0) as remote:
+            assert torch.equal(remote.velocity(x, k, obs, [INSTRUCTION]), local.velocity(x, k, obs, [INSTRUCTION]))
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=15) == 0
+        assert "base server stopped" in process.stdout.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+
+
+def test_reconnect_to_a_different_base_is_refused(local):
+    """(A1) proxies were built against the first base's specs; a changed base behind the address must not pass."""
+    first = ServerThread(local)
+    remote = RemoteBase(first.url, timeout=2.0)
+    first.stop()
+    changed = wire.metadata_of(local, vars(ServerLimits.for_base(local)))
+    changed["action_mean"] = changed["action_mean"] + 1.0
+    with SilentServer(greeting=wire.pack(changed), port=first.port):
+        with pytest.raises(ConnectionError, match="now serves a different base"):
+            remote.encode(fake_obs(local.sensor_specs, 1), [INSTRUCTION])
+    remote.close()
