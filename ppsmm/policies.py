@@ -28,7 +28,8 @@ class ChunkPolicy(abc.ABC):
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray: ...
 
 
-def _autocast(enabled: bool):
+def cpu_autocast(enabled: bool):
+    """bf16 autocast on CPU (DESIGN.md section 5: ~2.6x faster inference), or a no-op."""
     return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
 
@@ -53,7 +54,7 @@ class ProxyAlone(ChunkPolicy):
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
-        with _autocast(self.bf16):
+        with cpu_autocast(self.bf16):
             cond = self.policy.condition(to_tensors(obs, keys=self.policy.obs_encoder.keys))
             x = flow.sample(lambda x, k: self.policy.velocity(x, k, cond).float(), noise,
                             self.policy.schedule.denoising_steps)
@@ -79,12 +80,12 @@ class Steered(ChunkPolicy):
     def _pair_fn(self, obs: Obs, base_fn):
         keys = self.task_proxy.obs_encoder.keys
         tensors = to_tensors(obs, keys=keys)
-        with _autocast(self.bf16):
+        with cpu_autocast(self.bf16):
             cond_task = self.task_proxy.condition(tensors)
             cond_ref = self.reference.condition(tensors) if self.reference is not None else None
 
         def pair(x: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            with _autocast(self.bf16):
+            with cpu_autocast(self.bf16):
                 v_task = self.task_proxy.velocity(x, k, cond_task).float()
                 v_ref = self.reference.velocity(x, k, cond_ref).float() if cond_ref is not None else base_fn(x, k)
             return v_task, v_ref

@@ -7,6 +7,8 @@ import torch
 from ppsmm import flow
 from ppsmm.bases import LocalBase
 from ppsmm.data import load_dataset
+from ppsmm.models.action_expert import ExpertConfig
+from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.methods import RunContext, load_run, train_run
 from ppsmm.policies import BaseAlone, Steered
 from ppsmm.pps.proxy import build_proxy, copy_proxy
@@ -73,7 +75,9 @@ def test_distillation_brings_the_reference_to_the_base(setup, tmp_path):
     """Velocity error on held-out frames after distillation vs an untrained proxy (the issue asks for the ratio)."""
     base, data, _ = setup
     traj = base_trajectories(base, data, tmp_path / "traj.safetensors", seed=0)
-    ref = build_proxy(data.sensor_specs, base)
+    # a narrow proxy keeps this a fast-tier test; the property does not depend on the width
+    small = PolicyConfig(keys=("rgb/front", "state/ee"), token_dim=32, expert=ExpertConfig(width=32, depth=1, heads=2))
+    ref = build_proxy(data.sensor_specs, base, small)
     held_out = data.num_frames - 8
     train_data_loss = distillation_loss(ref, data, {k: v[:held_out] for k, v in traj.items()}, 16)
 
@@ -87,9 +91,10 @@ def test_distillation_brings_the_reference_to_the_base(setup, tmp_path):
             return torch.stack(errs).mean().item()
 
     before = error()
-    train(ref, train_data_loss, TrainConfig(steps=150, batch_size=16, lr=1e-3, warmup=10, checkpoint_every=150,
-                                            log_every=50, bf16=False), tmp_path / "distill")
+    train(ref, train_data_loss, TrainConfig(steps=60, batch_size=16, lr=2e-3, warmup=10, checkpoint_every=60,
+                                            log_every=30, bf16=False), tmp_path / "distill")
     after = error()
+    print(f"held-out velocity MSE: untrained {before:.4f}, distilled {after:.4f}, ratio {after / before:.3f}")
     assert after < 0.25 * before, (before, after)
 
 

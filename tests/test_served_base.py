@@ -17,18 +17,14 @@ from websockets.sync.server import serve as sync_serve
 from ppsmm.bases import LocalBase, RemoteBase, wire
 from ppsmm.bases.latency import fake_obs
 from ppsmm.bases.server import ServerLimits, ServerThread
-from ppsmm.cli import main
 from ppsmm.registry import BASES
 
 INSTRUCTION = "pick up the blue phone"
 
 
 @pytest.fixture(scope="module")
-def base_path(tmp_path_factory):
-    out = tmp_path_factory.mktemp("base")
-    assert main(["pretrain-base", "--out", str(out), "--episodes-per-task", "2", "--steps", "3",
-                 "--tasks", "pre-phone-lift-blue", "--workers", "1"]) == 0
-    return out / "model"
+def base_path(tiny_base):
+    return tiny_base
 
 
 @pytest.fixture(scope="module")

@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--lr", type=float, default=3e-4)
     parser.add_argument("--workers", type=int, default=2, help="parallel collection processes")
     parser.add_argument("--tasks", default=None, help="comma-separated suite tasks (default: all pre-* tasks)")
+    parser.add_argument("--eval-episodes", type=int, default=0,
+                        help="then evaluate the base on every suite task, Marble and Phone and write MODEL_CARD.md")
 
 
 def _collect_one(task: str, episodes: int, out: Path, seed: int) -> str:
@@ -66,8 +68,13 @@ def run(args: argparse.Namespace) -> int:
             "episodes_per_task": args.episodes_per_task, "frames": suite.num_frames, "steps": cfg.steps,
             "batch_size": cfg.batch_size, "train_seconds": progress["seconds"], "final_loss": progress["final_loss"],
             "parameters": sum(p.numel() for p in policy.parameters())}
-    save_policy(args.out / "model", policy, normalizer, meta, dtype=torch.bfloat16)
-    write_json(args.out / "model" / "pretrain.json", meta)
+    if not (args.out / "model" / "pretrain.json").exists():
+        save_policy(args.out / "model", policy, normalizer, meta, dtype=torch.bfloat16)
+        write_json(args.out / "model" / "pretrain.json", meta)
+    if args.eval_episodes:
+        from ppsmm.model_card import evaluate_base, measure_latency, write_card
+        results = evaluate_base(args.out / "model", names + ["marble", "phone"], args.eval_episodes)
+        print(f"model card: {write_card(args.out / 'model', results, measure_latency(args.out / 'model'))}")
     print(f"base exported to {args.out / 'model'} ({meta['parameters'] / 1e6:.2f}M parameters, "
           f"{progress['seconds'] / 60:.1f} min of training)")
     return 0

@@ -1,0 +1,189 @@
+"""The Residual, LoRA-MM and DSRL baselines: each trains a few steps on tiny data and acts; their invariants."""
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ppsmm.baselines.dsrl_data import load_transitions
+from ppsmm.baselines.dsrl_train import DivergenceMonitor, RLConfig
+from ppsmm.baselines.lora import frozen_state, is_adapter
+from ppsmm.baselines.residual_policy import ResidualOnBase
+from ppsmm.bases import LocalBase
+from ppsmm.data import load_dataset
+from ppsmm.methods.common import RunContext
+from ppsmm.methods.dsrl import DSRL, DSRLConfig, NoiseSteered, load_agent
+from ppsmm.methods.lora_mm import LoRAMM, load_lora_mm
+from ppsmm.methods.residual import Residual
+from ppsmm.policies import BaseAlone
+from ppsmm.pps.proxy import build_proxy
+from ppsmm.training import TrainConfig
+
+TINY = TrainConfig(steps=2, batch_size=4, warmup=1, checkpoint_every=1)
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_base, phone_demos):
+    return tiny_base, load_dataset(phone_demos)
+
+
+def context(tiny, run_dir: Path, train: TrainConfig = TINY) -> RunContext:
+    base_dir, data = tiny
+    return RunContext(task="phone", data=data, base=LocalBase(base_dir, bf16=True), run_dir=run_dir, train=train)
+
+
+def first_frames(ctx: RunContext, n: int = 3) -> dict:
+    return ctx.data.observation(np.arange(n))
+
+
+def check_chunk(a: np.ndarray, batch: int = 3) -> None:
+    assert a.shape == (batch, 15, 4) and a.dtype == np.float32 and np.isfinite(a).all()
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def test_residual_trains_and_acts(tiny, tmp_path):
+    ctx = context(tiny, tmp_path / "run")
+    Residual().train(ctx)
+    policy = Residual().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4)
+    check_chunk(policy.act(first_frames(ctx), torch.randn(3, 15, 4)))
+    assert (ctx.run_dir / "base_chunks.safetensors").exists()
+
+
+def test_residual_zero_correction_reproduces_base(tiny, tmp_path):
+    ctx = context(tiny, tmp_path / "run")
+    model = Residual().build(ctx)
+    noise, obs = torch.randn(3, 15, 4, generator=torch.Generator().manual_seed(1)), first_frames(ctx)
+    corrected = ResidualOnBase(ctx.base, ctx.data.instruction, model).act(obs, noise)
+    base = BaseAlone(ctx.base, ctx.data.instruction).act(obs, noise)
+    assert not np.array_equal(corrected, base)  # a random correction moves the chunk ...
+    with torch.no_grad():
+        model.proxy.expert.action_out.weight.zero_()
+        model.proxy.expert.action_out.bias.zero_()
+    assert np.array_equal(ResidualOnBase(ctx.base, ctx.data.instruction, model).act(obs, noise), base)  # ... zero doesn't
+
+
+def test_lora_mm_budget_frozen_base_and_saved_adapters_only(tiny, tmp_path):
+    ctx = context(tiny, tmp_path / "run")
+    weights = ctx.base.path / "model.safetensors"
+    disk_before = sha(weights)
+    memory_before = {k: v.clone() for k, v in ctx.base.policy.state_dict().items()}
+    LoRAMM().train(ctx)
+    assert sha(weights) == disk_before
+    assert all(torch.equal(memory_before[k], v) for k, v in ctx.base.policy.state_dict().items())
+    policy, cfg = load_lora_mm(ctx.run_dir / "lora_mm" / "model")
+    budget = build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy).trainable_parameters()
+    counts = policy.trainable_counts()
+    assert cfg["proxy_budget"] == budget and abs(counts["total"] - budget) <= 0.1 * budget
+    assert counts["adapters"] > 0 and counts["new_encoder"] > 0
+    trainable = [n for n, p in policy.named_parameters() if p.requires_grad]
+    assert all(is_adapter(n) or n.startswith("new_encoder.") for n in trainable)
+    assert any(is_adapter(n) and "self_attn" in n for n in trainable)  # the attention is adapted too
+    frozen = frozen_state(policy.base)  # the adapted copy's frozen tensors, under the checkpoint's names
+    assert set(frozen) == set(memory_before)
+    assert all(torch.equal(frozen[k].float(), memory_before[k].float()) for k in frozen)
+    saved = policy.state_dict()
+    assert saved and all(is_adapter(n) or n.startswith("new_encoder.") for n in saved)
+    assert any(float(t.abs().sum()) > 0 for n, t in saved.items() if "lora_B" in n)  # training moved the adapters
+    chunk = LoRAMM().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4).act(first_frames(ctx), torch.randn(3, 15, 4))
+    check_chunk(chunk)
+
+
+def test_lora_mm_gradients_reach_every_adapter(tiny, tmp_path):
+    ctx = context(tiny, tmp_path / "run")
+    policy = LoRAMM().builder(ctx)(rank=2)
+    for n, p in policy.named_parameters():
+        if "lora_B" in n:
+            torch.nn.init.normal_(p, std=0.01)  # B = 0 at init would block the gradient into A
+    obs = {k: torch.from_numpy(v) for k, v in first_frames(ctx, 2).items()}
+    cond = policy.condition(obs, [ctx.data.instruction] * 2)
+    policy.velocity(torch.randn(2, 15, 4), torch.rand(2), cond).pow(2).mean().backward()
+    silent = [n for n, p in policy.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
+    assert not silent
+
+
+def test_peft_attention_wrappers_are_not_usable_here():
+    """Why the attention gets our own parametrization (ppsmm/baselines/lora.py): peft's MultiheadAttention LoRA
+    drifts the frozen in-projection; a peft LoRA on out_proj alone is bypassed by F.multi_head_attention_forward."""
+    from peft import LoraConfig, inject_adapter_in_model
+
+    def layer():
+        return torch.nn.TransformerEncoder(torch.nn.TransformerEncoderLayer(16, 2, 32, 0.0, batch_first=True),
+                                           1, enable_nested_tensor=False)
+
+    torch.manual_seed(0)
+    m = inject_adapter_in_model(LoraConfig(r=2, lora_alpha=2, target_modules=["self_attn"]), layer())
+    before = {k: v.clone() for k, v in m.state_dict().items() if "lora" not in k}
+    for n, p in m.named_parameters():
+        if "lora_B" in n:
+            torch.nn.init.normal_(p, std=0.1)
+    opt = torch.optim.SGD([p for p in m.parameters() if p.requires_grad], lr=0.1)
+    for _ in range(3):
+        opt.zero_grad()
+        m(torch.randn(2, 5, 16)).pow(2).mean().backward()
+        opt.step()
+    assert any(not torch.equal(v, m.state_dict()[k]) for k, v in before.items())
+    m = inject_adapter_in_model(LoraConfig(r=2, lora_alpha=2, target_modules=["out_proj"]), layer())
+    with pytest.raises(RuntimeError, match="does not require grad"):
+        m(torch.randn(2, 5, 16)).pow(2).mean().backward()
+
+
+@pytest.fixture(scope="module")
+def dsrl_run(tiny, tmp_path_factory):
+    ctx = context(tiny, tmp_path_factory.mktemp("dsrl") / "run", TrainConfig(steps=3, batch_size=4))
+    DSRL(DSRLConfig(rollouts=1, task_overrides={"max_steps": 16})).train(ctx)
+    return ctx
+
+
+def test_dsrl_trains_stores_rollouts_and_acts(dsrl_run):
+    ctx = dsrl_run
+    tr = load_transitions(ctx.run_dir / "rollouts.npz")  # allow_pickle=False inside
+    assert len(tr) == 2 and tr.actions.shape == (2, 15, 4) and tr.done[-1] == 1.0
+    assert set(tr.obs) == set(ctx.proxy_specs()) and "audio/mics" in tr.obs
+    policy = DSRL().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4)
+    for mode in ("sample", "mean"):
+        policy.mode = mode
+        check_chunk(policy.act(first_frames(ctx), torch.randn(3, 15, 4)))
+
+
+def test_dsrl_actor_noise_shape_bound_and_identity(dsrl_run):
+    ctx = dsrl_run
+    agent = load_agent(ctx.run_dir / "dsrl" / "model")
+    obs, noise = first_frames(ctx), torch.randn(3, 15, 4, generator=torch.Generator().manual_seed(2))
+    steered = NoiseSteered(ctx.base, ctx.data.instruction, agent)
+    w = steered.noise(obs, noise)
+    assert w.shape == (3, 15, 4) and w.abs().max() <= agent.config.action_magnitude
+    assert not torch.equal(w, noise)
+    identity = NoiseSteered(ctx.base, ctx.data.instruction, agent, mode="identity")
+    assert np.array_equal(identity.act(obs, noise), BaseAlone(ctx.base, ctx.data.instruction).act(obs, noise))
+
+
+def test_dsrl_divergence_monitor():
+    cfg = RLConfig(warmup=2, smoothing=0.0, divergence_factor=10.0, loss_floor=1e-3)
+    monitor = DivergenceMonitor(cfg)
+    assert [monitor.update(x) for x in (5.0, 1.0, 0.5, 0.2, 1.5)] == [False] * 5
+    assert monitor.update(2.5)  # > 10 x the running minimum 0.2
+    assert DivergenceMonitor(cfg).update(float("nan"))
+
+
+@pytest.mark.slow
+def test_dsrl_keeps_the_last_checkpoint_before_divergence(dsrl_run, tmp_path):
+    from ppsmm.baselines.dsrl_train import BaseDecoder, train_dsrl
+    from ppsmm.methods.dsrl import offline_data
+    from ppsmm.baselines.dsrl_nets import DSRLAgent
+
+    ctx = dsrl_run
+    data = offline_data(ctx, DSRLConfig())  # the rollouts are already in the run dir
+    agent = DSRLAgent(ctx.proxy_specs(), ctx.proxy, ctx.base.action_spec)
+
+    def poison(step, out):
+        if step == 4:
+            out["td"] = out["td"] * float("nan")
+
+    result = train_dsrl(agent, BaseDecoder(ctx.base, data, ctx.data.instruction), data, 8, 4, 3e-4,
+                        RLConfig(checkpoint_every=3), tmp_path / "losses.jsonl", on_step=poison)
+    assert result == {"steps_run": 4, "kept_step": 3, "diverged_at": 5}
+    assert all(torch.isfinite(v).all() for v in agent.state_dict().values())  # the NaN step was never applied
