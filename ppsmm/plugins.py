@@ -25,6 +25,11 @@ def load_builtins() -> None:
             warnings.warn(f"built-in package {name!r} not loaded: {err}", stacklevel=2)
 
 
+def load_builtin_encoders() -> None:
+    """Register the shipped encoders (a checkpoint names them); cheap after the first call."""
+    importlib.import_module("encoders")
+
+
 def load_plugins(modules: list[str] | None) -> None:
     """Import each `--plugin` module (its `@REGISTRY.register(...)` decorators run at import)."""
     for module in modules or []:

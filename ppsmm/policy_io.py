@@ -8,6 +8,7 @@ from typing import Any, Mapping
 import torch
 
 from ppsmm.checkpoint import CheckpointError, load_state, read_json, save_tensors, write_json
+from ppsmm.plugins import load_builtin_encoders
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
 from ppsmm.specs import ActionSpec, FlowSchedule, SensorSpec, spec_from_dict
 
@@ -36,6 +37,7 @@ def save_policy(directory: Path, policy: FlowPolicy, normalizer: ActionNormalize
 
 
 def build_policy(cfg: Mapping[str, Any]) -> tuple[FlowPolicy, ActionNormalizer]:
+    load_builtin_encoders()  # checkpoints name their encoders; library users need not import `encoders` first
     if cfg.get("format") != FORMAT:
         raise CheckpointError(f"config.json: format must be {FORMAT!r}, got {cfg.get('format')!r}")
     specs = {k: SensorSpec.from_dict(v) for k, v in cfg["specs"].items()}
