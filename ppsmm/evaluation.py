@@ -65,6 +65,9 @@ def run_episodes(make_env: Callable[[], Any], policy: ChunkPolicy, seeds: Sequen
     todo = [s for s in seeds if s not in done]
     if jsonl is not None:
         jsonl.parent.mkdir(parents=True, exist_ok=True)
+        if jsonl.exists() and not jsonl.read_bytes().endswith(b"\n") and jsonl.stat().st_size:
+            with jsonl.open("a") as f:  # a line cut by a kill: close it so new rows start on their own line
+                f.write("\n")
     sink = jsonl.open("a") if jsonl is not None else None
     envs = [make_env() for _ in range(min(num_envs, len(todo)))]
     bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=desc, dynamic_ncols=True, leave=False)

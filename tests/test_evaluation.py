@@ -1,0 +1,47 @@
+"""Closed-loop evaluation: reproducible per seed, and a killed evaluation resumes to the uninterrupted result."""
+import functools
+import json
+
+import pytest
+
+from ppsmm.bases import LocalBase
+from ppsmm.evaluation import run_episodes, summarize, wilson_interval
+from ppsmm.policies import BaseAlone
+
+SEEDS = [1000, 1001, 1002]
+
+
+@pytest.fixture(scope="module")
+def policy_and_env(tiny_base):
+    import tasks
+
+    make = functools.partial(tasks.make, "phone", max_steps=16)
+    return BaseAlone(LocalBase(tiny_base), make().instruction), make
+
+
+def test_same_seeds_give_the_same_episodes(policy_and_env):
+    policy, make = policy_and_env
+    first = run_episodes(make, policy, SEEDS, num_envs=2)
+    assert first == run_episodes(make, policy, SEEDS, num_envs=3)  # lockstep width does not change episodes
+    assert [r["seed"] for r in first] == SEEDS and all(r["steps"] <= 16 for r in first)
+
+
+def test_killed_evaluation_resumes_without_repeating_episodes(policy_and_env, tmp_path):
+    policy, make = policy_and_env
+    straight = run_episodes(make, policy, SEEDS, num_envs=2)
+    jsonl = tmp_path / "eval.jsonl"
+    run_episodes(make, policy, SEEDS[:2], num_envs=2, jsonl=jsonl)  # as if killed after two episodes
+    jsonl.write_text(jsonl.read_text() + '{"seed": 1002, "succ')  # and mid-write of the third
+    resumed = run_episodes(make, policy, SEEDS, num_envs=2, jsonl=jsonl)
+    assert resumed == straight
+    rows = [json.loads(line) for line in jsonl.read_text().splitlines() if line.endswith("}")]
+    assert sorted(r["seed"] for r in rows) == SEEDS  # 1000 and 1001 were not rerun
+
+
+def test_wilson_interval_and_summary():
+    lo, hi = wilson_interval(0, 100)
+    assert lo == 0.0 and abs(hi - 0.037) < 1e-3  # the textbook 0/100 upper bound
+    lo, hi = wilson_interval(50, 100)
+    assert abs(lo - 0.404) < 1e-3 and abs(hi - 0.596) < 1e-3
+    out = summarize([{"seed": 1, "success": True, "steps": 5}, {"seed": 2, "success": False, "steps": 9}], task="t")
+    assert out["success_rate"] == 0.5 and out["episodes"] == 2 and out["seeds"] == [1, 2]
