@@ -5,12 +5,13 @@ import argparse
 import concurrent.futures as cf
 import multiprocessing
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
 import torch
 
-from ppsmm.checkpoint import write_json
+from ppsmm.checkpoint import read_json, write_json
 from ppsmm.policy_io import save_policy
 from ppsmm.pretrain import load_suite, train_base
 from ppsmm.training import TrainConfig
@@ -68,7 +69,10 @@ def run(args: argparse.Namespace) -> int:
             "episodes_per_task": args.episodes_per_task, "frames": suite.num_frames, "steps": cfg.steps,
             "batch_size": cfg.batch_size, "train_seconds": progress["seconds"], "final_loss": progress["final_loss"],
             "parameters": sum(p.numel() for p in policy.parameters())}
-    if not (args.out / "model" / "pretrain.json").exists():
+    card = args.out / "model" / "pretrain.json"
+    # Re-export only when training went further (a rerun with --eval-episodes keeps the exported model's record).
+    if not card.exists() or read_json(card)["steps"] != cfg.steps:
+        shutil.rmtree(args.out / "model" / "eval", ignore_errors=True)  # evaluations of an older export are stale
         save_policy(args.out / "model", policy, normalizer, meta, dtype=torch.bfloat16)
         write_json(args.out / "model" / "pretrain.json", meta)
     if args.eval_episodes:
