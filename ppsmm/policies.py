@@ -33,6 +33,19 @@ def cpu_autocast(enabled: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
 
+def _reuse_last_call(fn: flow.VelocityFn) -> flow.VelocityFn:
+    """`fn` that answers a repeated call with the same `(x, k)` tensors from its last result."""
+    last: dict[str, tuple] = {}
+
+    def cached(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        hit = last.get("call")
+        if hit is None or hit[0] is not x or hit[1] is not k:
+            last["call"] = (x, k, fn(x, k))
+        return last["call"][2]
+
+    return cached
+
+
 class BaseAlone(ChunkPolicy):
     """The frozen base with its own sampler."""
 
@@ -97,6 +110,8 @@ class Steered(ChunkPolicy):
         base_fn = self.base.velocity_fn(obs, [self.instruction] * next(iter(obs.values())).shape[0])
         if self.gamma == 0:
             return base_fn
+        if self.reference is None:  # pps-no-ref: v_ref is v_base, so query the base once per denoising step
+            base_fn = _reuse_last_call(base_fn)
         return steer_pair(base_fn, self._pair_fn(obs, base_fn), self.gamma)
 
     @torch.no_grad()
