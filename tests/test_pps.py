@@ -77,6 +77,7 @@ def test_distillation_brings_the_reference_to_the_base(setup, tmp_path):
     traj = base_trajectories(base, data, tmp_path / "traj.safetensors", seed=0)
     # a narrow proxy keeps this a fast-tier test; the property does not depend on the width
     small = PolicyConfig(keys=("rgb/front", "state/ee"), token_dim=32, expert=ExpertConfig(width=32, depth=1, heads=2))
+    torch.manual_seed(0)  # the untrained error depends on the initialisation: fix it so the test is deterministic
     ref = build_proxy(data.sensor_specs, base, small)
     held_out = data.num_frames - 8
     train_data_loss = distillation_loss(ref, data, {k: v[:held_out] for k, v in traj.items()}, 16)
