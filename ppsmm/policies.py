@@ -13,8 +13,9 @@ from ppsmm import flow
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import FlowPolicy
+from ppsmm.pps.paired import PairedExpert, can_pair
 from ppsmm.steering import check_strength, steer_pair
-from ppsmm.specs import ActionSpec, check_compatible
+from ppsmm.specs import ActionSpec, SpecError, check_compatible
 
 Obs = Mapping[str, np.ndarray]
 
@@ -78,8 +79,14 @@ class Steered(ChunkPolicy):
     """PPS: `v_base + gamma (v_task - v_ref)` at every denoising step (paper Eq. 4, Alg. 2).
 
     `reference=None` uses the base itself as the reference (the `pps-no-ref` ablation). Observations are encoded
-    once per chunk; the proxies run under bf16 autocast (their velocities are returned as float32).
+    once per chunk; the proxies' encoders run under bf16 autocast, and their two action experts run as one
+    batched call per denoising step (`PairedExpert`), in bf16 from `PAIRED_BF16_MIN_BATCH` up and in float32
+    below it, where bf16's casts cost more than they save. Velocities are returned as float32.
     """
+
+    # Measured (2 threads, paired expert, 128 wide x 3 layers): batch 1 fp32 2.1 ms vs bf16 2.9 ms a step;
+    # batch 100 bf16 36 ms vs fp32 87 ms.
+    PAIRED_BF16_MIN_BATCH = 16
 
     def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
                  gamma: float, bf16: bool = True):
@@ -89,6 +96,10 @@ class Steered(ChunkPolicy):
         self.base, self.instruction = base, instruction
         self.task_proxy, self.reference = task_proxy.eval(), (reference.eval() if reference is not None else None)
         self.gamma, self.bf16, self.action_spec = check_strength(gamma), bf16, base.action_spec
+        self._paired: dict[torch.dtype, PairedExpert] = {}
+        if self.reference is not None and can_pair(self.task_proxy.expert, self.reference.expert):
+            for dtype in (torch.float32, torch.bfloat16):
+                self._paired[dtype] = PairedExpert(self.task_proxy.expert, self.reference.expert, dtype)
 
     def _pair_fn(self, obs: Obs, base_fn):
         keys = self.task_proxy.obs_encoder.keys
@@ -96,6 +107,19 @@ class Steered(ChunkPolicy):
         with cpu_autocast(self.bf16):
             cond_task = self.task_proxy.condition(tensors)
             cond_ref = self.reference.condition(tensors) if self.reference is not None else None
+        batch = cond_task.shape[0]
+        dtype = torch.bfloat16 if self.bf16 and batch >= self.PAIRED_BF16_MIN_BATCH else torch.float32
+        if dtype in self._paired:
+            expert, conds = self._paired[dtype], torch.stack([cond_task.float(), cond_ref.float()])
+            spec = self.action_spec
+
+            def paired(x: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                if tuple(x.shape) != (batch, spec.horizon, spec.dim):
+                    raise SpecError(f"x: expected ({batch}, {spec.horizon}, {spec.dim}), got {tuple(x.shape)}")
+                v = expert(x, k, conds)
+                return v[0], v[1]
+
+            return paired
 
         def pair(x: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             with cpu_autocast(self.bf16):
