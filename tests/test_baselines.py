@@ -14,7 +14,7 @@ from ppsmm.bases import LocalBase
 from ppsmm.data import load_dataset
 from ppsmm.methods.common import RunContext
 from ppsmm.methods.dsrl import DSRL, DSRLConfig, NoiseSteered, load_agent
-from ppsmm.methods.lora_mm import LoRAMM, load_lora_mm
+from ppsmm.methods.lora_mm import LoRAMM, LoRATuned, load_lora_mm
 from ppsmm.methods.residual import Residual
 from ppsmm.policies import BaseAlone
 from ppsmm.pps.proxy import build_proxy
@@ -90,6 +90,18 @@ def test_lora_mm_budget_frozen_base_and_saved_adapters_only(tiny, tmp_path):
     assert any(float(t.abs().sum()) > 0 for n, t in saved.items() if "lora_B" in n)  # training moved the adapters
     chunk = LoRAMM().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4).act(first_frames(ctx), torch.randn(3, 15, 4))
     check_chunk(chunk)
+
+
+def test_lora_tuned_base_has_no_new_encoder_and_matches_the_budget(tiny, tmp_path):
+    ctx = context(tiny, tmp_path / "run")
+    LoRATuned().train(ctx)
+    policy, cfg = load_lora_mm(ctx.run_dir / "lora_mm" / "model")
+    budget = build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy).trainable_parameters()
+    assert policy.new_encoder is None and cfg["new_specs"] == {}
+    assert policy.trainable_counts()["new_encoder"] == 0 and abs(policy.trainable_counts()["total"] - budget) <= 0.1 * budget
+    assert sorted(policy.obs_keys) == sorted(ctx.base.sensor_specs)
+    check_chunk(LoRATuned().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4).act(first_frames(ctx),
+                                                                                        torch.randn(3, 15, 4)))
 
 
 def test_lora_mm_gradients_reach_every_adapter(tiny, tmp_path):

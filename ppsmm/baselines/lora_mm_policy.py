@@ -31,7 +31,9 @@ class LoRAMMPolicy(nn.Module):
 
     Args:
         base: a fresh FlowPolicy loaded from the base checkpoint (adapted in place, weights frozen).
-        new_specs: the extra sensors (e.g. `audio/mics`), encoded by an ObservationEncoder restricted to them.
+        new_specs: the extra sensors (e.g. `audio/mics`), encoded by an ObservationEncoder restricted to them;
+            empty for plain LoRA fine-tuning of the base on its own sensors (the `lora` method, the "tuned" base
+            of the velocity-alignment analysis).
         encoders: modality -> encoder name (the proxy's mapping).
         encoder_width: the new encoders' feature width, projected to the base's token width D.
         rank, alpha: LoRA rank and scale numerator (alpha / rank).
@@ -41,21 +43,23 @@ class LoRAMMPolicy(nn.Module):
                  encoder_width: int, rank: int, alpha: float | None = None):
         super().__init__()
         clash = sorted(set(new_specs) & set(base.specs))
-        if clash or not new_specs:
+        if clash:
             raise SpecError(f"LoRA-MM new modality: expected sensors the base lacks, got {sorted(new_specs)} "
                             f"(the base already reads {clash})")
         self.base = add_lora(base, rank, alpha)
         self.rank = rank
         self.new_encoder = ObservationEncoder(new_specs, encoders, sorted(new_specs), base.config.token_dim,
-                                              {k: {"out_dim": encoder_width} for k in new_specs})
+                                              {k: {"out_dim": encoder_width} for k in new_specs}) if new_specs else None
         self.action_spec, self.schedule = base.action_spec, base.schedule
 
     @property
     def obs_keys(self) -> list[str]:
-        return list(self.base.obs_encoder.keys) + list(self.new_encoder.keys)
+        return list(self.base.obs_encoder.keys) + (list(self.new_encoder.keys) if self.new_encoder else [])
 
     def condition(self, obs: Mapping[str, torch.Tensor], instruction: Sequence[str]) -> torch.Tensor:
         tokens = self.base.condition({k: obs[k] for k in self.base.obs_encoder.keys}, instruction)
+        if self.new_encoder is None:
+            return tokens
         extra = self.new_encoder({k: obs[k] for k in self.new_encoder.keys})
         return torch.cat([tokens, extra.to(tokens.dtype)], dim=1)
 
@@ -63,7 +67,7 @@ class LoRAMMPolicy(nn.Module):
         return self.base.velocity(x, k, cond)
 
     def trainable_counts(self) -> dict[str, int]:
-        encoder = sum(p.numel() for p in self.new_encoder.parameters())
+        encoder = sum(p.numel() for p in self.new_encoder.parameters()) if self.new_encoder else 0
         return {"adapters": adapter_count(self.base), "new_encoder": encoder,
                 "total": sum(p.numel() for p in self.parameters() if p.requires_grad)}
 

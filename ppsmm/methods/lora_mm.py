@@ -88,8 +88,11 @@ class LoRAMM(Method):
     def __init__(self, config: LoRAMMConfig = LoRAMMConfig()):
         self.config = config
 
+    def new_specs(self, ctx: RunContext) -> dict[str, SensorSpec]:
+        return new_modality_specs(ctx)
+
     def builder(self, ctx: RunContext) -> _Builder:
-        return _Builder(base_path(ctx.base), new_modality_specs(ctx), dict(ctx.proxy.encoders),
+        return _Builder(base_path(ctx.base), self.new_specs(ctx), dict(ctx.proxy.encoders),
                         self.config.encoder_width or ctx.proxy.token_dim)
 
     def train(self, ctx: RunContext) -> None:
@@ -116,6 +119,14 @@ class LoRAMM(Method):
     def load(self, run_dir: Path, base: BasePolicy, instruction: str, gamma: float) -> ChunkPolicy:
         policy, cfg = load_lora_mm(Path(run_dir) / STAGE / "model")
         return LoRAMMAlone(policy, instruction, np.asarray(cfg["action_mean"]), np.asarray(cfg["action_std"]))
+
+
+@METHODS.register("lora")
+class LoRATuned(LoRAMM):
+    """LoRA fine-tuning of the base on the demos with its own sensors only (the "tuned" base of the alignment study)."""
+
+    def new_specs(self, ctx: RunContext) -> dict[str, SensorSpec]:
+        return {}
 
 
 def load_lora_mm(model_dir: Path) -> tuple[LoRAMMPolicy, dict]:
