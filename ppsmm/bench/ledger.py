@@ -1,0 +1,52 @@
+"""The bench's record of finished stages: `stages/<name>.json` = {key, result}. A stage whose key matches is
+not rerun; one whose key changed is rerun (and its stale outputs are removed by the caller)."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from ppsmm.checkpoint import read_json, write_json
+
+
+class Ledger:
+    def __init__(self, out: Path):
+        self.dir = Path(out) / "stages"
+
+    def _path(self, name: str) -> Path:
+        return self.dir / f"{name.replace('/', '__')}.json"
+
+    def get(self, name: str, key: str) -> Any | None:
+        """The stored result of `name` if it was produced with `key`, else None."""
+        path = self._path(name)
+        if not path.exists():
+            return None
+        record = read_json(path)
+        return record["result"] if record.get("key") == key else None
+
+    def stale(self, name: str, key: str) -> bool:
+        """True when `name` was recorded with a different key (its outputs must not be resumed from)."""
+        path = self._path(name)
+        return path.exists() and read_json(path).get("key") != key
+
+    def put(self, name: str, key: str, result: Any, seconds: float) -> None:
+        write_json(self._path(name), {"key": key, "seconds": seconds, "result": result})
+
+    def run(self, name: str, key: str, fn: Callable[[], Any], on_stale: Callable[[], None] | None = None) -> Any:
+        """The cached result of stage `name`, or `fn()` (recorded) when it has not run with this key."""
+        done = self.get(name, key)
+        if done is not None:
+            return done
+        if on_stale is not None and self.stale(name, key):
+            on_stale()
+        start = time.time()
+        result = fn()
+        self.put(name, key, result, time.time() - start)
+        return result
+
+    def results(self) -> dict[str, Any]:
+        """Every recorded stage result by name (for the report)."""
+        out = {}
+        for path in sorted(self.dir.glob("*.json")) if self.dir.exists() else []:
+            out[path.stem.replace("__", "/")] = read_json(path)["result"]
+        return out

@@ -1,0 +1,224 @@
+"""`summary.json` (machine-readable) and `REPORT.md` (tables, Wilson intervals, figures, commands) from the
+ledger. Rewritten after every stage, so a partial benchmark has a partial report that says what is pending."""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from ppsmm.bench.config import ALL_METHODS
+from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
+from ppsmm.report.figures import curve, success_bars
+
+# Authors' reference values (DESIGN.md section 1, from the paper's project page and analysis section).
+PAPER = {"success": {"marble": 0.82, "phone": 0.86},
+         "cosine": {"ref-base": 0.946, "task-ref": 0.865, "task-base": 0.767, "tuned-base": 0.890}}
+ABLATIONS = ("pps", "pps-no-ref", "pps-no-vel", "pps-no-tune")
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f}%"
+
+
+def _ci(r: dict) -> str:
+    return f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]"
+
+
+def summarize(bench) -> dict[str, Any]:
+    results, cfg = bench.ledger.results(), bench.cfg
+    summary: dict[str, Any] = {"config": cfg.to_dict(), "base_sha256": bench.base_sha, "tasks": {},
+                               "pending": [n for n, _ in bench.plan() if n not in results],
+                               "errors": dict(bench.errors)}
+    summary.update({k: v for k, v in read_json(bench.out / "bench.json").items() if k in ("commit", "command")})
+    for task in cfg.tasks:
+        entry: dict[str, Any] = {"methods": {}, "gamma": {}, "robustness": {}, "alignment": None,
+                                 "data": results.get(f"data/{task}")}
+        for m in ALL_METHODS:
+            ev = results.get(f"eval/{task}/{m}")
+            if ev is None:
+                continue
+            row = {k: ev[k] for k in ("success_rate", "ci95", "episodes", "successes")}
+            train = results.get(f"train/{task}/{'pps' if m == 'pps-no-ref' else m}")
+            row["train_seconds"] = train["train_seconds"] if train else (0.0 if m == "base" else None)
+            row["trainable_parameters"] = sum(train["parameters"].values()) if train else 0
+            lat = results.get(f"latency/{task}/{m}")
+            if m == "base":  # the base is timed beside every method; its row shows the time beside PPS (or any)
+                lat = results.get(f"latency/{task}/pps") or next(
+                    (v for k, v in results.items() if k.startswith(f"latency/{task}/")), None)
+            row["chunk_latency_ms"] = ({b: v["p50_ms"] for b, v in lat[m].items()} if lat and m in lat else None)
+            row["base_chunk_latency_ms_same_run"] = ({b: v["p50_ms"] for b, v in lat["base"].items()} if lat else None)
+            entry["methods"][m] = row
+        sweep = {cfg.gamma: results.get(f"eval/{task}/pps"), 0.0: results.get(f"eval/{task}/base")}
+        sweep.update({g: results.get(f"eval/{task}/pps-g{g:g}") for g in cfg.gammas if g not in sweep})
+        entry["gamma"] = {f"{g:g}": {"success_rate": r["success_rate"], "ci95": r["ci95"], "episodes": r["episodes"]}
+                          for g, r in sorted(sweep.items()) if r is not None and g in cfg.gammas}
+        for m in cfg.robustness:
+            hit, calm = results.get(f"eval/{task}/{m}-perturbed"), results.get(f"eval/{task}/{m}")
+            if hit and calm:
+                entry["robustness"][m] = {"undisturbed": calm["success_rate"], "perturbed": hit["success_rate"],
+                                          "perturbed_ci95": hit["ci95"], "drop": calm["success_rate"] - hit["success_rate"],
+                                          "perturb_at": hit["perturb_at"]}
+        al = results.get(f"alignment/{task}")
+        if al:
+            entry["alignment"] = {pair: v["mean"] for pair, v in al["cosine"].items()}
+            entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in al["cosine"].items()}
+        summary["tasks"][task] = entry
+    return summary
+
+
+def _figures(bench, summary: dict) -> list[str]:
+    figs, out = [], bench.out / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    for task, entry in summary["tasks"].items():
+        rows = [{"method": m, **r} for m, r in entry["methods"].items()]
+        if rows:
+            success_bars(rows, f"{task}: success, {bench.cfg.episodes} episodes, seeds {bench.cfg.seed_start}+",
+                         out / f"success-{task}.png")
+            figs.append(f"success-{task}")
+        if len(entry["gamma"]) >= 2:
+            gs = sorted(entry["gamma"], key=float)
+            curve([float(g) for g in gs], [entry["gamma"][g] for g in gs], "steering strength gamma",
+                  f"{task}: PPS over gamma", out / f"gamma-{task}.png")
+            figs.append(f"gamma-{task}")
+        if entry["robustness"]:
+            rows = [{"method": f"{m} (perturbed)", "success_rate": r["perturbed"], "ci95": r["perturbed_ci95"],
+                     "episodes": bench.cfg.episodes} for m, r in entry["robustness"].items()]
+            success_bars(rows, f"{task}: success under a mid-rollout perturbation", out / f"robustness-{task}.png")
+            figs.append(f"robustness-{task}")
+    return figs
+
+
+def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
+    lat_cols = " | ".join(f"chunk ms, batch {b}" for b in batches)
+    lines = [f"### {task}", "", f"| method | success | 95% CI | n | train (s) | trainable params | {lat_cols} "
+             f"| base ms (same run), batch {' / '.join(map(str, batches))} |",
+             "|---|---|---|---|---|---|" + "---|" * len(batches) + "---|"]
+    for m, r in entry["methods"].items():
+        lat, base_lat = r["chunk_latency_ms"] or {}, r["base_chunk_latency_ms_same_run"] or {}
+        train = "-" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
+        shared = " (PPS's)" if m == "pps-no-ref" else ""
+        ms = " | ".join(f"{lat.get(f'batch_{b}', float('nan')):.0f}" for b in batches)
+        base_ms = " / ".join(f"{base_lat.get(f'batch_{b}', float('nan')):.0f}" for b in batches)
+        lines.append(f"| {m} | {_pct(r['success_rate'])} | {_ci(r)} | {r['episodes']} | {train}{shared} | "
+                     f"{r['trainable_parameters']:,}{shared} | {ms} | {base_ms} |")
+    return lines + [""]
+
+
+def render(bench, summary: dict, figs: list[str]) -> str:
+    cfg = bench.cfg
+    info = read_json(bench.out / "bench.json")
+    done = len(bench.plan()) - len(summary["pending"])
+    lines = ["# ppsmm benchmark report", "",
+             f"Cross-modality comparison on {', '.join(cfg.tasks)}: the frozen RGB-only base, PPS and its ablations, "
+             "and the baselines, each trained on the same demos with the same budget and evaluated on the same seeds.",
+             "", f"- Command: `{info.get('command')}`", f"- Commit: `{info.get('commit')}`  (report written "
+             f"{time.strftime('%Y-%m-%d %H:%M')})",
+             f"- Base: sha256 `{bench.base_sha[:16]}...`; demos: {cfg.demos} per task (seeds 0..{cfg.demos - 1}); "
+             f"evaluation: {cfg.episodes} episodes, episode i uses seed {cfg.seed_start} + i for every method.",
+             f"- Budget per trained stage: {cfg.train.steps} steps, batch {cfg.train.batch_size}, lr {cfg.train.lr}; "
+             f"proxy {cfg.proxy.expert.width} wide x {cfg.proxy.expert.depth} layers; gamma {cfg.gamma}.",
+             f"- Stages finished: {done} of {len(bench.plan())}."
+             + (f" Pending: {', '.join(summary['pending'][:12])}{' ...' if len(summary['pending']) > 12 else ''}."
+                if summary["pending"] else ""), ""]
+    if summary["errors"]:
+        lines += ["**Failed stages (retried on the next run):**", ""]
+        lines += [f"- `{name}`: {msg}" for name, msg in summary["errors"].items()] + [""]
+    lines += ["## Main comparison", "", "Success with Wilson 95% intervals; training wall time of all of a method's "
+              "stages; chunk latency p50 (10 denoising steps, 2 threads) measured beside the base in the same "
+              "process. `pps-no-ref` uses PPS's trained proxies (its training is identical).", ""]
+    for task, entry in summary["tasks"].items():
+        lines += _main_table(task, entry, cfg.latency_batches)
+        if f"success-{task}" in figs:
+            lines += [f"![{task} success](figures/success-{task}.png)", ""]
+    lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
+    lines += _gamma_section(summary, figs) + _ablation_section(summary) + _robustness_section(summary, figs)
+    lines += _alignment_section(bench, summary) + _cost_section(summary, cfg.latency_batches)
+    lines += ["## Reproduce", "", "```", info.get("command", "ppsmm bench"), "```",
+              "Rerunning the same command continues where it stopped; finished stages (datasets, trained runs, "
+              "evaluations) are reused while their configuration is unchanged (`stages/*.json` hold the keys).", ""]
+    return "\n".join(lines)
+
+
+def _gamma_section(summary: dict, figs: list[str]) -> list[str]:
+    lines = ["## Steering strength", "", "gamma = 0 is the base sampler bit for bit (tests/test_pps.py), so its "
+             "row is the base's evaluation.", "", "| task | " + " | ".join(["gamma"]) + " | success | 95% CI |",
+             "|---|---|---|---|"]
+    for task, entry in summary["tasks"].items():
+        for g, r in sorted(entry["gamma"].items(), key=lambda kv: float(kv[0])):
+            lines.append(f"| {task} | {g} | {_pct(r['success_rate'])} | {_ci(r)} |")
+    lines.append("")
+    for task in summary["tasks"]:
+        if f"gamma-{task}" in figs:
+            lines += [f"![{task} gamma](figures/gamma-{task}.png)", ""]
+    return lines
+
+
+def _ablation_section(summary: dict) -> list[str]:
+    lines = ["## Ablations", "", "Paper (their sim tasks): PPS 64%, without ref 55%, without vel 50%, without tune 48%.",
+             "", "| task | " + " | ".join(ABLATIONS) + " |", "|---|" + "---|" * len(ABLATIONS)]
+    for task, entry in summary["tasks"].items():
+        cells = [(f"{_pct(entry['methods'][m]['success_rate'])} {_ci(entry['methods'][m])}"
+                  if m in entry["methods"] else "pending") for m in ABLATIONS]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def _robustness_section(summary: dict, figs: list[str]) -> list[str]:
+    lines = ["## Robustness", "", "The task's perturbation (the target object displaced or knocked away) applied once "
+             "at a fixed step, on the same seeds as the undisturbed runs.", "",
+             "| task | method | undisturbed | perturbed | 95% CI | drop | step |", "|---|---|---|---|---|---|---|"]
+    for task, entry in summary["tasks"].items():
+        for m, r in entry["robustness"].items():
+            lines.append(f"| {task} | {m} | {_pct(r['undisturbed'])} | {_pct(r['perturbed'])} | "
+                         f"[{100 * r['perturbed_ci95'][0]:.0f}, {100 * r['perturbed_ci95'][1]:.0f}] | "
+                         f"{100 * r['drop']:+.0f} pts | {r['perturb_at']} |")
+    lines.append("")
+    for task in summary["tasks"]:
+        if f"robustness-{task}" in figs:
+            lines += [f"![{task} robustness](figures/robustness-{task}.png)", ""]
+    return lines
+
+
+def _alignment_section(bench, summary: dict) -> list[str]:
+    pairs = list(PAPER["cosine"])
+    lines = ["## Velocity alignment", "", "Mean cosine similarity of chunk velocities at the states the steered "
+             f"sampler visits (gamma {bench.cfg.gamma}, {bench.cfg.alignment_frames} demo frames, 10 steps); tuned = "
+             "the base LoRA-fine-tuned on the demos without the new modality (the `lora` method, same budget).", "",
+             "| task | " + " | ".join(pairs) + " |", "|---|" + "---|" * len(pairs),
+             "| paper | " + " | ".join(f"{PAPER['cosine'][p]:.3f}" for p in pairs) + " |"]
+    for task, entry in summary["tasks"].items():
+        if entry["alignment"]:
+            lines.append(f"| {task} | " + " | ".join(f"{entry['alignment'].get(p, float('nan')):.3f}" for p in pairs)
+                         + " |")
+    lines.append("")
+    for task in summary["tasks"]:
+        if (bench.out / "figures" / f"steering-{task}.png").exists():
+            lines += [f"![{task} steering](figures/steering-{task}.png)", ""]
+    return lines
+
+
+def _cost_section(summary: dict, batches: tuple[int, ...]) -> list[str]:
+    lines = ["## Cost", "", "Training wall time of all stages (same machine, same bench run) and PPS's chunk latency "
+             "over the base's, measured side by side.", "",
+             "| task | PPS train (s) | LoRA-MM train (s) | LoRA-MM / PPS | "
+             + " | ".join(f"PPS / base chunk, batch {b}" for b in batches) + " |",
+             "|---|---|---|---|" + "---|" * len(batches)]
+    for task, entry in summary["tasks"].items():
+        pps, lora = entry["methods"].get("pps"), entry["methods"].get("lora-mm")
+        cells = [f"{pps['train_seconds']:.0f}" if pps and pps["train_seconds"] else "pending",
+                 f"{lora['train_seconds']:.0f}" if lora and lora["train_seconds"] else "pending",
+                 f"{lora['train_seconds'] / pps['train_seconds']:.2f}x" if pps and lora and pps["train_seconds"]
+                 and lora["train_seconds"] else "pending"]
+        for b in batches:
+            mine, base = (pps or {}).get("chunk_latency_ms") or {}, (pps or {}).get("base_chunk_latency_ms_same_run") or {}
+            key = f"batch_{b}"
+            cells.append(f"{mine[key] / base[key]:.2f}x" if key in mine and key in base else "pending")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def write_report(bench) -> dict:
+    summary = summarize(bench)
+    figs = _figures(bench, summary)
+    write_json(bench.out / "summary.json", summary)
+    atomic_write_bytes(bench.out / "REPORT.md", render(bench, summary, figs).encode())
+    return summary

@@ -1,0 +1,98 @@
+"""`ppsmm bench --tasks marble,phone --out DIR`: the whole comparison, resumable stage by stage.
+
+Datasets, trained runs and finished evaluations are reused while their configuration is unchanged; a killed run
+continues. Writes DIR/REPORT.md, DIR/summary.json and DIR/figures/.
+"""
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from ppsmm import overrides
+from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
+from ppsmm.bench.config import GAMMAS, ROBUSTNESS_METHODS
+from ppsmm.cli import CommandError
+from ppsmm.registry import METHODS, TASKS
+from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _batches(text: str) -> tuple[int, ...]:
+    try:
+        batches = tuple(int(b) for b in _names(text))
+    except ValueError as err:
+        raise CommandError(f"--latency-batches: expected comma-separated integers, got {text!r}") from err
+    if not batches or min(batches) < 1:
+        raise CommandError(f"--latency-batches: expected integers >= 1, got {text!r}")
+    return batches
+
+
+def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
+    parser.add_argument("--tasks", default="marble,phone", help="comma-separated tasks")
+    parser.add_argument("--out", type=Path, required=True, help="benchmark directory (resumed if it exists)")
+    parser.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated methods of the main table")
+    parser.add_argument("--robustness", default=",".join(ROBUSTNESS_METHODS),
+                        help="methods evaluated under perturbation ('' for none)")
+    parser.add_argument("--base", type=Path, default=None, help="base checkpoint (default: the shipped base)")
+    parser.add_argument("--demos", type=int, default=50)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed-start", type=int, default=1000)
+    parser.add_argument("--steps", type=int, default=1000, help="gradient steps of every trained stage")
+    parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH)
+    parser.add_argument("--gammas", default=",".join(f"{g:g}" for g in GAMMAS), help="PPS sweep")
+    parser.add_argument("--num-envs", type=int, default=4)
+    parser.add_argument("--alignment-frames", type=int, default=32)
+    parser.add_argument("--latency-chunks", type=int, default=10)
+    parser.add_argument("--latency-batches", default="1,100", help="batch sizes of the chunk-latency measurement")
+    parser.add_argument("--only", default="", help="run only stages whose name starts with one of these prefixes")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
+                        help="config override: proxy.<key>, train.<key>, eval.<task option> (e.g. eval.max_steps=10)")
+
+
+def build_config(args: argparse.Namespace) -> BenchConfig:
+    tasks, methods, robust = _names(args.tasks), _names(args.methods), _names(args.robustness)
+    if not tasks:
+        raise CommandError("--tasks: expected at least one task, got none")
+    for t in tasks:
+        TASKS.get(t)
+    for m in set(methods) | set(robust):
+        if m != "base":
+            METHODS.get(m)
+    for what, value in (("--demos", args.demos), ("--episodes", args.episodes), ("--steps", args.steps),
+                        ("--num-envs", args.num_envs)):
+        if value < 1:
+            raise CommandError(f"{what} must be >= 1, got {value}")
+    try:
+        gammas = tuple(check_strength(float(g)) for g in _names(args.gammas))
+    except ValueError as err:
+        raise CommandError(f"--gammas: {err}") from err
+    cfg = BenchConfig(tasks=tasks, methods=methods, robustness=robust, demos=args.demos, episodes=args.episodes,
+                      seed_start=args.seed_start, gamma=check_strength(args.gamma), gammas=gammas,
+                      num_envs=args.num_envs, alignment_frames=args.alignment_frames,
+                      latency_chunks=args.latency_chunks, latency_batches=_batches(args.latency_batches))
+    sets = overrides.parse_sets(args.sets)
+    task_sets = {k.split(".", 1)[1]: v for k, v in sets.items() if k.startswith("eval.")}
+    other = {k: v for k, v in sets.items() if not k.startswith("eval.")}
+    train = cfg.train.__class__(**{**cfg.train.__dict__, "steps": args.steps})
+    sections = overrides.apply_all({"proxy": cfg.proxy, "train": train}, other)
+    return cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
+                            "task_overrides": task_sets})
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = build_config(args)
+    prefixes = _names(args.only)
+    only = (lambda name: name.startswith(prefixes)) if prefixes else None
+    summary = run_bench(cfg, args.out, args.base, shlex.join(["ppsmm", *sys.argv[1:]]), only)
+    for task, entry in summary["tasks"].items():
+        for method, r in entry["methods"].items():
+            lo, hi = r["ci95"]
+            print(f"{task:<8} {method:<12} {100 * r['success_rate']:>5.0f}%  [{100 * lo:.0f}, {100 * hi:.0f}]")
+    print(f"report: {args.out / 'REPORT.md'}  ({len(summary['pending'])} stages pending, "
+          f"{len(summary['errors'])} failed)")
+    return 1 if summary["errors"] else 0

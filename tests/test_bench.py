@@ -1,0 +1,74 @@
+"""`ppsmm bench` on tiny settings: every stage runs, the report has every section, a rerun reuses finished stages
+and a changed setting reruns only what depends on it."""
+import json
+
+import pytest
+
+from ppsmm.cli import main
+
+SECTIONS = ("## Main comparison", "## Steering strength", "## Ablations", "## Robustness", "## Velocity alignment",
+            "## Cost", "## Reproduce")
+
+
+def bench_args(out, base, episodes="2"):
+    return ["bench", "--tasks", "phone", "--out", str(out), "--base", str(base), "--methods", "base,pps",
+            "--robustness", "base,pps", "--demos", "2", "--episodes", episodes, "--steps", "2",
+            "--gammas", "0,0.4,1", "--set", "train.batch_size=8", "--set", "train.checkpoint_every=1",
+            "--set", "eval.max_steps=10", "--alignment-frames", "4", "--latency-chunks", "1",
+            "--latency-batches", "1,2", "--num-envs", "2"]
+
+
+def stage_mtimes(out):
+    return {p.name: p.stat().st_mtime_ns for p in (out / "stages").glob("*.json")}
+
+
+@pytest.fixture(scope="module")
+def tiny_bench(tiny_base, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    assert main(bench_args(out, tiny_base)) == 0
+    return out, tiny_base
+
+
+def test_bench_writes_report_summary_and_figures(tiny_bench):
+    out, _ = tiny_bench
+    report = (out / "REPORT.md").read_text()
+    for section in SECTIONS:
+        assert section in report, section
+    assert "Stages finished: " in report and "Pending" not in report and "Failed" not in report
+    summary = json.loads((out / "summary.json").read_text())
+    phone = summary["tasks"]["phone"]
+    assert set(phone["methods"]) == {"base", "pps"} and summary["pending"] == [] and summary["errors"] == {}
+    for method, row in phone["methods"].items():
+        assert row["episodes"] == 2 and 0 <= row["ci95"][0] <= row["success_rate"] <= row["ci95"][1] <= 1
+        assert set(row["chunk_latency_ms"]) == {"batch_1", "batch_2"}
+    assert phone["methods"]["pps"]["train_seconds"] > 0 and phone["methods"]["pps"]["trainable_parameters"] > 0
+    assert set(phone["gamma"]) == {"0", "0.4", "1"} and phone["gamma"]["0"] == {
+        k: phone["methods"]["base"][k] for k in ("success_rate", "ci95", "episodes")}
+    assert set(phone["robustness"]) == {"base", "pps"}
+    assert set(phone["alignment"]) == {"ref-base", "task-ref", "task-base", "tuned-base"}
+    assert all(-1 <= v <= 1 for v in phone["alignment"].values())
+    for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone"):
+        assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
+
+
+def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(tiny_bench):
+    out, base = tiny_bench
+    before = stage_mtimes(out)
+    assert main(bench_args(out, base)) == 0
+    assert stage_mtimes(out) == before  # nothing reran
+    assert main(bench_args(out, base, episodes="3")) == 0
+    after = stage_mtimes(out)
+    assert after["train__phone__pps.json"] == before["train__phone__pps.json"]  # training reused
+    assert after["data__phone.json"] == before["data__phone.json"]
+    assert after["eval__phone__pps.json"] != before["eval__phone__pps.json"]  # evaluations redone with 3 episodes
+    result = json.loads((out / "evals" / "phone" / "pps.json").read_text())
+    assert result["episodes"] == 3 and [r["seed"] for r in result["per_episode"]] == [1000, 1001, 1002]
+
+
+def test_bench_rejects_bad_arguments(tiny_base, tmp_path, capsys):
+    assert main(["bench", "--tasks", "phon", "--out", str(tmp_path)]) == 2
+    assert "phone" in capsys.readouterr().err
+    assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--gammas", "0,-1"]) == 2
+    assert "gamma" in capsys.readouterr().err
+    assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--latency-batches", "x"]) == 2
+    assert "--latency-batches" in capsys.readouterr().err
