@@ -245,7 +245,7 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     bench = Bench(cfg, out, base_path, command)
-    if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run keeps the full command
+    if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run does not restart the record
         write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": git_commit(),
                                         "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})
     stages = [(n, fn) for n, fn in bench.plan() if only is None or only(n)]

@@ -84,11 +84,24 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
                             "task_overrides": task_sets})
 
 
+def _command_without_only(argv: list[str]) -> str:
+    """The reproducing command: `--only` selects stages of the same benchmark, so it is not part of it."""
+    kept, skip = [], False
+    for item in argv:
+        if skip:
+            skip = False
+        elif item == "--only":
+            skip = True
+        elif not item.startswith("--only="):
+            kept.append(item)
+    return shlex.join(["ppsmm", *kept])
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     prefixes = _names(args.only)
     only = (lambda name: name.startswith(prefixes)) if prefixes else None
-    summary = run_bench(cfg, args.out, args.base, shlex.join(["ppsmm", *sys.argv[1:]]), only)
+    summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only)
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
             lo, hi = r["ci95"]
