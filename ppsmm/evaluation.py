@@ -55,50 +55,94 @@ def _read_done(jsonl: Path | None) -> dict[int, dict]:
     return done
 
 
-def run_episodes(make_env: Callable[[], Any], policy: ChunkPolicy, seeds: Sequence[int], num_envs: int = 1,
-                 jsonl: Path | None = None, hooks: EpisodeHooks = EpisodeHooks(), desc: str = "eval") -> list[dict]:
-    """Run one episode per seed with `num_envs` environments in lockstep (policy queries batched over them).
+class InlinePool:
+    """E environments in this process, driven like `tasks.vector.VectorTask` (`submit(i, command, arg)`, then
+    `result(i)`), for tests and for callers that already hold an env factory."""
 
-    Returns per-episode rows `{seed, success, steps}` in seed order; rows already in `jsonl` are not rerun.
+    def __init__(self, make_env: Callable[[], Any], num_envs: int):
+        self.envs = [make_env() for _ in range(num_envs)]
+        self.num_envs, self._pending = num_envs, {}
+
+    def submit(self, index: int, command: str, arg: Any = None) -> None:
+        env = self.envs[index]
+        if command == "reset":
+            self._pending[index] = env.reset(seed=arg)
+        elif command == "step":
+            self._pending[index] = env.step(arg)
+        elif command == "perturb":
+            self._pending[index] = env.perturb()
+        else:
+            raise ValueError(f"unknown env command {command!r}; expected reset, step or perturb")
+
+    def result(self, index: int) -> Any:
+        return self._pending.pop(index)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequence[int], num_envs: int = 1,
+                 jsonl: Path | None = None, hooks: EpisodeHooks = EpisodeHooks(), desc: str = "eval") -> list[dict]:
+    """Run one episode per seed on `num_envs` environments in lockstep: the policy is queried once for the batch of
+    running episodes, then every environment steps its chunk (subprocess environments step in parallel).
+
+    `envs` is an env factory (environments built here, in this process) or a pool with `submit/result/close` and
+    `num_envs` (`tasks.vector.VectorTask`). Returns rows `{seed, success, steps}` in seed order; rows already in
+    `jsonl` are not rerun. Each episode depends only on its seed and the policy, not on the pool or its width.
     """
     done = _read_done(jsonl)
     todo = [s for s in seeds if s not in done]
-    if jsonl is not None:
-        jsonl.parent.mkdir(parents=True, exist_ok=True)
-        if jsonl.exists() and not jsonl.read_bytes().endswith(b"\n") and jsonl.stat().st_size:
-            with jsonl.open("a") as f:  # a line cut by a kill: close it so new rows start on their own line
-                f.write("\n")
-    sink = jsonl.open("a") if jsonl is not None else None
-    envs = [make_env() for _ in range(min(num_envs, len(todo)))]
+    sink = _open_sink(jsonl)
+    pool = InlinePool(envs, min(num_envs, len(todo))) if callable(envs) else envs
     bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=desc, dynamic_ncols=True, leave=False)
     try:
-        slots: list[dict | None] = [None] * len(envs)
+        slots: list[dict | None] = [None] * pool.num_envs
         queue = list(todo)
-        while queue or any(slots):
-            for i, env in enumerate(envs):
-                if slots[i] is None and queue:
-                    seed = queue.pop(0)
-                    obs, _ = env.reset(seed=seed)
-                    slots[i] = {"seed": seed, "obs": obs, "steps": 0, "chunk": 0, "success": False}
+        while True:
+            _reset_free(pool, slots, queue)
             active = [i for i, s in enumerate(slots) if s is not None]
+            if not active:
+                break
             chunks = _act(policy, [slots[i] for i in active])
-            for row, i in enumerate(active):
-                finished = _execute(envs[i], i, slots[i], chunks[row], policy.action_spec.execute_steps, hooks)
-                if finished:
-                    result = {k: slots[i][k] for k in ("seed", "success", "steps")}
-                    done[result["seed"]] = result
-                    if sink is not None:
-                        sink.write(json.dumps(result) + "\n")
-                        sink.flush()
-                    bar.update(1)
-                    slots[i] = None
+            finished = _execute(pool, slots, dict(zip(active, chunks)), policy.action_spec.execute_steps, hooks)
+            for i in finished:
+                result = {k: slots[i][k] for k in ("seed", "success", "steps")}
+                done[result["seed"]] = result
+                if sink is not None:
+                    sink.write(json.dumps(result) + "\n")
+                    sink.flush()
+                bar.update(1)
+                slots[i] = None
     finally:
         bar.close()
-        for env in envs:
-            env.close()
+        if callable(envs):
+            pool.close()
         if sink is not None:
             sink.close()
     return [done[s] for s in seeds]
+
+
+def _open_sink(jsonl: Path | None):
+    if jsonl is None:
+        return None
+    jsonl.parent.mkdir(parents=True, exist_ok=True)
+    if jsonl.exists() and jsonl.stat().st_size and not jsonl.read_bytes().endswith(b"\n"):
+        with jsonl.open("a") as f:  # a line cut by a kill: close it so new rows start on their own line
+            f.write("\n")
+    return jsonl.open("a")
+
+
+def _reset_free(pool, slots: list[dict | None], queue: list[int]) -> None:
+    fresh = []
+    for i in range(len(slots)):
+        if slots[i] is None and queue:
+            seed = queue.pop(0)
+            slots[i] = {"seed": seed, "obs": None, "steps": 0, "chunk": 0, "success": False}
+            pool.submit(i, "reset", seed)
+            fresh.append(i)
+    for i in fresh:
+        slots[i]["obs"] = pool.result(i)[0]
 
 
 def _act(policy: ChunkPolicy, slots: list[dict]) -> np.ndarray:
@@ -110,20 +154,32 @@ def _act(policy: ChunkPolicy, slots: list[dict]) -> np.ndarray:
     return policy.act(obs, noise)
 
 
-def _execute(env, env_index: int, slot: dict, chunk: np.ndarray, execute_steps: int, hooks: EpisodeHooks) -> bool:
-    for action in chunk[:execute_steps]:
-        if hooks.perturb_at is not None and slot["steps"] == hooks.perturb_at:
-            env.perturb()
-        obs, _, terminated, truncated, info = env.step(action)
-        slot["steps"] += 1
-        slot["obs"] = obs
-        if hooks.on_frame is not None:
-            hooks.on_frame(env_index, slot["seed"], obs)
-        if info.get("success"):
-            slot["success"] = True
-        if terminated or truncated:
-            return True
-    return False
+def _execute(pool, slots: list[dict | None], chunks: dict[int, np.ndarray], execute_steps: int,
+             hooks: EpisodeHooks) -> list[int]:
+    """Step every active environment through the first `execute_steps` actions of its chunk; returns the envs
+    whose episode ended."""
+    live, ended = list(chunks), []
+    for t in range(execute_steps):
+        for i in live:
+            if hooks.perturb_at is not None and slots[i]["steps"] == hooks.perturb_at:
+                pool.submit(i, "perturb")
+                pool.result(i)
+            pool.submit(i, "step", chunks[i][t])
+        for i in list(live):
+            obs, _, terminated, truncated, info = pool.result(i)
+            slot = slots[i]
+            slot["steps"] += 1
+            slot["obs"] = obs
+            if hooks.on_frame is not None:
+                hooks.on_frame(i, slot["seed"], obs)
+            if info.get("success"):
+                slot["success"] = True
+            if terminated or truncated:
+                live.remove(i)
+                ended.append(i)
+        if not live:
+            break
+    return ended
 
 
 def summarize(rows: list[dict], **fields: Any) -> dict:

@@ -42,6 +42,8 @@ def _handle(task: Any, state: dict[str, Any], command: str, arg: Any) -> Any:
         return task.reset(seed=arg)
     if command == "step":
         return task.step(arg)
+    if command == "perturb":
+        return task.perturb()
     if command == "expert":
         state["expert"] = task.expert(np.random.default_rng(arg))
         return None
@@ -89,6 +91,15 @@ class VectorTask:
         results = self._call("step", list(actions))
         obs, rew, term, trunc, infos = zip(*results)
         return list(obs), np.array(rew, np.float32), np.array(term), np.array(trunc), list(infos)
+
+    def submit(self, index: int, command: str, arg: Any = None) -> None:
+        """Send one command ("reset" with a seed, "step" with an action, "perturb") to environment `index` without
+        waiting: submit to several, then collect each with `result`, and they run in parallel."""
+        self._conns[index].send((command, arg))
+
+    def result(self, index: int) -> Any:
+        """The answer to the command last submitted to environment `index` (its exception is raised here)."""
+        return self._recv(self._conns[index])
 
     def start_experts(self, seeds: list[int]) -> None:
         """Create each worker's scripted expert with `default_rng(seeds[i])` (call after `reset`)."""

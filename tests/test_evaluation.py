@@ -45,3 +45,14 @@ def test_wilson_interval_and_summary():
     assert abs(lo - 0.404) < 1e-3 and abs(hi - 0.596) < 1e-3
     out = summarize([{"seed": 1, "success": True, "steps": 5}, {"seed": 2, "success": False, "steps": 9}], task="t")
     assert out["success_rate"] == 0.5 and out["episodes"] == 2 and out["seeds"] == [1, 2]
+
+
+def test_subprocess_environments_give_the_same_episodes_as_inline_ones(policy_and_env):
+    from ppsmm.evaluation import EpisodeHooks
+    from tasks.vector import VectorTask
+
+    policy, make = policy_and_env
+    for hooks in (EpisodeHooks(), EpisodeHooks(perturb_at=3)):
+        inline = run_episodes(make, policy, SEEDS, num_envs=2, hooks=hooks)
+        with VectorTask("phone", {"max_steps": 16}, num_envs=2) as pool:
+            assert run_episodes(pool, policy, SEEDS, pool.num_envs, hooks=hooks) == inline

@@ -18,9 +18,12 @@ def test_collect_train_eval_end_to_end(tiny_base, tmp_path, capsys):
     assert (run / "reference" / "model" / "model.safetensors").exists()
     assert (run / "task" / "model" / "model.safetensors").exists()
     assert main(["eval", "--task", "phone", "--run", str(run), "--base", str(tiny_base), "--episodes", "2",
-                 "--seed-start", "1000", "--out", str(result), "--num-envs", "2", "--set", "max_steps=16"]) == 0
+                 "--seed-start", "1000", "--out", str(result), "--num-envs", "2", "--set", "max_steps=16",
+                 "--videos", "1"]) == 0
     out = json.loads(result.read_text())
     assert out["task"] == "phone" and out["method"] == "pps" and out["episodes"] == 2
     assert out["seeds"] == [1000, 1001] and len(out["per_episode"]) == 2
     assert 0.0 <= out["ci95"][0] <= out["success_rate"] <= out["ci95"][1] <= 1.0
     assert all(row["steps"] <= 16 for row in out["per_episode"])
+    video = tmp_path / "eval-seed1000.mp4"  # every sensor stream of the first episode
+    assert video.stat().st_size > 1000 and not (tmp_path / "eval-seed1001.mp4").exists()

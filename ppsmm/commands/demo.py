@@ -18,7 +18,7 @@ from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, load_run, train_run
 from ppsmm.policies import BaseAlone
 from ppsmm.report.figures import success_bars
-from ppsmm.report.frames import observation_frame, write_video
+from ppsmm.report.frames import EpisodeVideos
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import git_commit
@@ -32,17 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--steps", type=int, default=600, help="gradient steps per PPS stage")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH)
-
-
-class _VideoRecorder:
-    """Keeps the frames of the first seed's episode (environment 0)."""
-
-    def __init__(self, seed: int):
-        self.seed, self.frames = seed, []
-
-    def __call__(self, env_index: int, seed: int, obs: dict) -> None:
-        if seed == self.seed:
-            self.frames.append(observation_frame(obs))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,11 +53,10 @@ def run(args: argparse.Namespace) -> int:
     seeds_from = 1000
     results = []
     for method, policy in (("base", BaseAlone(base, data.instruction)), ("pps", pps)):
-        video = _VideoRecorder(seeds_from)
+        video = EpisodeVideos([seeds_from] if method == "pps" else [])
         results.append(evaluate(args.task, policy, method, args.episodes, seeds_from, out / "eval" / f"{method}.json",
-                                args.gamma, num_envs=8, on_frame=video if method == "pps" else None))
-        if video.frames:
-            write_video(out / f"{args.task}-pps-episode.mp4", video.frames)
+                                args.gamma, num_envs=8, on_frame=video))
+        video.write(lambda seed: out / f"{args.task}-pps-episode.mp4")
     success_bars(results, f"{args.task}: base vs PPS (gamma {args.gamma}), seeds {seeds_from}+", out / "demo.png")
     _print_table(args.task, results)
     print(f"figure: {out / 'demo.png'}  video: {out / f'{args.task}-pps-episode.mp4'}  "

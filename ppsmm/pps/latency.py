@@ -38,14 +38,20 @@ def measure(run: Path, base_path: Path | None, chunks: int, batches: tuple[int, 
     steered, info = load_run(run, base, gamma=0.4)
     data = load_dataset(Path(info["data"]))
     alone = BaseAlone(base, info["instruction"])
+    policies = [("base", alone), (info["method"], steered)]
+    if getattr(steered, "_paired", None):  # the same policy with its two proxies called one after the other
+        unpaired, _ = load_run(run, base, gamma=0.4)
+        unpaired._paired = {}
+        policies.append((f"{info['method']} (two calls)", unpaired))
     out = {}
     for batch in batches:
         obs = data.observation(np.arange(batch) % data.num_frames)
         row = {}
-        for name, policy in (("base", alone), (info["method"], steered)):
+        for name, policy in policies:
             t = chunk_ms(policy, obs, chunks)
             row[name] = {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99))}
-        row["ratio_p50"] = row[info["method"]]["p50_ms"] / row["base"]["p50_ms"]
+        for name, _ in policies[1:]:
+            row[f"ratio_p50 {name}"] = row[name]["p50_ms"] / row["base"]["p50_ms"]
         out[f"batch_{batch}"] = row
     return out
 

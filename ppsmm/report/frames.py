@@ -57,3 +57,25 @@ def write_video(path, frames: list[np.ndarray], fps: int = 15) -> None:
     with imageio.get_writer(str(path), fps=fps, codec="libx264", quality=6, macro_block_size=16) as writer:
         for frame in frames:
             writer.append_data(frame)
+
+
+class EpisodeVideos:
+    """An `EpisodeHooks.on_frame` hook that keeps the frames (every sensor stream, `observation_frame`) of the
+    episodes with the given seeds, and writes one mp4 per seed."""
+
+    def __init__(self, seeds):
+        self.frames: dict[int, list[np.ndarray]] = {int(s): [] for s in seeds}
+
+    def __call__(self, env_index: int, seed: int, obs: dict[str, np.ndarray]) -> None:
+        if seed in self.frames:
+            self.frames[seed].append(observation_frame(obs))
+
+    def write(self, path_for_seed) -> list:
+        """Write `path_for_seed(seed)` for every recorded episode; returns the paths written."""
+        written = []
+        for seed, frames in self.frames.items():
+            if frames:
+                path = path_for_seed(seed)
+                write_video(path, frames)
+                written.append(path)
+        return written
