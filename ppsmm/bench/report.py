@@ -87,6 +87,11 @@ def _figures(bench, summary: dict) -> list[str]:
     return figs
 
 
+def _ms(latencies: dict, batch: int) -> str:
+    value = latencies.get(f"batch_{batch}")
+    return "pending" if value is None else f"{value:.0f}"
+
+
 def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
     lat_cols = " | ".join(f"chunk ms, batch {b}" for b in batches)
     lines = [f"### {task}", "", f"| method | success | 95% CI | n | train (s) | trainable params | {lat_cols} "
@@ -96,8 +101,8 @@ def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
         lat, base_lat = r["chunk_latency_ms"] or {}, r["base_chunk_latency_ms_same_run"] or {}
         train = "-" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
         shared = " (PPS's)" if m == "pps-no-ref" else ""
-        ms = " | ".join(f"{lat.get(f'batch_{b}', float('nan')):.0f}" for b in batches)
-        base_ms = " / ".join(f"{base_lat.get(f'batch_{b}', float('nan')):.0f}" for b in batches)
+        ms = " | ".join(_ms(lat, b) for b in batches)
+        base_ms = " / ".join(_ms(base_lat, b) for b in batches)
         lines.append(f"| {m} | {_pct(r['success_rate'])} | {_ci(r)} | {r['episodes']} | {train}{shared} | "
                      f"{r['trainable_parameters']:,}{shared} | {ms} | {base_ms} |")
     return lines + [""]
