@@ -88,7 +88,8 @@ def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequ
     running episodes, then every environment steps its chunk (subprocess environments step in parallel).
 
     `envs` is an env factory (environments built here, in this process) or a pool with `submit/result/close` and
-    `num_envs` (`tasks.vector.VectorTask`). Returns rows `{seed, success, steps}` in seed order; rows already in
+    `num_envs` (`tasks.vector.VectorTask`). Returns rows `{seed, success, steps, outcome}` in seed order (outcome: the task's label of how the episode
+    ended); rows already in
     `jsonl` are not rerun. Each episode depends only on its seed and the policy, not on the pool or its width.
     """
     done = _read_done(jsonl)
@@ -107,7 +108,7 @@ def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequ
             chunks = _act(policy, [slots[i] for i in active])
             finished = _execute(pool, slots, dict(zip(active, chunks)), policy.action_spec.execute_steps, hooks)
             for i in finished:
-                result = {k: slots[i][k] for k in ("seed", "success", "steps")}
+                result = {k: slots[i][k] for k in ("seed", "success", "steps", "outcome")}
                 done[result["seed"]] = result
                 if sink is not None:
                     sink.write(json.dumps(result) + "\n")
@@ -138,7 +139,7 @@ def _reset_free(pool, slots: list[dict | None], queue: list[int]) -> None:
     for i in range(len(slots)):
         if slots[i] is None and queue:
             seed = queue.pop(0)
-            slots[i] = {"seed": seed, "obs": None, "steps": 0, "chunk": 0, "success": False}
+            slots[i] = {"seed": seed, "obs": None, "steps": 0, "chunk": 0, "success": False, "outcome": None}
             pool.submit(i, "reset", seed)
             fresh.append(i)
     for i in fresh:
@@ -175,6 +176,7 @@ def _execute(pool, slots: list[dict | None], chunks: dict[int, np.ndarray], exec
             if info.get("success"):
                 slot["success"] = True
             if terminated or truncated:
+                slot["outcome"] = info.get("outcome", "success" if slot["success"] else "failure")
                 live.remove(i)
                 ended.append(i)
         if not live:
@@ -185,8 +187,13 @@ def _execute(pool, slots: list[dict | None], chunks: dict[int, np.ndarray], exec
 def summarize(rows: list[dict], **fields: Any) -> dict:
     """The eval JSON of DESIGN.md section 4 (success rate with a Wilson 95% interval, per-episode rows)."""
     n, k = len(rows), sum(bool(r["success"]) for r in rows)
+    outcomes: dict[str, int] = {}
+    for r in rows:
+        label = r.get("outcome") or ("success" if r["success"] else "failure")
+        outcomes[label] = outcomes.get(label, 0) + 1
     return {**fields, "episodes": n, "successes": k, "success_rate": k / n if n else 0.0,
-            "ci95": list(wilson_interval(k, n)), "seeds": [r["seed"] for r in rows], "per_episode": rows}
+            "ci95": list(wilson_interval(k, n)), "outcomes": dict(sorted(outcomes.items())),
+            "seeds": [r["seed"] for r in rows], "per_episode": rows}
 
 
 def write_result(path: Path, result: dict) -> None:

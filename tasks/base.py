@@ -113,6 +113,10 @@ class TableTopTask(gym.Env):
     def expert(self, rng: np.random.Generator) -> "ScriptedExpert":  # noqa: F821
         raise NotImplementedError
 
+    def outcome(self) -> str:
+        """A short label of how the episode stands, for failure analysis (tasks refine it): success or not."""
+        return "success" if self.is_success() else "failure"
+
     def perturb_target(self) -> ObjectHandle:
         """The object a perturbation displaces or knocks out of the gripper."""
         raise NotImplementedError
@@ -157,7 +161,10 @@ class TableTopTask(gym.Env):
         self.steps += 1
         success = self.is_success()
         truncated = not success and self.steps >= self.max_steps
-        return self.observe(), float(success), success, truncated, {"success": success}
+        info = {"success": success}
+        if success or truncated:  # the episode ends: say how (evaluation tallies these)
+            info["outcome"] = self.outcome()
+        return self.observe(), float(success), success, truncated, info
 
     def observe(self) -> dict[str, np.ndarray]:
         """The observation dict of the current simulator state."""

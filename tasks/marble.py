@@ -81,6 +81,10 @@ class MarbleTask(ObjectTask):
     def is_success(self) -> bool:
         return all(self.in_cup(m) for m in self.objects.values())
 
+    def outcome(self) -> str:
+        placed = len(self.objects) - len(self.remaining())
+        return "success" if placed == len(self.objects) else f"{placed} of {len(self.objects)} marbles in the cup"
+
     def remaining(self) -> list[ObjectHandle]:
         return [m for m in self.objects.values() if not self.in_cup(m)]
 

@@ -73,6 +73,14 @@ class PhoneTask(ObjectTask):
     def is_success(self) -> bool:
         return self.lifted(self.ringing_phone())
 
+    def outcome(self) -> str:
+        """Tells perception failures (a silent phone lifted) from manipulation ones (nothing lifted)."""
+        if self.is_success():
+            return "success"
+        if any(self.lifted(p) for p in self.objects.values()):
+            return "lifted a silent phone"
+        return "no phone lifted"
+
     def perturb_target(self) -> ObjectHandle:
         return self.ringing_phone()
 

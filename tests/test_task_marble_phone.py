@@ -98,3 +98,33 @@ def test_mic_level_difference_points_to_the_ringing_phone() -> None:
         finally:
             task.close()
     assert checked >= 10
+
+
+def test_episode_outcomes_label_how_an_episode_ended():
+    import tasks
+
+    phone = tasks.make("phone", max_steps=2)
+    phone.reset(seed=0)
+    info = {}
+    for _ in range(2):
+        *_, info = phone.step(np.zeros(4, np.float32))
+    assert info["outcome"] == "no phone lifted"
+    marble = tasks.make("marble", max_steps=1)
+    marble.reset(seed=0)
+    *_, info = marble.step(np.zeros(4, np.float32))
+    assert info["outcome"] == "0 of 2 marbles in the cup"
+
+
+def test_phone_outcome_tells_a_silent_phone_lift_from_a_success():
+    import tasks
+
+    phone = tasks.make("phone")
+    phone.reset(seed=0)
+    expert = phone.expert(np.random.default_rng(0))
+    for _ in range(phone.max_steps):
+        *_, terminated, truncated, info = phone.step(expert.act(phone))
+        if terminated or truncated:
+            break
+    assert info["outcome"] == "success"
+    phone.ringing = (phone.ringing + 1) % phone.config.num_phones  # the lifted phone is now a silent one
+    assert phone.outcome() == "lifted a silent phone"

@@ -37,6 +37,7 @@ def summarize(bench) -> dict[str, Any]:
             if ev is None:
                 continue
             row = {k: ev[k] for k in ("success_rate", "ci95", "episodes", "successes")}
+            row["outcomes"] = ev.get("outcomes")
             train = results.get(f"train/{task}/{'pps' if m == 'pps-no-ref' else m}")
             row["train_seconds"] = train["train_seconds"] if train else (0.0 if m == "base" else None)
             row["trainable_parameters"] = sum(train["parameters"].values()) if train else 0
@@ -108,6 +109,19 @@ def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
     return lines + [""]
 
 
+def _outcome_table(task: str, entry: dict) -> list[str]:
+    """How episodes ended (the task's own labels), e.g. Phone's silent-phone lifts: perception, not grasping."""
+    rows = {m: r["outcomes"] for m, r in entry["methods"].items() if r.get("outcomes")}
+    if not rows:
+        return []
+    labels = sorted({label for counts in rows.values() for label in counts}, key=lambda s: (s != "success", s))
+    lines = [f"How {task} episodes ended:", "", "| method | " + " | ".join(labels) + " |",
+             "|---|" + "---|" * len(labels)]
+    for m, counts in rows.items():
+        lines.append(f"| {m} | " + " | ".join(str(counts.get(label, 0)) for label in labels) + " |")
+    return lines + [""]
+
+
 def render(bench, summary: dict, figs: list[str]) -> str:
     cfg = bench.cfg
     info = read_json(bench.out / "bench.json")
@@ -134,6 +148,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += _main_table(task, entry, cfg.latency_batches)
         if f"success-{task}" in figs:
             lines += [f"![{task} success](figures/success-{task}.png)", ""]
+        lines += _outcome_table(task, entry)
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
     lines += _gamma_section(summary, figs) + _ablation_section(summary) + _robustness_section(summary, figs)
     lines += _alignment_section(bench, summary) + _cost_section(summary, cfg.latency_batches)

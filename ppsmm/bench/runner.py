@@ -152,7 +152,7 @@ class Bench:
                               self.cfg.seed_start, path, gamma, self.cfg.num_envs, dict(self.cfg.task_overrides),
                               perturb_at)
             return {k: result[k] for k in ("task", "method", "gamma", "episodes", "successes", "success_rate",
-                                           "ci95", "perturb_at", "seed_start", "commit")} | {"file": path.name}
+                                           "ci95", "perturb_at", "seed_start", "commit", "outcomes")} | {"file": path.name}
 
         return self.ledger.run(f"eval/{task}/{label}", key, work, on_stale=clear)
 
