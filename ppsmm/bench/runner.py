@@ -206,33 +206,47 @@ class Bench:
 
     # ----- the plan
     def plan(self) -> list[tuple[str, Callable[[], Any]]]:
+        """Stages in the order that makes a partial run most useful: what needs no baseline training (the base,
+        PPS, its reference-free ablation, the gamma sweep, their robustness) comes before the baselines."""
         cfg, tasks = self.cfg, self.cfg.tasks
         stages: list[tuple[str, Callable[[], Any]]] = []
         add = lambda name, fn: stages.append((name, fn))  # noqa: E731
-        for t in tasks:
-            add(f"data/{t}", lambda t=t: self.data(t))
-        if "base" in cfg.methods:
+
+        def method_stages(m: str) -> None:
             for t in tasks:
-                add(f"eval/{t}/base", lambda t=t: self.evaluate(t, "base"))
-        trained = cfg.methods_to_train()
-        for m in [m for m in ("pps", "pps-no-ref") if m in cfg.methods] + [m for m in trained if m != "pps"]:
-            for t in tasks:
-                if m not in SHARED_RUNS:
+                if m not in SHARED_RUNS and m != "base":
                     add(f"train/{t}/{m}", lambda t=t, m=m: self.train(t, m))
                 if m in cfg.methods:
                     add(f"eval/{t}/{m}", lambda t=t, m=m: self.evaluate(t, m))
-                    add(f"latency/{t}/{m}", lambda t=t, m=m: self.latency(t, m))
+                    if m != "base":
+                        add(f"latency/{t}/{m}", lambda t=t, m=m: self.latency(t, m))
+
+        def robustness_stages(methods: list[str]) -> None:
+            for t in tasks:
+                for m in methods:
+                    add(f"eval/{t}/{m}-perturbed", lambda t=t, m=m: self.robustness(t, m))
+
+        for t in tasks:
+            add(f"data/{t}", lambda t=t: self.data(t))
+        first = [m for m in ("base", "pps", "pps-no-ref") if m in cfg.methods or m in cfg.robustness]
+        for m in first:
+            method_stages(m)
         if "pps" in cfg.methods:
             for t in tasks:
                 for g in cfg.gammas:
                     if g not in (0.0, cfg.gamma):  # 0 is the base bit for bit; cfg.gamma is the main row
                         add(f"eval/{t}/pps-g{g:g}", lambda t=t, g=g: self.evaluate(t, "pps", g, label=f"pps-g{g:g}"))
+        robustness_stages([m for m in cfg.robustness if m in first])
+        rest = [m for m in cfg.methods_to_train() if m not in first]
+        for m in rest[:2]:  # the two strongest baselines in the paper (Specialist, LoRA-MM) before the analysis
+            method_stages(m)
+        if "pps" in cfg.methods:
             for t in tasks:
                 add(f"train/{t}/{TUNED}", lambda t=t: self.train(t, TUNED))
                 add(f"alignment/{t}", lambda t=t: self.alignment(t))
-        for t in tasks:
-            for m in cfg.robustness:
-                add(f"eval/{t}/{m}-perturbed", lambda t=t, m=m: self.robustness(t, m))
+        for m in rest[2:]:
+            method_stages(m)
+        robustness_stages([m for m in cfg.robustness if m not in first])
         return stages
 
 
