@@ -81,3 +81,20 @@ def load_state(module: torch.nn.Module, path: Path) -> None:
         if own[name].shape != t.shape:
             raise CheckpointError(f"{path}: {name}: expected shape {tuple(own[name].shape)}, got {tuple(t.shape)}")
     module.load_state_dict({n: t.to(own[n].dtype) for n, t in tensors.items()})
+
+
+TIMINGS = "timings.json"
+
+
+def record_timing(run_dir: Path, name: str, seconds: float) -> None:
+    """Add `name: seconds` to `run_dir/timings.json`: work a run does besides its training loops (base rollouts,
+    cached base chunks), counted in its training time so every method pays for its own data."""
+    path = Path(run_dir) / TIMINGS
+    timings = read_json(path) if path.exists() else {}
+    timings[name] = float(seconds)
+    write_json(path, timings)
+
+
+def read_timings(run_dir: Path) -> dict[str, float]:
+    path = Path(run_dir) / TIMINGS
+    return read_json(path) if path.exists() else {}

@@ -114,3 +114,19 @@ def test_bad_inputs_are_clear_errors(setup, tmp_path):
     policy, _ = load_run(run, base, gamma=0.4)
     with pytest.raises(SpecError, match=r"\(A1\).*action horizon: base=10 vs task_proxy=15"):
         Steered(OtherBase(), data.instruction, policy.task_proxy, policy.reference, 0.4)
+
+
+def test_training_time_counts_the_base_trajectories(tiny_base, phone_demos, tmp_path):
+    from ppsmm.bases import LocalBase
+    from ppsmm.checkpoint import read_timings
+    from ppsmm.data import load_dataset
+    from ppsmm.methods import RunContext, train_run
+    from ppsmm.methods.common import stage_seconds
+    from ppsmm.training import TrainConfig
+
+    ctx = RunContext(task="phone", data=load_dataset(phone_demos), base=LocalBase(tiny_base), run_dir=tmp_path / "run",
+                     train=TrainConfig(steps=1, batch_size=4, warmup=1))
+    train_run("pps", ctx, {"instruction": ctx.data.instruction})
+    timings = read_timings(ctx.run_dir)
+    assert set(timings) == {"base_trajectories"} and timings["base_trajectories"] > 0
+    assert stage_seconds(ctx.run_dir) > timings["base_trajectories"]

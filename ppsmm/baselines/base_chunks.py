@@ -1,13 +1,14 @@
 """The base's own clean chunks on the demo frames, sampled once with a fixed noise seed and cached."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.checkpoint import load_tensors, save_tensors
+from ppsmm.checkpoint import load_tensors, record_timing, save_tensors
 from ppsmm.data import DemoData
 
 
@@ -19,6 +20,7 @@ def base_chunks(base: BasePolicy, data: DemoData, cache: Path, seed: int = 0, ba
     """
     if cache.exists():
         return load_tensors(cache)["actions"]
+    start_time = time.time()
     g = torch.Generator().manual_seed(seed)
     spec, keys = base.action_spec, list(base.sensor_specs)
     noise = torch.randn(data.num_frames, spec.horizon, spec.dim, generator=g)
@@ -28,4 +30,5 @@ def base_chunks(base: BasePolicy, data: DemoData, cache: Path, seed: int = 0, ba
         parts.append(base.sample(data.observation(idx, keys), [data.instruction] * len(idx), noise[idx]))
     actions = torch.cat(parts).float()
     save_tensors(cache, {"actions": actions, "noise": noise})
+    record_timing(cache.parent, "base_chunks", time.time() - start_time)
     return actions

@@ -11,7 +11,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.checkpoint import CheckpointError, read_json, write_json
+from ppsmm.checkpoint import CheckpointError, read_json, read_timings, write_json
 from ppsmm.data import DemoData
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
 from ppsmm.policies import ChunkPolicy
@@ -80,8 +80,9 @@ def run_stage(ctx: RunContext, name: str, build: Callable[[], FlowPolicy], loss:
 
 
 def stage_seconds(run_dir: Path) -> float:
-    """Total training wall time recorded by a run's stages."""
-    total = 0.0
+    """Total training wall time of a run: its stages' training loops plus the data work it did for them
+    (`timings.json`: base trajectories, base chunks, base rollouts)."""
+    total = sum(read_timings(run_dir).values())
     for cfg in Path(run_dir).glob("*/model/config.json"):
         total += float(read_json(cfg)["meta"].get("train_seconds", 0.0))
     return total

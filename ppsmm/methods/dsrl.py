@@ -23,7 +23,7 @@ from ppsmm.baselines.dsrl_data import (ROLLOUT_SEED_START, Transitions, concat, 
 from ppsmm.baselines.dsrl_nets import DSRLAgent, NetConfig
 from ppsmm.baselines.dsrl_train import BaseDecoder, RLConfig, train_dsrl
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.checkpoint import load_state, read_json, save_tensors, write_json
+from ppsmm.checkpoint import load_state, read_json, record_timing, save_tensors, write_json
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.common import Method, RunContext, proxy_mean_std
 from ppsmm.models.flow_policy import PolicyConfig
@@ -58,7 +58,9 @@ def offline_data(ctx: RunContext, config: DSRLConfig) -> Transitions:
         seeds = range(ROLLOUT_SEED_START, ROLLOUT_SEED_START + count)
         make_env = functools.partial(tasks.make, ctx.task, **config.task_overrides)
         policy = BaseAlone(ctx.base, ctx.data.instruction)
+        start = time.time()
         save_transitions(path, rollout_transitions(make_env, policy, seeds, keys, mean, std))
+        record_timing(ctx.run_dir, "base_rollouts", time.time() - start)
     demos = demo_transitions(ctx.data, keys, spec.horizon, spec.execute_steps, mean, std)
     return concat([demos, load_transitions(path)])
 

@@ -9,7 +9,9 @@ from tqdm import tqdm
 
 from ppsmm import flow
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.checkpoint import load_tensors, save_tensors
+import time
+
+from ppsmm.checkpoint import load_tensors, record_timing, save_tensors
 from ppsmm.data import DemoData
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.pps.batches import action_batch, masked_mse, observation_batch, random_frames
@@ -26,6 +28,7 @@ def base_trajectories(base: BasePolicy, data: DemoData, cache: Path, seed: int =
     """
     if cache.exists():
         return load_tensors(cache)
+    start_time = time.time()
     g = torch.Generator().manual_seed(seed)
     spec, steps = base.action_spec, base.schedule.denoising_steps
     parts: dict[str, list[torch.Tensor]] = {"x": [], "k": [], "v": [], "actions": []}
@@ -42,6 +45,7 @@ def base_trajectories(base: BasePolicy, data: DemoData, cache: Path, seed: int =
     out = {name: torch.cat(t) for name, t in parts.items()}
     out["frame"] = torch.arange(data.num_frames)
     save_tensors(cache, out)
+    record_timing(cache.parent, "base_trajectories", time.time() - start_time)
     return out
 
 
