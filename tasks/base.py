@@ -117,6 +117,9 @@ class TableTopTask(gym.Env):
         """A short label of how the episode stands, for failure analysis (tasks refine it): success or not."""
         return "success" if self.is_success() else "failure"
 
+    def track(self) -> None:
+        """Called after every step, before success is checked: tasks record what their `outcome` needs."""
+
     def perturb_target(self) -> ObjectHandle:
         """The object a perturbation displaces or knocks out of the gripper."""
         raise NotImplementedError
@@ -159,6 +162,7 @@ class TableTopTask(gym.Env):
             self._drop_left -= 1
         self.gripper.step(self.model, self.data, action)
         self.steps += 1
+        self.track()
         success = self.is_success()
         truncated = not success and self.steps >= self.max_steps
         info = {"success": success}

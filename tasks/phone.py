@@ -45,7 +45,7 @@ class PhoneTask(ObjectTask):
         if config.ringing_index is not None and not 0 <= config.ringing_index < config.num_phones:
             raise SpecError(f"ringing_index must be in [0, {config.num_phones}) or None, got {config.ringing_index}")
         super().__init__(config)
-        self.ringing = 0
+        self.ringing, self.silent_lifted = 0, False
 
     @classmethod
     def specs_for(cls, config: PhoneConfig) -> dict[str, SensorSpec]:
@@ -66,6 +66,7 @@ class PhoneTask(ObjectTask):
         drawn = int(ring_rng.integers(self.config.num_phones))
         self.ringing = drawn if self.config.ringing_index is None else self.config.ringing_index
         self.audio = AudioSimulator(self.config.audio, np.random.default_rng([self.seed, 4]))
+        self.silent_lifted = False
 
     def ringing_phone(self) -> ObjectHandle:
         return self.objects[f"phone{self.ringing}"]
@@ -73,13 +74,17 @@ class PhoneTask(ObjectTask):
     def is_success(self) -> bool:
         return self.lifted(self.ringing_phone())
 
+    def track(self) -> None:
+        ringing = self.ringing_phone()
+        if any(self.lifted(p) for p in self.objects.values() if p is not ringing):
+            self.silent_lifted = True
+
     def outcome(self) -> str:
-        """Tells perception failures (a silent phone lifted) from manipulation ones (nothing lifted)."""
+        """Tells perception failures (a silent phone lifted at some point) from manipulation ones (nothing
+        lifted); a success that followed a silent lift is a search, not a choice."""
         if self.is_success():
-            return "success"
-        if any(self.lifted(p) for p in self.objects.values()):
-            return "lifted a silent phone"
-        return "no phone lifted"
+            return "success after lifting a silent phone" if self.silent_lifted else "success"
+        return "lifted a silent phone" if self.silent_lifted else "no phone lifted"
 
     def perturb_target(self) -> ObjectHandle:
         return self.ringing_phone()

@@ -127,4 +127,8 @@ def test_phone_outcome_tells_a_silent_phone_lift_from_a_success():
             break
     assert info["outcome"] == "success"
     phone.ringing = (phone.ringing + 1) % phone.config.num_phones  # the lifted phone is now a silent one
+    assert phone.outcome() == "no phone lifted"  # ... but it was never seen lifted while silent
+    phone.step(np.array([0, 0, 0, 1], np.float32))  # still held aloft: now a silent phone is lifted
     assert phone.outcome() == "lifted a silent phone"
+    phone.ringing = (phone.ringing - 1) % phone.config.num_phones
+    assert phone.outcome() == "success after lifting a silent phone"
