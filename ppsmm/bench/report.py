@@ -129,8 +129,9 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     lines = ["# ppsmm benchmark report", "",
              f"Cross-modality comparison on {', '.join(cfg.tasks)}: the frozen RGB-only base, PPS and its ablations, "
              "and the baselines, each trained on the same demos with the same budget and evaluated on the same seeds.",
-             "", f"- Command: `{info.get('command')}`", f"- Commit: `{info.get('commit')}`  (report written "
-             f"{time.strftime('%Y-%m-%d %H:%M')})",
+             "", f"- Command: `{info.get('command')}`", f"- Started at commit `{info.get('commit')}`; every stage "
+             f"records the commit it ran at (`stages/*.json`, `evals/*/*.json`). Report written "
+             f"{time.strftime('%Y-%m-%d %H:%M')}.",
              f"- Base: sha256 `{bench.base_sha[:16]}...`; demos: {cfg.demos} per task (seeds 0..{cfg.demos - 1}); "
              f"evaluation: {cfg.episodes} episodes, episode i uses seed {cfg.seed_start} + i for every method.",
              f"- Budget per trained stage: {cfg.train.steps} steps, batch {cfg.train.batch_size}, lr {cfg.train.lr}; "
