@@ -37,8 +37,10 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert "Stages finished: " in report and "Pending" not in report and "Failed" not in report
     summary = json.loads((out / "summary.json").read_text())
     phone = summary["tasks"]["phone"]
-    assert set(phone["methods"]) == {"base", "pps"} and summary["pending"] == [] and summary["errors"] == {}
+    assert set(phone["methods"]) == {"base", "pps", "task-proxy"} and summary["pending"] == [] and summary["errors"] == {}
     for method, row in phone["methods"].items():
+        if method == "task-proxy":  # a diagnostic evaluation: no latency stage of its own
+            continue
         assert row["episodes"] == 2 and 0 <= row["ci95"][0] <= row["success_rate"] <= row["ci95"][1] <= 1
         assert set(row["chunk_latency_ms"]) == {"batch_1", "batch_2"}
     assert phone["methods"]["pps"]["train_seconds"] > 0 and phone["methods"]["pps"]["trainable_parameters"] > 0

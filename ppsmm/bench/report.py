@@ -32,13 +32,13 @@ def summarize(bench) -> dict[str, Any]:
     for task in cfg.tasks:
         entry: dict[str, Any] = {"methods": {}, "gamma": {}, "robustness": {}, "alignment": None,
                                  "data": results.get(f"data/{task}")}
-        for m in ALL_METHODS:
+        for m in (*ALL_METHODS, "task-proxy"):
             ev = results.get(f"eval/{task}/{m}")
             if ev is None:
                 continue
             row = {k: ev[k] for k in ("success_rate", "ci95", "episodes", "successes")}
             row["outcomes"] = ev.get("outcomes")
-            train = results.get(f"train/{task}/{'pps' if m == 'pps-no-ref' else m}")
+            train = results.get(f"train/{task}/{'pps' if m in ('pps-no-ref', 'task-proxy') else m}")
             row["train_seconds"] = train["train_seconds"] if train else (0.0 if m == "base" else None)
             row["trainable_parameters"] = sum(train["parameters"].values()) if train else 0
             lat = results.get(f"latency/{task}/{m}")
@@ -101,7 +101,7 @@ def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
     for m, r in entry["methods"].items():
         lat, base_lat = r["chunk_latency_ms"] or {}, r["base_chunk_latency_ms_same_run"] or {}
         train = "-" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
-        shared = " (PPS's)" if m == "pps-no-ref" else ""
+        shared = " (PPS's)" if m in ("pps-no-ref", "task-proxy") else ""
         ms = " | ".join(_ms(lat, b) for b in batches)
         base_ms = " / ".join(_ms(base_lat, b) for b in batches)
         lines.append(f"| {m} | {_pct(r['success_rate'])} | {_ci(r)} | {r['episodes']} | {train}{shared} | "
@@ -144,7 +144,9 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += [f"- `{name}`: {msg}" for name, msg in summary["errors"].items()] + [""]
     lines += ["## Main comparison", "", "Success with Wilson 95% intervals; training wall time of all of a method's "
               "stages; chunk latency p50 (10 denoising steps, 2 threads) measured beside the base in the same "
-              "process. `pps-no-ref` uses PPS's trained proxies (its training is identical).", ""]
+              "process. `pps-no-ref` uses PPS's trained proxies (its training is identical); `task-proxy` is a diagnostic, "
+              "not a method: PPS's task proxy sampled on its own, which tells a proxy that cannot do the task from "
+              "steering that does not transfer what it can do.", ""]
     for task, entry in summary["tasks"].items():
         lines += _main_table(task, entry, cfg.latency_batches)
         if f"success-{task}" in figs:

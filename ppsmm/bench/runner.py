@@ -23,12 +23,13 @@ from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.methods import RunContext, train_run
 from ppsmm.methods.lora_mm import file_sha256, load_lora_mm
-from ppsmm.policies import BaseAlone, ChunkPolicy
+from ppsmm.policies import BaseAlone, ChunkPolicy, ProxyAlone
 from ppsmm.policy_io import load_policy
 from ppsmm.registry import METHODS
 from ppsmm.versioning import git_commit
 
-SHARED_RUNS = {"pps-no-ref": "pps"}  # methods whose training is another method's (only inference differs)
+SHARED_RUNS = {"pps-no-ref": "pps", "task-proxy": "pps"}  # runs shared with another method (inference differs)
+TASK_PROXY = "task-proxy"  # diagnostic: PPS's task proxy sampled on its own (can the proxy do the task at all?)
 TUNED = "lora"  # the base fine-tuned on the demos without the new modality (alignment study)
 
 
@@ -130,6 +131,9 @@ class Bench:
         if method == "base":
             return BaseAlone(self.base, data.instruction)
         self.train(task, method)
+        if method == TASK_PROXY:
+            proxy = load_policy(self.run_dir(task, method) / "task" / "model")[0]
+            return ProxyAlone(proxy, np.asarray(self.base.action_mean), np.asarray(self.base.action_std))
         return METHODS.get(method)().load(self.run_dir(task, method), self.base, data.instruction, gamma)
 
     def evaluate(self, task: str, method: str, gamma: float | None = None, perturb_at: int | None = None,
@@ -236,6 +240,8 @@ class Bench:
                 for g in cfg.gammas:
                     if g not in (0.0, cfg.gamma):  # 0 is the base bit for bit; cfg.gamma is the main row
                         add(f"eval/{t}/pps-g{g:g}", lambda t=t, g=g: self.evaluate(t, "pps", g, label=f"pps-g{g:g}"))
+            for t in tasks:
+                add(f"eval/{t}/{TASK_PROXY}", lambda t=t: self.evaluate(t, TASK_PROXY))
         robustness_stages([m for m in cfg.robustness if m in first])
         rest = [m for m in cfg.methods_to_train() if m not in first]
         for m in rest[:2]:  # the two strongest baselines in the paper (Specialist, LoRA-MM) before the analysis
