@@ -74,3 +74,12 @@ def test_bench_rejects_bad_arguments(tiny_base, tmp_path, capsys):
     assert "gamma" in capsys.readouterr().err
     assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--latency-batches", "x"]) == 2
     assert "--latency-batches" in capsys.readouterr().err
+
+
+def test_only_selects_exact_stages_or_whole_groups():
+    from ppsmm.commands.bench import _stage_filter
+
+    only = _stage_filter(("latency/phone/pps", "eval/"))
+    assert only("latency/phone/pps") and only("eval/marble/base")
+    assert not only("latency/phone/pps-no-ref") and not only("train/phone/pps")
+    assert _stage_filter(()) is None

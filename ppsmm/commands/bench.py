@@ -49,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--alignment-frames", type=int, default=32)
     parser.add_argument("--latency-chunks", type=int, default=10)
     parser.add_argument("--latency-batches", default="1,100", help="batch sizes of the chunk-latency measurement")
-    parser.add_argument("--only", default="", help="run only stages whose name starts with one of these prefixes")
+    parser.add_argument("--only", default="", help="comma-separated stage names or groups to run, e.g. 'eval/' (every "
+                        "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="config override: proxy.<key>, train.<key>, eval.<task option> (e.g. eval.max_steps=10)")
 
@@ -84,6 +85,15 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
                             "task_overrides": task_sets})
 
 
+def _stage_filter(items: tuple[str, ...]):
+    """A stage name matches an item if it is the item or lies in the group it names (`eval/phone` holds
+    `eval/phone/pps` but not `eval/phone-x/...`); `latency/phone/pps` does not select `latency/phone/pps-no-ref`."""
+    if not items:
+        return None
+    groups = tuple(item.rstrip("/") + "/" for item in items)
+    return lambda name: name in items or name.startswith(groups)
+
+
 def _command_without_only(argv: list[str]) -> str:
     """The reproducing command: `--only` selects stages of the same benchmark, so it is not part of it."""
     kept, skip = [], False
@@ -99,8 +109,7 @@ def _command_without_only(argv: list[str]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
-    prefixes = _names(args.only)
-    only = (lambda name: name.startswith(prefixes)) if prefixes else None
+    only = _stage_filter(_names(args.only))
     summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only)
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
