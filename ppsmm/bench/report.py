@@ -58,10 +58,12 @@ def summarize(bench) -> dict[str, Any]:
                 entry["robustness"][m] = {"undisturbed": calm["success_rate"], "perturbed": hit["success_rate"],
                                           "perturbed_ci95": hit["ci95"], "drop": calm["success_rate"] - hit["success_rate"],
                                           "perturb_at": hit["perturb_at"]}
-        al = results.get(f"alignment/{task}")
-        if al:
-            entry["alignment"] = {pair: v["mean"] for pair, v in al["cosine"].items()}
-            entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in al["cosine"].items()}
+        cosine = {**(results.get(f"alignment/{task}") or {}).get("cosine", {}),
+                  **{k: v for k, v in (results.get(f"alignment/{task}/tuned") or {}).get("cosine", {}).items()
+                     if k.startswith("tuned")}}
+        if cosine:
+            entry["alignment"] = {pair: v["mean"] for pair, v in cosine.items()}
+            entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in cosine.items()}
         summary["tasks"][task] = entry
     return summary
 
@@ -210,8 +212,8 @@ def _alignment_section(bench, summary: dict) -> list[str]:
              "| paper | " + " | ".join(f"{PAPER['cosine'][p]:.3f}" for p in pairs) + " |"]
     for task, entry in summary["tasks"].items():
         if entry["alignment"]:
-            lines.append(f"| {task} | " + " | ".join(f"{entry['alignment'].get(p, float('nan')):.3f}" for p in pairs)
-                         + " |")
+            lines.append(f"| {task} | " + " | ".join(f"{entry['alignment'][p]:.3f}" if p in entry["alignment"]
+                                                      else "pending" for p in pairs) + " |")
     lines.append("")
     for task in summary["tasks"]:
         if (bench.out / "figures" / f"steering-{task}.png").exists():

@@ -182,31 +182,42 @@ class Bench:
     def robustness(self, task: str, method: str) -> dict:
         return self.evaluate(task, method, perturb_at=self.perturb_step(task), label=f"{method}-perturbed")
 
-    def alignment(self, task: str) -> dict:
+    def alignment(self, task: str, tuned: bool = False) -> dict:
+        """Velocity alignment along PPS's steered denoising paths (and the steering figure). `tuned=True` adds
+        the LoRA-tuned base's velocity (tuned-base) as a separate stage, so the PPS-only part need not wait for
+        that extra training."""
         from ppsmm.report.steering import steering_figure
 
-        key = stage_key(pps=self.train_key(task, "pps"), tuned=self.train_key(task, TUNED), gamma=self.cfg.gamma,
-                        frames=self.cfg.alignment_frames, shown=self.cfg.steering_frames, version=1)
+        parts = {"pps": self.train_key(task, "pps"), "gamma": self.cfg.gamma, "frames": self.cfg.alignment_frames,
+                 "shown": self.cfg.steering_frames, "version": 2}
+        if tuned:
+            parts["tuned"] = self.train_key(task, TUNED)
         figure = self.out / "figures" / f"steering-{task}.png"
 
         def work() -> dict:
             data = self.dataset(task)
-            self.train(task, "pps"), self.train(task, TUNED)
             run = self.run_dir(task, "pps")
+            self.train(task, "pps")
             task_proxy = load_policy(run / "task" / "model")[0].eval()
             reference = load_policy(run / "reference" / "model")[0].eval()
-            tuned = load_lora_mm(self.run_dir(task, TUNED) / "lora_mm" / "model")[0].eval()
             idx = frame_sample(data, self.cfg.alignment_frames)
             obs = data.observation(idx)
+            extra = {}
+            if tuned:
+                self.train(task, TUNED)
+                model = load_lora_mm(self.run_dir(task, TUNED) / "lora_mm" / "model")[0].eval()
+                extra["tuned"] = tuned_fn(model, obs, data.instruction)
             with torch.no_grad():
                 path = steered_path(self.base, data.instruction, task_proxy, reference, obs, self.cfg.gamma,
-                                    extra={"tuned": tuned_fn(tuned, obs, data.instruction)})
-            shown = np.arange(min(self.cfg.steering_frames, len(idx)))
-            steering_figure(path, shown, self.base, f"{task}: steered denoising (gamma {self.cfg.gamma})", figure)
-            return {"frames": idx.tolist(), "gamma": self.cfg.gamma, "cosine": alignment(path),
-                    "figure": str(figure.relative_to(self.out))}
+                                    extra=extra)
+            result = {"frames": idx.tolist(), "gamma": self.cfg.gamma, "cosine": alignment(path)}
+            if not tuned:
+                shown = np.arange(min(self.cfg.steering_frames, len(idx)))
+                steering_figure(path, shown, self.base, f"{task}: steered denoising (gamma {self.cfg.gamma})", figure)
+                result["figure"] = str(figure.relative_to(self.out))
+            return result
 
-        return self.ledger.run(f"alignment/{task}", key, work)
+        return self.ledger.run(f"alignment/{task}" + ("/tuned" if tuned else ""), stage_key(**parts), work)
 
     # ----- the plan
     def plan(self) -> list[tuple[str, Callable[[], Any]]]:
@@ -242,6 +253,8 @@ class Bench:
                         add(f"eval/{t}/pps-g{g:g}", lambda t=t, g=g: self.evaluate(t, "pps", g, label=f"pps-g{g:g}"))
             for t in tasks:
                 add(f"eval/{t}/{TASK_PROXY}", lambda t=t: self.evaluate(t, TASK_PROXY))
+            for t in tasks:
+                add(f"alignment/{t}", lambda t=t: self.alignment(t))
         robustness_stages([m for m in cfg.robustness if m in first])
         rest = [m for m in cfg.methods_to_train() if m not in first]
         for m in rest[:2]:  # the two strongest baselines in the paper (Specialist, LoRA-MM) before the analysis
@@ -249,7 +262,7 @@ class Bench:
         if "pps" in cfg.methods:
             for t in tasks:
                 add(f"train/{t}/{TUNED}", lambda t=t: self.train(t, TUNED))
-                add(f"alignment/{t}", lambda t=t: self.alignment(t))
+                add(f"alignment/{t}/tuned", lambda t=t: self.alignment(t, tuned=True))
         for m in rest[2:]:
             method_stages(m)
         robustness_stages([m for m in cfg.robustness if m not in first])
