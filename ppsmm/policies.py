@@ -89,7 +89,7 @@ class Steered(ChunkPolicy):
     PAIRED_BF16_MIN_BATCH = 16
 
     def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
-                 gamma: float, bf16: bool = True):
+                 gamma: float, bf16: bool = True, paired: bool = True):
         for name, proxy in (("task_proxy", task_proxy), ("reference_proxy", reference)):
             if proxy is not None:  # assumption (A1): velocities are only addable in a shared representation
                 check_compatible("base", base.action_spec, base.schedule, name, proxy.action_spec, proxy.schedule)
@@ -97,7 +97,7 @@ class Steered(ChunkPolicy):
         self.task_proxy, self.reference = task_proxy.eval(), (reference.eval() if reference is not None else None)
         self.gamma, self.bf16, self.action_spec = check_strength(gamma), bf16, base.action_spec
         self._paired: dict[torch.dtype, PairedExpert] = {}
-        if self.reference is not None and can_pair(self.task_proxy.expert, self.reference.expert):
+        if paired and self.reference is not None and can_pair(self.task_proxy.expert, self.reference.expert):
             for dtype in (torch.float32, torch.bfloat16):
                 self._paired[dtype] = PairedExpert(self.task_proxy.expert, self.reference.expert, dtype)
 

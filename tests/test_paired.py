@@ -44,3 +44,20 @@ def test_different_configs_cannot_pair():
     assert not can_pair(first, other)
     with pytest.raises(ValueError, match="identical configs"):
         PairedExpert(first, other)
+
+
+def test_steered_policy_with_paired_experts_matches_two_calls(tiny_base, phone_demos):
+    import numpy as np
+
+    from ppsmm.bases import LocalBase
+    from ppsmm.data import load_dataset
+    from ppsmm.policies import Steered
+    from ppsmm.pps.proxy import build_proxy
+
+    base, data = LocalBase(tiny_base), load_dataset(phone_demos)
+    torch.manual_seed(1)
+    task, ref = build_proxy(data.sensor_specs, base), build_proxy(data.sensor_specs, base)
+    obs, noise = data.observation(np.arange(3)), torch.randn(3, 15, 4, generator=torch.Generator().manual_seed(2))
+    paired = Steered(base, data.instruction, task, ref, 0.7, bf16=False).act(obs, noise)
+    two_calls = Steered(base, data.instruction, task, ref, 0.7, bf16=False, paired=False).act(obs, noise)
+    np.testing.assert_allclose(paired, two_calls, atol=1e-4, rtol=1e-4)

@@ -16,7 +16,7 @@ import torch
 from ppsmm.bases import LocalBase
 from ppsmm.data import load_dataset
 from ppsmm.methods import load_run
-from ppsmm.policies import BaseAlone, ChunkPolicy
+from ppsmm.policies import BaseAlone, ChunkPolicy, Steered
 
 
 def chunk_ms(policy: ChunkPolicy, obs: dict[str, np.ndarray], chunks: int, warmup: int = 3) -> np.ndarray:
@@ -39,9 +39,8 @@ def measure(run: Path, base_path: Path | None, chunks: int, batches: tuple[int, 
     data = load_dataset(Path(info["data"]))
     alone = BaseAlone(base, info["instruction"])
     policies = [("base", alone), (info["method"], steered)]
-    if getattr(steered, "_paired", None):  # the same policy with its two proxies called one after the other
-        unpaired, _ = load_run(run, base, gamma=0.4)
-        unpaired._paired = {}
+    if isinstance(steered, Steered) and steered.reference is not None:  # the same proxies, called one after the other
+        unpaired = Steered(base, info["instruction"], steered.task_proxy, steered.reference, steered.gamma, paired=False)
         policies.append((f"{info['method']} (two calls)", unpaired))
     out = {}
     for batch in batches:
