@@ -159,7 +159,10 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     lines += _alignment_section(bench, summary) + _cost_section(summary, cfg.latency_batches)
     lines += ["## Reproduce", "", "```", info.get("command", "ppsmm bench"), "```",
               "Rerunning the same command continues where it stopped; finished stages (datasets, trained runs, "
-              "evaluations) are reused while their configuration is unchanged (`stages/*.json` hold the keys).", ""]
+              "evaluations) are reused while their configuration is unchanged (`stages/*.json` hold the keys). "
+              "On 2 cores, two processes share the work: the same command with `--only train/` in one and "
+              "`--only data/,eval/,alignment/` in the other, each with `OMP_NUM_THREADS=1` (latency stages: "
+              "`--only latency/` while nothing else runs).", ""]
     return "\n".join(lines)
 
 
@@ -190,12 +193,12 @@ def _ablation_section(summary: dict) -> list[str]:
 def _robustness_section(summary: dict, figs: list[str]) -> list[str]:
     lines = ["## Robustness", "", "The task's perturbation (the target object displaced or knocked away) applied once "
              "at a fixed step, on the same seeds as the undisturbed runs.", "",
-             "| task | method | undisturbed | perturbed | 95% CI | drop | step |", "|---|---|---|---|---|---|---|"]
+             "| task | method | undisturbed | perturbed | 95% CI | change | step |", "|---|---|---|---|---|---|---|"]
     for task, entry in summary["tasks"].items():
         for m, r in entry["robustness"].items():
             lines.append(f"| {task} | {m} | {_pct(r['undisturbed'])} | {_pct(r['perturbed'])} | "
                          f"[{100 * r['perturbed_ci95'][0]:.0f}, {100 * r['perturbed_ci95'][1]:.0f}] | "
-                         f"{100 * r['drop']:+.0f} pts | {r['perturb_at']} |")
+                         f"{-100 * r['drop']:+.0f} pts | {r['perturb_at']} |")
     lines.append("")
     for task in summary["tasks"]:
         if f"robustness-{task}" in figs:
