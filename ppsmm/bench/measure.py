@@ -15,7 +15,7 @@ from ppsmm.evaluation import chunk_noise
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import ChunkPolicy
-from ppsmm.pps.latency import chunk_ms
+from ppsmm.pps.latency import time_policies
 from ppsmm.steering import steered_velocity
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -23,15 +23,8 @@ PAIRS = (("ref", "base"), ("task", "ref"), ("task", "base"), ("tuned", "base"))
 
 
 def latency(policies: dict[str, ChunkPolicy], data: DemoData, batches: tuple[int, ...], chunks: int) -> dict:
-    """p50/p99 chunk latency (ms) of each policy at each batch size, on the same demo observations, interleaved
-    per batch size so that all policies see the same machine load."""
-    out: dict[str, dict] = {name: {} for name in policies}
-    for batch in batches:
-        obs = data.observation(np.arange(batch) % data.num_frames)
-        for name, policy in policies.items():
-            t = chunk_ms(policy, obs, chunks)
-            out[name][f"batch_{batch}"] = {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99))}
-    return out
+    """p50/p99 chunk latency (ms) of each policy at each batch size (`ppsmm.pps.latency.time_policies`)."""
+    return time_policies(policies, data, batches, chunks)
 
 
 def frame_sample(data: DemoData, count: int, seed: int = 0) -> np.ndarray:

@@ -38,20 +38,30 @@ def measure(run: Path, base_path: Path | None, chunks: int, batches: tuple[int, 
     steered, info = load_run(run, base, gamma=0.4)
     data = load_dataset(Path(info["data"]))
     alone = BaseAlone(base, info["instruction"])
-    policies = [("base", alone), (info["method"], steered)]
+    policies = {"base": alone, info["method"]: steered}
     if isinstance(steered, Steered) and steered.reference is not None:  # the same proxies, called one after the other
-        unpaired = Steered(base, info["instruction"], steered.task_proxy, steered.reference, steered.gamma, paired=False)
-        policies.append((f"{info['method']} (two calls)", unpaired))
+        policies[f"{info['method']} (two calls)"] = Steered(base, info["instruction"], steered.task_proxy,
+                                                            steered.reference, steered.gamma, paired=False)
+    timed = time_policies(policies, data, batches, chunks)
     out = {}
     for batch in batches:
-        obs = data.observation(np.arange(batch) % data.num_frames)
-        row = {}
-        for name, policy in policies:
-            t = chunk_ms(policy, obs, chunks)
-            row[name] = {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99))}
-        for name, _ in policies[1:]:
+        key = f"batch_{batch}"
+        row = {name: timed[name][key] for name in policies}
+        for name in list(policies)[1:]:
             row[f"ratio_p50 {name}"] = row[name]["p50_ms"] / row["base"]["p50_ms"]
-        out[f"batch_{batch}"] = row
+        out[key] = row
+    return out
+
+
+def time_policies(policies: dict[str, ChunkPolicy], data, batches: tuple[int, ...], chunks: int) -> dict:
+    """p50/p99 chunk latency (ms) `{name: {"batch_B": {p50_ms, p99_ms}}}` of each policy on the same demo
+    observations, all policies timed at one batch size before the next, so they see the same machine load."""
+    out: dict[str, dict] = {name: {} for name in policies}
+    for batch in batches:
+        obs = data.observation(np.arange(batch) % data.num_frames)
+        for name, policy in policies.items():
+            t = chunk_ms(policy, obs, chunks)
+            out[name][f"batch_{batch}"] = {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99))}
     return out
 
 
