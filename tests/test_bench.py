@@ -12,7 +12,7 @@ SECTIONS = ("## Main comparison", "## Steering strength", "## Ablations", "## Ro
 
 def bench_args(out, base, episodes="2"):
     return ["bench", "--tasks", "phone", "--out", str(out), "--base", str(base), "--methods", "base,pps",
-            "--robustness", "base,pps", "--demos", "2", "--episodes", episodes, "--steps", "2",
+            "--robustness", "base,pps,task-proxy", "--demos", "2", "--episodes", episodes, "--steps", "2",
             "--gammas", "0,0.4,1", "--set", "train.batch_size=8", "--set", "train.checkpoint_every=1",
             "--set", "eval.max_steps=10", "--alignment-frames", "4", "--latency-chunks", "1",
             "--latency-batches", "1,2", "--num-envs", "2"]
@@ -46,7 +46,7 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert phone["methods"]["pps"]["train_seconds"] > 0 and phone["methods"]["pps"]["trainable_parameters"] > 0
     assert set(phone["gamma"]) == {"0", "0.4", "1"} and phone["gamma"]["0"] == {
         k: phone["methods"]["base"][k] for k in ("success_rate", "ci95", "episodes")}
-    assert set(phone["robustness"]) == {"base", "pps"}
+    assert set(phone["robustness"]) == {"base", "pps", "task-proxy"}
     assert set(phone["alignment"]) == {"ref-base", "task-ref", "task-base", "tuned-base"}
     assert all(-1 <= v <= 1 for v in phone["alignment"].values())
     for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone"):
@@ -74,6 +74,8 @@ def test_bench_rejects_bad_arguments(tiny_base, tmp_path, capsys):
     assert "gamma" in capsys.readouterr().err
     assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--latency-batches", "x"]) == 2
     assert "--latency-batches" in capsys.readouterr().err
+    assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--robustness", "base,task-prox"]) == 2
+    assert "task-prox" in capsys.readouterr().err
 
 
 def test_only_selects_exact_stages_or_whole_groups():

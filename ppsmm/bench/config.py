@@ -13,7 +13,11 @@ from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.training import TrainConfig
 
 ALL_METHODS = ("base", "pps", "specialist", "lora-mm", "dsrl", "residual", "pps-no-ref", "pps-no-vel", "pps-no-tune")
-ROBUSTNESS_METHODS = ("base", "pps", "lora-mm", "pps-no-ref")
+TASK_PROXY = "task-proxy"  # diagnostic: PPS's task proxy sampled on its own (can the proxy do the task at all?)
+# The issue's four, plus PPS's task proxy alone: it separates "the proxy breaks under the perturbation" from "the
+# combination breaks" when a steered variant collapses (pps-no-ref on Phone: 32% -> 3%).
+ROBUSTNESS_METHODS = ("base", "pps", "lora-mm", "pps-no-ref", TASK_PROXY)
+SHARED_RUNS = {"pps-no-ref": "pps", TASK_PROXY: "pps"}  # runs shared with another method (inference differs)
 GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 
 
@@ -63,8 +67,8 @@ class BenchConfig:
     def methods_to_train(self) -> list[str]:
         """Methods with a training stage of their own, in the order the bench runs them."""
         wanted = set(self.methods) | set(self.robustness)
-        order = [m for m in ALL_METHODS if m in wanted and m not in ("base", "pps-no-ref")]
-        if "pps-no-ref" in wanted and "pps" not in order:
+        order = [m for m in ALL_METHODS if m in wanted and m != "base" and m not in SHARED_RUNS]
+        if wanted & set(SHARED_RUNS) and "pps" not in order:
             order.insert(0, "pps")
         return order
 

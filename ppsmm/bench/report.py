@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from ppsmm.bench.config import ALL_METHODS
+from ppsmm.bench.config import ALL_METHODS, SHARED_RUNS, TASK_PROXY
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.report.figures import curve, success_bars
 
@@ -32,13 +32,13 @@ def summarize(bench) -> dict[str, Any]:
     for task in cfg.tasks:
         entry: dict[str, Any] = {"methods": {}, "gamma": {}, "robustness": {}, "alignment": None,
                                  "data": results.get(f"data/{task}")}
-        for m in (*ALL_METHODS, "task-proxy"):
+        for m in (*ALL_METHODS, TASK_PROXY):
             ev = results.get(f"eval/{task}/{m}")
             if ev is None:
                 continue
             row = {k: ev[k] for k in ("success_rate", "ci95", "episodes", "successes")}
             row["outcomes"] = ev.get("outcomes")
-            train = results.get(f"train/{task}/{'pps' if m in ('pps-no-ref', 'task-proxy') else m}")
+            train = results.get(f"train/{task}/{SHARED_RUNS.get(m, m)}")
             row["train_seconds"] = train["train_seconds"] if train else (0.0 if m == "base" else None)
             row["trainable_parameters"] = sum(train["parameters"].values()) if train else 0
             lat = results.get(f"latency/{task}/{m}")
@@ -103,7 +103,7 @@ def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
     for m, r in entry["methods"].items():
         lat, base_lat = r["chunk_latency_ms"] or {}, r["base_chunk_latency_ms_same_run"] or {}
         train = "-" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
-        shared = " (PPS's)" if m in ("pps-no-ref", "task-proxy") else ""
+        shared = " (PPS's)" if m in SHARED_RUNS else ""
         ms = " | ".join(_ms(lat, b) for b in batches)
         base_ms = " / ".join(_ms(base_lat, b) for b in batches)
         lines.append(f"| {m} | {_pct(r['success_rate'])} | {_ci(r)} | {r['episodes']} | {train}{shared} | "
@@ -192,7 +192,8 @@ def _ablation_section(summary: dict) -> list[str]:
 
 def _robustness_section(summary: dict, figs: list[str]) -> list[str]:
     lines = ["## Robustness", "", "The task's perturbation (the target object displaced or knocked away) applied once "
-             "at a fixed step, on the same seeds as the undisturbed runs.", "",
+             "at a fixed step, on the same seeds as the undisturbed runs. `task-proxy` (PPS's task proxy alone, a "
+             "diagnostic) tells whether a steered variant's drop comes from the proxy or from the combination.", "",
              "| task | method | undisturbed | perturbed | 95% CI | change | step |", "|---|---|---|---|---|---|---|"]
     for task, entry in summary["tasks"].items():
         for m, r in entry["robustness"].items():

@@ -16,7 +16,7 @@ import torch
 from filelock import FileLock
 
 from ppsmm.bases import LocalBase
-from ppsmm.bench.config import BenchConfig, stage_key
+from ppsmm.bench.config import SHARED_RUNS, TASK_PROXY, BenchConfig, stage_key
 from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.measure import alignment, frame_sample, latency, steered_path, tuned_fn
 from ppsmm.checkpoint import read_json, write_json
@@ -28,8 +28,6 @@ from ppsmm.policy_io import load_policy
 from ppsmm.registry import METHODS
 from ppsmm.versioning import git_commit
 
-SHARED_RUNS = {"pps-no-ref": "pps", "task-proxy": "pps"}  # runs shared with another method (inference differs)
-TASK_PROXY = "task-proxy"  # diagnostic: PPS's task proxy sampled on its own (can the proxy do the task at all?)
 TUNED = "lora"  # the base fine-tuned on the demos without the new modality (alignment study)
 
 

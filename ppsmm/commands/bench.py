@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ppsmm import overrides
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
-from ppsmm.bench.config import GAMMAS, ROBUSTNESS_METHODS
+from ppsmm.bench.config import GAMMAS, ROBUSTNESS_METHODS, TASK_PROXY
 from ppsmm.cli import CommandError
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
@@ -62,7 +62,7 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     for t in tasks:
         TASKS.get(t)
     for m in set(methods) | set(robust):
-        if m != "base":
+        if m not in ("base", TASK_PROXY):
             METHODS.get(m)
     for what, value in (("--demos", args.demos), ("--episodes", args.episodes), ("--steps", args.steps),
                         ("--num-envs", args.num_envs)):
