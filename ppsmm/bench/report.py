@@ -90,9 +90,11 @@ def _figures(bench, summary: dict) -> list[str]:
     return figs
 
 
-def _ms(latencies: dict, batch: int) -> str:
+def _ms(latencies: dict, batch: int, measured: bool = True) -> str:
     value = latencies.get(f"batch_{batch}")
-    return "pending" if value is None else f"{value:.0f}"
+    if value is None:
+        return "pending" if measured else "-"
+    return f"{value:.0f}"
 
 
 def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
@@ -104,8 +106,9 @@ def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
         lat, base_lat = r["chunk_latency_ms"] or {}, r["base_chunk_latency_ms_same_run"] or {}
         train = "-" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
         shared = " (PPS's)" if m in SHARED_RUNS else ""
-        ms = " | ".join(_ms(lat, b) for b in batches)
-        base_ms = " / ".join(_ms(base_lat, b) for b in batches)
+        timed = m != TASK_PROXY  # a diagnostic evaluation: no latency stage of its own
+        ms = " | ".join(_ms(lat, b, timed) for b in batches)
+        base_ms = " / ".join(_ms(base_lat, b, timed) for b in batches)
         lines.append(f"| {m} | {_pct(r['success_rate'])} | {_ci(r)} | {r['episodes']} | {train}{shared} | "
                      f"{r['trainable_parameters']:,}{shared} | {ms} | {base_ms} |")
     return lines + [""]
