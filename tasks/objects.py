@@ -80,6 +80,9 @@ class ObjectTask(TableTopTask):
             obj = self.objects[name]
             quat = random_quat(rng) if self.kinds[name] == "marble" else yaw_quat(rng.uniform(-max_yaw, max_yaw))
             obj.set_pose(self.data, np.array([*xy, self.rest_height(obj)]), quat)
+        # Body positions (`xpos`) are stale until kinematics run; a layout that reads them next (the push goal
+        # keeps its distance from the pucks) must see these poses, not the last episode's.
+        mujoco.mj_kinematics(self.model, self.data)
 
     def set_rgb(self, name: str, rgb: tuple[float, float, float]) -> None:
         """Recolour an object's (own) material for this episode."""

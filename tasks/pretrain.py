@@ -58,6 +58,22 @@ class ColoredObjectTask(ObjectTask):
             color = self.config.color if name == "target" else others[rng.integers(len(others))]
             self.set_rgb(name, scene.COLORS[color])
         self.place(rng, list(self.objects))
+        self.target_lifted = self.wrong_lifted = False
+
+    def track(self) -> None:
+        if self.lifted(self.objects["target"]):
+            self.target_lifted = True
+        if any(self.lifted(o) for n, o in self.objects.items() if n != "target"):
+            self.wrong_lifted = True
+
+    def outcome(self) -> str:
+        """Tells perception (a wrong colour lifted at some point) from grasping (nothing lifted) and from placing
+        (the target lifted but not in the cup): where the base's pretraining falls short."""
+        if self.is_success():
+            return "success after lifting a wrong object" if self.wrong_lifted else "success"
+        if self.wrong_lifted:
+            return "lifted a wrong object"
+        return "lifted the target, not in the cup" if self.target_lifted else "nothing lifted"
 
     def perturb_target(self) -> ObjectHandle:
         return self.objects["target"]
@@ -102,6 +118,7 @@ class PuckPushTask(ColoredObjectTask):
     reserved_colors = ("green",)
     goal_half = 0.03
     success_radius = 0.02
+    moved_radius = 0.02  # a puck displaced this far was pushed (the goal lies 8-16 cm away)
 
     def material_list(self) -> str:
         return super().material_list() + scene.material_xml("goal_mat", scene.COLORS["green"])
@@ -120,6 +137,24 @@ class PuckPushTask(ColoredObjectTask):
             if 0.08 < np.linalg.norm(xy - puck) < 0.16:
                 break
         self.model.body_pos[self._goal_id()] = (*xy, scene.TABLE_Z)
+        self.start_xy = {n: o.pos(self.data)[:2].copy() for n, o in self.objects.items()}
+        self.target_moved = self.wrong_moved = False
+
+    def _moved(self, name: str) -> bool:
+        return bool(np.linalg.norm(self.objects[name].pos(self.data)[:2] - self.start_xy[name]) > self.moved_radius)
+
+    def track(self) -> None:
+        if self._moved("target"):
+            self.target_moved = True
+        if any(self._moved(n) for n in self.objects if n != "target"):
+            self.wrong_moved = True
+
+    def outcome(self) -> str:
+        if self.is_success():
+            return "success after moving a wrong puck" if self.wrong_moved else "success"
+        if self.wrong_moved:
+            return "moved a wrong puck"
+        return "pushed the target, off the goal" if self.target_moved else "target not moved"
 
     def _goal_id(self) -> int:
         return self.model.body("goal").id

@@ -113,6 +113,37 @@ def _continue(task: tasks.TableTopTask, expert) -> bool:
     return False
 
 
+@pytest.mark.parametrize("name", tasks.PRETRAIN_TASKS)
+def test_suite_outcomes_label_how_an_episode_ended(name: str) -> None:
+    """Idle arm: nothing lifted / pushed; the expert: success. The labels feed the base's failure breakdown."""
+    task = _small(name)
+    try:
+        task.reset(seed=0)
+        for _ in range(2):
+            task.step(np.zeros(4, np.float32))
+        assert task.outcome() == ("target not moved" if "push" in name else "nothing lifted")
+        assert _run_expert(task, 0) and task.outcome() == "success"
+    finally:
+        task.close()
+
+
+def test_suite_outcome_tells_a_wrong_object_from_a_missed_placement() -> None:
+    cup = _small("pre-block-cup-yellow")
+    try:
+        cup.reset(seed=0)
+        expert = cup.expert(np.random.default_rng(0))
+        for _ in range(cup.max_steps):  # the expert carries the target towards the cup; stop once it is aloft
+            cup.step(expert.act(cup))
+            if cup.target_lifted:
+                break
+        assert cup.outcome() == "lifted the target, not in the cup"
+        cup.objects["target"], cup.objects["distractor0"] = cup.objects["distractor0"], cup.objects["target"]
+        cup.step(np.array([0, 0, 0, 1], np.float32))  # still held: now a wrong-coloured block is aloft
+        assert cup.outcome() == "lifted a wrong object"
+    finally:
+        cup.close()
+
+
 def test_pretraining_suite_emits_only_base_sensors() -> None:
     assert len(tasks.PRETRAIN_TASKS) >= 6 and all(n.startswith("pre-") for n in tasks.PRETRAIN_TASKS)
     for name in tasks.PRETRAIN_TASKS:
