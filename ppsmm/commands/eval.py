@@ -10,7 +10,7 @@ from ppsmm.cli import CommandError
 from ppsmm.evaluation import EpisodeHooks, run_episodes, summarize, write_result
 from ppsmm.methods import load_run
 from ppsmm.overrides import parse_sets
-from ppsmm.policies import BaseAlone
+from ppsmm.policies import BaseAlone, Steered
 from ppsmm.report.frames import EpisodeVideos
 from ppsmm.registry import TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
@@ -99,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
     for path in videos.write(lambda seed: args.out.with_name(f"{args.out.stem}-seed{seed}.mp4")):
         print(f"video: {path}")
     lo, hi = result["ci95"]
-    print(f"{args.task} {method} (gamma {gamma}): {result['successes']}/{result['episodes']} = "
+    steered = f" (gamma {gamma})" if isinstance(policy, Steered) else ""  # only steering reads gamma
+    print(f"{args.task} {method}{steered}: {result['successes']}/{result['episodes']} = "
           f"{100 * result['success_rate']:.0f}% [95% CI {100 * lo:.0f}-{100 * hi:.0f}%] -> {args.out}")
     return 0
