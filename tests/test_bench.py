@@ -85,3 +85,23 @@ def test_only_selects_exact_stages_or_whole_groups():
     assert only("latency/phone/pps") and only("eval/marble/base")
     assert not only("latency/phone/pps-no-ref") and not only("train/phone/pps")
     assert _stage_filter(()) is None
+
+
+def test_verdict_says_whether_pps_wins_and_whether_the_intervals_separate():
+    from ppsmm.bench.report import verdict
+
+    def row(rate, lo, hi):
+        return {"success_rate": rate, "ci95": [lo, hi]}
+
+    losing = verdict("phone", {"base": row(0.2, 0.1, 0.3), "pps": row(0.33, 0.25, 0.43),
+                               "lora-mm": row(0.53, 0.43, 0.62), "dsrl": row(0.27, 0.19, 0.36),
+                               "specialist": row(0.42, 0.33, 0.52), "task-proxy": row(0.9, 0.8, 1.0)})
+    assert losing[0] == ("**PPS does not win on phone**: 33% [25, 43], behind lora-mm 53% [43, 62], "
+                         "specialist 42% [33, 52].")
+    tied = verdict("marble", {"pps": row(0.0, 0.0, 0.04), "lora-mm": row(0.0, 0.0, 0.04)})
+    assert tied[0] == "**PPS does not win on marble**: 0% [0, 4], tied with lora-mm."
+    clear = verdict("phone", {"pps": row(0.8, 0.71, 0.87), "specialist": row(0.4, 0.31, 0.5)})
+    assert clear[0].startswith("PPS leads every other method on phone; its interval is separated from")
+    close = verdict("phone", {"pps": row(0.5, 0.4, 0.6), "specialist": row(0.45, 0.35, 0.55)})
+    assert "overlaps the next best, specialist 45%" in close[0]
+    assert verdict("phone", {"base": row(0.2, 0.1, 0.3), "pps": row(0.3, 0.2, 0.4)}) == []

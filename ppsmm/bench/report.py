@@ -23,6 +23,28 @@ def _ci(r: dict) -> str:
     return f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]"
 
 
+def verdict(task: str, methods: dict[str, dict]) -> list[str]:
+    """One computed sentence per task: does PPS beat every other trained method, and do the Wilson intervals
+    separate it from the best of them? (The issue's target; the report must say so when it is missed.)"""
+    pps = methods.get("pps")
+    rivals = {m: r for m, r in methods.items() if m not in ("pps", "base", TASK_PROXY)}
+    if pps is None or not rivals:
+        return []
+    best = max(rivals, key=lambda m: rivals[m]["success_rate"])
+    b = rivals[best]
+    if pps["success_rate"] > b["success_rate"]:
+        relation = "is separated from" if pps["ci95"][0] > b["ci95"][1] else "overlaps"
+        text = (f"PPS leads every other method on {task}; its interval {relation} the next best, "
+                f"{best} {_pct(b['success_rate'])} {_ci(b)}.")
+    else:
+        ahead = sorted((m for m, r in rivals.items() if r["success_rate"] > pps["success_rate"]),
+                       key=lambda m: -rivals[m]["success_rate"])
+        others = ", ".join(f"{m} {_pct(rivals[m]['success_rate'])} {_ci(rivals[m])}" for m in ahead)
+        text = (f"**PPS does not win on {task}**: {_pct(pps['success_rate'])} {_ci(pps)}, "
+                + (f"behind {others}." if ahead else f"tied with {best}."))
+    return [text, ""]
+
+
 def summarize(bench) -> dict[str, Any]:
     results, cfg = bench.ledger.results(), bench.cfg
     summary: dict[str, Any] = {"config": cfg.to_dict(), "base_sha256": bench.base_sha, "tasks": {},
@@ -153,7 +175,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
               "not a method: PPS's task proxy sampled on its own, which tells a proxy that cannot do the task from "
               "steering that does not transfer what it can do.", ""]
     for task, entry in summary["tasks"].items():
-        lines += _main_table(task, entry, cfg.latency_batches)
+        lines += _main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"])
         if f"success-{task}" in figs:
             lines += [f"![{task} success](figures/success-{task}.png)", ""]
         lines += _outcome_table(task, entry)
