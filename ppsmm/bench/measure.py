@@ -1,6 +1,6 @@
-"""What the bench measures besides success: chunk latency, velocity alignment along the steered denoising path
-(paper Sec. "Analysis": ref-base, task-ref, task-base, tuned-base cosines), and the per-step record the steering
-figure draws."""
+"""What the bench measures besides success and latency (`ppsmm.pps.latency.time_policies`): velocity alignment
+along the steered denoising path (paper Sec. "Analysis": ref-base, task-ref, task-base, tuned-base cosines), and
+the per-step record the steering figure draws."""
 from __future__ import annotations
 
 from typing import Callable
@@ -14,17 +14,10 @@ from ppsmm.data import DemoData
 from ppsmm.evaluation import chunk_noise
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import FlowPolicy
-from ppsmm.policies import ChunkPolicy
-from ppsmm.pps.latency import time_policies
 from ppsmm.steering import steered_velocity
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 PAIRS = (("ref", "base"), ("task", "ref"), ("task", "base"), ("tuned", "base"))
-
-
-def latency(policies: dict[str, ChunkPolicy], data: DemoData, batches: tuple[int, ...], chunks: int) -> dict:
-    """p50/p99 chunk latency (ms) of each policy at each batch size (`ppsmm.pps.latency.time_policies`)."""
-    return time_policies(policies, data, batches, chunks)
 
 
 def frame_sample(data: DemoData, count: int, seed: int = 0) -> np.ndarray:

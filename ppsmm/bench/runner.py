@@ -18,13 +18,14 @@ from filelock import FileLock
 from ppsmm.bases import LocalBase
 from ppsmm.bench.config import SHARED_RUNS, TASK_PROXY, BenchConfig, stage_key
 from ppsmm.bench.ledger import Ledger
-from ppsmm.bench.measure import alignment, frame_sample, latency, steered_path, tuned_fn
+from ppsmm.bench.measure import alignment, frame_sample, steered_path, tuned_fn
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.methods import RunContext, train_run
 from ppsmm.methods.lora_mm import file_sha256, load_lora_mm
 from ppsmm.policies import BaseAlone, ChunkPolicy, ProxyAlone
 from ppsmm.policy_io import load_policy
+from ppsmm.pps.latency import time_policies
 from ppsmm.registry import METHODS
 from ppsmm.versioning import git_commit
 
@@ -167,7 +168,7 @@ class Bench:
             policies = {"base": BaseAlone(self.base, data.instruction)}
             if method != "base":
                 policies[method] = self.policy(task, method, self.cfg.gamma)
-            result = latency(policies, data, self.cfg.latency_batches, self.cfg.latency_chunks)
+            result = time_policies(policies, data, self.cfg.latency_batches, self.cfg.latency_chunks)
             result["threads"] = torch.get_num_threads()
             return result
 
