@@ -184,15 +184,20 @@ def _execute(pool, slots: list[dict | None], chunks: dict[int, np.ndarray], exec
     return ended
 
 
-def summarize(rows: list[dict], **fields: Any) -> dict:
-    """The eval JSON of DESIGN.md section 4 (success rate with a Wilson 95% interval, per-episode rows)."""
-    n, k = len(rows), sum(bool(r["success"]) for r in rows)
+def count_outcomes(rows: list[dict]) -> dict[str, int]:
+    """Episodes per outcome label (rows without a label count as 'success' / 'failure'), sorted by label."""
     outcomes: dict[str, int] = {}
     for r in rows:
         label = r.get("outcome") or ("success" if r["success"] else "failure")
         outcomes[label] = outcomes.get(label, 0) + 1
+    return dict(sorted(outcomes.items()))
+
+
+def summarize(rows: list[dict], **fields: Any) -> dict:
+    """The eval JSON of DESIGN.md section 4 (success rate with a Wilson 95% interval, per-episode rows)."""
+    n, k = len(rows), sum(bool(r["success"]) for r in rows)
     return {**fields, "episodes": n, "successes": k, "success_rate": k / n if n else 0.0,
-            "ci95": list(wilson_interval(k, n)), "outcomes": dict(sorted(outcomes.items())),
+            "ci95": list(wilson_interval(k, n)), "outcomes": count_outcomes(rows),
             "seeds": [r["seed"] for r in rows], "per_episode": rows}
 
 

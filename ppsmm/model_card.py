@@ -9,6 +9,7 @@ import numpy as np
 from ppsmm.bases.latency import chunk_times_ms
 from ppsmm.bases.local import LocalBase
 from ppsmm.checkpoint import read_json, write_json
+from ppsmm.evaluation import count_outcomes
 from ppsmm.policies import BaseAlone
 
 EVAL_SEED_START = 1000  # the same seeds every method is evaluated on
@@ -41,13 +42,19 @@ def measure_latency(model_dir: Path, chunks: int = 20) -> dict[str, dict[str, fl
     return out
 
 
+def outcome_summary(result: dict) -> str:
+    """'label n, label n' from an evaluation's per-episode outcome labels, most frequent first."""
+    counts = count_outcomes(result.get("per_episode", []))
+    return ", ".join(f"{label} {n}" for label, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
 def write_card(model_dir: Path, results: dict[str, dict], latency: dict) -> Path:
     meta = read_json(model_dir / "pretrain.json")
     write_json(model_dir / "base_eval.json", {"success": {k: {f: v[f] for f in ("success_rate", "ci95",
                                                                                  "episodes", "seed_start")}
                                                           for k, v in results.items()}, "latency": latency})
     rows = "\n".join(f"| {name} | {100 * r['success_rate']:.0f}% | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f}%"
-                     f" | {r['episodes']} |" for name, r in results.items())
+                     f" | {r['episodes']} | {outcome_summary(r)} |" for name, r in results.items())
     lat = "\n".join(f"| {b.replace('batch_', '')} | {v['p50_ms']:.1f} | {v['p99_ms']:.1f} |" for b, v in latency.items())
     text = f"""# Model card: the shipped ppsmm base
 
@@ -65,8 +72,8 @@ It never sees depth, point clouds or audio.
 
 ## Success of the base alone (seeds {EVAL_SEED_START}+, Wilson 95% intervals)
 
-| task | success | 95% CI | episodes |
-|---|---|---|---|
+| task | success | 95% CI | episodes | how the episodes ended |
+|---|---|---|---|---|
 {rows}
 
 ## Chunk latency (one encode + 10 Euler steps, bf16 autocast, 2 CPU threads)

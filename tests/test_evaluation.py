@@ -56,3 +56,23 @@ def test_subprocess_environments_give_the_same_episodes_as_inline_ones(policy_an
         inline = run_episodes(make, policy, SEEDS, num_envs=2, hooks=hooks)
         with VectorTask("phone", {"max_steps": 16}, num_envs=2) as pool:
             assert run_episodes(pool, policy, SEEDS, pool.num_envs, hooks=hooks) == inline
+
+
+def test_model_card_lists_success_and_how_episodes_ended(tmp_path):
+    from ppsmm.checkpoint import write_json
+    from ppsmm.model_card import outcome_summary, write_card
+
+    rows = [{"seed": 1000 + i, "success": i < 3, "steps": 40, "outcome": "success" if i < 3 else "nothing lifted"}
+            for i in range(5)] + [{"seed": 1005, "success": False, "steps": 90}]
+    result = summarize(rows, task="pre-block-lift-green", seed_start=1000)
+    assert result["outcomes"] == {"failure": 1, "nothing lifted": 2, "success": 3}
+    assert outcome_summary(result) == "success 3, nothing lifted 2, failure 1"
+    write_json(tmp_path / "pretrain.json", {"command": "ppsmm pretrain-base --out w", "commit": "abc", "tasks": ["t"],
+                                            "episodes_per_task": 4, "frames": 100, "steps": 10, "batch_size": 8,
+                                            "train_seconds": 60.0, "final_loss": 0.5, "parameters": 4_000_000})
+    card = write_card(tmp_path, {"pre-block-lift-green": result}, {"batch_1": {"p50_ms": 40.0, "p99_ms": 48.0}})
+    text = card.read_text()
+    assert "| pre-block-lift-green | 50% | 19-81% | 6 | success 3, nothing lifted 2, failure 1 |" in text
+    assert "| 1 | 40.0 | 48.0 |" in text and "4.00M parameters" in text
+    saved = json.loads((tmp_path / "base_eval.json").read_text())
+    assert saved["success"]["pre-block-lift-green"]["success_rate"] == 0.5
