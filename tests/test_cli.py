@@ -28,3 +28,26 @@ def test_unknown_plugin_is_one_line(capsys):
     assert main(["tasks", "--plugin", "no_such_module_xyz"]) == 2
     err = capsys.readouterr().err
     assert "no_such_module_xyz" in err and "Traceback" not in err
+
+
+def test_pretrain_base_rerun_skips_finished_work_and_more_steps_re_export(tiny_base, tmp_path, monkeypatch):
+    import shutil
+
+    import ppsmm.commands.pretrain_base as pretrain_base
+    from ppsmm.checkpoint import read_json
+
+    work = tmp_path / "work"
+    shutil.copytree(tiny_base.parent, work)
+    args = ["pretrain-base", "--out", str(work), "--episodes-per-task", "2", "--tasks", "pre-phone-lift-blue",
+            "--workers", "1"]
+    real_load = pretrain_base.load_suite
+
+    def no_load(*a, **k):
+        raise AssertionError("a finished, exported base must not reload its suite")
+
+    monkeypatch.setattr(pretrain_base, "load_suite", no_load)
+    assert main([*args, "--steps", "3"]) == 0
+    monkeypatch.setattr(pretrain_base, "load_suite", real_load)
+    assert main([*args, "--steps", "4"]) == 0  # resumes from step 3 and exports the longer run
+    assert read_json(work / "model" / "pretrain.json")["steps"] == 4
+    assert read_json(work / "train" / "progress.json")["step"] == 4

@@ -61,6 +61,23 @@ def run(args: argparse.Namespace) -> int:
     names = args.tasks.split(",") if args.tasks else list(tasks.PRETRAIN_TASKS)
     for n in names:
         tasks.TASKS.get(n)
+    card = args.out / "model" / "pretrain.json"
+    if card.exists() and read_json(card)["steps"] == args.steps:
+        # Already trained and exported: skip decoding the suite's frames (about 10 min for 8 x 400 episodes).
+        meta = read_json(card)
+    else:
+        meta = _train_and_export(args, names)
+    if args.eval_episodes:
+        from ppsmm.model_card import evaluate_base, measure_latency, write_card
+        results = evaluate_base(args.out / "model", names + ["marble", "phone"], args.eval_episodes)
+        print(f"model card: {write_card(args.out / 'model', results, measure_latency(args.out / 'model'))}")
+    print(f"base exported to {args.out / 'model'} ({meta['parameters'] / 1e6:.2f}M parameters, "
+          f"{meta['train_seconds'] / 60:.1f} min of training)")
+    return 0
+
+
+def _train_and_export(args: argparse.Namespace, names: list[str]) -> dict:
+    """Collect the suite (skipping finished tasks), train (resuming), export in bf16; returns pretrain.json."""
     collect_suite(args.out / "data", names, args.episodes_per_task, args.workers)
     suite = load_suite(args.out / "data", names)
     cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=500, checkpoint_every=200)
@@ -69,16 +86,7 @@ def run(args: argparse.Namespace) -> int:
             "episodes_per_task": args.episodes_per_task, "frames": suite.num_frames, "steps": cfg.steps,
             "batch_size": cfg.batch_size, "train_seconds": progress["seconds"], "final_loss": progress["final_loss"],
             "parameters": sum(p.numel() for p in policy.parameters())}
-    card = args.out / "model" / "pretrain.json"
-    # Re-export only when training went further (a rerun with --eval-episodes keeps the exported model's record).
-    if not card.exists() or read_json(card)["steps"] != cfg.steps:
-        shutil.rmtree(args.out / "model" / "eval", ignore_errors=True)  # evaluations of an older export are stale
-        save_policy(args.out / "model", policy, normalizer, meta, dtype=torch.bfloat16)
-        write_json(args.out / "model" / "pretrain.json", meta)
-    if args.eval_episodes:
-        from ppsmm.model_card import evaluate_base, measure_latency, write_card
-        results = evaluate_base(args.out / "model", names + ["marble", "phone"], args.eval_episodes)
-        print(f"model card: {write_card(args.out / 'model', results, measure_latency(args.out / 'model'))}")
-    print(f"base exported to {args.out / 'model'} ({meta['parameters'] / 1e6:.2f}M parameters, "
-          f"{progress['seconds'] / 60:.1f} min of training)")
-    return 0
+    shutil.rmtree(args.out / "model" / "eval", ignore_errors=True)  # evaluations of an older export are stale
+    save_policy(args.out / "model", policy, normalizer, meta, dtype=torch.bfloat16)
+    write_json(args.out / "model" / "pretrain.json", meta)
+    return meta
