@@ -58,22 +58,28 @@ class ColoredObjectTask(ObjectTask):
             color = self.config.color if name == "target" else others[rng.integers(len(others))]
             self.set_rgb(name, scene.COLORS[color])
         self.place(rng, list(self.objects))
-        self.target_lifted = self.wrong_lifted = False
+        self.target_lifted = self.wrong_lifted = self.target_held = self.wrong_held = False
 
     def track(self) -> None:
-        if self.lifted(self.objects["target"]):
-            self.target_lifted = True
-        if any(self.lifted(o) for n, o in self.objects.items() if n != "target"):
-            self.wrong_lifted = True
+        target = self.objects["target"]
+        self.target_held |= self.is_held(target)
+        self.target_lifted |= self.lifted(target)
+        wrong = [o for n, o in self.objects.items() if n != "target"]
+        self.wrong_held |= any(self.is_held(o) for o in wrong)
+        self.wrong_lifted |= any(self.lifted(o) for o in wrong)
 
     def outcome(self) -> str:
-        """Tells perception (a wrong colour lifted at some point) from grasping (nothing lifted) and from placing
-        (the target lifted but not in the cup): where the base's pretraining falls short."""
+        """Tells perception (a wrong colour grasped or lifted at some point) from grasping (nothing grasped, or the
+        target held but never raised to LIFT_HEIGHT) and from placing (the target lifted but not in the cup)."""
         if self.is_success():
             return "success after lifting a wrong object" if self.wrong_lifted else "success"
         if self.wrong_lifted:
             return "lifted a wrong object"
-        return "lifted the target, not in the cup" if self.target_lifted else "nothing lifted"
+        if self.target_lifted:
+            return "lifted the target, not in the cup"
+        if self.target_held:
+            return "held the target, below the lift height"
+        return "grasped a wrong object, not lifted" if self.wrong_held else "nothing grasped"
 
     def perturb_target(self) -> ObjectHandle:
         return self.objects["target"]

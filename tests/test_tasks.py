@@ -115,13 +115,13 @@ def _continue(task: tasks.TableTopTask, expert) -> bool:
 
 @pytest.mark.parametrize("name", tasks.PRETRAIN_TASKS)
 def test_suite_outcomes_label_how_an_episode_ended(name: str) -> None:
-    """Idle arm: nothing lifted / pushed; the expert: success. The labels feed the base's failure breakdown."""
+    """Idle arm: nothing grasped / pushed; the expert: success. The labels feed the base's failure breakdown."""
     task = _small(name)
     try:
         task.reset(seed=0)
         for _ in range(2):
             task.step(np.zeros(4, np.float32))
-        assert task.outcome() == ("target not moved" if "push" in name else "nothing lifted")
+        assert task.outcome() == ("target not moved" if "push" in name else "nothing grasped")
         assert _run_expert(task, 0) and task.outcome() == "success"
     finally:
         task.close()
@@ -132,7 +132,12 @@ def test_suite_outcome_tells_a_wrong_object_from_a_missed_placement() -> None:
     try:
         cup.reset(seed=0)
         expert = cup.expert(np.random.default_rng(0))
-        for _ in range(cup.max_steps):  # the expert carries the target towards the cup; stop once it is aloft
+        for _ in range(cup.max_steps):  # the expert grasps the target and carries it up; stop once it is held
+            cup.step(expert.act(cup))
+            if cup.target_held:
+                break
+        assert not cup.target_lifted and cup.outcome() == "held the target, below the lift height"
+        for _ in range(cup.max_steps):  # ... and once it is aloft
             cup.step(expert.act(cup))
             if cup.target_lifted:
                 break
@@ -140,6 +145,15 @@ def test_suite_outcome_tells_a_wrong_object_from_a_missed_placement() -> None:
         cup.objects["target"], cup.objects["distractor0"] = cup.objects["distractor0"], cup.objects["target"]
         cup.step(np.array([0, 0, 0, 1], np.float32))  # still held: now a wrong-coloured block is aloft
         assert cup.outcome() == "lifted a wrong object"
+        cup.objects["target"], cup.objects["distractor0"] = cup.objects["distractor0"], cup.objects["target"]
+        cup.reset(seed=0)
+        expert = cup.expert(np.random.default_rng(0))
+        expert.target = lambda t: t.objects["distractor0"]
+        for _ in range(cup.max_steps):  # the expert grasps a wrong-coloured block; stop before it is aloft
+            cup.step(expert.act(cup))
+            if cup.wrong_held:
+                break
+        assert cup.outcome() == "grasped a wrong object, not lifted"
     finally:
         cup.close()
 
