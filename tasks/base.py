@@ -69,6 +69,8 @@ class TableTopTask(gym.Env):
     instruction: ClassVar[str] = ""
     action_spec: ClassVar[ActionSpec] = ACTION_SPEC
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    demo_tail_steps: ClassVar[int] = 0
+    """expert steps a demo keeps recording after the success step (`ppsmm collect`); 0: the demo ends there."""
 
     def __init__(self, config: TaskConfig | None = None):
         self.config = config if config is not None else self.Config()

@@ -99,18 +99,26 @@ class MarbleCupTask(ColoredObjectTask):
     kind, has_cup, verb = "marble", True, "put the {color} {kind} in the cup"
 
 
+LIFT_DEMO_TAIL = 8
+"""A lift succeeds the step the object passes LIFT_HEIGHT, while the expert is still rising towards its 12-16 cm
+carry height; demos cut there never show the object clearly aloft, and the base trained on them stalled with the
+target held but raised only 4.7-6.4 cm
+(of the 7.3 needed; traced on pre-phone-lift-blue, seeds 1000-1011). 8 more steps at the expert's 1.2-2 cm per
+step reach the carry height and hold it."""
+
+
 class MarbleLiftTask(ColoredObjectTask):
-    kind, verb = "marble", "lift the {color} {kind}"
+    kind, verb, demo_tail_steps = "marble", "lift the {color} {kind}", LIFT_DEMO_TAIL
 
 
 class PhoneLiftTask(ColoredObjectTask):
     """Pick up the named phone (the Phone skill, with a visible cue)."""
 
-    kind, verb = "phone", "pick up the {color} {kind}"
+    kind, verb, demo_tail_steps = "phone", "pick up the {color} {kind}", LIFT_DEMO_TAIL
 
 
 class BlockLiftTask(ColoredObjectTask):
-    kind, verb = "block", "lift the {color} {kind}"
+    kind, verb, demo_tail_steps = "block", "lift the {color} {kind}", LIFT_DEMO_TAIL
 
 
 class BlockCupTask(ColoredObjectTask):

@@ -70,3 +70,27 @@ def test_collect_writes_successful_expert_demos(tmp_path, capsys):
     again = collect.rollout_expert(task, first_seed)
     start, stop = data.episode_bounds[0]
     np.testing.assert_array_equal(again.actions, data.actions[start:stop])
+
+
+@pytest.mark.parametrize("name", ["pre-phone-lift-blue", "pre-marble-cup-red"])
+def test_lift_demos_record_the_expert_holding_the_object_aloft(name):
+    """Lift demos go on `demo_tail_steps` steps past the success step (the object carried clear of LIFT_HEIGHT);
+    cup demos end on the success step."""
+    import tasks
+    from tasks.objects import LIFT_HEIGHT
+
+    task = tasks.make(name, image_size=16)
+    try:
+        tail = type(task).demo_tail_steps
+        assert tail == (8 if "lift" in name else 0)
+        full = collect.rollout_expert(task, 3)
+        aloft = task.objects["target"].pos(task.data)[2]
+        task.demo_tail_steps = 0
+        cut = collect.rollout_expert(task, 3)
+    finally:
+        task.close()
+    assert full.success and cut.success
+    assert len(full.actions) == len(cut.actions) + tail
+    np.testing.assert_array_equal(full.actions[:len(cut.actions)], cut.actions)  # the same episode, longer
+    if tail:
+        assert aloft > LIFT_HEIGHT + 0.02, f"target centre {aloft:.3f} m after the tail, lift height {LIFT_HEIGHT:.3f}"

@@ -58,6 +58,7 @@ def rollout_expert(task: Any, seed: int) -> Episode:
     expert = task.expert(np.random.default_rng([EXPERT_STREAM, seed]))
     keys, dim = list(task.sensor_specs), task.action_spec.dim
     observations, actions = [], []
+    success, tail = False, getattr(task, "demo_tail_steps", 0)
     for _ in range(task.max_steps):
         action = np.asarray(expert.act(task), dtype=np.float32)
         if action.shape != (dim,):
@@ -65,9 +66,15 @@ def rollout_expert(task: Any, seed: int) -> Episode:
         observations.append({k: np.array(obs[k]) for k in keys})  # copy: a task may reuse its buffers
         actions.append(action)
         obs, _, terminated, truncated, info = task.step(action)
-        if terminated or truncated:
-            break
-    return Episode(observations, np.stack(actions), bool(info.get("success", False)), str(task.instruction), seed)
+        if success:  # recording the task's tail after the success step
+            tail -= 1
+            if tail <= 0:
+                break
+        elif terminated or truncated:
+            success = bool(info.get("success", False))
+            if not success or tail <= 0:
+                break
+    return Episode(observations, np.stack(actions), success, str(task.instruction), seed)
 
 
 def expert_episodes(task: Any, episodes: int, seed: int, only_success: bool, max_attempts: int,
