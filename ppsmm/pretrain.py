@@ -5,6 +5,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Sequence
@@ -24,6 +25,17 @@ BASE_KEYS = ("rgb/front", "rgb/wrist", "state/ee")  # the base never sees depth,
 # ~4M parameters: several times a proxy, and ~170 ms a batch of 64 on 2 cores (DESIGN.md section 5).
 BASE_POLICY = PolicyConfig(encoders={"rgb": "rgb", "state": "state"}, keys=BASE_KEYS, token_dim=256,
                            expert=ExpertConfig(width=256, depth=4, heads=8), use_instruction=True)
+
+
+def base_config(width: int, depth: int) -> PolicyConfig:
+    """The base's architecture at another size (the size axis of the model card's "what limits the base")."""
+    heads = BASE_POLICY.expert.heads
+    if width <= 0 or width % heads:
+        raise SpecError(f"base width: expected a positive multiple of {heads} (the attention heads), got {width}")
+    if depth <= 0:
+        raise SpecError(f"base depth: expected a positive number of expert layers, got {depth}")
+    expert = dataclasses.replace(BASE_POLICY.expert, width=width, depth=depth)
+    return dataclasses.replace(BASE_POLICY, token_dim=width, expert=expert)
 
 
 class SuiteData:

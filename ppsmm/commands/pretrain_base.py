@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import json
 import multiprocessing
 import shlex
 import shutil
@@ -11,9 +12,10 @@ from pathlib import Path
 
 import torch
 
-from ppsmm.checkpoint import read_json, write_json
+from ppsmm.checkpoint import CheckpointError, read_json, write_json
+from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.policy_io import save_policy
-from ppsmm.pretrain import load_suite, train_base
+from ppsmm.pretrain import BASE_POLICY, base_config, load_suite, train_base
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import git_commit
 
@@ -28,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--lr", type=float, default=3e-4)
     parser.add_argument("--workers", type=int, default=2, help="parallel collection processes")
     parser.add_argument("--tasks", default=None, help="comma-separated suite tasks (default: all pre-* tasks)")
+    parser.add_argument("--width", type=int, default=BASE_POLICY.token_dim,
+                        help="token and action-expert width (a multiple of the 8 heads)")
+    parser.add_argument("--depth", type=int, default=BASE_POLICY.expert.depth, help="action-expert layers")
     parser.add_argument("--eval-episodes", type=int, default=0,
                         help="then evaluate the base on every suite task, Marble and Phone and write MODEL_CARD.md")
 
@@ -61,12 +66,13 @@ def run(args: argparse.Namespace) -> int:
     names = args.tasks.split(",") if args.tasks else list(tasks.PRETRAIN_TASKS)
     for n in names:
         tasks.TASKS.get(n)
+    config = base_config(args.width, args.depth)  # checked before any collection starts
     card = args.out / "model" / "pretrain.json"
-    if card.exists() and read_json(card)["steps"] == args.steps:
+    if card.exists() and read_json(card)["steps"] == args.steps and _same_architecture(args.out, config):
         # Already trained and exported: skip decoding the suite's frames (about 10 min for 8 x 400 episodes).
         meta = read_json(card)
     else:
-        meta = _train_and_export(args, names)
+        meta = _train_and_export(args, names, config)
     if args.eval_episodes:
         from ppsmm.model_card import evaluate_base, measure_latency, write_card
         results = evaluate_base(args.out / "model", names + ["marble", "phone"], args.eval_episodes)
@@ -76,12 +82,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_and_export(args: argparse.Namespace, names: list[str]) -> dict:
+def _same_architecture(work: Path, config: PolicyConfig) -> bool:
+    """Whether the exported base was built with `config` (compared in the JSON form `config.json` keeps)."""
+    return read_json(work / "model" / "config.json")["policy"] == json.loads(json.dumps(config.to_dict()))
+
+
+def _train_and_export(args: argparse.Namespace, names: list[str], config: PolicyConfig) -> dict:
     """Collect the suite (skipping finished tasks), train (resuming), export in bf16; returns pretrain.json."""
     collect_suite(args.out / "data", names, args.episodes_per_task, args.workers)
     suite = load_suite(args.out / "data", names)
     cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=500, checkpoint_every=200)
-    policy, normalizer, progress = train_base(suite, args.out / "train", cfg)
+    try:
+        policy, normalizer, progress = train_base(suite, args.out / "train", cfg, config)
+    except CheckpointError as err:
+        raise CheckpointError(f"{err}\n  {args.out / 'train'} holds a run of another --width/--depth; "
+                              "use another --out, or delete train/ to start over") from err
     meta = {"command": shlex.join(["ppsmm", *sys.argv[1:]]), "commit": git_commit(), "tasks": names,
             "episodes_per_task": args.episodes_per_task, "frames": suite.num_frames, "steps": cfg.steps,
             "batch_size": cfg.batch_size, "train_seconds": progress["seconds"], "final_loss": progress["final_loss"],
