@@ -50,16 +50,17 @@ def outcome_summary(result: dict) -> str:
 
 def write_card(model_dir: Path, results: dict[str, dict], latency: dict) -> Path:
     meta = read_json(model_dir / "pretrain.json")
+    expert = read_json(model_dir / "config.json")["policy"]["expert"]
     write_json(model_dir / "base_eval.json", {"success": {k: {f: v[f] for f in ("success_rate", "ci95",
                                                                                  "episodes", "seed_start")}
                                                           for k, v in results.items()}, "latency": latency})
     rows = "\n".join(f"| {name} | {100 * r['success_rate']:.0f}% | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f}%"
                      f" | {r['episodes']} | {outcome_summary(r)} |" for name, r in results.items())
     lat = "\n".join(f"| {b.replace('batch_', '')} | {v['p50_ms']:.1f} | {v['p99_ms']:.1f} |" for b, v in latency.items())
-    text = f"""# Model card: the shipped ppsmm base
+    text = f"""# Model card: a ppsmm base
 
 A small RGB-only flow-matching VLA: two GroupNorm conv encoders (`rgb/front`, `rgb/wrist`, 64 px), a state MLP,
-a frozen MiniLM instruction token and a 4-layer, 256-wide transformer action expert predicting the velocity of a
+a frozen MiniLM instruction token and a {expert['depth']}-layer, {expert['width']}-wide transformer action expert predicting the velocity of a
 15-step chunk of (dx, dy, dz, grip) actions; {meta['parameters'] / 1e6:.2f}M parameters, stored in bf16.
 It never sees depth, point clouds or audio.
 

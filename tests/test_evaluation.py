@@ -70,9 +70,10 @@ def test_model_card_lists_success_and_how_episodes_ended(tmp_path):
     write_json(tmp_path / "pretrain.json", {"command": "ppsmm pretrain-base --out w", "commit": "abc", "tasks": ["t"],
                                             "episodes_per_task": 4, "frames": 100, "steps": 10, "batch_size": 8,
                                             "train_seconds": 60.0, "final_loss": 0.5, "parameters": 4_000_000})
+    write_json(tmp_path / "config.json", {"policy": {"expert": {"depth": 8, "width": 256}}})
     card = write_card(tmp_path, {"pre-block-lift-green": result}, {"batch_1": {"p50_ms": 40.0, "p99_ms": 48.0}})
     text = card.read_text()
     assert "| pre-block-lift-green | 50% | 19-81% | 6 | success 3, nothing lifted 2, failure 1 |" in text
-    assert "| 1 | 40.0 | 48.0 |" in text and "4.00M parameters" in text
+    assert "| 1 | 40.0 | 48.0 |" in text and "4.00M parameters" in text and "8-layer, 256-wide" in text
     saved = json.loads((tmp_path / "base_eval.json").read_text())
     assert saved["success"]["pre-block-lift-green"]["success_rate"] == 0.5
