@@ -77,3 +77,29 @@ def test_model_card_lists_success_and_how_episodes_ended(tmp_path):
     assert "| 1 | 40.0 | 48.0 |" in text and "4.00M parameters" in text and "8-layer, 256-wide" in text
     saved = json.loads((tmp_path / "base_eval.json").read_text())
     assert saved["success"]["pre-block-lift-green"]["success_rate"] == 0.5
+
+
+def test_base_comparison_figure_reads_only_base_evaluations(tmp_path, capsys):
+    from ppsmm.checkpoint import write_json
+    from ppsmm.report.bases import main as compare
+
+    for run, k in (("a", 1), ("b", 3)):
+        folder = tmp_path / run
+        for task in ("phone", "pre-phone-lift-blue"):
+            rows = [{"seed": 1000 + i, "success": i < k, "steps": 40} for i in range(4)]
+            write_json(folder / f"{task}.json", {**summarize(rows, task=task, seed_start=1000), "method": "base"})
+        write_json(folder / "pps.json", {**summarize(rows, task="phone", seed_start=1000), "method": "pps"})
+        write_json(folder / "pretrain.json", {"steps": 3})
+    out = tmp_path / "fig.png"
+    assert compare(["--run", f"a={tmp_path / 'a'}", "--run", f"b={tmp_path / 'b'}", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "a: pre-phone-lift-blue 25%, phone 25%" in printed and "b: pre-phone-lift-blue 75%, phone 75%" in printed
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(SystemExit) as bad:
+        compare(["--run", "no-equals-sign", "--out", str(out)])
+    assert bad.value.code == 2 and "expected NAME=PATH" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(SystemExit):
+        compare(["--run", f"e={empty}", "--out", str(out)])
+    assert "found none" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""Matplotlib figures for results: success bars with Wilson intervals, curves over gamma."""
+"""Matplotlib figures for results: success bars with Wilson intervals, grouped bars, curves over gamma."""
 from __future__ import annotations
 
 import textwrap
@@ -41,6 +41,34 @@ def curve(xs: Sequence[float], results: Sequence[dict], xlabel: str, title: str,
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def grouped_success_bars(groups: dict[str, dict[str, dict]], title: str, out: Path,
+                         target: float | None = None) -> None:
+    """Bars per category (e.g. task), one colour per group (e.g. base run), each with its 95% interval.
+
+    `groups`: group name -> category -> result dict (`success_rate`, `ci95`); a category a group lacks is left out.
+    `target`: a success rate in [0, 1] drawn as a dashed line.
+    """
+    categories = list(dict.fromkeys(c for results in groups.values() for c in results))
+    width = 0.8 / len(groups)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + 0.9 * len(categories)), 3.8))
+    for g, (name, results) in enumerate(groups.items()):
+        xs = [i - 0.4 + width * (g + 0.5) for i, c in enumerate(categories) if c in results]
+        rs = [results[c] for c in categories if c in results]
+        rates = [100 * r["success_rate"] for r in rs]
+        err = [[100 * (r["success_rate"] - r["ci95"][0]) for r in rs], [100 * (r["ci95"][1] - r["success_rate"]) for r in rs]]
+        ax.bar(xs, rates, width, yerr=err, capsize=2, label=name, error_kw={"elinewidth": 0.8})
+    if target is not None:
+        ax.axhline(100 * target, color="k", lw=0.8, ls="--")
+    ax.set_xticks(range(len(categories)), [c.removeprefix("pre-") for c in categories], rotation=30, ha="right")
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success rate (%)")
+    ax.set_title(textwrap.fill(title, 90), fontsize=9)
+    ax.legend(fontsize=7, ncol=len(groups), loc="upper center", bbox_to_anchor=(0.5, -0.42))
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
