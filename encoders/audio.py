@@ -62,14 +62,22 @@ def log_mel(waveform: torch.Tensor, sample_rate: int = 16000, n_fft: int = 400, 
     return power_to_normalized_db(mel_spectrogram(waveform, sample_rate, n_fft, hop_length, n_mels, f_min, f_max))
 
 
-def _conv_net(in_channels: int, out_dim: int) -> nn.Sequential:
-    # GroupNorm keeps samples independent of their batch; pooling to a 4 x 2 (mel x time) grid keeps coarse
-    # frequency structure (which tone) while forgetting exact timing within the 0.2 s window.
-    def block(c_in: int, c_out: int, stride: int) -> list[nn.Module]:
-        return [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.GroupNorm(8, c_out), nn.ReLU()]
+def _conv_block(c_in: int, c_out: int, stride: int) -> list[nn.Module]:
+    # GroupNorm keeps samples independent of their batch.
+    return [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.GroupNorm(8, c_out), nn.ReLU()]
 
-    return nn.Sequential(*block(in_channels, 32, 1), *block(32, 64, 2), *block(64, 128, 2),
-                         nn.AdaptiveAvgPool2d((4, 2)), nn.Flatten(), nn.Linear(128 * 4 * 2, out_dim))
+
+def _conv_trunk(in_channels: int) -> list[nn.Module]:
+    """Layers `(B, C, mel, frames)` -> `(B, 128, mel / 4, frames / 4)` (a flat list, so the pooled net keeps the
+    parameter names of earlier checkpoints)."""
+    return [*_conv_block(in_channels, 32, 1), *_conv_block(32, 64, 2), *_conv_block(64, 128, 2)]
+
+
+def _conv_net(in_channels: int, out_dim: int) -> nn.Sequential:
+    # Pooling to a 4 x 2 (mel x time) grid keeps coarse frequency structure (which tone) while forgetting exact
+    # timing within the window.
+    return nn.Sequential(*_conv_trunk(in_channels), nn.AdaptiveAvgPool2d((4, 2)), nn.Flatten(),
+                         nn.Linear(128 * 4 * 2, out_dim))
 
 
 @ENCODERS.register("audio")
@@ -83,13 +91,18 @@ class AudioEncoder(SensorEncoder):
             hop, 64 mel bands up to Nyquist).
         ild: add M - 1 inter-microphone level-difference channels (log-mel of mic m minus mic 0); None -> on when
             M >= 2. The level difference tells the direction of a sound (DESIGN.md section 2, Phone).
+        tokens: False -> one pooled `(B, out_dim)` feature; True -> a `token_grid[0] x token_grid[1]`
+            (mel x time) grid of tokens `(B, T, out_dim)` with learned position embeddings, as the authors' audio
+            CNN keeps a grid over frequency and time for the transformer to attend to.
+        token_grid: (mel cells, time cells) of the token grid.
     """
 
     input_dtypes: ClassVar[tuple[torch.dtype, ...]] = (torch.float32,)
 
     def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128, sample_rate: int = 16000,
                  n_fft: int = 400, hop_length: int = 160, n_mels: int = 64, f_min: float = 0.0,
-                 f_max: float | None = None, ild: bool | None = None):
+                 f_max: float | None = None, ild: bool | None = None, tokens: bool = False,
+                 token_grid: tuple[int, int] = (8, 4)):
         super().__init__(input_shape, out_dim)
         name = type(self).__name__
         require(len(self.input_shape) == 2, name, "input_shape", "(M, T)", self.input_shape)
@@ -101,7 +114,19 @@ class AudioEncoder(SensorEncoder):
         self.sample_rate, self.hop_length, self.n_mels = int(sample_rate), int(hop_length), int(n_mels)
         self.mel = make_mel_transform(sample_rate, n_fft, hop_length, n_mels, f_min, f_max)
         channels = mics + (mics - 1 if self.ild else 0)
-        self.net = _conv_net(channels, self.out_dim)
+        self.tokens, self.token_grid = bool(tokens), (int(token_grid[0]), int(token_grid[1]))
+        if self.tokens:
+            cells = self.token_grid[0] * self.token_grid[1]
+            self.net = nn.Sequential(*_conv_trunk(channels), nn.AdaptiveAvgPool2d(self.token_grid))
+            self.proj = nn.Linear(128, self.out_dim)
+            self.pos_embedding = nn.Parameter(0.02 * torch.randn(cells, self.out_dim))
+        else:
+            self.net = _conv_net(channels, self.out_dim)
+
+    def output_shape(self, input_shape: tuple[int, ...] | None = None) -> tuple[int, ...]:
+        if self.tokens:
+            return (self.token_grid[0] * self.token_grid[1], self.out_dim)
+        return (self.out_dim,)
 
     def frames(self) -> int:
         """Number of spectrogram frames for this encoder's window: `1 + T // hop_length` (centred STFT)."""
@@ -119,9 +144,13 @@ class AudioEncoder(SensorEncoder):
         return torch.cat(channels, dim=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """`(B, M, T)` float32 -> `(B, out_dim)`."""
+        """`(B, M, T)` float32 -> `(B, out_dim)`, or tokens `(B, mel cells * time cells, out_dim)`."""
         self.check_input(x, "audio")
-        return self.net(self.spectrogram_channels(x))
+        features = self.net(self.spectrogram_channels(x))
+        if not self.tokens:
+            return features
+        grid = features.flatten(2).transpose(1, 2)  # (B, cells, 128), mel-major
+        return self.proj(grid) + self.pos_embedding
 
     @classmethod
     def example_input_shape(cls) -> tuple[int, ...]:

@@ -17,6 +17,9 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 # (out_channels, kernel, stride, padding) per conv layer: 64x64 -> 32 -> 16 -> 8 -> 8 feature map.
 CONV_LAYERS = ((32, 5, 2, 2), (64, 3, 2, 1), (128, 3, 2, 1), (128, 3, 1, 1))
+# A permuted NHWC frame is a channels-last view; copying it to plain NCHW first makes the conv + GroupNorm stack
+# faster on CPU (same values; measured by `python -m ppsmm.benchmarks.train_step`). A flag so the benchmark compares.
+CONTIGUOUS_NCHW = True
 
 
 def _conv_block(c_in: int, c_out: int, kernel: int, stride: int, padding: int, groups: int) -> nn.Sequential:
@@ -99,6 +102,8 @@ class RGBEncoder(SensorEncoder):
         """`(B, H, W, 3)` uint8 -> `(B, out_dim)` or `(B, token_grid**2, out_dim)`."""
         self.check_input(x, "rgb")
         image = x.permute(0, 3, 1, 2).float().div(255.0)
+        if CONTIGUOUS_NCHW:
+            image = image.contiguous()
         features = self.backbone((image - self.mean) / self.std)  # (B, C, h, w)
         if self.tokens:
             grid = self.pool(features).flatten(2).transpose(1, 2)  # (B, T, C)

@@ -4,10 +4,10 @@ from __future__ import annotations
 from typing import ClassVar
 
 import torch
-from torch import nn
 
 from encoders._common import require, seeded_generator
 from ppsmm.encoder import SensorEncoder
+from ppsmm.layers import mlp
 from ppsmm.registry import ENCODERS
 
 
@@ -33,12 +33,7 @@ class StateEncoder(SensorEncoder):
         require(len(self.input_shape) == 1 and self.input_shape[0] >= 1, name, "input_shape", "(D,) with D >= 1",
                 self.input_shape)
         require(layers >= 1, name, "layers", ">= 1", layers)
-        blocks: list[nn.Module] = []
-        width = self.input_shape[0]
-        for _ in range(layers):
-            blocks += [nn.Linear(width, hidden_dim), nn.LayerNorm(hidden_dim), nn.ReLU()]
-            width = hidden_dim
-        self.net = nn.Sequential(*blocks, nn.Linear(width, self.out_dim))
+        self.net = mlp(self.input_shape[0], hidden_dim, layers, self.out_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """`(B, D)` float32 -> `(B, out_dim)`."""

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -14,11 +14,22 @@ class CheckpointError(ValueError):
     """A missing, truncated or corrupted checkpoint; the message names the file."""
 
 
+def _create_temporary(path: Path) -> tuple[int, Path]:
+    """A new hidden file beside `path`, opened for writing. Unlike `mkstemp` (always 0600) it is created with mode
+    0666 so the kernel applies the umask: the result has the permissions any other file the user writes gets."""
+    while True:
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), tmp
+        except FileExistsError:
+            continue
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write to a temporary file beside `path`, fsync, then rename: a crash never leaves a half-written file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = _create_temporary(path)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -44,15 +55,31 @@ def read_json(path: Path) -> Any:
         raise CheckpointError(f"{path}: not valid JSON ({err})") from err
 
 
-def save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], dtype: torch.dtype | None = None) -> None:
-    """Save a flat tensor dict as safetensors (optionally casting floating tensors to `dtype`, e.g. bf16)."""
+def save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], dtype: torch.dtype | None = None,
+                 metadata: Mapping[str, str] | None = None) -> None:
+    """Save a flat tensor dict as safetensors (optionally casting floating tensors to `dtype`, e.g. bf16), with
+    optional string `metadata` in the file's header (e.g. the training step it holds)."""
     from safetensors.torch import save
 
     out = {}
     for name, t in tensors.items():
         t = t.detach().cpu()
         out[name] = (t.to(dtype) if dtype is not None and t.is_floating_point() else t).contiguous()
-    atomic_write_bytes(Path(path), save(out))
+    atomic_write_bytes(Path(path), save(out, metadata=dict(metadata) if metadata else None))
+
+
+def tensor_metadata(path: Path) -> dict[str, str]:
+    """The string metadata in a safetensors header (`{}` if none), read without loading the tensors."""
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            size = int.from_bytes(f.read(8), "little")
+            header = json.loads(f.read(size)) if 0 < size <= 100_000_000 else None
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"{path}: not a valid safetensors file (truncated or corrupted?): {err}") from err
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{path}: not a valid safetensors file (truncated or corrupted?)")
+    return dict(header.get("__metadata__") or {})
 
 
 def load_tensors(path: Path) -> dict[str, torch.Tensor]:

@@ -7,6 +7,7 @@ import importlib
 import os
 import re
 import sys
+import traceback
 from typing import NoReturn
 
 from ppsmm.registry import RegistryError
@@ -19,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "encoders": ("listing", "list registered sensor encoders"),
     "methods": ("listing", "list registered methods"),
     "collect": ("collect", "run a task's scripted expert and write a LeRobotDataset"),
+    "convert": ("convert", "rewrite a dataset of the previous layout with lerobot's feature names"),
     "train": ("train", "train a method (PPS, ablations, baselines) on demos; resumable"),
     "eval": ("eval", "evaluate a trained run or the base alone on fixed seeds"),
     "pretrain-base": ("pretrain_base", "pretrain a base like the shipped one: collect the suite, train, export"),
@@ -57,12 +59,18 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
                        help="import a user module (registering encoders/tasks/methods) before anything is built")
+        p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
         _module(module).add_arguments(p, name)
     return parser
 
 
 def _module(module: str):
     return importlib.import_module(f"ppsmm.commands.{module}")
+
+
+# Errors a user can cause (a bad argument, file, plugin or configuration): one line and exit code 2, never a
+# traceback (unless --debug). Anything else is a bug and keeps its traceback.
+USER_ERRORS = (RegistryError, SpecError, CommandError, ValueError, OSError, ImportError)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,13 +80,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    from ppsmm.plugins import PluginError, load_builtins, load_plugins
+    from ppsmm.plugins import load_builtins, load_entry_points, load_plugins
 
     try:
         load_builtins()
+        load_entry_points()
         load_plugins(args.plugin)
         return int(_module(COMMANDS[args.command][0]).run(args) or 0)
-    except (RegistryError, SpecError, PluginError, CommandError, FileExistsError, FileNotFoundError, ValueError) as err:
+    except USER_ERRORS as err:
+        if args.debug:
+            traceback.print_exc()
         print(f"ppsmm {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,32 +1,39 @@
 """Demonstrations on disk as a lerobot `LeRobotDataset`, and in memory as `DemoData` (DESIGN.md sec. 3, 5).
 
-On disk: one lerobot feature per sensor stream, named `observation.<modality>.<name>` (lerobot forbids '/' in
-feature names), RGB as image features (lossless PNG frames), `action` float32 (A,), the instruction as each
-frame's `task`. A sidecar `ppsmm.json` at the dataset root maps feature names back to `modality/name` keys and
-holds the sensor specs, per-episode seeds and success, and whatever the writer adds (task name, collect command).
+On disk: one lerobot feature per sensor stream, named by lerobot's conventions (`observation.images.front`,
+`observation.state`, `observation.audio.mics`; the mapping and what lerobot makes of each: `dataset_layout`),
+cameras as image features (lossless PNG frames), `action` float32 (A,), the instruction as each frame's `task`.
+A sidecar `ppsmm.json` at the dataset root maps feature names back to `modality/name` keys and holds the layout
+version, the sensor specs, per-episode seeds and success, and whatever the writer adds (task name, collect command).
+A dataset of the previous layout is read as it is (its sidecar names its features) with a warning; `convert_dataset`
+(`ppsmm convert`) rewrites it for lerobot's tools.
 
 In memory: lerobot's per-frame reads with `delta_timestamps` cost 14-33 ms a frame (DESIGN.md sec. 5), so
-`load_dataset` reads every column once into numpy and cuts action chunks itself.
+`load_dataset` reads every column once into numpy and cuts action chunks itself, strictly from local files (never
+the Hub). Which directories `overwrite` may replace, staging folders and the strict reading: `dataset_files`.
 
 lerobot is imported inside functions only, so the training core runs where only torch exists.
 """
 from __future__ import annotations
 
-import contextlib
 import json
+import os
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-from ppsmm.specs import SensorSpec, SpecError, modality_of
+from ppsmm.dataset_files import (SIDECAR, check_replaceable, clean_staging, hub_offline, quiet_datasets,
+                                 read_columns, read_json, staging_prefix)
+from ppsmm.dataset_layout import (ACTION, LAYOUT_VERSION, PREVIOUS_LAYOUTS, check_sidecar_names, feature_name,
+                                  lerobot_features)
+from ppsmm.specs import SensorSpec, SpecError
 
-SIDECAR = "ppsmm.json"
-SIDECAR_VERSION = 1
-ACTION = "action"
+SIDECAR_VERSION = LAYOUT_VERSION
 
 
 @dataclass
@@ -46,31 +53,6 @@ class Episode:
     success: bool
     instruction: str
     seed: int | None = None
-
-
-def feature_name(key: str) -> str:
-    """`"rgb/front" -> "observation.rgb.front"`."""
-    modality_of(key)  # raises on a key without a slash
-    return "observation." + key.replace("/", ".")
-
-
-def _is_image(spec: SensorSpec) -> bool:
-    return spec.modality == "rgb" and spec.dtype == "uint8" and len(spec.shape) == 3 and spec.shape[-1] == 3
-
-
-def lerobot_features(sensor_specs: dict[str, SensorSpec], action_dim: int) -> dict[str, dict[str, Any]]:
-    """The lerobot `features` dict of a task: RGB as `image`, every other stream as a numeric array."""
-    features: dict[str, dict[str, Any]] = {}
-    for key, spec in sensor_specs.items():
-        if np.dtype(spec.dtype).kind not in "biuf":
-            raise SpecError(f"sensor {key!r}: dtype must be numeric to store it, got {spec.dtype!r}")
-        if _is_image(spec):
-            features[feature_name(key)] = {"dtype": "image", "shape": spec.shape,
-                                           "names": ["height", "width", "channel"]}
-        else:
-            features[feature_name(key)] = {"dtype": spec.dtype, "shape": spec.shape, "names": None}
-    features[ACTION] = {"dtype": "float32", "shape": (action_dim,), "names": None}
-    return features
 
 
 def _check_frame(obs: dict[str, np.ndarray], specs: dict[str, SensorSpec], where: str) -> None:
@@ -100,38 +82,29 @@ def _episode_frames(ep: Episode, number: int, specs: dict[str, SensorSpec], acti
         yield frame
 
 
-@contextlib.contextmanager
-def _quiet_datasets() -> Iterator[None]:
-    """lerobot prints a `datasets` progress bar per saved episode; collect shows its own (tqdm) bar."""
-    import datasets
-
-    was_enabled = datasets.is_progress_bar_enabled()
-    datasets.disable_progress_bars()
-    try:
-        yield
-    finally:
-        if was_enabled:
-            datasets.enable_progress_bars()
-
-
 def write_dataset(root: Path, repo_id: str, fps: int, sensor_specs: dict[str, SensorSpec], action_dim: int,
                   episodes: Iterable[Episode], overwrite: bool = False, meta: dict[str, Any] | None = None) -> Path:
     """Write `episodes` as a LeRobotDataset at `root` (offline), plus the `ppsmm.json` sidecar.
 
-    Atomic: everything goes to a hidden temporary sibling of `root`, renamed into place at the end, so a
-    collection that is killed or raises leaves `root` as it was (absent, or the old dataset).
+    Atomic: everything goes to a hidden staging sibling of `root`, renamed into place at the end, so a
+    collection that is killed or raises leaves `root` as it was (absent, or the old dataset); the staging
+    folders of killed writers are removed first.
 
     Args:
+        overwrite: replace an existing `root`, only if ppsmm wrote it (see `check_replaceable`).
         meta: extra JSON-serialisable sidecar entries (e.g. `task`, `collect_command`).
     Returns:
         `root`.
     """
     root = Path(root)
-    if root.exists() and not overwrite:
-        raise FileExistsError(f"dataset directory {root} already exists; pass overwrite=True (--overwrite) "
-                              "to replace it")
+    clean_staging(root)
+    if root.exists():
+        if not overwrite:
+            raise FileExistsError(f"dataset directory {root} already exists; pass overwrite=True (--overwrite) "
+                                  "to replace it")
+        check_replaceable(root)
     root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
+    staging = Path(tempfile.mkdtemp(prefix=f"{staging_prefix(root)}{os.getpid()}-", dir=root.parent))
     try:
         summary = _write_lerobot(staging / "dataset", repo_id, fps, sensor_specs, action_dim, episodes)
         sidecar = {"version": SIDECAR_VERSION, "repo_id": repo_id, "fps": fps, "action_dim": action_dim,
@@ -149,7 +122,7 @@ def _write_lerobot(path: Path, repo_id: str, fps: int, specs: dict[str, SensorSp
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     summary: dict[str, list] = {"episodes": []}
-    with _quiet_datasets():
+    with quiet_datasets():
         dataset = LeRobotDataset.create(repo_id, fps, root=path, features=lerobot_features(specs, action_dim),
                                         use_videos=False)
         try:
@@ -173,31 +146,91 @@ def _write_lerobot(path: Path, repo_id: str, fps: int, specs: dict[str, SensorSp
 def _swap_into_place(staging: Path, root: Path) -> None:
     """Rename `staging/dataset` to `root`; an old `root` is moved into `staging` first (deleted with it)."""
     if root.exists():
+        check_replaceable(root)  # again: the directory may have changed during the collection
         root.rename(staging / "old")
     (staging / "dataset").rename(root)
 
 
 def load_dataset(root: Path) -> "DemoData":
-    """Read a dataset written by `write_dataset` fully into memory, offline. Raises FileNotFoundError if absent."""
+    """Read a dataset written by `write_dataset` (this layout or a previous one) fully into memory, strictly from
+    local files. A previous layout is read as it is, with an `OldLayoutWarning` that says how to convert it.
+
+    Raises:
+        FileNotFoundError: `root`, its sidecar, `meta/info.json`, episode metadata or a data file is missing.
+        ValueError: one of those files is truncated or corrupted (the message names it).
+    """
     root = Path(root)
-    sidecar_path = root / SIDECAR
-    if not sidecar_path.is_file():
+    sidecar = read_sidecar(root)
+    if sidecar["version"] != SIDECAR_VERSION:
+        warnings.warn(OldLayoutWarning(
+            f"{root} uses the previous feature names (layout {sidecar['version']}); ppsmm reads it, but lerobot's "
+            f"tools will not find its cameras or robot state: rewrite it with `ppsmm convert --data {root}`"),
+            stacklevel=2)
+    with hub_offline():
+        return DemoData.from_columns(read_columns(root), sidecar)
+
+
+def read_sidecar(root: Path) -> dict[str, Any]:
+    """A dataset's `ppsmm.json`, checked: a known layout version whose feature names match that layout."""
+    path = Path(root) / SIDECAR
+    if not path.is_file():
         raise FileNotFoundError(f"no ppsmm dataset at {root} (missing {SIDECAR}); create one with `ppsmm collect`")
-    sidecar = json.loads(sidecar_path.read_text())
-    if sidecar.get("version") != SIDECAR_VERSION:
-        raise ValueError(f"{sidecar_path}: version must be {SIDECAR_VERSION}, got {sidecar.get('version')!r}")
-    return DemoData.from_columns(_read_columns(root, sidecar["repo_id"]), sidecar)
+    sidecar = read_json(path)
+    version = sidecar.get("version")
+    if version not in (SIDECAR_VERSION, *PREVIOUS_LAYOUTS):
+        raise ValueError(f"{path}: version must be one of {[*PREVIOUS_LAYOUTS, SIDECAR_VERSION]}, got "
+                         f"{version!r} (written by a newer ppsmm?)")
+    if not isinstance(sidecar.get("features"), dict):
+        raise ValueError(f"damaged dataset: {path} lacks its 'features' map")
+    check_sidecar_names(sidecar["features"], version, str(path))
+    return sidecar
 
 
-def _read_columns(root: Path, repo_id: str) -> dict[str, np.ndarray]:
-    """Every column of the dataset as one numpy array (N, *shape), rows in global frame order."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+class OldLayoutWarning(UserWarning):
+    """A dataset written with the previous feature names was loaded."""
 
-    dataset = LeRobotDataset(repo_id, root=root)
-    # numpy format decodes the PNG frames to (H, W, 3) uint8 and stacks fixed-shape arrays.
-    columns = dataset.hf_dataset.with_format("numpy")[:]
-    order = np.argsort(columns["index"], kind="stable")
-    return {k: np.asarray(v)[order] for k, v in columns.items() if k != "task"}
+
+# Sidecar entries `write_dataset` derives from its arguments and episodes; everything else is carried over.
+_DERIVED = frozenset({"version", "repo_id", "fps", "action_dim", "sensor_specs", "features", "episodes"})
+
+
+def convert_dataset(root: Path, out: Path | None = None) -> Path:
+    """Rewrite a dataset of a previous layout in the current one, at `out` or (by default) in place.
+
+    Frames, actions, episodes (seeds, success, instructions) and every other sidecar entry are kept; the sidecar
+    records `converted_from_layout`. Atomic like `write_dataset`: in place, the old dataset is replaced only once
+    the new one is complete. The new sidecar differs, so `provenance.data_fingerprint` does too: a run trained on
+    the old copy refuses the new one.
+
+    Raises:
+        ValueError: `root` already uses the current layout, or is damaged (the message names the file).
+        FileExistsError: `out` exists.
+    Returns:
+        the converted dataset's directory.
+    """
+    root = Path(root)
+    target = root if out is None else Path(out)
+    version = read_sidecar(root)["version"]
+    if version == SIDECAR_VERSION:
+        raise ValueError(f"{root} already uses the current layout ({SIDECAR_VERSION}); nothing to convert")
+    if out is not None:
+        clean_staging(target)
+        if target.exists():
+            raise FileExistsError(f"--out {target} already exists; choose a new directory")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", OldLayoutWarning)
+        data = load_dataset(root)
+    meta = {k: v for k, v in data.meta.items() if k not in _DERIVED}
+    return write_dataset(target, data.meta["repo_id"], data.fps, data.sensor_specs, data.action_dim,
+                         _episodes_of(data), overwrite=out is None, meta={**meta, "converted_from_layout": version})
+
+
+def _episodes_of(data: "DemoData") -> Iterator[Episode]:
+    keys = list(data.sensor_specs)
+    for number, (start, stop) in enumerate(data.episode_bounds):
+        seed = data.meta["episodes"][number]["seed"]
+        yield Episode([{k: data.obs[k][t] for k in keys} for t in range(start, stop)], data.actions[start:stop],
+                      bool(data.episode_success[number]), data.instructions[number], seed)
 
 
 class DemoData:

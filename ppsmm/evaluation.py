@@ -3,7 +3,7 @@ identical initial noise), chunks of H actions of which the first `execute_steps`
 so a killed evaluation resumes where it stopped."""
 from __future__ import annotations
 
-import json
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,8 +13,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ppsmm.checkpoint import write_json
+from ppsmm import provenance
+from ppsmm.checkpoint import read_json, write_json
+from ppsmm.episode_log import HOW, EpisodeLog
 from ppsmm.policies import ChunkPolicy
+from ppsmm.steering import check_strength
+from ppsmm.versioning import git_commit
+
+EVAL_FORMAT = 1  # the episode protocol (seeding, chunk noise, execution); bump it and older logs are refused
+MAX_EPISODES = 100_000  # beyond this the per-episode rows alone outgrow memory; split over --seed-start ranges
+MAX_SEED = 2**32 - 1  # environments are seeded through numpy, which takes 32-bit seeds
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -39,20 +47,6 @@ class EpisodeHooks:
 
     perturb_at: int | None = None
     on_frame: Callable[[int, int, dict], None] | None = None
-
-
-def _read_done(jsonl: Path | None) -> dict[int, dict]:
-    if jsonl is None or not jsonl.exists():
-        return {}
-    done = {}
-    for line in jsonl.read_text().splitlines():
-        if line.strip():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill: that episode is rerun
-            done[int(row["seed"])] = row
-    return done
 
 
 class InlinePool:
@@ -83,18 +77,17 @@ class InlinePool:
 
 
 def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequence[int], num_envs: int = 1,
-                 jsonl: Path | None = None, hooks: EpisodeHooks = EpisodeHooks(), desc: str = "eval") -> list[dict]:
+                 log: EpisodeLog | None = None, hooks: EpisodeHooks = EpisodeHooks(), desc: str = "eval") -> list[dict]:
     """Run one episode per seed on `num_envs` environments in lockstep: the policy is queried once for the batch of
     running episodes, then every environment steps its chunk (subprocess environments step in parallel).
 
     `envs` is an env factory (environments built here, in this process) or a pool with `submit/result/close` and
     `num_envs` (`tasks.vector.VectorTask`). Returns rows `{seed, success, steps, outcome}` in seed order (outcome: the task's label of how the episode
     ended); rows already in
-    `jsonl` are not rerun. Each episode depends only on its seed and the policy, not on the pool or its width.
+    `log` (validated against its key) are not rerun. Each episode depends only on its seed and the policy, not on the pool or its width.
     """
-    done = _read_done(jsonl)
+    done = log.read() if log is not None else {}
     todo = [s for s in seeds if s not in done]
-    sink = _open_sink(jsonl)
     pool = InlinePool(envs, min(num_envs, len(todo))) if callable(envs) else envs
     bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=desc, dynamic_ncols=True, leave=False)
     try:
@@ -110,28 +103,17 @@ def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequ
             for i in finished:
                 result = {k: slots[i][k] for k in ("seed", "success", "steps", "outcome")}
                 done[result["seed"]] = result
-                if sink is not None:
-                    sink.write(json.dumps(result) + "\n")
-                    sink.flush()
+                if log is not None:
+                    log.append(result)
                 bar.update(1)
                 slots[i] = None
     finally:
         bar.close()
         if callable(envs):
             pool.close()
-        if sink is not None:
-            sink.close()
+        if log is not None:
+            log.close()
     return [done[s] for s in seeds]
-
-
-def _open_sink(jsonl: Path | None):
-    if jsonl is None:
-        return None
-    jsonl.parent.mkdir(parents=True, exist_ok=True)
-    if jsonl.exists() and jsonl.stat().st_size and not jsonl.read_bytes().endswith(b"\n"):
-        with jsonl.open("a") as f:  # a line cut by a kill: close it so new rows start on their own line
-            f.write("\n")
-    return jsonl.open("a")
 
 
 def _reset_free(pool, slots: list[dict | None], queue: list[int]) -> None:
@@ -203,3 +185,85 @@ def summarize(rows: list[dict], **fields: Any) -> dict:
 
 def write_result(path: Path, result: dict) -> None:
     write_json(path, result)
+
+
+def _int_in(option: str, value: Any, lo: int, hi: int, hint: str = "") -> None:
+    if type(value) is not int or not lo <= value <= hi:
+        raise ValueError(f"{option}: expected an integer from {lo} to {hi}{hint}, got {value!r}")
+
+
+def check_request(episodes: int, seed_start: int, out: Path, num_envs: int = 1, perturb_at: int | None = None) -> None:
+    """Validate an evaluation request before any work or file: a one-line ValueError naming the option."""
+    _int_in("--episodes", episodes, 1, MAX_EPISODES, " (split larger evaluations over several --seed-start)")
+    _int_in("--seed-start", seed_start, 0, MAX_SEED - episodes + 1, f" for {episodes} episodes")
+    _int_in("--num-envs", num_envs, 1, 256)
+    if perturb_at is not None:
+        _int_in("--perturb-at", perturb_at, 0, 10**9)
+    for path in (Path(out), Path(out).with_suffix(".jsonl")):
+        if path.is_dir():
+            raise ValueError(f"--out {out}: expected a result file, got an existing directory {path}")
+
+
+def eval_key(task: str, method: str, gamma: float, task_overrides: dict | None = None, perturb_at: int | None = None,
+             run: str | None = None, base: str | None = None) -> dict[str, Any]:
+    """Everything an episode's outcome depends on besides its seed. The seeds themselves are not part of it: a
+    row stands for its seed, so a longer evaluation into the same file reuses the episodes already run."""
+    return {"format": EVAL_FORMAT, "task": task, "method": method, "gamma": float(gamma), "run": run, "base": base,
+            "task_overrides": dict(task_overrides or {}), "perturb_at": perturb_at}
+
+
+def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_start: int, out: Path, gamma: float,
+             num_envs: int = 4, task_overrides: dict | None = None, perturb_at: int | None = None,
+             on_frame: Callable[[int, int, dict], None] | None = None, *, run_fingerprint: str | None = None,
+             base_fingerprint: str | None = None, restart: bool = False, rerun_seeds: Sequence[int] = ()) -> dict:
+    """Run and write one evaluation of seeds `seed_start .. seed_start + episodes - 1`, resuming from `out` with
+    `.jsonl` when it holds episodes of the same key; returns the result dict (DESIGN.md section 4).
+
+    `restart` discards an earlier evaluation in `out`; `rerun_seeds` (e.g. recorded on video) are run again.
+    Another key's episodes in `out` raise KeyMismatch, a bad request ValueError, both before any work.
+    """
+    out = Path(out)
+    check_request(episodes, seed_start, out, num_envs, perturb_at)
+    gamma = check_strength(gamma)
+    if base_fingerprint is None:
+        base_fingerprint = provenance.base_fingerprint(getattr(policy, "base", None))
+    key = eval_key(task, method, gamma, task_overrides, perturb_at, run_fingerprint, base_fingerprint)
+    log = EpisodeLog(out.with_suffix(".jsonl"), key)
+    if restart:
+        discard(out)
+    log.read()  # refuses another key's log before any environment starts
+    _check_result_file(out, key)
+    log.forget(rerun_seeds)
+    seeds = list(range(seed_start, seed_start + episodes))
+    rows = _run(task, policy, seeds, num_envs, log, EpisodeHooks(perturb_at, on_frame), task_overrides or {})
+    result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
+                       task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=git_commit(), key=key,
+                       key_id=log.id, rows_ignored=log.ignored)
+    write_result(out, result)
+    return result
+
+
+def _run(task: str, policy: ChunkPolicy, seeds: list[int], num_envs: int, log: EpisodeLog, hooks: EpisodeHooks,
+         task_overrides: dict) -> list[dict]:
+    import tasks
+    from tasks.vector import VectorTask
+
+    desc = f"{task}/{log.key['method']}"
+    if num_envs > 1:  # subprocess environments: physics and rendering of E envs run in parallel
+        with VectorTask(task, task_overrides, min(num_envs, len(seeds))) as pool:
+            return run_episodes(pool, policy, seeds, pool.num_envs, log, hooks, desc=desc)
+    make_env = functools.partial(tasks.make, task, **task_overrides)
+    return run_episodes(make_env, policy, seeds, 1, log, hooks, desc=desc)
+
+
+def _check_result_file(out: Path, key: dict[str, Any]) -> None:
+    """A result JSON of another key is never overwritten (one from before keys, without `key`, may be)."""
+    old = read_json(out) if out.is_file() else None
+    if isinstance(old, dict) and isinstance(old.get("key"), dict):
+        provenance.require_same_key(f"{out}", old["key"], key, HOW)
+
+
+def discard(out: Path) -> None:
+    """Remove an evaluation's own files (`out` and `out.jsonl`), nothing else."""
+    Path(out).unlink(missing_ok=True)
+    Path(out).with_suffix(".jsonl").unlink(missing_ok=True)

@@ -7,7 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from ppsmm.bases.latency import chunk_times_ms
-from ppsmm.bases.local import LocalBase
+from ppsmm.bases.factory import make_base
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.evaluation import count_outcomes
 from ppsmm.policies import BaseAlone
@@ -18,9 +18,9 @@ EVAL_SEED_START = 1000  # the same seeds every method is evaluated on
 def evaluate_base(model_dir: Path, task_names: Sequence[str], episodes: int, num_envs: int = 8) -> dict[str, dict]:
     """Success of the base alone on each task (resumable per task through its JSONL)."""
     import tasks
-    from ppsmm.commands.eval import evaluate
+    from ppsmm.evaluation import evaluate
 
-    base = LocalBase(model_dir, bf16=True)
+    base = make_base(model_dir)
     results = {}
     for name in task_names:
         out = model_dir / "eval" / f"{name}.json"
@@ -34,7 +34,7 @@ def evaluate_base(model_dir: Path, task_names: Sequence[str], episodes: int, num
 
 def measure_latency(model_dir: Path, chunks: int = 20) -> dict[str, dict[str, float]]:
     """Chunk latency (1 encode + 10 denoising steps) at batch 1 and 100, bf16 autocast, p50/p99 in ms."""
-    base = LocalBase(model_dir, bf16=True)
+    base = make_base(model_dir)
     out = {}
     for batch in (1, 100):
         t = chunk_times_ms(base, batch, chunks)

@@ -58,5 +58,8 @@ def apply_all(sections: dict[str, Any], sets: Mapping[str, Any]) -> dict[str, An
         head, _, rest = path.partition(".")
         if head not in out or not rest:
             raise ValueError(f"--set {path}: expected '<section>.<key>=value' with section in {sorted(out)}")
-        out[head] = apply(out[head], rest, value, head)
+        try:
+            out[head] = apply(out[head], rest, value, head)
+        except ValueError as err:  # a config's own check (e.g. train.batch_size >= 1) names the key, not the option
+            raise ValueError(str(err) if str(err).startswith("--set") else f"--set {err}") from err
     return out

@@ -1,21 +1,16 @@
 """Chunk policies: every method, the base alone included, maps a batched observation and initial noise to a
-physical action chunk. This is the one interface evaluation sees (DESIGN.md section 3)."""
+physical action chunk. This is the one interface evaluation sees (DESIGN.md section 3); each method's own policy
+lives in its folder under `ppsmm/methods/`."""
 from __future__ import annotations
 
 import abc
-import contextlib
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 import torch
 
-from ppsmm import flow
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.fusion import to_tensors
-from ppsmm.models.flow_policy import FlowPolicy
-from ppsmm.pps.paired import PairedExpert, can_pair
-from ppsmm.steering import check_strength, steer_pair
-from ppsmm.specs import ActionSpec, SpecError, check_compatible
+from ppsmm.specs import ActionSpec
 
 Obs = Mapping[str, np.ndarray]
 
@@ -29,26 +24,8 @@ class ChunkPolicy(abc.ABC):
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray: ...
 
 
-def cpu_autocast(enabled: bool):
-    """bf16 autocast on CPU (DESIGN.md section 5: ~2.6x faster inference), or a no-op."""
-    return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
-
-
-def _reuse_last_call(fn: flow.VelocityFn) -> flow.VelocityFn:
-    """`fn` that answers a repeated call with the same `(x, k)` tensors from its last result."""
-    last: dict[str, tuple] = {}
-
-    def cached(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        hit = last.get("call")
-        if hit is None or hit[0] is not x or hit[1] is not k:
-            last["call"] = (x, k, fn(x, k))
-        return last["call"][2]
-
-    return cached
-
-
 class BaseAlone(ChunkPolicy):
-    """The frozen base with its own sampler."""
+    """The frozen base with its own sampler (the `base` method; also the reference every method is timed beside)."""
 
     def __init__(self, base: BasePolicy, instruction: str):
         self.base, self.instruction, self.action_spec = base, instruction, base.action_spec
@@ -56,89 +33,4 @@ class BaseAlone(ChunkPolicy):
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
         x = self.base.sample(obs, [self.instruction] * noise.shape[0], noise)
-        return self.base.to_physical(x).numpy()
-
-
-class ProxyAlone(ChunkPolicy):
-    """A proxy-architecture policy sampled on its own (Specialist), in the base's action representation."""
-
-    def __init__(self, policy: FlowPolicy, mean: np.ndarray, std: np.ndarray, bf16: bool = True):
-        self.policy, self.mean, self.std, self.bf16 = policy.eval(), mean, std, bf16
-        self.action_spec = policy.action_spec
-
-    @torch.no_grad()
-    def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
-        with cpu_autocast(self.bf16):
-            cond = self.policy.condition(to_tensors(obs, keys=self.policy.obs_encoder.keys))
-            x = flow.sample(lambda x, k: self.policy.velocity(x, k, cond).float(), noise,
-                            self.policy.schedule.denoising_steps)
-        return (x.numpy() * self.std + self.mean).astype(np.float32)
-
-
-class Steered(ChunkPolicy):
-    """PPS: `v_base + gamma (v_task - v_ref)` at every denoising step (paper Eq. 4, Alg. 2).
-
-    `reference=None` uses the base itself as the reference (the `pps-no-ref` ablation). Observations are encoded
-    once per chunk; the proxies' encoders run under bf16 autocast, and their two action experts run as one
-    batched call per denoising step (`PairedExpert`), in bf16 from `PAIRED_BF16_MIN_BATCH` up and in float32
-    below it, where bf16's casts cost more than they save. Velocities are returned as float32.
-    """
-
-    # Measured (2 threads, paired expert, 128 wide x 3 layers): batch 1 fp32 2.1 ms vs bf16 2.9 ms a step;
-    # batch 100 bf16 36 ms vs fp32 87 ms.
-    PAIRED_BF16_MIN_BATCH = 16
-
-    def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
-                 gamma: float, bf16: bool = True, paired: bool = True):
-        for name, proxy in (("task_proxy", task_proxy), ("reference_proxy", reference)):
-            if proxy is not None:  # assumption (A1): velocities are only addable in a shared representation
-                check_compatible("base", base.action_spec, base.schedule, name, proxy.action_spec, proxy.schedule)
-        self.base, self.instruction = base, instruction
-        self.task_proxy, self.reference = task_proxy.eval(), (reference.eval() if reference is not None else None)
-        self.gamma, self.bf16, self.action_spec = check_strength(gamma), bf16, base.action_spec
-        self._paired: dict[torch.dtype, PairedExpert] = {}
-        if paired and self.reference is not None and can_pair(self.task_proxy.expert, self.reference.expert):
-            for dtype in (torch.float32, torch.bfloat16):
-                self._paired[dtype] = PairedExpert(self.task_proxy.expert, self.reference.expert, dtype)
-
-    def _pair_fn(self, obs: Obs, base_fn):
-        keys = self.task_proxy.obs_encoder.keys
-        tensors = to_tensors(obs, keys=keys)
-        with cpu_autocast(self.bf16):
-            cond_task = self.task_proxy.condition(tensors)
-            cond_ref = self.reference.condition(tensors) if self.reference is not None else None
-        batch = cond_task.shape[0]
-        dtype = torch.bfloat16 if self.bf16 and batch >= self.PAIRED_BF16_MIN_BATCH else torch.float32
-        if dtype in self._paired:
-            expert, conds = self._paired[dtype], torch.stack([cond_task.float(), cond_ref.float()])
-            spec = self.action_spec
-
-            def paired(x: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-                if tuple(x.shape) != (batch, spec.horizon, spec.dim):
-                    raise SpecError(f"x: expected ({batch}, {spec.horizon}, {spec.dim}), got {tuple(x.shape)}")
-                v = expert(x, k, conds)
-                return v[0], v[1]
-
-            return paired
-
-        def pair(x: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            with cpu_autocast(self.bf16):
-                v_task = self.task_proxy.velocity(x, k, cond_task).float()
-                v_ref = self.reference.velocity(x, k, cond_ref).float() if cond_ref is not None else base_fn(x, k)
-            return v_task, v_ref
-
-        return pair
-
-    @torch.no_grad()
-    def velocity_fn(self, obs: Obs) -> flow.VelocityFn:
-        base_fn = self.base.velocity_fn(obs, [self.instruction] * next(iter(obs.values())).shape[0])
-        if self.gamma == 0:
-            return base_fn
-        if self.reference is None:  # pps-no-ref: v_ref is v_base, so query the base once per denoising step
-            base_fn = _reuse_last_call(base_fn)
-        return steer_pair(base_fn, self._pair_fn(obs, base_fn), self.gamma)
-
-    @torch.no_grad()
-    def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
-        x = flow.sample(self.velocity_fn(obs), noise, self.base.schedule.denoising_steps)
         return self.base.to_physical(x).numpy()

@@ -31,9 +31,13 @@ def policy_config_json(policy: FlowPolicy, normalizer: ActionNormalizer, meta: M
 def save_policy(directory: Path, policy: FlowPolicy, normalizer: ActionNormalizer, meta: Mapping[str, Any] = {},
                 dtype: torch.dtype | None = None) -> None:
     """Weights (optionally cast, e.g. bf16 for the shipped base) then the config, each written atomically."""
-    directory = Path(directory)
-    save_tensors(directory / "model.safetensors", policy.state_dict(), dtype=dtype)
-    write_json(directory / "config.json", policy_config_json(policy, normalizer, meta))
+    save_policy_weights(directory, policy, dtype)
+    write_json(Path(directory) / "config.json", policy_config_json(policy, normalizer, meta))
+
+
+def save_policy_weights(directory: Path, policy: FlowPolicy, dtype: torch.dtype | None = None) -> None:
+    """`model.safetensors` alone (atomic); the caller writes `config.json` after it, which marks the save done."""
+    save_tensors(Path(directory) / "model.safetensors", policy.state_dict(), dtype=dtype)
 
 
 def build_policy(cfg: Mapping[str, Any]) -> tuple[FlowPolicy, ActionNormalizer]:

@@ -17,7 +17,7 @@ from ppsmm import flow
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.models.action_expert import ExpertConfig
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
-from ppsmm.pps.batches import masked_mse
+from ppsmm.methods.shared import masked_mse
 from ppsmm.specs import ActionSpec, FlowSchedule, SpecError
 from ppsmm.training import LossFn, TrainConfig, train
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 import contextlib
 import difflib
 import fnmatch
+import importlib
+import warnings
 from typing import Any, Callable, Iterator, TypeVar
 
 T = TypeVar("T")
@@ -19,6 +21,10 @@ class RegistryError(KeyError):
 class Registry:
     """A named map from strings to components (classes or factories).
 
+    `builtins` names the packages whose import registers the shipped entries; they are imported on the first
+    lookup (`get`, `names`, `in`, `len`), so a fresh interpreter lists them without importing them by hand. A
+    built-in package whose optional dependency is missing (e.g. mujoco for `tasks`) is skipped with a warning.
+
     >>> ENCODERS = Registry("encoder")
     >>> @ENCODERS.register("mlp")
     ... class MLP: ...
@@ -26,9 +32,21 @@ class Registry:
     True
     """
 
-    def __init__(self, kind: str):
-        self.kind = kind
+    def __init__(self, kind: str, builtins: tuple[str, ...] = ()):
+        self.kind, self.builtins = kind, builtins
         self._entries: dict[str, Any] = {}
+        self._builtins_loaded = not builtins
+
+    def load_builtins(self) -> None:
+        """Import the built-in packages once (cheap afterwards)."""
+        if self._builtins_loaded:
+            return
+        self._builtins_loaded = True  # first: the import itself registers here and may look entries up
+        for module in self.builtins:
+            try:
+                importlib.import_module(module)
+            except ImportError as err:
+                warnings.warn(f"built-in {self.kind}s of {module!r} not loaded: {err}", stacklevel=3)
 
     def register(self, name: str) -> Callable[[T], T]:
         """Decorator registering `obj` under `name`; a name already taken raises."""
@@ -45,6 +63,7 @@ class Registry:
 
     def get(self, name: str) -> Any:
         """The entry for `name`; an unknown name raises with the close matches."""
+        self.load_builtins()
         if name not in self._entries:
             close = difflib.get_close_matches(name, list(self._entries), n=3, cutoff=0.5)
             hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
@@ -54,6 +73,7 @@ class Registry:
 
     def names(self, pattern: str = "*") -> list[str]:
         """Sorted names matching a shell-style wildcard pattern."""
+        self.load_builtins()
         return sorted(n for n in self._entries if fnmatch.fnmatchcase(n, pattern))
 
     @contextlib.contextmanager
@@ -66,16 +86,18 @@ class Registry:
             self._entries.pop(name, None)
 
     def __contains__(self, name: object) -> bool:
+        self.load_builtins()
         return name in self._entries
 
     def __len__(self) -> int:
+        self.load_builtins()
         return len(self._entries)
 
     def __repr__(self) -> str:
         return f"Registry({self.kind!r}, {self.names()})"
 
 
-ENCODERS = Registry("encoder")
-TASKS = Registry("task")
-METHODS = Registry("method")
-BASES = Registry("base")
+ENCODERS = Registry("encoder", builtins=("encoders",))
+TASKS = Registry("task", builtins=("tasks",))
+METHODS = Registry("method", builtins=("ppsmm.methods",))
+BASES = Registry("base", builtins=("ppsmm.bases",))

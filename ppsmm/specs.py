@@ -7,8 +7,6 @@ from typing import Any
 
 import numpy as np
 
-MODALITIES = ("rgb", "depth", "pointcloud", "audio", "state", "text")
-
 
 class SpecError(ValueError):
     """A value or pairing that breaks a spec; the message names the key, the expected and the actual."""
@@ -19,7 +17,7 @@ class SensorSpec:
     """One sensor stream of a task, keyed `modality/name` in the observation dict.
 
     Attributes:
-        modality: one of MODALITIES (or a user modality), the part of the key before the slash.
+        modality: the part of the key before the slash (rgb, depth, pointcloud, audio, state, text or a user's).
         shape: per-frame array shape without the batch axis, e.g. (96, 96, 3) for RGB, (N, 3) for a cloud.
         dtype: numpy dtype name, e.g. "uint8" or "float32".
         rate: sample rate in Hz of the underlying stream (the control rate for cameras; 16000 for audio).

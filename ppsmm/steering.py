@@ -15,7 +15,7 @@ DEFAULT_STEERING_STRENGTH = 0.4  # paper App. "Control and Sampling Setup": fixe
 
 def check_strength(gamma: float) -> float:
     """gamma >= 0 (paper Eq. 1: the ratio is raised to a non-negative power)."""
-    if not isinstance(gamma, (int, float)) or gamma != gamma or gamma < 0:
+    if not isinstance(gamma, (int, float)) or gamma != gamma or gamma == float("inf") or gamma < 0:
         raise ValueError(f"steering strength gamma must be a finite number >= 0, got {gamma!r}")
     return float(gamma)
 

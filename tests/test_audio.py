@@ -130,3 +130,37 @@ def test_cost_per_window():
     for i in range(100):
         sim.window(10.0 + i / 15, np.array([0.2, 0.4, 0.0]), mics, axes, 0.0)
     assert (time.perf_counter() - start) / 100 < 5e-3
+
+
+def test_every_observation_window_holds_both_tones_of_the_ring_cadence():
+    # The window must be at least one ring cycle long, or some observations would hear only one tone (or silence).
+    cfg = AudioConfig()
+    assert cfg.window_s >= cfg.cycle_s
+    sr = cfg.sample_rate
+    for start in np.linspace(0.0, 1.0, 23):
+        t = start + np.arange(int(cfg.window_s * sr)) / sr
+        spectrum = np.abs(np.fft.rfft(ringtone(t, cfg)))
+        freqs = np.fft.rfftfreq(len(t), 1.0 / sr)
+        band = lambda f: spectrum[np.abs(freqs - f) < 30].max()  # noqa: E731
+        assert band(cfg.tone_a_hz) > 10 * np.median(spectrum) and band(cfg.tone_b_hz) > 10 * np.median(spectrum)
+
+
+def test_audio_token_mode_keeps_time_and_frequency():
+    import torch
+
+    import encoders  # noqa: F401
+    from ppsmm import ENCODERS
+
+    torch.manual_seed(0)
+    enc = ENCODERS.get("audio")((2, 3200), out_dim=32, tokens=True, token_grid=(8, 4))
+    assert enc.output_shape() == (32, 32)
+    t = torch.arange(3200) / 16000.0
+    early = torch.sin(2 * torch.pi * 1000 * t) * (t < 0.1)
+    late = torch.sin(2 * torch.pi * 1000 * t) * (t >= 0.1)
+    x = torch.stack([early, late])[:, None].expand(2, 2, 3200).contiguous()
+    with torch.no_grad():
+        tokens = enc(x)
+    assert tokens.shape == (2, 32, 32)
+    # Same tone, other half of the window: the time cells differ, so the tokens must differ cell by cell.
+    grid = (tokens[0] - tokens[1]).norm(dim=-1).view(8, 4)
+    assert grid[:, 0].mean() > 0 and grid[:, -1].mean() > 0

@@ -6,18 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from ppsmm.baselines.dsrl_data import load_transitions
-from ppsmm.baselines.dsrl_train import DivergenceMonitor, RLConfig
-from ppsmm.baselines.lora import frozen_state, is_adapter
-from ppsmm.baselines.residual_policy import ResidualOnBase
 from ppsmm.bases import LocalBase
 from ppsmm.data import load_dataset
 from ppsmm.methods.common import RunContext
-from ppsmm.methods.dsrl import DSRL, DSRLConfig, NoiseSteered, load_agent
-from ppsmm.methods.lora_mm import LoRAMM, LoRATuned, load_lora_mm
-from ppsmm.methods.residual import Residual
+from ppsmm.methods.dsrl.data import load_transitions
+from ppsmm.methods.dsrl.method import DSRL, DSRLConfig, NoiseSteered, load_agent
+from ppsmm.methods.dsrl.train import DivergenceMonitor, RLConfig
+from ppsmm.methods.lora_mm.lora import frozen_state, is_adapter
+from ppsmm.methods.lora_mm.method import LoRAMM, LoRATuned, load_lora_mm
+from ppsmm.methods.residual.method import Residual
+from ppsmm.methods.residual.policy import ResidualOnBase
+from ppsmm.methods.shared import build_proxy
 from ppsmm.policies import BaseAlone
-from ppsmm.pps.proxy import build_proxy
 from ppsmm.training import TrainConfig
 
 TINY = TrainConfig(steps=2, batch_size=4, warmup=1, checkpoint_every=1)
@@ -48,7 +48,7 @@ def sha(path: Path) -> str:
 def test_residual_trains_and_acts(tiny, tmp_path):
     ctx = context(tiny, tmp_path / "run")
     Residual().train(ctx)
-    policy = Residual().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4)
+    policy = Residual().load(ctx.run_dir, ctx.base, ctx.data.instruction)
     check_chunk(policy.act(first_frames(ctx), torch.randn(3, 15, 4)))
     assert (ctx.run_dir / "base_chunks.safetensors").exists()
 
@@ -88,7 +88,7 @@ def test_lora_mm_budget_frozen_base_and_saved_adapters_only(tiny, tmp_path):
     saved = policy.state_dict()
     assert saved and all(is_adapter(n) or n.startswith("new_encoder.") for n in saved)
     assert any(float(t.abs().sum()) > 0 for n, t in saved.items() if "lora_B" in n)  # training moved the adapters
-    chunk = LoRAMM().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4).act(first_frames(ctx), torch.randn(3, 15, 4))
+    chunk = LoRAMM().load(ctx.run_dir, ctx.base, ctx.data.instruction).act(first_frames(ctx), torch.randn(3, 15, 4))
     check_chunk(chunk)
 
 
@@ -100,7 +100,7 @@ def test_lora_tuned_base_has_no_new_encoder_and_matches_the_budget(tiny, tmp_pat
     assert policy.new_encoder is None and cfg["new_specs"] == {}
     assert policy.trainable_counts()["new_encoder"] == 0 and abs(policy.trainable_counts()["total"] - budget) <= 0.1 * budget
     assert sorted(policy.obs_keys) == sorted(ctx.base.sensor_specs)
-    check_chunk(LoRATuned().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4).act(first_frames(ctx),
+    check_chunk(LoRATuned().load(ctx.run_dir, ctx.base, ctx.data.instruction).act(first_frames(ctx),
                                                                                         torch.randn(3, 15, 4)))
 
 
@@ -118,7 +118,7 @@ def test_lora_mm_gradients_reach_every_adapter(tiny, tmp_path):
 
 
 def test_peft_attention_wrappers_are_not_usable_here():
-    """Why the attention gets our own parametrization (ppsmm/baselines/lora.py): peft's MultiheadAttention LoRA
+    """Why the attention gets our own parametrization (ppsmm/methods/lora_mm/lora.py): peft's MultiheadAttention LoRA
     drifts the frozen in-projection; a peft LoRA on out_proj alone is bypassed by F.multi_head_attention_forward."""
     from peft import LoraConfig, inject_adapter_in_model
 
@@ -155,7 +155,7 @@ def test_dsrl_trains_stores_rollouts_and_acts(dsrl_run):
     tr = load_transitions(ctx.run_dir / "rollouts.npz")  # allow_pickle=False inside
     assert len(tr) == 2 and tr.actions.shape == (2, 15, 4) and tr.done[-1] == 1.0
     assert set(tr.obs) == set(ctx.proxy_specs()) and "audio/mics" in tr.obs
-    policy = DSRL().load(ctx.run_dir, ctx.base, ctx.data.instruction, 0.4)
+    policy = DSRL().load(ctx.run_dir, ctx.base, ctx.data.instruction)
     for mode in ("sample", "mean"):
         policy.mode = mode
         check_chunk(policy.act(first_frames(ctx), torch.randn(3, 15, 4)))
@@ -183,9 +183,9 @@ def test_dsrl_divergence_monitor():
 
 @pytest.mark.slow
 def test_dsrl_keeps_the_last_checkpoint_before_divergence(dsrl_run, tmp_path):
-    from ppsmm.baselines.dsrl_train import BaseDecoder, train_dsrl
-    from ppsmm.methods.dsrl import offline_data
-    from ppsmm.baselines.dsrl_nets import DSRLAgent
+    from ppsmm.methods.dsrl.method import offline_data
+    from ppsmm.methods.dsrl.nets import DSRLAgent
+    from ppsmm.methods.dsrl.train import BaseDecoder, train_dsrl
 
     ctx = dsrl_run
     data = offline_data(ctx, DSRLConfig())  # the rollouts are already in the run dir

@@ -2,6 +2,8 @@
 import subprocess
 import sys
 
+import pytest
+
 from ppsmm.cli import main
 
 
@@ -77,3 +79,52 @@ def test_pretrain_base_other_size_trains_its_own_architecture(tiny_base, tmp_pat
     assert main([*args, "--width", "64", "--depth", "1"]) == 0
     policy = read_json(work / "model" / "config.json")["policy"]
     assert (policy["token_dim"], policy["expert"]["width"], policy["expert"]["depth"]) == (64, 64, 1)
+
+
+@pytest.mark.parametrize("body, expected", [
+    ("raise RuntimeError('boom')", "--plugin 'ppsmm_test_bad_plugin' failed while being imported: RuntimeError: boom"),
+    ("x = 1 / 0", "--plugin 'ppsmm_test_bad_plugin' failed while being imported: ZeroDivisionError"),
+    ("import sys\nsys.exit(3)", "--plugin 'ppsmm_test_bad_plugin' called sys.exit(3) while being imported"),
+    ("import no_such_dependency_xyz", "could not be imported: No module named 'no_such_dependency_xyz'"),
+])
+def test_plugin_that_fails_on_import_is_one_line_naming_it(body, expected, tmp_path, monkeypatch, capsys):
+    (tmp_path / "ppsmm_test_bad_plugin.py").write_text(body + "\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "ppsmm_test_bad_plugin", raising=False)
+    assert main(["tasks", "--plugin", "ppsmm_test_bad_plugin"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert expected in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert main(["tasks", "--plugin", "ppsmm_test_bad_plugin", "--debug"]) == 2
+    assert "Traceback" in capsys.readouterr().err  # the plugin author can still see where it failed
+
+
+def test_plugins_are_found_through_the_entry_point_group(tmp_path):
+    """A real installed-package layout: a dist-info folder whose entry_points.txt names the plugin module."""
+    import os
+
+    (tmp_path / "ppsmm_test_ep_plugin.py").write_text(
+        "import torch\nfrom ppsmm import ENCODERS, SensorEncoder\n\n"
+        "@ENCODERS.register('entry_point_encoder')\nclass E(SensorEncoder):\n    pass\n")
+    dist = tmp_path / "ppsmm_test_ep_plugin-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: ppsmm-test-ep-plugin\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[ppsmm.plugins]\nmine = ppsmm_test_ep_plugin\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    proc = subprocess.run([sys.executable, "-m", "ppsmm.cli", "encoders"], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0 and "entry_point_encoder" in proc.stdout
+    (tmp_path / "ppsmm_test_ep_plugin.py").write_text("raise RuntimeError('broken install')\n")
+    proc = subprocess.run([sys.executable, "-m", "ppsmm.cli", "encoders"], capture_output=True, text=True, env=env)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "entry point 'mine' of group 'ppsmm.plugins'" in proc.stderr and "broken install" in proc.stderr
+
+
+def test_library_code_never_imports_the_command_line():
+    """commands/ only parse and print: what the bench, the model card or a user needs lives below them."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent / "ppsmm"
+    offenders = [str(p.relative_to(root)) for p in root.rglob("*.py")
+                 if p.parent.name != "commands" and p.name != "cli.py"
+                 and re.search(r"^\s*(from ppsmm\.commands|import ppsmm\.commands)", p.read_text(), re.M)]
+    assert offenders == []

@@ -2,12 +2,18 @@
 from __future__ import annotations
 
 import json
+import os
+import re
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from ppsmm.data import SIDECAR, Episode, load_dataset, write_dataset
+from ppsmm.data import SIDECAR, Episode, clean_staging, load_dataset, write_dataset
+from ppsmm.dataset_layout import feature_name, lerobot_features, sensor_key
 from ppsmm.specs import SensorSpec, SpecError
 
 SPECS = {
@@ -60,10 +66,52 @@ def test_round_trip_is_exact(written):
 
 def test_sidecar_maps_features_back(written):
     sidecar = json.loads((written[0] / SIDECAR).read_text())
-    assert sidecar["features"]["observation.rgb.front"] == "rgb/front"
+    assert sidecar["version"] == 2 and sidecar["features"]["observation.images.front"] == "rgb/front"
     assert [e["seed"] for e in sidecar["episodes"]] == [0, 1, 2]
-    info = json.loads((written[0] / "meta" / "info.json").read_text())
-    assert info["features"]["observation.rgb.front"]["dtype"] == "image"
+
+
+@pytest.mark.parametrize("key, feature", [
+    ("rgb/front", "observation.images.front"), ("rgb/wrist", "observation.images.wrist"),
+    ("state/ee", "observation.state"), ("audio/mics", "observation.audio.mics"),
+    ("pointcloud/front", "observation.pointcloud.front"), ("state/joints", "observation.state.joints"),
+    ("depth/front", "observation.depth.front"), ("tactile/left_finger", "observation.tactile.left_finger"),
+])
+def test_feature_names_follow_lerobot_and_map_back(key, feature):
+    assert feature_name(key) == feature and sensor_key(feature) == key
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda: sensor_key("observation.rgb.front"), "'rgb/front' is stored as 'observation.images.front'"),
+    (lambda: sensor_key("observation.state.ee"), "'state/ee' is stored as 'observation.state'"),
+    (lambda: sensor_key("action"), "'action' is not a ppsmm sensor name"),
+    (lambda: feature_name("images/front"), "modality 'images' is reserved"),
+    (lambda: feature_name("rgb"), "'rgb' must look like 'modality/name'"),
+    (lambda: feature_name("rgb/a/b"), "'rgb/a/b' must look like 'modality/name'"),
+], ids=["old-rgb", "old-state", "action", "reserved", "no-slash", "two-slashes"])
+def test_names_that_are_not_sensors_are_refused(call, message):
+    with pytest.raises(SpecError, match=re.escape(message)):
+        call()
+
+
+def test_a_camera_that_is_not_an_image_is_refused():
+    with pytest.raises(SpecError, match=re.escape("'rgb/x': a camera is stored as a lerobot image and must be "
+                                                  "uint8 (H, W, 3), got float32 (8, 8, 3)")):
+        lerobot_features({"rgb/x": SensorSpec("rgb", (8, 8, 3), "float32", 15)}, 2)
+
+
+def test_lerobot_finds_the_cameras_and_the_robot_state(written):
+    from lerobot.configs.types import FeatureType
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.datasets.utils import dataset_to_policy_features
+
+    meta = LeRobotDatasetMetadata("local/test", root=written[0])
+    assert meta.camera_keys == ["observation.images.front", "observation.images.wrist"]
+    features = dataset_to_policy_features(meta.features)
+    assert features["observation.images.front"].type is FeatureType.VISUAL
+    assert features["observation.images.front"].shape == (3, 16, 20)  # channels first, as lerobot's policies see it
+    assert features["observation.state"].type is FeatureType.STATE and features["observation.state"].shape == (4,)
+    # What lerobot 0.4.4 makes of every other `observation.*` feature, whatever its shape (see dataset_layout).
+    assert features["observation.audio.mics"].type is FeatureType.STATE
 
 
 def test_action_chunks_pad_past_episode_end(written):
@@ -142,3 +190,148 @@ def test_bad_frame_names_key_expected_and_actual(tmp_path):
 def test_load_missing_dataset(tmp_path):
     with pytest.raises(FileNotFoundError, match="no ppsmm dataset"):
         load_dataset(tmp_path / "nothing")
+
+
+# ----- strictly local loading: a damaged dataset is a one-line error naming the file, never a Hub request
+
+
+class NetworkUsed(BaseException):
+    """Raised by the tripwires; a BaseException so that no `except Exception` on the way can swallow it."""
+
+
+@pytest.fixture
+def no_network(monkeypatch) -> list[str]:
+    """Hub access switched ON as a user's environment might have it, and every way out to the network a
+    tripwire: the names of the entry points reached are recorded (and raise)."""
+    import socket
+
+    import huggingface_hub
+    import huggingface_hub.constants
+    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+
+    calls: list[str] = []
+
+    def tripwire(name):
+        def refuse(*args, **kwargs):
+            calls.append(name)
+            raise NetworkUsed(name)
+        return refuse
+
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.delenv("HF_DATASETS_OFFLINE", raising=False)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.setattr(huggingface_hub.HfApi, "list_repo_refs", tripwire("list_repo_refs"))
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", tripwire("snapshot_download"))
+    monkeypatch.setattr(lerobot_dataset, "snapshot_download", tripwire("snapshot_download"))
+    monkeypatch.setattr(socket.socket, "connect", tripwire("socket.connect"))
+    return calls
+
+
+def damaged_copy(written, tmp_path: Path) -> Path:
+    root = tmp_path / "demos"
+    shutil.copytree(written[0], root)
+    return root
+
+
+def data_parquet(root: Path) -> Path:
+    (path,) = sorted((root / "data").glob("*/*.parquet"))
+    return path
+
+
+def truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+@pytest.mark.parametrize("damage, named", [
+    (lambda root: (root / "meta" / "info.json").unlink(), "meta/info.json"),
+    (lambda root: data_parquet(root).unlink(), "data/chunk-000/file-000.parquet"),
+    (lambda root: truncate(data_parquet(root)), "data/chunk-000/file-000.parquet"),
+    (lambda root: shutil.rmtree(root / "meta" / "episodes"), "meta/episodes"),
+    (lambda root: (root / "meta" / "info.json").write_text("{not json"), "meta/info.json"),
+], ids=["info-missing", "parquet-missing", "parquet-truncated", "episodes-missing", "info-corrupt"])
+def test_damaged_dataset_is_a_one_line_error_without_network(written, tmp_path, no_network, damage, named):
+    root = damaged_copy(written, tmp_path)
+    damage(root)
+    before = sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+    with pytest.raises((FileNotFoundError, ValueError)) as caught:
+        load_dataset(root)
+    message = str(caught.value)
+    assert no_network == []
+    assert str(root / named) in message and "\n" not in message
+    assert sorted(str(p.relative_to(root)) for p in root.rglob("*")) == before  # nothing fetched or created
+    import huggingface_hub.constants
+
+    assert huggingface_hub.constants.HF_HUB_OFFLINE is False  # the user's setting is back after the call
+
+
+def test_train_on_a_damaged_dataset_is_one_line_and_exit_2(written, tmp_path, no_network, capsys):
+    from ppsmm.cli import main
+
+    root = damaged_copy(written, tmp_path)
+    (root / "meta" / "info.json").unlink()
+    assert main(["train", "--task", "marble", "--method", "pps", "--data", str(root),
+                 "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "meta/info.json is missing" in err
+    assert no_network == []
+
+
+def test_intact_dataset_loads_with_the_network_forbidden(written, no_network):
+    assert load_dataset(written[0]).num_frames == sum(LENGTHS)
+    assert no_network == []
+
+
+# ----- overwrite replaces only what ppsmm wrote; staging folders of killed writers are cleaned
+
+
+def test_overwrite_refuses_a_directory_ppsmm_did_not_write(tmp_path):
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match=r"notes is not a dataset ppsmm wrote \(no valid ppsmm.json\)"):
+        write_dataset(notes, "local/a", 15, SPECS, 4, episodes()[:1], overwrite=True)
+    assert (notes / "notes.txt").read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes"]  # no staging left behind
+
+
+def test_overwrite_refuses_a_dataset_holding_foreign_files(tmp_path):
+    root = tmp_path / "demos"
+    write_dataset(root, "local/a", 15, SPECS, 4, episodes()[:1])
+    (root / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match=r"entries ppsmm did not write \['notes.txt'\]"):
+        write_dataset(root, "local/a", 15, SPECS, 4, episodes()[:2], overwrite=True)
+    assert (root / "notes.txt").read_text() == "mine" and load_dataset(root).num_episodes == 1
+
+
+def test_overwrite_accepts_an_empty_directory(tmp_path):
+    (tmp_path / "demos").mkdir()
+    write_dataset(tmp_path / "demos", "local/a", 15, SPECS, 4, episodes()[:1], overwrite=True)
+    assert load_dataset(tmp_path / "demos").num_episodes == 1
+
+
+def dead_pid() -> int:
+    process = subprocess.Popen([sys.executable, "-c", "pass"])
+    process.wait()
+    return process.pid
+
+
+def test_next_write_removes_staging_of_dead_writers_only(tmp_path):
+    dead = tmp_path / f".demos.staging-{dead_pid()}-k1ll3d"
+    (dead / "dataset" / "data").mkdir(parents=True)
+    live = tmp_path / f".demos.staging-{os.getppid()}-al1ve0"  # pytest's parent process is running
+    live.mkdir()
+    other = tmp_path / f".other.staging-{dead_pid()}-n0tm1n"  # another dataset's staging: not ours to judge
+    other.mkdir()
+    write_dataset(tmp_path / "demos", "local/a", 15, SPECS, 4, episodes()[:1])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["demos", live.name, other.name])
+
+
+def test_staging_of_a_writer_killed_mid_swap_gives_the_dataset_back(tmp_path):
+    """Killed between the two renames: the old dataset sits in staging and `root` is gone."""
+    old = tmp_path / "old"
+    write_dataset(old, "local/a", 15, SPECS, 4, episodes()[:1])
+    staging = tmp_path / f".demos.staging-{dead_pid()}-sw4pp3"
+    staging.mkdir()
+    old.rename(staging / "old")
+    clean_staging(tmp_path / "demos")
+    assert load_dataset(tmp_path / "demos").num_episodes == 1 and not staging.exists()

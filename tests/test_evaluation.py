@@ -5,6 +5,7 @@ import json
 import pytest
 
 from ppsmm.bases import LocalBase
+from ppsmm.episode_log import EpisodeLog
 from ppsmm.evaluation import run_episodes, summarize, wilson_interval
 from ppsmm.policies import BaseAlone
 
@@ -26,16 +27,50 @@ def test_same_seeds_give_the_same_episodes(policy_and_env):
     assert [r["seed"] for r in first] == SEEDS and all(r["steps"] <= 16 for r in first)
 
 
+KEY = {"task": "phone", "method": "base"}
+
+
 def test_killed_evaluation_resumes_without_repeating_episodes(policy_and_env, tmp_path):
     policy, make = policy_and_env
     straight = run_episodes(make, policy, SEEDS, num_envs=2)
     jsonl = tmp_path / "eval.jsonl"
-    run_episodes(make, policy, SEEDS[:2], num_envs=2, jsonl=jsonl)  # as if killed after two episodes
+    run_episodes(make, policy, SEEDS[:2], num_envs=2, log=EpisodeLog(jsonl, KEY))  # as if killed after two
     jsonl.write_text(jsonl.read_text() + '{"seed": 1002, "succ')  # and mid-write of the third
-    resumed = run_episodes(make, policy, SEEDS, num_envs=2, jsonl=jsonl)
+    resumed = run_episodes(make, policy, SEEDS, num_envs=2, log=EpisodeLog(jsonl, KEY))
     assert resumed == straight
-    rows = [json.loads(line) for line in jsonl.read_text().splitlines() if line.endswith("}")]
+    rows = [json.loads(line) for line in jsonl.read_text().splitlines()[1:] if line.endswith("}")]
     assert sorted(r["seed"] for r in rows) == SEEDS  # 1000 and 1001 were not rerun
+
+
+def test_rows_that_fail_validation_are_never_counted(policy_and_env, tmp_path):
+    policy, make = policy_and_env
+    jsonl = tmp_path / "eval.jsonl"
+    straight = run_episodes(make, policy, SEEDS, num_envs=2, log=EpisodeLog(jsonl, KEY))
+    header, *rows = jsonl.read_text().splitlines()
+    edited = json.loads(rows[0])
+    edited["success"], edited["steps"] = not edited["success"], 1  # a hand-edited outcome
+    no_seed = json.loads(rows[1])
+    del no_seed["seed"]
+    jsonl.write_text("\n".join([header, json.dumps(edited), json.dumps(no_seed), "[1, 2]", rows[2]]) + "\n")
+    log = EpisodeLog(jsonl, KEY)
+    assert list(log.read()) == [SEEDS[2]] and log.ignored == 3
+    assert run_episodes(make, policy, SEEDS, num_envs=2, log=log) == straight  # the two bad rows were rerun
+
+
+def test_rows_of_another_key_refuse_the_evaluation(policy_and_env, tmp_path):
+    from ppsmm.provenance import KeyMismatch
+
+    policy, make = policy_and_env
+    jsonl = tmp_path / "eval.jsonl"
+    run_episodes(make, policy, SEEDS[:1], log=EpisodeLog(jsonl, KEY))
+    with pytest.raises(KeyMismatch, match=r"another configuration \(task: \"phone\" -> \"marble\"\).*--restart"):
+        EpisodeLog(jsonl, {**KEY, "task": "marble"}).read()
+    other = EpisodeLog(tmp_path / "other.jsonl", {**KEY, "method": "pps"})
+    other.append({"seed": 1005, "success": True, "steps": 3, "outcome": "success"})
+    other.close()
+    jsonl.write_text(jsonl.read_text() + (tmp_path / "other.jsonl").read_text().splitlines()[1] + "\n")
+    with pytest.raises(KeyMismatch, match="line 3 was written by another evaluation"):
+        EpisodeLog(jsonl, KEY).read()
 
 
 def test_wilson_interval_and_summary():
@@ -103,3 +138,89 @@ def test_base_comparison_figure_reads_only_base_evaluations(tmp_path, capsys):
     with pytest.raises(SystemExit):
         compare(["--run", f"e={empty}", "--out", str(out)])
     assert "found none" in capsys.readouterr().err
+
+
+def _eval(tiny_base, out, *extra):
+    from ppsmm.cli import main
+
+    return main(["eval", "--task", "phone", "--method", "base", "--base", str(tiny_base), "--episodes", "2",
+                 "--num-envs", "1", "--set", "max_steps=8", "--out", str(out), *extra])
+
+
+def test_eval_into_the_same_out_with_another_key_is_refused(tiny_base, tmp_path, capsys):
+    out = tmp_path / "e.json"
+    assert _eval(tiny_base, out) == 0
+    first = json.loads(out.read_text())
+    assert first["key"]["task"] == "phone" and first["key"]["base"] == LocalBase(tiny_base).fingerprint()
+    capsys.readouterr()
+    for other, differs in ((["--set", "max_steps=6"], "task_overrides.max_steps: 8 -> 6"),
+                           (["--gamma", "0.8"], "gamma: 0.4 -> 0.8")):
+        before = (out.read_text(), out.with_suffix(".jsonl").read_text())
+        assert _eval(tiny_base, out, *other) == 2
+        err = capsys.readouterr().err.strip()
+        assert differs in err and "--restart" in err and len(err.splitlines()) == 1
+        assert (out.read_text(), out.with_suffix(".jsonl").read_text()) == before
+    assert _eval(tiny_base, out, "--gamma", "0.8", "--restart") == 0
+    assert json.loads(out.read_text())["key"]["gamma"] == 0.8
+
+
+@pytest.mark.parametrize("bad, message", [
+    (["--gamma", "inf"], "--gamma: steering strength gamma must be a finite number >= 0, got inf"),
+    (["--gamma", "nan"], "--gamma: steering strength gamma must be a finite number >= 0, got nan"),
+    (["--seed-start", "-5"], "--seed-start: expected an integer from 0"),
+    (["--episodes", "1000000000000"], "--episodes: expected an integer from 1 to 100000"),
+    (["--episodes", "0"], "--episodes: expected an integer from 1 to 100000"),
+    (["--num-envs", "0"], "--num-envs: expected an integer from 1"),
+])
+def test_bad_eval_arguments_are_one_line_errors_before_any_file(bad, message, tmp_path, capsys):
+    from ppsmm.cli import main
+
+    out = tmp_path / "e.json"
+    assert main(["eval", "--task", "phone", "--method", "base", "--base", str(tmp_path / "no-base"),
+                 "--episodes", "2", "--out", str(out), *bad]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_eval_out_that_is_a_directory_is_refused_before_the_evaluation(tmp_path, capsys):
+    from ppsmm.cli import main
+
+    assert main(["eval", "--task", "phone", "--method", "base", "--base", str(tmp_path / "no-base"),
+                 "--episodes", "2", "--out", str(tmp_path)]) == 2
+    assert "expected a result file, got an existing directory" in capsys.readouterr().err
+
+
+def test_eval_killed_with_sigkill_resumes_to_the_uninterrupted_result(tiny_base, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    assert _eval(tiny_base, tmp_path / "straight.json", "--episodes", "3") == 0
+    out = tmp_path / "killed.json"
+    command = [sys.executable, "-m", "ppsmm.cli", "eval", "--task", "phone", "--method", "base", "--base",
+               str(tiny_base), "--episodes", "3", "--num-envs", "1", "--set", "max_steps=8", "--out", str(out)]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    jsonl, deadline = out.with_suffix(".jsonl"), time.time() + 300
+    while time.time() < deadline and proc.poll() is None:  # header and the first episode written
+        if jsonl.exists() and len(jsonl.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()  # killed mid-evaluation
+    assert _eval(tiny_base, out, "--episodes", "3") == 0
+    straight, resumed = (json.loads(p.read_text()) for p in (tmp_path / "straight.json", out))
+    assert resumed["per_episode"] == straight["per_episode"] and resumed["key"] == straight["key"]
+
+
+def test_failed_eval_leaves_no_episode_log(policy_and_env, tmp_path):
+    from ppsmm.evaluation import evaluate
+
+    policy, _ = policy_and_env
+    with pytest.raises(ValueError, match="no_such_option"):  # the environments cannot be built
+        evaluate("phone", policy, "base", 2, 1000, tmp_path / "e.json", 0.4, num_envs=1,
+                 task_overrides={"no_such_option": 1})
+    assert list(tmp_path.iterdir()) == []

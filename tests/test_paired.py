@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from ppsmm.models.action_expert import ActionExpert, ExpertConfig
-from ppsmm.pps.paired import PairedExpert, can_pair
+from ppsmm.methods.pps.paired import PairedExpert, can_pair
 
 
 def _experts(config=ExpertConfig()):
@@ -51,8 +51,8 @@ def test_steered_policy_with_paired_experts_matches_two_calls(tiny_base, phone_d
 
     from ppsmm.bases import LocalBase
     from ppsmm.data import load_dataset
-    from ppsmm.policies import Steered
-    from ppsmm.pps.proxy import build_proxy
+    from ppsmm.methods.pps import Steered
+    from ppsmm.methods.shared import build_proxy
 
     base, data = LocalBase(tiny_base), load_dataset(phone_demos)
     torch.manual_seed(1)

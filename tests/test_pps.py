@@ -1,5 +1,5 @@
 """PPS on a real (tiny) base and trained proxies: the exactness properties of the steered sampler, the
-reference distillation and the bad inputs of issue 6."""
+reference distillation and clear errors for bad inputs."""
 import numpy as np
 import pytest
 import torch
@@ -10,9 +10,10 @@ from ppsmm.data import load_dataset
 from ppsmm.models.action_expert import ExpertConfig
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.methods import RunContext, load_run, train_run
-from ppsmm.policies import BaseAlone, Steered
-from ppsmm.pps.proxy import build_proxy, copy_proxy
-from ppsmm.pps.stages import base_trajectories, distillation_loss
+from ppsmm.methods.pps import Steered
+from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
+from ppsmm.methods.shared import build_proxy, copy_proxy
+from ppsmm.policies import BaseAlone
 from ppsmm.specs import ActionSpec, FlowSchedule, SpecError
 from ppsmm.training import TrainConfig, train
 

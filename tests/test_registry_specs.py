@@ -1,4 +1,7 @@
 """Registries and the (A1) spec check."""
+import subprocess
+import sys
+
 import pytest
 
 from ppsmm import ActionSpec, FlowSchedule, Registry, RegistryError, SensorSpec, SpecError, check_compatible
@@ -37,6 +40,22 @@ def test_temporary_registration_is_removed():
     with reg.temporary("tmp", int):
         assert "tmp" in reg
     assert "tmp" not in reg and len(reg) == 0
+
+
+def test_builtins_are_listed_on_first_access_in_a_fresh_interpreter(tmp_path):
+    code = ("from ppsmm import BASES, ENCODERS, METHODS, TASKS; "
+            "print(ENCODERS.names(), TASKS.names('pho*'), 'pps' in METHODS, len(BASES) >= 1)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split("\n")[-2] == "['audio', 'pointcloud', 'rgb', 'state', 'text'] ['phone'] True True"
+
+
+def test_a_missing_builtin_package_is_a_warning_not_a_crash():
+    reg = Registry("widget", builtins=("ppsmm_test_no_such_package",))
+    reg.register("mine")(int)
+    with pytest.warns(UserWarning, match="built-in widgets of 'ppsmm_test_no_such_package' not loaded"):
+        assert reg.names() == ["mine"]
+    assert reg.get("mine") is int  # tried once: no second warning, no error
 
 
 def test_a1_mismatch_names_both_sides():

@@ -15,8 +15,11 @@ from websockets.sync.client import connect
 from websockets.sync.server import serve as sync_serve
 
 from ppsmm.bases import LocalBase, RemoteBase, wire
+from ppsmm.bases.auth import TOKEN_ENV, TOKEN_FILE_ENV, is_loopback, read_token
 from ppsmm.bases.latency import fake_obs
+from ppsmm.bases.remote import RefusedError
 from ppsmm.bases.server import ServerLimits, ServerThread
+from ppsmm.commands.serve_base import warn_if_exposed
 from ppsmm.registry import BASES
 
 INSTRUCTION = "pick up the blue phone"
@@ -270,7 +273,7 @@ def test_serve_base_command_prints_address_and_stops_on_sigterm(base_path, local
         assert line.startswith("serving base") and "ws://127.0.0.1:" in line, line
         url = line.split(" at ", 1)[1].split()[0]
         obs, x, k = fake_obs(local.sensor_specs, 1), *chunk(1, 0)
-        with RemoteBase(url, timeout=10.0) as remote:
+        with RemoteBase(url, timeout=60.0) as remote:  # a fresh process's first forward pass, on a busy machine
             assert torch.equal(remote.velocity(x, k, obs, [INSTRUCTION]), local.velocity(x, k, obs, [INSTRUCTION]))
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=15) == 0
@@ -291,3 +294,124 @@ def test_reconnect_to_a_different_base_is_refused(local):
         with pytest.raises(ConnectionError, match="now serves a different base"):
             remote.encode(fake_obs(local.sensor_specs, 1), [INSTRUCTION])
     remote.close()
+
+
+# ---- hardening: non-finite outputs, token, connection cap, bind address, port -----------------------------------
+
+def test_non_finite_velocity_is_an_error_reply(server, local):
+    """x near the float32 limit overflows inside the network: the reply says so instead of sending NaN/Inf."""
+    request = _valid_velocity_obs(local)
+    request["x"] = np.full_like(request["x"], 3e38)
+    with connect(server.url, open_timeout=5, compression=None, proxy=None, max_size=None) as ws:
+        wire.unpack(ws.recv(timeout=5))
+        ws.send(wire.pack(request))
+        reply = wire.unpack(ws.recv(timeout=10))
+    assert reply["ok"] is False and reply["code"] == "non_finite" and "non-finite values" in reply["error"]
+    with RemoteBase(server.url, timeout=10.0) as remote:
+        x = torch.full((1, 15, 4), 3e38)
+        with pytest.raises(ValueError, match="the base returned .* non-finite values"):
+            remote.velocity(x, torch.ones(1), fake_obs(local.sensor_specs, 1), [INSTRUCTION])
+
+
+TOKEN = "correct-horse-battery"
+
+
+@pytest.fixture()
+def no_token_env(monkeypatch):
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    monkeypatch.delenv(TOKEN_FILE_ENV, raising=False)
+    return monkeypatch
+
+
+@pytest.fixture(scope="module")
+def token_server(local):
+    running = ServerThread(local, token=TOKEN)
+    yield running
+    running.stop()
+
+
+def test_token_required(token_server, no_token_env):
+    with pytest.raises(RefusedError, match=r"refused the connection \(HTTP 401\): this base server requires a "
+                                           r"token: set \$PPSMM_SERVE_TOKEN") as err:
+        RemoteBase(token_server.url, timeout=5.0)
+    assert err.value.status == 401
+
+
+def test_wrong_token_refused(token_server, no_token_env):
+    no_token_env.setenv(TOKEN_ENV, "wrong-token-123")
+    with pytest.raises(RefusedError, match=r"HTTP 403\): this base server refused the token"):
+        RemoteBase(token_server.url, timeout=5.0)
+
+
+@pytest.mark.parametrize("how", ["env", "file"])
+def test_right_token_from_env_or_file_is_served(token_server, local, no_token_env, tmp_path, how):
+    if how == "env":
+        no_token_env.setenv(TOKEN_ENV, TOKEN)
+    else:
+        (tmp_path / "token").write_text(TOKEN + "\n")
+        no_token_env.setenv(TOKEN_FILE_ENV, str(tmp_path / "token"))
+    obs, x, k = fake_obs(local.sensor_specs, 1), *chunk(1, 2)
+    with RemoteBase(token_server.url, timeout=5.0) as remote:
+        assert torch.equal(remote.velocity(x, k, obs, [INSTRUCTION]), local.velocity(x, k, obs, [INSTRUCTION]))
+
+
+@pytest.mark.parametrize("content, words", [("", "got 0 characters"), ("two words here", "without spaces"),
+                                            (None, "expected a readable UTF-8 token file")])
+def test_bad_token_file_is_a_one_line_error(tmp_path, content, words):
+    path = tmp_path / "token"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(ValueError, match=words) as err:
+        read_token(path)
+    assert str(err.value).startswith(f"--token-file {str(path)!r}") and "\n" not in str(err.value)
+
+
+def test_extra_client_over_the_cap_is_refused(local, no_token_env):
+    capped = ServerThread(local, limits=ServerLimits.for_base(local, max_connections=2))
+    try:
+        first, second = RemoteBase(capped.url, timeout=5.0), RemoteBase(capped.url, timeout=5.0)
+        with pytest.raises(RefusedError, match=r"HTTP 503\): base server busy: all max_connections=2 connections "
+                                               r"are in use") as err:
+            RemoteBase(capped.url, timeout=5.0)
+        assert err.value.status == 503
+        first.close()
+        deadline = time.monotonic() + 5.0  # the server frees the slot once it has seen the close
+        while True:
+            try:
+                RemoteBase(capped.url, timeout=5.0).close()
+                break
+            except RefusedError:
+                assert time.monotonic() < deadline, "slot of a closed client was never freed"
+                time.sleep(0.05)
+        second.close()
+    finally:
+        capped.stop()
+
+
+def test_non_loopback_host_needs_allow_remote(local):
+    with pytest.raises(ValueError, match=r"--host: expected a loopback address .* got '0.0.0.0'; pass --allow-remote"):
+        ServerThread(local, host="0.0.0.0")
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("") and not is_loopback("example.org")
+
+
+def test_allow_remote_without_token_warns(capsys):
+    warn_if_exposed("0.0.0.0", None)
+    assert "warning: serving on '0.0.0.0', reachable from other machines" in capsys.readouterr().err
+    warn_if_exposed("127.0.0.1", None)
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--port", "99999"], "--port: expected an integer in 0..65535 (0: any free port), got 99999"),
+    (["--port", "-1"], "--port: expected an integer in 0..65535 (0: any free port), got -1"),
+    (["--host", "0.0.0.0"], "--host: expected a loopback address"),
+    (["--max-connections", "0"], "--max-connections: expected an integer >= 1, got 0"),
+])
+def test_serve_base_bad_arguments_are_one_line_errors_before_loading(argv, words, capsys, tmp_path):
+    from ppsmm.cli import main
+
+    # A base that does not exist: validation must refuse the arguments before anything is loaded.
+    assert main(["serve-base", "--base", str(tmp_path / "missing"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1, err

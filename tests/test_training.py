@@ -66,3 +66,85 @@ def test_corrupted_checkpoint_is_a_clear_error(tmp_path):
         load_tensors(path)
     with pytest.raises(CheckpointError, match="not found"):
         load_tensors(tmp_path / "missing.safetensors")
+
+
+def test_bad_train_config_values_are_clear_errors():
+    for field, value, expected in (("steps", 0, ">= 1"), ("batch_size", -4, ">= 1"), ("seed", -1, ">= 0"),
+                                   ("lr", float("nan"), "> 0"), ("steps", True, ">= 1")):
+        with pytest.raises(ValueError, match=rf"train\.{field}: expected .*{expected}.*got {value!r}"):
+            TrainConfig(**{field: value})
+
+
+def _checkpoint_at(out, fail_at):
+    model, loss_fn = _problem()
+
+    def dying(step, g):
+        if step == fail_at:
+            raise KeyboardInterrupt
+        return loss_fn(step, g)
+
+    with pytest.raises(KeyboardInterrupt):
+        train(model, dying, CFG, out)
+
+
+def test_checkpoint_files_of_different_steps_are_detected_on_resume(tmp_path):
+    import json
+
+    _checkpoint_at(tmp_path / "at20", 25)
+    _checkpoint_at(tmp_path / "torn", 15)
+    manifest = json.loads((tmp_path / "torn" / "progress.json").read_text())
+    assert manifest["step"] == 10 and {e["step"] for e in manifest["files"].values()} == {10}
+    # Weights of step 20 beside the optimizer and progress of step 10.
+    (tmp_path / "torn" / manifest["files"]["weights"]["name"]).write_bytes(
+        (tmp_path / "at20" / "weights-0000020.safetensors").read_bytes())
+    model, loss_fn = _problem()
+    with pytest.raises(CheckpointError, match="inconsistent checkpoint: progress.json is of step 10 but "
+                                              "weights-0000010.safetensors holds step 20"):
+        train(model, loss_fn, CFG, tmp_path / "torn")
+
+
+KILLED_TRAINER = """
+import sys, time
+import torch
+torch.set_num_threads(1)
+from tests.test_training import CFG, _problem
+from ppsmm.training import train
+model, loss_fn = _problem()
+def slow(step, g):
+    time.sleep(0.05)
+    return loss_fn(step, g)
+train(model, slow, CFG, sys.argv[1])
+"""
+
+
+def test_training_killed_with_sigkill_resumes_to_the_same_weights(tmp_path):
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    model, loss_fn = _problem()
+    train(model, loss_fn, CFG, tmp_path / "straight")
+    out = tmp_path / "killed"
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_TRAINER, str(out)], cwd=root)
+    deadline = time.time() + 120
+    while time.time() < deadline:  # kill between checkpoints 10 and 20, after the loss of step 15 is logged
+        if (out / "progress.json").exists() and json.loads((out / "progress.json").read_text())["step"] >= 10:
+            time.sleep(0.35)
+            break
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    model2, loss_fn2 = _problem()
+    assert train(model2, loss_fn2, CFG, out)["step"] == 30
+    for a, b in zip(model.state_dict().values(), model2.state_dict().values()):
+        assert torch.equal(a, b)
+    assert sorted(p.name for p in out.glob("*.safetensors")) == ["optimizer-0000030.safetensors",
+                                                                 "weights-0000030.safetensors"]
+    steps = [json.loads(line)["step"] for line in (out / "losses.jsonl").read_text().splitlines()]
+    assert steps == [5, 10, 15, 20, 25, 30]  # rows logged after the checkpoint a kill fell back to are not doubled

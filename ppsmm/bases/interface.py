@@ -23,6 +23,8 @@ class BasePolicy(abc.ABC):
         sensor_specs: the observation keys the base reads (RGB + state for ours).
         action_mean, action_std: `(A,)` affine map from the normalised representation to physical actions; part of
             the action representation every proxy must share, not of the weights.
+        source: what `make_base` was given to build this base (a checkpoint folder or `ws://HOST:PORT`).
+        schemes: the spec prefixes (`ws` for `ws://...`) `make_base` routes to this class; empty for folders.
     """
 
     action_spec: ActionSpec
@@ -30,6 +32,17 @@ class BasePolicy(abc.ABC):
     sensor_specs: dict[str, SensorSpec]
     action_mean: np.ndarray
     action_std: np.ndarray
+    source: str
+    schemes: tuple[str, ...] = ()
+
+    @classmethod
+    def from_spec(cls, spec: str, bf16: bool = True) -> "BasePolicy":
+        """Build the base a `make_base` spec names (a folder, or a URL of one of `schemes`)."""
+        raise NotImplementedError(f"{cls.__name__} cannot be built from a spec")
+
+    @abc.abstractmethod
+    def fingerprint(self) -> str:
+        """A stable identity of the weights (hex sha256); equal for equal weights, cheap after the first call."""
 
     @abc.abstractmethod
     def encode(self, obs: Mapping[str, np.ndarray | torch.Tensor], instruction: Sequence[str]) -> Context:

@@ -12,6 +12,7 @@ import os
 import time
 from multiprocessing.connection import Connection
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -39,12 +40,17 @@ def chunk_times_ms(base: BasePolicy, batch: int, chunks: int) -> np.ndarray:
     """Wall time in ms of `chunks` full base chunks at `batch` (after a short warm-up), shape `(chunks,)`."""
     obs, instruction = fake_obs(base.sensor_specs, batch), ["pick up the blue phone"] * batch
     noise = torch.randn(batch, base.action_spec.horizon, base.action_spec.dim, generator=torch.Generator().manual_seed(0))
+    return time_calls_ms(lambda i: base.sample(obs, instruction, noise), chunks)
+
+
+def time_calls_ms(call: Callable[[int], Any], count: int, warmup: int = WARMUP_CHUNKS) -> np.ndarray:
+    """Wall time in ms of `call(i)` for i = warmup .. warmup + count - 1, after `warmup` untimed calls: `(count,)`."""
     times = []
-    for i in range(WARMUP_CHUNKS + chunks):
+    for i in range(warmup + count):
         start = time.perf_counter()
-        base.sample(obs, instruction, noise)
+        call(i)
         times.append((time.perf_counter() - start) * 1e3)
-    return np.array(times[WARMUP_CHUNKS:])
+    return np.array(times[warmup:])
 
 
 def _serve_child(path: str, bf16: bool, ready: Connection) -> None:

@@ -1,7 +1,8 @@
 """The local pretrained base: a FlowPolicy checkpoint queried through the BasePolicy interface."""
 from __future__ import annotations
 
-import contextlib
+import functools
+import hashlib
 import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -11,14 +12,43 @@ import torch
 from ppsmm.bases.interface import BasePolicy, Context
 from ppsmm.fusion import to_tensors
 from ppsmm.policy_io import load_policy
+from ppsmm.precision import autocast
 from ppsmm.registry import BASES
 
 SHIPPED_BASE = Path(__file__).resolve().parent.parent / "assets" / "base"
+CHECKPOINT_FILES = ("config.json", "model.safetensors")
 
 
 def default_base_path() -> Path:
     """The shipped base checkpoint (override with the PPSMM_BASE environment variable or `--base`)."""
     return Path(os.environ.get("PPSMM_BASE", SHIPPED_BASE))
+
+
+def check_checkpoint_folder(path: Path) -> None:
+    """A one-line FileNotFoundError naming what is missing, before any loading."""
+    if not path.is_dir():
+        raise FileNotFoundError(f"base {str(path)!r}: expected a checkpoint folder or ws://HOST:PORT, got no such "
+                                "folder (make one with `ppsmm pretrain-base`)")
+    missing = [name for name in CHECKPOINT_FILES if not (path / name).is_file()]
+    if missing:
+        raise FileNotFoundError(f"base {str(path)!r}: expected a checkpoint folder with {' and '.join(CHECKPOINT_FILES)}, "
+                                f"{', '.join(missing)} missing")
+
+
+@functools.lru_cache(maxsize=16)
+def _sha256(path: Path, size: int, mtime_ns: int) -> str:
+    """Keyed on size and mtime too, so a checkpoint rewritten in place is hashed again."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def weights_sha256(path: Path) -> str:
+    """Hex sha256 of a weights file, computed once per file version."""
+    stat = Path(path).stat()
+    return _sha256(Path(path).resolve(), stat.st_size, stat.st_mtime_ns)
 
 
 @BASES.register("local")
@@ -31,6 +61,8 @@ class LocalBase(BasePolicy):
 
     def __init__(self, path: Path | str | None = None, bf16: bool = False):
         self.path = Path(path) if path is not None else default_base_path()
+        self.source = str(self.path)
+        check_checkpoint_folder(self.path)
         self.policy, normalizer, self.meta = load_policy(self.path)
         for p in self.policy.parameters():
             p.requires_grad_(False)
@@ -38,9 +70,19 @@ class LocalBase(BasePolicy):
         self.sensor_specs = dict(self.policy.specs)
         self.action_mean, self.action_std = normalizer.mean.numpy(), normalizer.std.numpy()
         self.bf16 = bf16
+        # Hashed right after loading, so the fingerprint names the weights in use even if the file changes later.
+        self._fingerprint = weights_sha256(self.path / "model.safetensors")
+
+    @classmethod
+    def from_spec(cls, spec: str, bf16: bool = True) -> "LocalBase":
+        return cls(spec, bf16=bf16)
+
+    def fingerprint(self) -> str:
+        """Hex sha256 of `model.safetensors` as loaded."""
+        return self._fingerprint
 
     def _autocast(self):
-        return torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext()
+        return autocast(next(self.policy.parameters()).device, self.bf16)
 
     @torch.no_grad()
     def encode(self, obs: Mapping[str, Any], instruction: Sequence[str]) -> Context:

@@ -3,6 +3,8 @@
 Synchronous, like the rest of ppsmm. Every call waits at most `timeout` seconds for its reply. When the connection
 is found closed (the server restarted), the client reconnects once, retrying for up to `timeout`, and re-sends;
 context ids do not survive a restart, so `encode` handles keep their observation and are re-encoded transparently.
+A server with a token (`auth.read_token`) needs the same token on the client: `$PPSMM_SERVE_TOKEN` or the file named
+by `$PPSMM_SERVE_TOKEN_FILE`.
 """
 from __future__ import annotations
 
@@ -10,19 +12,48 @@ import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
+from urllib.parse import urlsplit
 
 import numpy as np
 import torch
-from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 from websockets.sync.client import ClientConnection, connect
 
 from ppsmm.bases import wire
+from ppsmm.bases.auth import read_token
 from ppsmm.bases.interface import BasePolicy, Context
 from ppsmm.registry import BASES
 from ppsmm.specs import SpecError
 
 REPLY_MAX_BYTES = 64 * 2**20  # replies are velocity chunks (~60 KB at B=256); the cap only guards against garbage
 RETRY_SECONDS = 0.1
+BUSY = 503  # the server's "all connections in use" status: worth retrying, unlike a refused token
+
+
+class RefusedError(ConnectionError):
+    """The server refused the handshake (`status` 401/403: token, 503: connection cap); the message is its reason."""
+
+    def __init__(self, message: str, status: int):
+        super().__init__(message)
+        self.status = status
+
+
+def check_url(spec: str) -> str:
+    """`ws://HOST:PORT` (an optional trailing `/`), or a one-line ValueError naming what is wrong."""
+    expected = f"base {spec!r}: expected ws://HOST:PORT (a server started by `ppsmm serve-base`)"
+    try:
+        parts = urlsplit(spec)
+        port = parts.port
+    except ValueError:  # urlsplit refuses a port that is not a number in 0..65535
+        raise ValueError(f"{expected}, got a port outside 1..65535") from None
+    problems = [(parts.scheme != "ws", f"scheme {parts.scheme!r}"), (not parts.hostname, "no host"),
+                (port is None, "no port"), (port == 0, "port 0"),
+                (parts.path not in ("", "/"), f"path {parts.path!r}"),
+                (bool(parts.query or parts.fragment or "@" in parts.netloc), "a query, fragment or user part")]
+    for wrong, what in problems:
+        if wrong:
+            raise ValueError(f"{expected}, got {what}")
+    return spec
 
 
 @dataclass
@@ -57,28 +88,46 @@ class RemoteBase(BasePolicy):
 
     The BasePolicy attributes (action spec, schedule, sensor specs, action mean/std) come from the server's
     metadata; `limits` holds the server's `max_batch` and `max_message_bytes`. Server-side refusals raise
-    ValueError with the server's message; no reply within `timeout` raises TimeoutError. Thread-safe (one request
-    in flight per client); use one client per thread for parallel queries.
+    ValueError with the server's message; no reply within `timeout` raises TimeoutError; a refused handshake
+    (token, connection cap) raises RefusedError. `token`: the shared secret (default: `auth.read_token()`, from the
+    environment). Thread-safe (one request in flight per client); use one client per thread for parallel queries.
     """
 
-    def __init__(self, url: str, timeout: float = 10.0):
+    schemes = ("ws",)
+
+    def __init__(self, url: str, timeout: float = 10.0, token: str | None = None):
         if not timeout > 0:
             raise ValueError(f"timeout: expected seconds > 0, got {timeout!r}")
-        self.url, self.timeout = url, float(timeout)
+        self.url, self.source, self.timeout = url, url, float(timeout)
+        self._token = token if token is not None else read_token()
         self._lock = threading.Lock()
         self._connection: ClientConnection | None = None
         self._generation = 0
         self._identity: bytes | None = None
         self._connect(time.monotonic() + self.timeout)
 
+    @classmethod
+    def from_spec(cls, spec: str, bf16: bool = True) -> "RemoteBase":
+        """`bf16` is the server's choice (`ppsmm serve-base --bf16`), not the client's."""
+        return cls(check_url(spec))
+
+    def fingerprint(self) -> str:
+        """The fingerprint the server reports for the base it serves (fixed for this client's lifetime)."""
+        return self._fingerprint
+
     # ---- connection -------------------------------------------------------------------------------------------
 
     def _open(self, deadline: float) -> tuple[ClientConnection, dict[str, Any]]:
         """Handshake and read the metadata, both before `deadline`."""
+        headers = {"Authorization": f"Bearer {self._token}"} if self._token is not None else None
         try:
             connection = connect(self.url, open_timeout=max(deadline - time.monotonic(), 0.01), close_timeout=1.0,
-                                 max_size=REPLY_MAX_BYTES, compression=None, proxy=None,
+                                 max_size=REPLY_MAX_BYTES, compression=None, proxy=None, additional_headers=headers,
                                  legacy=True)  # a long-lived connection, not a `with` block
+        except InvalidStatus as err:
+            status, reason = err.response.status_code, err.response.body.decode("utf-8", "replace").strip()
+            raise RefusedError(f"base server {self.url} refused the connection (HTTP {status}): "
+                               f"{reason[:300] or 'no reason given'}", status) from None
         except InvalidURI as err:
             raise ValueError(f"base url: expected ws://HOST:PORT, got {self.url!r} ({err})") from None
         except TimeoutError:
@@ -104,10 +153,11 @@ class RemoteBase(BasePolicy):
         if self._identity is not None and identity != self._identity:
             connection.close()
             raise ConnectionError(f"base server {self.url} now serves a different base than when this client "
-                                  "connected (specs or action normaliser changed)")
+                                  "connected (weights, specs or action normaliser changed)")
         if self._identity is None:
             self.action_spec, self.schedule, self.sensor_specs = wire.specs_from_metadata(meta)
             self.action_mean, self.action_std = meta["action_mean"], meta["action_std"]
+            self._fingerprint = meta["fingerprint"]
         self._identity, self.limits = identity, dict(meta["limits"])
         self._connection, self._generation = connection, self._generation + 1
 
@@ -118,7 +168,9 @@ class RemoteBase(BasePolicy):
         while True:
             try:
                 return self._connect(deadline)
-            except ConnectionError:
+            except ConnectionError as err:
+                if isinstance(err, RefusedError) and err.status != BUSY:
+                    raise  # a token problem does not go away by waiting
                 if time.monotonic() + RETRY_SECONDS >= deadline:
                     raise
                 time.sleep(RETRY_SECONDS)

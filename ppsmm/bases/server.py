@@ -7,6 +7,10 @@ message is one request, answered by exactly one reply `{"ok": True, ...}` or `{"
     {"type": "velocity", "x": (B, H, A) f32, "k": (B,) f32, "context_id": str}   -> {"v": (B, H, A) f32}
     {"type": "velocity_obs", "x", "k", "obs", "instruction"}                     -> {"v": (B, H, A) f32}
 
+Access: a client is refused in the websocket handshake (HTTP 401/403, with a one-line reason) when the server has a
+token (`auth.read_token`) and the client does not present it, and (HTTP 503) when `max_connections` clients are
+already connected. A velocity that is not finite is an error reply, never data.
+
 Encoded contexts stay on the server, per connection, in a small LRU, so a chunk's observations are encoded once
 and its 10 denoising steps send only `x` and `k` (as `LocalBase.velocity_fn` does locally). A malformed request of
 any kind gets an error reply; the connection and the server keep going. The torch work runs in worker threads under
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures as cf
+import hmac
 import logging
 import math
 import secrets
@@ -29,8 +34,11 @@ import numpy as np
 import torch
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+from websockets.protocol import State
 
 from ppsmm.bases import wire
+from ppsmm.bases.auth import TOKEN_ENV, TOKEN_FILE_ENV, check_bind
 from ppsmm.bases.interface import BasePolicy, Context
 from ppsmm.fusion import validate_observation
 from ppsmm.specs import SpecError
@@ -50,12 +58,14 @@ class ServerLimits:
         max_message_bytes: largest request accepted; the default fits one `encode` at `max_batch`.
         max_contexts: encoded contexts kept per connection (least recently used is dropped first).
         max_instruction_chars: longest instruction string accepted.
+        max_connections: clients served at once; one more is refused in the handshake (HTTP 503).
     """
 
     max_batch: int
     max_message_bytes: int
     max_contexts: int = 16
     max_instruction_chars: int = MAX_INSTRUCTION_CHARS
+    max_connections: int = 8
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
@@ -64,14 +74,14 @@ class ServerLimits:
 
     @classmethod
     def for_base(cls, base: BasePolicy, max_batch: int = 256, max_contexts: int = 16,
-                 max_message_bytes: int | None = None) -> "ServerLimits":
+                 max_message_bytes: int | None = None, max_connections: int = 8) -> "ServerLimits":
         """Derive the message limit from the base's sensor specs, so a full batch always fits (and no more)."""
         if max_message_bytes is None:
             obs = sum(math.prod(s.shape) * np.dtype(s.dtype).itemsize for s in base.sensor_specs.values())
             chunk = base.action_spec.horizon * base.action_spec.dim * 4 + 4
             text = 4 * MAX_INSTRUCTION_CHARS  # utf-8: at most 4 bytes a character
             max_message_bytes = max_batch * (obs + chunk + text) + ENVELOPE_BYTES
-        return cls(max_batch, max_message_bytes, max_contexts)
+        return cls(max_batch, max_message_bytes, max_contexts, max_connections=max_connections)
 
 
 class RequestError(ValueError):
@@ -166,16 +176,38 @@ def _check_chunk(x: Any, k: Any, base: BasePolicy, limits: ServerLimits, batch: 
 
 
 class BaseServer:
-    """Answers requests for one `BasePolicy`; `handler` is the websockets connection handler."""
+    """Answers requests for one `BasePolicy`; `admit` and `handler` are the websockets handshake hook and
+    connection handler. `token`: the shared secret clients must present (None: no authentication)."""
 
-    def __init__(self, base: BasePolicy, limits: ServerLimits, workers: int = 4):
-        self.base, self.limits = base, limits
+    def __init__(self, base: BasePolicy, limits: ServerLimits, workers: int = 4, token: str | None = None):
+        self.base, self.limits, self._token = base, limits, token
+        self._connections: set[ServerConnection] = set()  # admitted and not yet closed; event-loop thread only
         self._metadata = wire.pack(wire.metadata_of(base, asdict(limits)))
         self._model_lock = threading.Lock()
         threads = torch.get_num_threads()
         # Worker threads get the caller's torch thread count, so served results match local ones bit for bit.
         self._executor = cf.ThreadPoolExecutor(workers, thread_name_prefix="ppsmm-base",
                                                initializer=torch.set_num_threads, initargs=(threads,))
+
+    def admit(self, connection: ServerConnection, request: Request) -> Response | None:
+        """The handshake hook: refuse a missing or wrong token, then a client over `max_connections`."""
+        if self._token is not None:
+            given = request.headers.get("Authorization", "")
+            if not given.startswith("Bearer "):
+                return connection.respond(401, f"this base server requires a token: set ${TOKEN_ENV} or "
+                                               f"${TOKEN_FILE_ENV} on the client\n")
+            if not hmac.compare_digest(given[len("Bearer "):].encode(), self._token.encode()):
+                return connection.respond(403, "this base server refused the token: the client's token differs "
+                                               "from the server's\n")
+        # A handshake that failed after admission never reaches `handler`; its closed connection is dropped here.
+        self._connections = {c for c in self._connections if c.state is not State.CLOSED}
+        if len(self._connections) >= self.limits.max_connections:
+            log.warning("base server: refused a client, all %d connections in use", self.limits.max_connections)
+            return connection.respond(503, f"base server busy: all max_connections={self.limits.max_connections} "
+                                           "connections are in use; retry later or restart the server with a "
+                                           "larger --max-connections\n")
+        self._connections.add(connection)
+        return None
 
     async def handler(self, connection: ServerConnection) -> None:
         contexts: OrderedDict[str, tuple[int, Context]] = OrderedDict()
@@ -188,6 +220,8 @@ class BaseServer:
                 await connection.send(reply)
         except ConnectionClosed:
             pass  # the client went away (mid-request or abnormally); its contexts go with it
+        finally:
+            self._connections.discard(connection)
 
     def answer(self, message: bytes | str, contexts: OrderedDict[str, tuple[int, Context]]) -> bytes:
         """One request message -> one packed reply; never raises."""
@@ -245,10 +279,20 @@ class BaseServer:
         if x.shape[0] != batch:
             raise RequestError(f"x: expected batch size {batch} (as the encoded observation), got {x.shape[0]}")
         v = self._model(self.base.velocity_from, torch.from_numpy(x), torch.from_numpy(k), context)
-        return v.detach().to(torch.float32).cpu().numpy()
+        v = v.detach().to(torch.float32).cpu().numpy()
+        bad = int((~np.isfinite(v)).sum())
+        if bad:  # e.g. an x near the float32 range overflows inside the network
+            raise RequestError(f"v: the base returned {bad} non-finite values of {v.size} for x in "
+                               f"[{x.min():.3g}, {x.max():.3g}]; expected finite velocities", code="non_finite")
+        return v
 
     def close(self) -> None:
         self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+def url_of(host: str, port: int) -> str:
+    """The `ws://` URL clients use for `host:port` (IPv6 literals in brackets)."""
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
 
 
 async def serve_until(server: BaseServer, host: str, port: int, stop: asyncio.Event,
@@ -258,7 +302,7 @@ async def serve_until(server: BaseServer, host: str, port: int, stop: asyncio.Ev
     # The websockets size cap is a hard backstop (it drops the connection); below it, the app-level check in
     # `BaseServer.answer` replies with an error instead, which is what a client can act on.
     async with serve(server.handler, host, port, max_size=2 * server.limits.max_message_bytes,
-                     compression=None) as ws_server:
+                     compression=None, process_request=server.admit) as ws_server:
         if on_ready is not None:
             on_ready(ws_server.sockets[0].getsockname()[1])
         await stop.wait()
@@ -285,8 +329,9 @@ class ServerThread:
     """A base server on a background thread (tests, notebooks, `ppsmm.bases.latency`): `url`, then `stop()`."""
 
     def __init__(self, base: BasePolicy, host: str = "127.0.0.1", port: int = 0, limits: ServerLimits | None = None,
-                 start_timeout: float = 10.0):
-        self.server = BaseServer(base, limits or ServerLimits.for_base(base))
+                 start_timeout: float = 10.0, token: str | None = None, allow_remote: bool = False):
+        check_bind(host, allow_remote)
+        self.server = BaseServer(base, limits or ServerLimits.for_base(base), token=token)
         self.host, self._ready = host, threading.Event()
         self._failure: BaseException | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -315,7 +360,7 @@ class ServerThread:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        return url_of(self.host, self.port)
 
     def stop(self, timeout: float = 10.0) -> None:
         """Close every connection and the listening socket; the port is free again afterwards."""

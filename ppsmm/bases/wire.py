@@ -5,7 +5,8 @@ Messages are msgpack maps; numpy arrays travel as `{"__ndarray__": True, "dtype"
 numeric dtypes are accepted (never `object`, which would unpickle), and the byte count must match the shape.
 
 The metadata sent on connect carries what a client needs to stand in for the base (assumption A1: the same action
-spec and schedule as the proxies), plus the server's limits.
+spec and schedule as the proxies), the served base's fingerprint (so a run can tell which weights it was trained
+against), plus the server's limits.
 """
 from __future__ import annotations
 
@@ -82,9 +83,10 @@ def unpack(data: bytes) -> Any:
 
 
 def metadata_of(base: BasePolicy, limits: Mapping[str, int]) -> dict[str, Any]:
-    """What the server sends on connect: the base's specs, action normaliser and the server's limits."""
+    """What the server sends on connect: the base's specs, action normaliser, fingerprint and the server's limits."""
     return {
         "protocol": PROTOCOL,
+        "fingerprint": base.fingerprint(),
         "action_spec": dict(vars(base.action_spec)),
         "schedule": dict(vars(base.schedule)),
         "sensor_specs": {key: spec.to_dict() for key, spec in base.sensor_specs.items()},
@@ -99,5 +101,7 @@ def specs_from_metadata(meta: Mapping[str, Any]) -> tuple[ActionSpec, FlowSchedu
     if not isinstance(meta, Mapping) or meta.get("protocol") != PROTOCOL:
         got = meta.get("protocol") if isinstance(meta, Mapping) else type(meta).__name__
         raise WireError(f"metadata protocol: expected {PROTOCOL!r}, got {got!r}")
+    if not isinstance(meta.get("fingerprint"), str) or not meta["fingerprint"]:
+        raise WireError(f"metadata fingerprint: expected a non-empty string, got {meta.get('fingerprint')!r}")
     sensors = {key: SensorSpec.from_dict(d) for key, d in meta["sensor_specs"].items()}
     return spec_from_dict(ActionSpec, meta["action_spec"]), spec_from_dict(FlowSchedule, meta["schedule"]), sensors

@@ -7,26 +7,52 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from ppsmm.methods.shared import DEFAULT_PROXY
 from ppsmm.models.flow_policy import PolicyConfig
-from ppsmm.pps.proxy import DEFAULT_PROXY
+from ppsmm.registry import METHODS, RegistryError
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.training import TrainConfig
 
+# The default comparison (a preset: `--methods` takes any registered method, a plugin's included).
 ALL_METHODS = ("base", "pps", "specialist", "lora-mm", "dsrl", "residual", "pps-no-ref", "pps-no-vel", "pps-no-tune")
-TASK_PROXY = "task-proxy"  # diagnostic: PPS's task proxy sampled on its own (can the proxy do the task at all?)
-# The issue's four, plus PPS's task proxy alone: it separates "the proxy breaks under the perturbation" from "the
-# combination breaks" when a steered variant collapses (pps-no-ref on Phone: 32% -> 3%).
-ROBUSTNESS_METHODS = ("base", "pps", "lora-mm", "pps-no-ref", TASK_PROXY)
-SHARED_RUNS = {"pps-no-ref": "pps", TASK_PROXY: "pps"}  # runs shared with another method (inference differs)
+# Methods evaluated again under the task's perturbation, plus PPS's task proxy alone (a diagnostic): it separates
+# "the proxy breaks under the perturbation" from "the combination breaks" when a steered variant collapses.
+ROBUSTNESS_METHODS = ("base", "pps", "lora-mm", "pps-no-ref", "task-proxy")
 GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+
+
+def diagnostic_owner(label: str) -> str | None:
+    """The registered method offering the diagnostic `label` (`Method.diagnostics`), or None if none does."""
+    owners = [m for m in METHODS.names() if label in METHODS.get(m).diagnostics]
+    return owners[0] if owners else None
+
+
+def run_owner(label: str) -> str:
+    """The registered method whose run a bench label (a method or a method's diagnostic) trains and loads."""
+    owner = diagnostic_owner(label) if label not in METHODS else label
+    if owner is None:
+        METHODS.get(label)  # raises, naming the close matches
+    return METHODS.get(owner).shares_run_with or owner
+
+
+def velocity_field_owner(field_name: str) -> str:
+    """The registered method offering the velocity field `field_name` (`Method.velocity_fields`)."""
+    owners = [m for m in METHODS.names() if field_name in METHODS.get(m).velocity_fields]
+    if not owners:
+        raise RegistryError(f"velocity field: expected a registered method offering {field_name!r}, got none")
+    return owners[0]
+
+
+def needs_training(label: str) -> bool:
+    return METHODS.get(run_owner(label)).needs_training
 
 
 @dataclass(frozen=True)
 class BenchConfig:
     """Attributes:
         tasks: cross-modality tasks to compare on.
-        methods: methods of the main table (`base` needs no training; `pps-no-ref` reuses PPS's proxies, since
-            its training is PPS's and only its inference differs).
+        methods: methods of the main table (`base` needs no training; a method with `shares_run_with`, e.g.
+            `pps-no-ref`, loads another method's run, since only its inference differs).
         demos: demonstrations per task (collected with seeds 0..demos-1, the same for every method).
         episodes: evaluation episodes per method; episode i uses seed `seed_start + i` for every method.
         train: the budget of every trained stage (the same for every method; DSRL caps its own, see its module).
@@ -65,12 +91,13 @@ class BenchConfig:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
     def methods_to_train(self) -> list[str]:
-        """Methods with a training stage of their own, in the order the bench runs them."""
-        wanted = set(self.methods) | set(self.robustness)
-        order = [m for m in ALL_METHODS if m in wanted and m != "base" and m not in SHARED_RUNS]
-        if wanted & set(SHARED_RUNS) and "pps" not in order:
-            order.insert(0, "pps")
-        return order
+        """Methods with a training stage of their own, in the order the bench runs them: the owners of shared
+        runs first, then the default comparison's order, then any other method named."""
+        labels = list(dict.fromkeys(m for m in (*ALL_METHODS, *self.methods, *self.robustness)
+                                    if m in (*self.methods, *self.robustness)))
+        shared = [run_owner(m) for m in labels if run_owner(m) != m]
+        order = list(dict.fromkeys([*shared, *(run_owner(m) for m in labels)]))
+        return [m for m in order if METHODS.get(m).needs_training]
 
 
 def stage_key(**parts: Any) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from ppsmm.bench.config import ALL_METHODS, SHARED_RUNS, TASK_PROXY
+from ppsmm.bench.config import ALL_METHODS, diagnostic_owner, run_owner
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.report.figures import curve, success_bars
 
@@ -13,6 +13,26 @@ from ppsmm.report.figures import curve, success_bars
 PAPER = {"success": {"marble": 0.82, "phone": 0.86},
          "cosine": {"ref-base": 0.946, "task-ref": 0.865, "task-base": 0.767, "tuned-base": 0.890}}
 ABLATIONS = ("pps", "pps-no-ref", "pps-no-vel", "pps-no-tune")
+
+
+def _labels(cfg) -> list[str]:
+    """Every row label the report may show: the default comparison, the configured methods, the diagnostics."""
+    return list(dict.fromkeys([*ALL_METHODS, *cfg.methods, *cfg.robustness]))
+
+
+def _owner(label: str) -> str:
+    """The method whose run a row label uses; a label no longer registered (a plugin not loaded) is its own."""
+    try:
+        return run_owner(label)
+    except KeyError:
+        return label
+
+
+def _is_diagnostic(label: str) -> bool:
+    try:
+        return diagnostic_owner(label) is not None
+    except KeyError:
+        return False
 
 
 def _pct(x: float) -> str:
@@ -27,7 +47,7 @@ def verdict(task: str, methods: dict[str, dict]) -> list[str]:
     """One computed sentence per task: does PPS beat every other trained method, and do the Wilson intervals
     separate it from the best of them? (The issue's target; the report must say so when it is missed.)"""
     pps = methods.get("pps")
-    rivals = {m: r for m, r in methods.items() if m not in ("pps", "base", TASK_PROXY)}
+    rivals = {m: r for m, r in methods.items() if m not in ("pps", "base") and not _is_diagnostic(m)}
     if pps is None or not rivals:
         return []
     best = max(rivals, key=lambda m: rivals[m]["success_rate"])
@@ -54,13 +74,13 @@ def summarize(bench) -> dict[str, Any]:
     for task in cfg.tasks:
         entry: dict[str, Any] = {"methods": {}, "gamma": {}, "robustness": {}, "alignment": None,
                                  "data": results.get(f"data/{task}")}
-        for m in (*ALL_METHODS, TASK_PROXY):
+        for m in _labels(cfg):
             ev = results.get(f"eval/{task}/{m}")
             if ev is None:
                 continue
             row = {k: ev[k] for k in ("success_rate", "ci95", "episodes", "successes")}
             row["outcomes"] = ev.get("outcomes")
-            train = results.get(f"train/{task}/{SHARED_RUNS.get(m, m)}")
+            train = results.get(f"train/{task}/{_owner(m)}")
             row["train_seconds"] = train["train_seconds"] if train else (0.0 if m == "base" else None)
             row["trainable_parameters"] = sum(train["parameters"].values()) if train else 0
             lat = results.get(f"latency/{task}/{m}")
@@ -127,8 +147,8 @@ def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
     for m, r in entry["methods"].items():
         lat, base_lat = r["chunk_latency_ms"] or {}, r["base_chunk_latency_ms_same_run"] or {}
         train = "-" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
-        shared = " (PPS's)" if m in SHARED_RUNS else ""
-        timed = m != TASK_PROXY  # a diagnostic evaluation: no latency stage of its own
+        shared = f" ({_owner(m)}'s)" if _owner(m) != m else ""
+        timed = not _is_diagnostic(m)  # a diagnostic evaluation: no latency stage of its own
         ms = " | ".join(_ms(lat, b, timed) for b in batches)
         base_ms = " / ".join(_ms(base_lat, b, timed) for b in batches)
         lines.append(f"| {m} | {_pct(r['success_rate'])} | {_ci(r)} | {r['episodes']} | {train}{shared} | "

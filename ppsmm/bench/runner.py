@@ -15,21 +15,17 @@ import numpy as np
 import torch
 from filelock import FileLock
 
-from ppsmm.bases import LocalBase
-from ppsmm.bench.config import SHARED_RUNS, TASK_PROXY, BenchConfig, stage_key
+from ppsmm.bases import make_base
+from ppsmm.bench.config import (BenchConfig, diagnostic_owner, needs_training, run_owner, stage_key,
+                                velocity_field_owner)
 from ppsmm.bench.ledger import Ledger
-from ppsmm.bench.measure import alignment, frame_sample, steered_path, tuned_fn
+from ppsmm.bench.measure import alignment, frame_sample, steered_path, time_policies
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
-from ppsmm.methods import RunContext, train_run
-from ppsmm.methods.lora_mm import file_sha256, load_lora_mm
-from ppsmm.policies import BaseAlone, ChunkPolicy, ProxyAlone
-from ppsmm.policy_io import load_policy
-from ppsmm.pps.latency import time_policies
+from ppsmm.methods import RunContext, load_method_policy, train_run
+from ppsmm.policies import BaseAlone, ChunkPolicy
 from ppsmm.registry import METHODS
 from ppsmm.versioning import git_commit
-
-TUNED = "lora"  # the base fine-tuned on the demos without the new modality (alignment study)
 
 
 class Bench:
@@ -37,8 +33,8 @@ class Bench:
 
     def __init__(self, cfg: BenchConfig, out: Path, base_path: Path | None, command: str = "ppsmm bench"):
         self.cfg, self.out, self.command = cfg, Path(out), command
-        self.base = LocalBase(base_path, bf16=True)
-        self.base_sha = file_sha256(self.base.path / "model.safetensors")
+        self.base = make_base(base_path)
+        self.base_sha = self.base.fingerprint()
         self.ledger = Ledger(self.out)
         self._data: dict[str, DemoData] = {}
         self.errors: dict[str, str] = {}
@@ -48,18 +44,18 @@ class Bench:
         return stage_key(task=task, demos=self.cfg.demos)
 
     def train_key(self, task: str, method: str) -> str:
-        if method == "base":
+        if not needs_training(method):
             return stage_key(base=self.base_sha)
-        method = SHARED_RUNS.get(method, method)
+        method = run_owner(method)
         return stage_key(data=self.data_key(task), method=method, train=self.cfg.train, proxy=self.cfg.proxy,
                          base=self.base_sha)
 
     def run_dir(self, task: str, method: str) -> Path:
-        return self.out / "runs" / task / SHARED_RUNS.get(method, method)
+        return self.out / "runs" / task / run_owner(method)
 
     # ----- stages
     def data(self, task: str) -> dict:
-        from ppsmm.commands.collect import collect
+        from ppsmm.collection import collect
 
         path = self.out / "data" / task
 
@@ -91,7 +87,7 @@ class Bench:
         return self._data[task]
 
     def train(self, task: str, method: str) -> dict:
-        method = SHARED_RUNS.get(method, method)
+        method = run_owner(method)
         run_dir, key = self.run_dir(task, method), self.train_key(task, method)
 
         def work() -> dict:
@@ -100,9 +96,10 @@ class Bench:
             ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=self.cfg.train,
                              proxy=self.cfg.proxy)
             train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
-                                    "base": str(self.base.path), "command": self.command, "commit": git_commit()})
+                                    "base": self.base.source, "command": self.command, "commit": git_commit()})
             info = read_json(run_dir / "run.json")
-            return {"train_seconds": info["train_seconds"], "parameters": trained_parameters(run_dir),
+            parameters = METHODS.get(method)().trainable_parameters(run_dir)
+            return {"train_seconds": info["train_seconds"], "parameters": parameters,
                     "commit": info.get("commit")}
 
         # Two bench processes may share a directory (one training, one evaluating): one trains a run at a time.
@@ -127,17 +124,16 @@ class Bench:
 
     def policy(self, task: str, method: str, gamma: float) -> ChunkPolicy:
         data = self.dataset(task)
-        if method == "base":
-            return BaseAlone(self.base, data.instruction)
-        self.train(task, method)
-        if method == TASK_PROXY:
-            proxy = load_policy(self.run_dir(task, method) / "task" / "model")[0]
-            return ProxyAlone(proxy, np.asarray(self.base.action_mean), np.asarray(self.base.action_std))
-        return METHODS.get(method)().load(self.run_dir(task, method), self.base, data.instruction, gamma)
+        if needs_training(method):
+            self.train(task, method)
+        run = self.run_dir(task, method)
+        if diagnostic_owner(method) is not None and method not in METHODS:
+            return METHODS.get(run_owner(method))().load_diagnostic(method, run, self.base, data.instruction)
+        return load_method_policy(METHODS.get(method)(), run, self.base, data.instruction, gamma)
 
     def evaluate(self, task: str, method: str, gamma: float | None = None, perturb_at: int | None = None,
                  label: str | None = None) -> dict:
-        from ppsmm.commands.eval import evaluate
+        from ppsmm.evaluation import evaluate
 
         gamma = self.cfg.gamma if gamma is None else gamma
         label = label or method
@@ -166,7 +162,7 @@ class Bench:
         def work() -> dict:
             data = self.dataset(task)
             policies = {"base": BaseAlone(self.base, data.instruction)}
-            if method != "base":
+            if needs_training(method):
                 policies[method] = self.policy(task, method, self.cfg.gamma)
             result = time_policies(policies, data, self.cfg.latency_batches, self.cfg.latency_chunks)
             result["threads"] = torch.get_num_threads()
@@ -190,25 +186,21 @@ class Bench:
         parts = {"pps": self.train_key(task, "pps"), "gamma": self.cfg.gamma, "frames": self.cfg.alignment_frames,
                  "shown": self.cfg.steering_frames, "version": 2}
         if tuned:
-            parts["tuned"] = self.train_key(task, TUNED)
+            parts["tuned"] = self.train_key(task, velocity_field_owner("tuned"))
         figure = self.out / "figures" / f"steering-{task}.png"
 
         def work() -> dict:
             data = self.dataset(task)
-            run = self.run_dir(task, "pps")
-            self.train(task, "pps")
-            task_proxy = load_policy(run / "task" / "model")[0].eval()
-            reference = load_policy(run / "reference" / "model")[0].eval()
             idx = frame_sample(data, self.cfg.alignment_frames)
             obs = data.observation(idx)
-            extra = {}
-            if tuned:
-                self.train(task, TUNED)
-                model = load_lora_mm(self.run_dir(task, TUNED) / "lora_mm" / "model")[0].eval()
-                extra["tuned"] = tuned_fn(model, obs, data.instruction)
+            owners = ["pps", velocity_field_owner("tuned")] if tuned else ["pps"]
+            fields = {}
+            for owner in owners:
+                self.train(task, owner)
+                fields.update(METHODS.get(owner)().load_velocity_fields(self.run_dir(task, owner), self.base,
+                                                                        data.instruction, obs))
             with torch.no_grad():
-                path = steered_path(self.base, data.instruction, task_proxy, reference, obs, self.cfg.gamma,
-                                    extra=extra)
+                path = steered_path(self.base, data.instruction, fields, obs, self.cfg.gamma)
             result = {"frames": idx.tolist(), "gamma": self.cfg.gamma, "cosine": alignment(path)}
             if not tuned:
                 shown = np.arange(min(self.cfg.steering_frames, len(idx)))
@@ -228,11 +220,11 @@ class Bench:
 
         def method_stages(m: str) -> None:
             for t in tasks:
-                if m not in SHARED_RUNS and m != "base":
+                if run_owner(m) == m and needs_training(m):
                     add(f"train/{t}/{m}", lambda t=t, m=m: self.train(t, m))
                 if m in cfg.methods:
                     add(f"eval/{t}/{m}", lambda t=t, m=m: self.evaluate(t, m))
-                    if m != "base":
+                    if needs_training(m):
                         add(f"latency/{t}/{m}", lambda t=t, m=m: self.latency(t, m))
 
         def robustness_stages(methods: list[str]) -> None:
@@ -251,7 +243,8 @@ class Bench:
                     if g not in (0.0, cfg.gamma):  # 0 is the base bit for bit; cfg.gamma is the main row
                         add(f"eval/{t}/pps-g{g:g}", lambda t=t, g=g: self.evaluate(t, "pps", g, label=f"pps-g{g:g}"))
             for t in tasks:
-                add(f"eval/{t}/{TASK_PROXY}", lambda t=t: self.evaluate(t, TASK_PROXY))
+                for d in METHODS.get("pps").diagnostics:
+                    add(f"eval/{t}/{d}", lambda t=t, d=d: self.evaluate(t, d))
             for t in tasks:
                 add(f"alignment/{t}", lambda t=t: self.alignment(t))
         robustness_stages([m for m in cfg.robustness if m in first])
@@ -259,8 +252,9 @@ class Bench:
         for m in rest[:2]:  # the two strongest baselines in the paper (Specialist, LoRA-MM) before the analysis
             method_stages(m)
         if "pps" in cfg.methods:
+            tuned = velocity_field_owner("tuned")
             for t in tasks:
-                add(f"train/{t}/{TUNED}", lambda t=t: self.train(t, TUNED))
+                add(f"train/{t}/{tuned}", lambda t=t: self.train(t, tuned))
                 add(f"alignment/{t}/tuned", lambda t=t: self.alignment(t, tuned=True))
         for m in rest[2:]:
             method_stages(m)
@@ -294,19 +288,3 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
         write_report(bench)
     return write_report(bench)
 
-
-def trained_parameters(run_dir: Path) -> dict[str, int]:
-    """Trainable parameters of each trained stage of a run (`stage -> count`)."""
-    counts = {}
-    for config in sorted(Path(run_dir).glob("*/model/config.json")):
-        stage, info = config.parent.parent.name, read_json(config)
-        if "trainable" in info:  # LoRA-MM / LoRA: adapters + new encoder
-            counts[stage] = int(info["trainable"]["total"])
-        elif (config.parent / "model.safetensors").exists():
-            counts[stage] = load_policy(config.parent)[0].trainable_parameters()
-        else:  # DSRL: every tensor of its networks
-            from safetensors import safe_open
-
-            with safe_open(str(next(config.parent.glob("*.safetensors"))), "pt") as f:
-                counts[stage] = int(sum(int(np.prod(f.get_slice(k).get_shape())) for k in f.keys()))
-    return counts

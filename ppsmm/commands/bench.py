@@ -12,9 +12,9 @@ from pathlib import Path
 
 from ppsmm import overrides
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
-from ppsmm.bench.config import GAMMAS, ROBUSTNESS_METHODS, TASK_PROXY
+from ppsmm.bench.config import GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.cli import CommandError
-from ppsmm.registry import METHODS, TASKS
+from ppsmm.registry import TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
 
 
@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated methods of the main table")
     parser.add_argument("--robustness", default=",".join(ROBUSTNESS_METHODS),
                         help="methods evaluated under perturbation ('' for none)")
-    parser.add_argument("--base", type=Path, default=None, help="base checkpoint (default: the shipped base)")
+    parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
     parser.add_argument("--demos", type=int, default=50)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed-start", type=int, default=1000)
@@ -62,8 +62,7 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     for t in tasks:
         TASKS.get(t)
     for m in set(methods) | set(robust):
-        if m not in ("base", TASK_PROXY):
-            METHODS.get(m)
+        run_owner(m)  # a registered method or a method's diagnostic; an unknown name raises with close matches
     for what, value in (("--demos", args.demos), ("--episodes", args.episodes), ("--steps", args.steps),
                         ("--num-envs", args.num_envs)):
         if value < 1:

@@ -10,10 +10,9 @@ import argparse
 import time
 from pathlib import Path
 
-from ppsmm.bases import LocalBase, default_base_path
-from ppsmm.cli import CommandError
-from ppsmm.commands.collect import collect
-from ppsmm.commands.eval import evaluate
+from ppsmm.bases import make_base
+from ppsmm.collection import collect
+from ppsmm.evaluation import evaluate
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, load_run, train_run
 from ppsmm.policies import BaseAlone
@@ -27,7 +26,7 @@ from ppsmm.versioning import git_commit
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="work directory (resumable)")
     parser.add_argument("--task", default="phone", help="cross-modality task (phone or marble)")
-    parser.add_argument("--base", type=Path, default=None, help="base checkpoint (default: the shipped base)")
+    parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
     parser.add_argument("--demos", type=int, default=50)
     parser.add_argument("--steps", type=int, default=600, help="gradient steps per PPS stage")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")
@@ -36,18 +35,15 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     start = time.time()
-    base_path = args.base or default_base_path()
-    if not (base_path / "config.json").exists():
-        raise CommandError(f"no base checkpoint at {base_path}; pass --base or run `ppsmm pretrain-base`")
+    base = make_base(args.base)  # before any work: a missing base or server is a one-line error
     out = args.out
     data_dir, run_dir = out / "data" / args.task, out / "runs" / f"{args.task}-pps"
     if not data_dir.exists():
         print(collect(args.task, args.demos, data_dir, seed=0, command="ppsmm demo").line())
-    base = LocalBase(base_path, bf16=True)
     data = load_dataset(data_dir)
     if not (run_dir / "run.json").exists() or "done" not in (run_dir / "run.json").read_text():
         ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, train=TrainConfig(steps=args.steps))
-        train_run("pps", ctx, {"instruction": data.instruction, "data": str(data_dir), "base": str(base_path),
+        train_run("pps", ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
                                "command": "ppsmm demo", "commit": git_commit()})
     pps, _ = load_run(run_dir, base, args.gamma, task=args.task)
     seeds_from = 1000

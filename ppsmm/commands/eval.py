@@ -2,19 +2,18 @@
 from __future__ import annotations
 
 import argparse
-import functools
 from pathlib import Path
 
-from ppsmm.bases import LocalBase
+from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
-from ppsmm.evaluation import EpisodeHooks, run_episodes, summarize, write_result
+from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
 from ppsmm.overrides import parse_sets
-from ppsmm.policies import BaseAlone, Steered
+from ppsmm.policies import BaseAlone
+from ppsmm.provenance import base_fingerprint
+from ppsmm.registry import METHODS, TASKS
 from ppsmm.report.frames import EpisodeVideos
-from ppsmm.registry import TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
-from ppsmm.versioning import git_commit
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -22,10 +21,13 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     who = parser.add_mutually_exclusive_group(required=True)
     who.add_argument("--run", type=Path, help="run directory written by `ppsmm train`")
     who.add_argument("--method", choices=["base"], help="evaluate the base alone")
-    parser.add_argument("--base", type=Path, default=None, help="base checkpoint (default: the shipped base)")
+    parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
+    parser.add_argument("--allow-other-base", action="store_true",
+                        help="steer a base other than the one the run was trained against")
     parser.add_argument("--episodes", type=int, required=True)
     parser.add_argument("--seed-start", type=int, default=1000, help="episode i uses seed S+i (every method)")
     parser.add_argument("--out", type=Path, required=True, help="result JSON; episodes stream to OUT.jsonl")
+    parser.add_argument("--restart", action="store_true", help="discard an earlier evaluation in --out")
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH, help="steering strength (PPS)")
     parser.add_argument("--num-envs", type=int, default=4, help="environments stepped in lockstep")
     parser.add_argument("--perturb-at", type=int, default=None, help="apply the task's perturbation at this step")
@@ -35,71 +37,46 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="task option, e.g. --set num_phones=2")
 
 
-def evaluate(task: str, policy, method: str, episodes: int, seed_start: int, out: Path, gamma: float,
-             num_envs: int = 4, task_overrides: dict | None = None, perturb_at: int | None = None,
-             on_frame=None) -> dict:
-    """Run and write one evaluation (resuming from `out` + `.jsonl`); returns the result dict."""
-    import tasks
-    from tasks.vector import VectorTask
-
-    if episodes < 1:
-        raise CommandError(f"--episodes must be >= 1, got {episodes}")
-    seeds = list(range(seed_start, seed_start + episodes))
-    hooks = EpisodeHooks(perturb_at=perturb_at, on_frame=on_frame)
-    jsonl = out.with_suffix(".jsonl")
-    if num_envs > 1:  # subprocess environments: physics and rendering of E envs run in parallel
-        with VectorTask(task, task_overrides or {}, min(num_envs, episodes)) as pool:
-            rows = run_episodes(pool, policy, seeds, pool.num_envs, jsonl, hooks, desc=f"{task}/{method}")
-    else:
-        make_env = functools.partial(tasks.make, task, **(task_overrides or {}))
-        rows = run_episodes(make_env, policy, seeds, 1, jsonl, hooks, desc=f"{task}/{method}")
-    result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
-                       task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=git_commit())
-    write_result(out, result)
-    return result
-
-
-def _forget(jsonl: Path, seeds: set[int]) -> None:
-    """Drop the rows of `seeds` from a resumable episode log (atomically), so those episodes run again."""
-    if not jsonl.exists():
-        return
-    import json
-
-    from ppsmm.checkpoint import atomic_write_bytes
-
-    kept = []
-    for line in jsonl.read_text().splitlines():
-        try:
-            if json.loads(line)["seed"] in seeds:
-                continue
-        except (json.JSONDecodeError, KeyError, TypeError):
-            continue
-        kept.append(line)
-    atomic_write_bytes(jsonl, ("\n".join(kept) + "\n" if kept else "").encode())
+def _check_args(args: argparse.Namespace) -> float:
+    """Every argument checked before a base, a run or an environment is touched; returns gamma."""
+    TASKS.get(args.task)
+    try:
+        gamma = check_strength(args.gamma)
+    except ValueError as err:
+        raise CommandError(f"--gamma: {err}") from err
+    check_request(args.episodes, args.seed_start, args.out, args.num_envs, args.perturb_at)
+    if args.videos < 0:
+        raise CommandError(f"--videos: expected an integer >= 0, got {args.videos}")
+    return gamma
 
 
 def run(args: argparse.Namespace) -> int:
-    TASKS.get(args.task)
-    gamma = check_strength(args.gamma)
-    base = LocalBase(args.base, bf16=True)
+    gamma = _check_args(args)
     overrides = parse_sets(args.sets)
+    base = make_base(args.base)
+    run_fingerprint = None
     if args.run is not None:
-        policy, info = load_run(args.run, base, gamma, task=args.task)
-        method = info["method"]
+        policy, info = load_run(args.run, base, gamma, task=args.task, allow_other_base=args.allow_other_base)
+        method, run_fingerprint = info["method"], info["fingerprint"]
     else:
         import tasks
         policy, method = BaseAlone(base, tasks.make(args.task, **overrides).instruction), "base"
-    if args.videos < 0:
-        raise CommandError(f"--videos must be >= 0, got {args.videos}")
     videos = EpisodeVideos(range(args.seed_start, args.seed_start + min(args.videos, args.episodes)))
-    if args.videos:  # recorded episodes must actually run, so they are not resumed from the JSONL
-        _forget(args.out.with_suffix(".jsonl"), set(videos.frames))
     result = evaluate(args.task, policy, method, args.episodes, args.seed_start, args.out, gamma, args.num_envs,
-                      overrides, args.perturb_at, on_frame=videos if args.videos else None)
+                      overrides, args.perturb_at, on_frame=videos if args.videos else None,
+                      run_fingerprint=run_fingerprint, base_fingerprint=base_fingerprint(base), restart=args.restart,
+                      rerun_seeds=list(videos.frames))  # recorded episodes must actually run
     for path in videos.write(lambda seed: args.out.with_name(f"{args.out.stem}-seed{seed}.mp4")):
         print(f"video: {path}")
+    _print(args, method, gamma, result)
+    return 0
+
+
+def _print(args: argparse.Namespace, method: str, gamma: float, result: dict) -> None:
+    if result["rows_ignored"]:
+        print(f"note: {result['rows_ignored']} rows of {args.out.with_suffix('.jsonl')} failed validation "
+              "(edited or damaged) and were run again")
     lo, hi = result["ci95"]
-    steered = f" (gamma {gamma})" if isinstance(policy, Steered) else ""  # only steering reads gamma
+    steered = f" (gamma {gamma})" if getattr(METHODS.get(method), "uses_steering_strength", False) else ""
     print(f"{args.task} {method}{steered}: {result['successes']}/{result['episodes']} = "
           f"{100 * result['success_rate']:.0f}% [95% CI {100 * lo:.0f}-{100 * hi:.0f}%] -> {args.out}")
-    return 0

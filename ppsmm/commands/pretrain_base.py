@@ -41,7 +41,7 @@ def _collect_one(task: str, episodes: int, out: Path, seed: int) -> str:
     import os
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     torch.set_num_threads(1)
-    from ppsmm.commands.collect import collect
+    from ppsmm.collection import collect
     tally = collect(task, episodes, out, seed=seed, progress=False,
                     command=f"ppsmm collect --task {task} --episodes {episodes} --out {out} --seed {seed}")
     return f"{task}: {tally.line()}"

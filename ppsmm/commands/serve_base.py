@@ -1,37 +1,70 @@
 """`ppsmm serve-base [--host 127.0.0.1] [--port 8765] [--base CKPT]`: serve the frozen base for velocity queries.
 
-Clients connect with `RemoteBase("ws://HOST:PORT")` (protocol in `ppsmm/bases/server.py`). Serves until SIGINT or
+Clients connect with `make_base("ws://HOST:PORT")` or `--base ws://HOST:PORT` (protocol in `ppsmm/bases/server.py`).
+Loopback only unless `--allow-remote`; a shared-secret token, when set, comes from `$PPSMM_SERVE_TOKEN`,
+`$PPSMM_SERVE_TOKEN_FILE` or `--token-file` (never the command line, where `ps` shows it). Serves until SIGINT or
 SIGTERM, then closes every connection and exits 0.
 """
 from __future__ import annotations
 
 import argparse
+import sys
 
-from ppsmm.bases.local import LocalBase, default_base_path
-from ppsmm.bases.server import BaseServer, ServerLimits, serve_forever
+from ppsmm.bases.auth import TOKEN_ENV, check_bind, is_loopback, read_token
+from ppsmm.bases.factory import make_base
+from ppsmm.bases.server import BaseServer, ServerLimits, serve_forever, url_of
 from ppsmm.cli import CommandError
+
+MAX_PORT = 65535
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
-    # Loopback by default: the protocol has no authentication, so exposing it is an explicit choice.
+    # Loopback by default: anyone who reaches the port can query the base, so exposing it is an explicit choice.
     parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: loopback only)")
-    parser.add_argument("--port", type=int, default=8765, help="TCP port (0: any free port, printed)")
-    parser.add_argument("--base", default=None, help="base checkpoint directory (default: the shipped base)")
+    parser.add_argument("--allow-remote", action="store_true",
+                        help="allow a non-loopback --host (the base is then reachable from other machines)")
+    parser.add_argument("--port", type=int, default=8765, help="TCP port in 1..65535 (0: any free port, printed)")
+    parser.add_argument("--base", default=None,
+                        help="base to serve: a checkpoint folder (default: the shipped base)")
+    parser.add_argument("--token-file", default=None, metavar="FILE",
+                        help=f"file holding the token clients must present (default: ${TOKEN_ENV} if set)")
     parser.add_argument("--max-batch", type=int, default=256, help="largest batch one request may carry")
+    parser.add_argument("--max-connections", type=int, default=8, help="clients served at once; more are refused")
     parser.add_argument("--bf16", action="store_true",
                         help="run the base under bf16 autocast (~2.6x faster on CPU; fp32 by default, bit-exact)")
 
 
+def check_args(args: argparse.Namespace) -> str | None:
+    """Validate everything before the base is loaded or a socket is opened; returns the token (None: none)."""
+    if not 0 <= args.port <= MAX_PORT:
+        raise CommandError(f"--port: expected an integer in 0..{MAX_PORT} (0: any free port), got {args.port}")
+    for option, value in (("--max-batch", args.max_batch), ("--max-connections", args.max_connections)):
+        if value < 1:
+            raise CommandError(f"{option}: expected an integer >= 1, got {value}")
+    check_bind(args.host, args.allow_remote)
+    return read_token(args.token_file)
+
+
+def warn_if_exposed(host: str, token: str | None) -> None:
+    if is_loopback(host):
+        return
+    print(f"warning: serving on {host!r}, reachable from other machines; traffic is unencrypted"
+          + ("" if token else f", and anyone can query the base (set ${TOKEN_ENV} or --token-file)"),
+          file=sys.stderr, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.max_batch < 1:
-        raise CommandError(f"--max-batch: expected >= 1, got {args.max_batch}")
-    path = args.base or default_base_path()
-    base = LocalBase(path, bf16=args.bf16)
-    server = BaseServer(base, ServerLimits.for_base(base, max_batch=args.max_batch))
+    token = check_args(args)
+    base = make_base(args.base, bf16=args.bf16)
+    limits = ServerLimits.for_base(base, max_batch=args.max_batch, max_connections=args.max_connections)
+    server = BaseServer(base, limits, token=token)
+    warn_if_exposed(args.host, token)
 
     def ready(port: int) -> None:
-        print(f"serving base {path} at ws://{args.host}:{port} (max batch {args.max_batch}, "
-              f"{'bf16' if args.bf16 else 'fp32'}); Ctrl-C to stop", flush=True)
+        print(f"serving base {base.source} (sha256 {base.fingerprint()[:12]}) at {url_of(args.host, port)} "
+              f"(max batch {args.max_batch}, max connections {args.max_connections}, "
+              f"{'bf16' if args.bf16 else 'fp32'}, {'token required' if token else 'no token'}); Ctrl-C to stop",
+              flush=True)
 
     try:
         serve_forever(server, args.host, args.port, on_ready=ready)

@@ -1,5 +1,6 @@
-"""Methods registered in `ppsmm.METHODS`: each trains into a run directory and loads as a ChunkPolicy."""
-from ppsmm.methods import dsrl, lora_mm, pps, residual, simple  # noqa: F401  (registration)
-from ppsmm.methods.common import Method, RunContext, load_run, train_run
+"""Methods registered in `ppsmm.METHODS`, one folder each (config, networks, training, policy): each trains into
+a run directory and loads as a ChunkPolicy. `common` is the contract, `shared` what several methods reuse."""
+from ppsmm.methods import base, dsrl, lora_mm, pps, residual, specialist  # noqa: F401  (registration)
+from ppsmm.methods.common import Method, RunContext, load_method_policy, load_run, train_run
 
-__all__ = ["Method", "RunContext", "load_run", "train_run"]
+__all__ = ["Method", "RunContext", "load_method_policy", "load_run", "train_run"]

@@ -1,25 +1,27 @@
-"""What every method shares: the run context, resumable stages, and the run directory's record of its method."""
+"""The method contract (`Method`), the run context every method trains from, and the run directory's record of
+its method. The bench and the CLI reach methods only through `METHODS` and this contract."""
 from __future__ import annotations
 
 import abc
-import dataclasses
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
+import torch
 
+from ppsmm import run_record
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.checkpoint import CheckpointError, read_json, read_timings, write_json
+from ppsmm.checkpoint import read_json, read_timings
 from ppsmm.data import DemoData
-from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
+from ppsmm.methods.shared import DEFAULT_PROXY
+from ppsmm.models.flow_policy import ActionNormalizer, PolicyConfig
 from ppsmm.policies import ChunkPolicy
-from ppsmm.policy_io import load_policy, save_policy
-from ppsmm.pps.proxy import DEFAULT_PROXY
 from ppsmm.registry import METHODS
 from ppsmm.specs import SpecError
-from ppsmm.training import LossFn, TrainConfig, train
+from ppsmm.training import TrainConfig, seed_everything
+
+VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 @dataclass
@@ -37,7 +39,8 @@ class RunContext:
 
     @property
     def normalizer(self) -> ActionNormalizer:
-        import torch
+        """The base's action normaliser: every method trains and acts in the base's normalised action space, and
+        saves this normaliser with what it trains."""
         return ActionNormalizer(torch.as_tensor(self.base.action_mean), torch.as_tensor(self.base.action_std))
 
     def proxy_specs(self) -> dict:
@@ -46,37 +49,55 @@ class RunContext:
 
 
 class Method(abc.ABC):
-    """A registered method: `train(ctx)` writes stages into `ctx.run_dir`; `load(...)` gives a ChunkPolicy."""
+    """A registered method: `train(ctx)` writes its stages into `ctx.run_dir`; `load(run_dir, base, instruction)`
+    gives its ChunkPolicy. Class attributes declare what the bench and the CLI need to know about it:
 
-    name: str = ""
+    Attributes:
+        needs_training: False for a method that only loads (the base alone).
+        shares_run_with: the registered method whose run this one loads (same training, other inference), or None.
+        uses_steering_strength: `load` takes `steering_strength` (gamma, `--gamma`).
+        diagnostics: names of extra policies built from the same run (`load_diagnostic`), e.g. PPS's task proxy
+            sampled alone.
+        velocity_fields: names of the velocity fields `load_velocity_fields` gives for the alignment analysis.
+    """
+
     needs_training: bool = True
+    shares_run_with: str | None = None
+    uses_steering_strength: bool = False
+    diagnostics: tuple[str, ...] = ()
+    velocity_fields: tuple[str, ...] = ()
 
     @abc.abstractmethod
     def train(self, ctx: RunContext) -> None: ...
 
     @abc.abstractmethod
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, gamma: float) -> ChunkPolicy: ...
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str, **options: Any) -> ChunkPolicy:
+        """The trained policy; a method with `uses_steering_strength` takes `steering_strength: float`."""
+
+    def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
+        """Trainable parameters of each trained stage of a run (`stage -> count`); the base alone has none."""
+        return {}
+
+    def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
+        raise SpecError(f"diagnostic: expected one of {list(self.diagnostics)} for {type(self).__name__}, "
+                        f"got {name!r}")
+
+    def load_velocity_fields(self, run_dir: Path, base: BasePolicy, instruction: str,
+                             obs: Mapping[str, np.ndarray]) -> dict[str, VelocityFn]:
+        """Velocity functions `(x (B, H, A), k (B,)) -> (B, H, A)` at fixed observations `obs`, by name."""
+        return {}
 
     @classmethod
     def describe(cls) -> str:
         return (cls.__doc__ or "").strip().splitlines()[0]
 
 
-def run_stage(ctx: RunContext, name: str, build: Callable[[], FlowPolicy], loss: Callable[[FlowPolicy], LossFn],
-              train_cfg: TrainConfig | None = None) -> FlowPolicy:
-    """Train one stage into `run_dir/name/` (resumable) and save it as `run_dir/name/model/`; a finished stage
-    is loaded instead of retrained."""
-    model_dir = ctx.run_dir / name / "model"
-    if (model_dir / "config.json").exists():
-        return load_policy(model_dir)[0]
-    policy = build()
-    cfg = train_cfg or ctx.train
-    start = time.time()
-    progress = train(policy, loss(policy), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{name}")
-    save_policy(model_dir, policy, ctx.normalizer, {"stage": name, "task": ctx.task, "train_seconds":
-                                                     progress["seconds"], "steps": cfg.steps})
-    ctx.stage_seconds[name] = time.time() - start
-    return policy
+def load_method_policy(method: Method, run_dir: Path, base: BasePolicy, instruction: str,
+                       steering_strength: float) -> ChunkPolicy:
+    """`method.load(...)`, passing the steering strength only to a method that uses it."""
+    if method.uses_steering_strength:
+        return method.load(Path(run_dir), base, instruction, steering_strength=steering_strength)
+    return method.load(Path(run_dir), base, instruction)
 
 
 def stage_seconds(run_dir: Path) -> float:
@@ -88,34 +109,32 @@ def stage_seconds(run_dir: Path) -> float:
     return total
 
 
-def train_run(method_name: str, ctx: RunContext, record: dict[str, Any]) -> None:
-    """Write `run.json` (the run knows its method and task), then train the method's stages."""
+def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart: bool = False) -> None:
+    """Train the method's stages into `ctx.run_dir`, resuming a run of the same key; `run.json` records the key.
+
+    A run dir of another key is refused (naming what differs) before anything is written, unless `restart`
+    discards it. `ctx.train.seed` seeds everything the run creates, so the same key gives the same weights.
+    """
     method = METHODS.get(method_name)()
-    ctx.run_dir.mkdir(parents=True, exist_ok=True)
-    run_json = ctx.run_dir / "run.json"
-    if run_json.exists():
-        old = read_json(run_json)
-        if (old["method"], old["task"]) != (method_name, ctx.task):
-            raise SpecError(f"run dir {ctx.run_dir}: holds method={old['method']!r} task={old['task']!r}, "
-                            f"got method={method_name!r} task={ctx.task!r}; use another --out")
-    write_json(run_json, {"method": method_name, "task": ctx.task, "train": dataclasses.asdict(ctx.train),
-                          "proxy": ctx.proxy.to_dict(), "status": "training", **record})
-    method.train(ctx)
-    info = read_json(run_json)
-    info.update(status="done", train_seconds=stage_seconds(ctx.run_dir))
-    write_json(run_json, info)
+    key = run_record.train_key(method_name, ctx)
+    if restart:
+        run_record.discard_run(ctx.run_dir)
+    run_record.check_run_dir(ctx.run_dir, key)
+    run_record.start_run(ctx, key, record)
+    seed_everything(ctx.train.seed)
+    try:
+        method.train(ctx)
+    except Exception:
+        run_record.remove_if_untrained(ctx.run_dir)
+        raise
+    run_record.finish_run(ctx.run_dir, stage_seconds(ctx.run_dir))
 
 
-def load_run(run_dir: Path, base: BasePolicy, gamma: float, task: str | None = None) -> tuple[ChunkPolicy, dict]:
-    """The trained method of `run_dir` as a ChunkPolicy; `task` (if given) must match the run's task."""
+def load_run(run_dir: Path, base: BasePolicy, gamma: float, task: str | None = None,
+             allow_other_base: bool = False) -> tuple[ChunkPolicy, dict]:
+    """The trained method of `run_dir` as a ChunkPolicy, and its record (with `fingerprint`). `task` (if given)
+    must match the run's task; a base other than the run's is refused unless `allow_other_base`."""
     info = read_json(Path(run_dir) / "run.json")
-    if info.get("status") != "done":
-        raise CheckpointError(f"run {run_dir}: training has not finished (status {info.get('status')!r})")
-    if task is not None and info["task"] != task:
-        raise SpecError(f"run {run_dir}: trained for task {info['task']!r}, got --task {task!r}")
+    run_record.check_loadable(Path(run_dir), info, base, task, allow_other_base)
     method = METHODS.get(info["method"])()
-    return method.load(Path(run_dir), base, info["instruction"], gamma), info
-
-
-def proxy_mean_std(base: BasePolicy) -> tuple[np.ndarray, np.ndarray]:
-    return np.asarray(base.action_mean), np.asarray(base.action_std)
+    return load_method_policy(method, Path(run_dir), base, info["instruction"], gamma), info

@@ -1,0 +1,53 @@
+"""`make_base(spec)`: the one way callers build a base policy (DESIGN.md section 4, `--base`).
+
+A spec is a checkpoint folder (the local base; default: the shipped base) or `SCHEME:...` for a base class in the
+`BASES` registry that lists SCHEME in its `schemes` (`ws://HOST:PORT`: a base served by `ppsmm serve-base`). A new
+kind of base (e.g. `lerobot:PATH` for a lerobot flow-matching VLA) registers a class with its scheme and a
+`from_spec` classmethod; nothing here changes.
+"""
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from ppsmm.bases.interface import BasePolicy
+from ppsmm.bases.local import LocalBase, default_base_path
+from ppsmm.bases.remote import RemoteBase  # noqa: F401  (registers the "ws" scheme)
+from ppsmm.registry import BASES
+
+# Two characters at least, so a Windows drive letter (C:\...) is never read as a scheme.
+SCHEME = re.compile(r"([A-Za-z][A-Za-z0-9+.-]+):")
+
+
+def scheme_of(spec: str) -> str | None:
+    """`"ws"` for `ws://h:1`, None for a folder (an existing folder wins even if its name has a colon)."""
+    match = SCHEME.match(spec)
+    if match is None or Path(spec).is_dir():
+        return None
+    return match.group(1).lower()
+
+
+def known_schemes() -> dict[str, str]:
+    """Scheme -> the `BASES` name of the class that handles it."""
+    return {scheme: name for name in BASES.names() for scheme in getattr(BASES.get(name), "schemes", ())}
+
+
+def make_base(spec: str | os.PathLike | None = None, bf16: bool = True) -> BasePolicy:
+    """The base a spec names: a checkpoint folder (None or "": the shipped base) or `ws://HOST:PORT`.
+
+    `bf16` sets the local base's autocast; a served base runs as its server was started. A spec that names
+    nothing usable raises a one-line FileNotFoundError or ValueError that quotes it.
+    """
+    if spec is None or str(spec) == "":
+        return LocalBase.from_spec(str(default_base_path()), bf16=bf16)
+    text = os.fspath(spec)
+    scheme = scheme_of(text)
+    if scheme is None:
+        return LocalBase.from_spec(text, bf16=bf16)
+    schemes = known_schemes()
+    if scheme not in schemes:
+        listed = ", ".join(f"{s}:... ({schemes[s]})" for s in sorted(schemes))
+        raise ValueError(f"base {text!r}: unknown scheme {scheme + ':'!r}; expected a checkpoint folder or one of "
+                         f"{listed} (write ./{text} for a folder whose name has a colon)")
+    return BASES.get(schemes[scheme]).from_spec(text, bf16=bf16)

@@ -1,0 +1,171 @@
+"""Where a proxy training step spends its time, and what the CPU speed-ups buy.
+
+    python -m ppsmm.benchmarks.train_step --task phone [--batch 64] [--threads 1] [--repeats 10]
+
+For each setting (`before`: the step as it was, NHWC-strided images into the conv nets and PyTorch's default
+attention kernel; `after`: contiguous NCHW images and the kernel choice of `ppsmm.models.action_expert`) and each
+dtype (fp32, bf16 autocast) it prints the median ms of one step split into data (batch assembly), each encoder
+(forward + backward), the action expert (forward + backward), the optimizer, and the whole step; then the loss after
+50 steps from the same initial weights in fp32 and bf16, which must agree to within 1%.
+
+A benchmark, not a test: the numbers depend on the machine. Synthetic observations from the task's sensor specs
+(each encoder's `fake_input`), so it needs no dataset; the maths is the stage-2 flow-matching loss.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import statistics
+import time
+from typing import Callable, Iterator
+
+import torch
+
+from ppsmm import flow
+from ppsmm.models import action_expert
+from ppsmm.models.action_expert import ExpertConfig
+from ppsmm.models.flow_policy import FlowPolicy, PolicyConfig
+from ppsmm.specs import ActionSpec, SensorSpec
+
+# The default proxy's shape (token width 128, a 3-layer expert), written out so the benchmark does not depend on
+# where a method keeps its defaults.
+PROXY = PolicyConfig(token_dim=128, expert=ExpertConfig(width=128, depth=3))
+
+
+def task_specs(task: str) -> dict[str, SensorSpec]:
+    """The sensor specs a task declares (needs the `tasks` package)."""
+    import tasks
+
+    cls = tasks.TASKS.get(task)
+    return dict(cls.specs_for(cls.Config()))
+
+
+def fake_bank(policy: FlowPolicy, frames: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """`{key: (frames, *shape)}` synthetic observations from each encoder's `fake_input`."""
+    return {key: enc.fake_input(frames, seed) for key, enc in policy.obs_encoder.encoders.items()}
+
+
+@contextlib.contextmanager
+def legacy_step() -> Iterator[None]:
+    """The step as it was before the CPU speed-ups: default attention kernel, non-contiguous NCHW views."""
+    from encoders import rgb
+
+    old_kernel, old_layout = action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW
+    action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW = False, False
+    try:
+        yield
+    finally:
+        action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW = old_kernel, old_layout
+
+
+def _timed(fn: Callable[[], object]) -> float:
+    start = time.perf_counter()
+    fn()
+    return (time.perf_counter() - start) * 1000.0
+
+
+def profile_step(policy: FlowPolicy, bank: dict[str, torch.Tensor], batch: int, bf16: bool,
+                 g: torch.Generator) -> dict[str, float]:
+    """One step, component by component: `{data, <encoder key>..., expert, optimizer, step}` in ms."""
+    times: dict[str, float] = {}
+    spec = policy.action_spec
+    n = next(iter(bank.values())).shape[0]
+    autocast = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)  # noqa: E731
+    idx = torch.randint(0, n, (batch,), generator=g)
+    start = time.perf_counter()
+    obs = {k: v[idx] for k, v in bank.items()}
+    a = torch.randn(batch, spec.horizon, spec.dim, generator=g)
+    eps, k = torch.randn(a.shape, generator=g), flow.sample_time(batch, g)
+    times["data"] = (time.perf_counter() - start) * 1000.0
+    for key, enc in policy.obs_encoder.encoders.items():
+        def enc_step(enc=enc, key=key):
+            with autocast():
+                out = enc(obs[key])
+            out.float().square().mean().backward()
+        times[key] = _timed(enc_step)
+    cond = torch.randn(batch, policy.obs_encoder.token_count, PROXY.token_dim, requires_grad=True)
+
+    def expert_step():
+        with autocast():
+            v = policy.velocity(flow.noise_actions(a, eps, k), k, cond)
+        (v.float() - flow.velocity_target(a, eps)).square().mean().backward()
+    times["expert"] = _timed(expert_step)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    times["optimizer"] = _timed(opt.step)
+    policy.zero_grad(set_to_none=True)
+    times["step"] = _timed(lambda: _full_step(policy, obs, a, eps, k, bf16, opt))
+    return times
+
+
+def _loss(policy: FlowPolicy, obs, a, eps, k, bf16: bool) -> torch.Tensor:
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        v = policy.velocity(flow.noise_actions(a, eps, k), k, policy.condition(obs))
+    return (v.float() - flow.velocity_target(a, eps)).square().mean()
+
+
+def _full_step(policy: FlowPolicy, obs, a, eps, k, bf16: bool, opt: torch.optim.Optimizer) -> float:
+    loss = _loss(policy, obs, a, eps, k, bf16)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return loss.item()
+
+
+def loss_after(policy_factory: Callable[[], FlowPolicy], bank, batch: int, bf16: bool, steps: int = 50) -> float:
+    """Mean loss of the last 10 of `steps` AdamW steps from the same initial weights and batches."""
+    policy = policy_factory()
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-4)
+    g = torch.Generator().manual_seed(1)
+    # A fixed target per frame (a function of the observation index), so the loss can fall.
+    n = next(iter(bank.values())).shape[0]
+    targets = torch.randn(n, policy.action_spec.horizon, policy.action_spec.dim, generator=g).clamp(-2, 2)
+    losses = []
+    for _ in range(steps):
+        idx = torch.randint(0, n, (batch,), generator=g)
+        eps, k = torch.randn(batch, *targets.shape[1:], generator=g), flow.sample_time(batch, g)
+        losses.append(_full_step(policy, {kk: v[idx] for kk, v in bank.items()}, targets[idx], eps, k, bf16, opt))
+    return statistics.fmean(losses[-10:])
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="phone", help="task whose sensors the proxy reads (default: phone)")
+    p.add_argument("--batch", type=int, default=64, help="batch size (default: 64, the paper's)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, as the bench runs)")
+    p.add_argument("--repeats", type=int, default=10, help="timed steps per setting (default: 10)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    import encoders  # noqa: F401  (registers the built-in encoders)
+
+    specs = task_specs(args.task)
+    action = ActionSpec()
+
+    def make() -> FlowPolicy:
+        torch.manual_seed(0)
+        return FlowPolicy(specs, action, PROXY)
+
+    policy = make()
+    bank = fake_bank(policy, 256)
+    rows = {}
+    for setting in ("before", "after"):
+        for bf16 in (False, True):
+            ctx = legacy_step() if setting == "before" else contextlib.nullcontext()
+            with ctx:
+                g = torch.Generator().manual_seed(0)
+                profile_step(policy, bank, args.batch, bf16, g)  # warm-up
+                samples = [profile_step(policy, bank, args.batch, bf16, g) for _ in range(args.repeats)]
+            rows[(setting, bf16)] = {key: statistics.median(s[key] for s in samples) for key in samples[0]}
+    keys = list(next(iter(rows.values())))
+    print(f"{args.task}: batch {args.batch}, {args.threads} thread(s), median ms over {args.repeats} steps")
+    print(f"{'component':<20}" + "".join(f"{s + (' bf16' if b else ' fp32'):>14}" for s, b in rows))
+    for key in keys:
+        print(f"{key:<20}" + "".join(f"{rows[r][key]:>14.1f}" for r in rows))
+    for bf16 in (False, True):
+        print(f"step speed-up ({'bf16' if bf16 else 'fp32'}): "
+              f"{rows[('before', bf16)]['step'] / rows[('after', bf16)]['step']:.2f}x")
+    fp32, bf16 = loss_after(make, bank, args.batch, False), loss_after(make, bank, args.batch, True)
+    print(f"loss after 50 steps: fp32 {fp32:.4f}, bf16 {bf16:.4f} ({100 * abs(bf16 - fp32) / fp32:.2f}% apart)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,180 @@
+"""DSRL-NA's offline updates (Wagenmaker et al. 2025, "noise aliasing") and the loop that keeps the last
+checkpoint before the RL loss diverges (paper App. "Training Hyperparameters": 1,000 steps, last checkpoint
+before divergence).
+
+One step on a batch of transitions `(s, a, r, s', done)`:
+1. Q^A(s, a) by TD: `y = r + discount (1 - done) min_i Q^A_target(s', base(s', w'))`, `w' ~ pi^W(s')`.
+2. Q^W(s, w) distilled from `min_i Q^A(s, base(s, w))`, on `w ~ N(0, I)` and on `w ~ pi^W(s)` (aliasing: Q^W
+   learns the value of a noise through the base action it decodes to).
+3. The actor maximises `min_i Q^W(s, w) - alpha log pi^W(w | s)` (SAC), alpha tuned to the target entropy.
+The base's clean chunks come from its own sampler (`base.velocity_from` on cached observation encodings).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+
+from ppsmm import flow
+from ppsmm.bases.interface import BasePolicy
+from ppsmm.methods.dsrl.data import Transitions, batch
+from ppsmm.methods.dsrl.nets import DSRLAgent
+from ppsmm.precision import autocast
+
+
+class BaseDecoder:
+    """`base(s, w)`: the base's clean chunk `(B, H, A)` for noise `w` at transition rows, observation encodings
+    computed once per row (the base is queried forward only)."""
+
+    def __init__(self, base: BasePolicy, tr: Transitions, instruction: str, chunk: int = 64):
+        self.base, self.steps = base, base.schedule.denoising_steps
+        keys = list(base.sensor_specs)
+        self.context = {"obs": self._encode(tr.obs, keys, instruction, chunk),
+                        "next_obs": self._encode(tr.next_obs, keys, instruction, chunk)}
+
+    def _encode(self, obs: dict[str, np.ndarray], keys: list[str], instruction: str, chunk: int) -> torch.Tensor:
+        n = len(next(iter(obs.values())))
+        parts = []
+        for lo in range(0, n, chunk):
+            part = self.base.encode({k: obs[k][lo:lo + chunk] for k in keys}, [instruction] * min(chunk, n - lo))
+            if not isinstance(part, torch.Tensor):
+                raise TypeError(f"dsrl: expected the base's encode() to return a tensor, got {type(part).__name__}")
+            parts.append(part)
+        return torch.cat(parts)
+
+    @torch.no_grad()
+    def __call__(self, which: str, rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        context = self.context[which][rows]
+        return flow.sample(lambda x, k: self.base.velocity_from(x, k, context), w.float(), self.steps)
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    """Attributes: discount (per chunk transition, DSRL's 0.99), max_steps (the paper's 1,000), checkpoint_every,
+    divergence_factor (critic loss above this multiple of its running minimum = diverged), warmup (steps before the
+    running minimum counts), smoothing (EMA of the critic loss), loss_floor (a minimum that small is floored)."""
+
+    discount: float = 0.99
+    max_steps: int = 1000
+    checkpoint_every: int = 50
+    divergence_factor: float = 10.0
+    warmup: int = 50
+    smoothing: float = 0.9
+    loss_floor: float = 1e-3
+
+
+class DivergenceMonitor:
+    """Flags divergence: a non-finite critic loss, or its EMA above `factor x` its running minimum after warm-up."""
+
+    def __init__(self, cfg: RLConfig):
+        self.cfg, self.ema, self.best, self.steps = cfg, None, math.inf, 0
+
+    def update(self, loss: float) -> bool:
+        if not math.isfinite(loss):
+            return True
+        self.steps += 1
+        s = self.cfg.smoothing
+        self.ema = loss if self.ema is None else s * self.ema + (1 - s) * loss
+        if self.steps <= self.cfg.warmup:
+            return False
+        self.best = min(self.best, self.ema)
+        return self.ema > self.cfg.divergence_factor * max(self.best, self.cfg.loss_floor)
+
+
+@contextlib.contextmanager
+def frozen(module: torch.nn.Module) -> Iterator[None]:
+    """Gradients flow through `module` to its inputs but not into its parameters (the actor's Q^W term)."""
+    flags = [p.requires_grad for p in module.parameters()]
+    for p in module.parameters():
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, flag in zip(module.parameters(), flags):
+            p.requires_grad_(flag)
+
+
+def _features(agent: DSRLAgent, obs: dict, bf16: bool, target: bool = False) -> torch.Tensor:
+    encoder = agent.target_encoder if target else agent.encoder
+    obs = {k: obs[k] for k in agent.obs_keys}
+    with autocast(next(iter(obs.values())).device, bf16):
+        return encoder(obs).float()
+
+
+def losses(agent: DSRLAgent, decode: BaseDecoder, b: dict, rows: torch.Tensor, discount: float, bf16: bool,
+           g: torch.Generator) -> dict[str, torch.Tensor]:
+    """The DSRL-NA losses of one batch: `td` (Q^A), `distill` (Q^W), `actor`, `temperature`; `q` is the mean target."""
+    f = _features(agent, b["obs"], bf16)
+    fd = f.detach()  # only the TD loss trains the encoder (DrQ convention: actor and Q^W read detached features)
+    alpha = agent.log_alpha.exp().detach()
+    with torch.no_grad():
+        f_next = _features(agent, b["next_obs"], bf16, target=True)
+        w_next, _ = agent.actor.sample(f_next)
+        q_next = agent.target_q_action(f_next, decode("next_obs", rows, w_next)).min(0).values
+        y = b["reward"] + discount * (1 - b["done"]) * q_next
+        w = torch.cat([torch.randn(len(rows), *agent.actor.shape, generator=g), agent.actor.sample(fd)[0]])
+        fd2 = torch.cat([fd, fd])
+        q_alias = agent.q_action(fd2, decode("obs", torch.cat([rows, rows]), w)).min(0).values
+    td = (agent.q_action(f, b["actions"]) - y).pow(2).mean()
+    distill = (agent.q_noise(fd2, w) - q_alias).pow(2).mean()
+    w_pi, log_pi = agent.actor.sample(fd)
+    with frozen(agent.q_noise):
+        actor = (alpha * log_pi - agent.q_noise(fd, w_pi).min(0).values).mean()
+    temperature = -(agent.log_alpha * (log_pi.detach() + agent.config.target_entropy)).mean()
+    return {"td": td, "distill": distill, "actor": actor, "temperature": temperature, "q": y.mean()}
+
+
+def optimizers(agent: DSRLAgent, lr: float) -> dict[str, torch.optim.Optimizer]:
+    critic = [*agent.encoder.parameters(), *agent.q_action.parameters(), *agent.q_noise.parameters()]
+    return {"critic": torch.optim.Adam(critic, lr=lr), "actor": torch.optim.Adam(agent.actor.parameters(), lr=lr),
+            "temperature": torch.optim.Adam([agent.log_alpha], lr=lr)}
+
+
+def _step(agent: DSRLAgent, opts: dict[str, torch.optim.Optimizer], out: dict[str, torch.Tensor],
+          grad_clip: float) -> None:
+    for opt in opts.values():
+        opt.zero_grad(set_to_none=True)
+    (out["td"] + out["distill"] + out["actor"] + out["temperature"]).backward()
+    for group in ("critic", "actor"):
+        params = [p for g in opts[group].param_groups for p in g["params"]]
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    for opt in opts.values():
+        opt.step()
+    agent.update_targets()
+
+
+def snapshot(agent: DSRLAgent) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in agent.state_dict().items()}
+
+
+def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: int, batch_size: int, lr: float,
+               cfg: RLConfig, log_path: Path, seed: int = 0, bf16: bool = True, grad_clip: float = 1.0,
+               on_step: Callable[[int, dict], None] | None = None) -> dict[str, Any]:
+    """Run up to `steps` updates; keep the weights of the last healthy checkpoint (every `checkpoint_every` steps,
+    and step 0) before the critic loss diverges. Returns `{"steps_run", "kept_step", "diverged_at"}`."""
+    opts, monitor = optimizers(agent, lr), DivergenceMonitor(cfg)
+    kept, kept_step, diverged_at, done = snapshot(agent), 0, None, 0
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("w") as log:
+        for step in range(steps):
+            g = torch.Generator().manual_seed(seed * 1_000_003 + step)
+            rows = torch.randint(0, len(tr), (batch_size,), generator=g)
+            out = losses(agent, decode, batch(tr, rows.numpy()), rows, cfg.discount, bf16, g)
+            if on_step is not None:
+                on_step(step, out)  # a test hook (e.g. to inject a NaN loss)
+            if monitor.update(float((out["td"] + out["distill"]).detach())):
+                diverged_at = step + 1  # 1-based, as in losses.jsonl; this step's update is not applied
+                break
+            _step(agent, opts, out, grad_clip)
+            done = step + 1
+            log.write(json.dumps({"step": step + 1, **{k: float(v.detach()) for k, v in out.items()}}) + "\n")
+            if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == steps:
+                kept, kept_step = snapshot(agent), step + 1
+    agent.load_state_dict(kept)
+    return {"steps_run": done, "kept_step": kept_step, "diverged_at": diverged_at}

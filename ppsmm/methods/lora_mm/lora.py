@@ -1,0 +1,105 @@
+"""LoRA adapters (Hu et al. 2022) in a frozen FlowPolicy's observation encoders and transformer layers.
+
+What wraps what (measured with peft 0.22 on torch's `nn.TransformerEncoderLayer`):
+- `linear1` / `linear2` (the MLP) and the encoders' `nn.Linear` / `nn.Conv2d`: peft LoRA layers
+  (`LoraConfig(target_modules=...)` + `inject_adapter_in_model`), which leave the base weights untouched.
+- The attention, `self_attn` (`nn.MultiheadAttention`): its in-projection is one packed parameter and its
+  `out_proj` weight is read directly by `F.multi_head_attention_forward`, never through `out_proj.forward`.
+  peft's `lora.MultiheadAttention` merges the adapter into the base weights before every forward and subtracts it
+  after, so the frozen weights drift by rounding (`(W + dW) - dW != W`); a peft LoRA on `out_proj` alone gets no
+  gradient at all. Both are measured in tests/test_baselines.py. The attention therefore gets a low-rank
+  parametrization of our own (`LowRankDelta` on `in_proj_weight` and `out_proj.weight`, via
+  `torch.nn.utils.parametrize`): the effective weight is `W + (alpha / r) B A`, computed at each access, and `W`
+  itself is never written.
+Adapters start at zero (B = 0), so before training the adapted policy is the base.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn.utils import parametrize
+
+ATTENTION_WEIGHTS = ("in_proj_weight", "out_proj.weight")
+
+
+class LowRankDelta(nn.Module):
+    """Parametrization `W (out, in) -> W + scale * B (out, r) @ A (r, in)`; B starts at zero (peft's default init)."""
+
+    def __init__(self, out_features: int, in_features: int, rank: int, alpha: float):
+        super().__init__()
+        self.lora_A = nn.Parameter(torch.empty(rank, in_features))
+        nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))  # as peft / nn.Linear
+        self.lora_B = nn.Parameter(torch.zeros(out_features, rank))
+        self.scale = alpha / rank
+
+    def forward(self, weight: torch.Tensor) -> torch.Tensor:
+        return weight + (self.lora_B @ self.lora_A).to(weight.dtype) * self.scale
+
+
+def peft_targets(policy: nn.Module) -> list[str]:
+    """Full names of the modules peft wraps: encoder Linear/Conv2d layers and the transformer MLP linears."""
+    names = []
+    for name, module in policy.named_modules():
+        encoder = name.startswith("obs_encoder.") and isinstance(module, (nn.Linear, nn.Conv2d))
+        mlp = name.startswith("expert.blocks.") and name.rsplit(".", 1)[-1] in ("linear1", "linear2")
+        if encoder or mlp:
+            names.append(name)
+    return names
+
+
+def attention_modules(policy: nn.Module) -> list[tuple[str, nn.MultiheadAttention]]:
+    return [(n, m) for n, m in policy.named_modules() if isinstance(m, nn.MultiheadAttention)]
+
+
+def _parametrize_attention(attention: nn.MultiheadAttention, rank: int, alpha: float) -> None:
+    if not attention._qkv_same_embed_dim:
+        raise ValueError("LoRA on attention: expected a packed in-projection (same q/k/v width), got separate ones")
+    for owner, name in ((attention, "in_proj_weight"), (attention.out_proj, "weight")):
+        out_features, in_features = getattr(owner, name).shape
+        parametrize.register_parametrization(owner, name, LowRankDelta(out_features, in_features, rank, alpha))
+
+
+def add_lora(policy: nn.Module, rank: int, alpha: float | None = None) -> nn.Module:
+    """Freeze every weight of `policy`, then add rank-`rank` adapters (scale alpha / r, alpha defaults to r) to
+    its encoders and transformer layers (see the module docstring). Returns the same module, modified in place."""
+    from peft import LoraConfig, inject_adapter_in_model  # peft only where LoRA is used (DESIGN.md section 3)
+
+    if rank < 1:
+        raise ValueError(f"LoRA rank must be >= 1, got {rank}")
+    alpha = float(rank if alpha is None else alpha)
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    targets = peft_targets(policy)
+    if targets:
+        inject_adapter_in_model(LoraConfig(r=rank, lora_alpha=alpha, target_modules=targets, lora_dropout=0.0),
+                                policy)
+    for _, attention in attention_modules(policy):
+        _parametrize_attention(attention, rank, alpha)
+    for name, p in policy.named_parameters():
+        p.requires_grad_(is_adapter(name))
+    return policy
+
+
+def is_adapter(name: str) -> bool:
+    """Adapter parameters are the `lora_A` / `lora_B` ones (peft's and ours)."""
+    return ".lora_A" in name or ".lora_B" in name
+
+
+def adapter_count(policy: nn.Module) -> int:
+    return sum(p.numel() for n, p in policy.named_parameters() if is_adapter(n))
+
+
+def frozen_name(name: str) -> str:
+    """The base checkpoint's name of a frozen tensor of an adapted policy (peft's `base_layer.` and
+    parametrize's `parametrizations.<w>.original` removed)."""
+    name = name.replace(".base_layer", "")
+    for weight in ("in_proj_weight", "weight"):
+        name = name.replace(f"parametrizations.{weight}.original", weight)
+    return name
+
+
+def frozen_state(policy: nn.Module) -> dict[str, torch.Tensor]:
+    """Every non-adapter tensor of an adapted policy under the base checkpoint's names."""
+    return {frozen_name(n): t for n, t in policy.state_dict().items() if not is_adapter(n)}

@@ -1,0 +1,55 @@
+"""Chunk latency of the steered policy against the base alone, in one process on the same observations:
+`python -m ppsmm.methods.pps.latency --run RUN [--base CKPT] [--chunks 20]`.
+
+One chunk = what a policy pays per replan: the observation encodings plus 10 denoising steps.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from ppsmm.bases import make_base
+from ppsmm.bench.measure import time_policies
+from ppsmm.data import load_dataset
+from ppsmm.methods.common import load_run
+from ppsmm.methods.pps.policy import Steered
+from ppsmm.policies import BaseAlone
+
+
+def measure(run: Path, base_path: Path | None, chunks: int, batches: tuple[int, ...] = (1, 100)) -> dict:
+    base = make_base(base_path)
+    steered, info = load_run(run, base, gamma=0.4)
+    data = load_dataset(Path(info["data"]))
+    alone = BaseAlone(base, info["instruction"])
+    policies = {"base": alone, info["method"]: steered}
+    if isinstance(steered, Steered) and steered.reference is not None:  # the same proxies, called one after the other
+        policies[f"{info['method']} (two calls)"] = Steered(base, info["instruction"], steered.task_proxy,
+                                                            steered.reference, steered.gamma, paired=False)
+    timed = time_policies(policies, data, batches, chunks)
+    out = {}
+    for batch in batches:
+        key = f"batch_{batch}"
+        row = {name: timed[name][key] for name in policies}
+        for name in list(policies)[1:]:
+            row[f"ratio_p50 {name}"] = row[name]["p50_ms"] / row["base"]["p50_ms"]
+        out[key] = row
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path, required=True)
+    parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT")
+    parser.add_argument("--chunks", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    print(json.dumps(measure(args.run, args.base, args.chunks), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

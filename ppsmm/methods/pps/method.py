@@ -1,0 +1,120 @@
+"""PPS and its three ablations (paper Sec. 4; DESIGN.md section 1): stage 1 distils the frozen base's velocities
+into a reference proxy that sees the task's sensors, stage 2 fine-tunes a copy of it on the demos into the task
+proxy, and inference steers the base by their difference."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+import torch
+
+from ppsmm.bases.interface import BasePolicy
+from ppsmm.fusion import to_tensors
+from ppsmm.methods.common import Method, RunContext, VelocityFn
+from ppsmm.methods.pps.policy import Steered
+from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
+from ppsmm.methods.shared import (ProxyAlone, build_proxy, copy_proxy, flow_matching_loss, flow_policy_parameters,
+                                  load_proxy, train_policy_stage)
+from ppsmm.models.flow_policy import FlowPolicy
+from ppsmm.policies import ChunkPolicy
+from ppsmm.registry import METHODS
+from ppsmm.steering import DEFAULT_STEERING_STRENGTH
+
+TASK_STAGE = "task"
+TASK_PROXY = "task-proxy"  # diagnostic: the task proxy sampled on its own (can the proxy do the task at all?)
+
+
+def proxy_fn(policy: FlowPolicy, obs: Mapping[str, np.ndarray]) -> VelocityFn:
+    """A proxy's velocity function for fixed observations (float32: this is analysis, not inference)."""
+    cond = policy.condition(to_tensors(obs, keys=policy.obs_encoder.keys))
+    return lambda x, k: policy.velocity(x, k, cond).float()
+
+
+class _PPSFamily(Method):
+    """Shared training: stage 1 (reference) then stage 2 (task proxy); subclasses change one piece."""
+
+    reference_stage = "reference"
+    uses_steering_strength = True
+
+    def _trajectories(self, ctx: RunContext) -> dict:
+        return base_trajectories(ctx.base, ctx.data, ctx.run_dir / "base_trajectories.safetensors", ctx.train.seed)
+
+    def _build_reference(self, ctx: RunContext) -> FlowPolicy:
+        return build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "reference_proxy")
+
+    def _reference(self, ctx: RunContext) -> FlowPolicy:
+        traj = self._trajectories(ctx)
+        return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx),
+                                  lambda p: distillation_loss(p, ctx.data, traj, ctx.train.batch_size))
+
+    def _task_init(self, ctx: RunContext, reference: FlowPolicy) -> FlowPolicy:
+        return copy_proxy(reference)
+
+    def train(self, ctx: RunContext) -> None:
+        reference = self._reference(ctx)
+        train_policy_stage(ctx, TASK_STAGE, lambda: self._task_init(ctx, reference),
+                           lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer))
+
+    def proxies(self, run_dir: Path, base: BasePolicy) -> tuple[FlowPolicy, FlowPolicy]:
+        """The trained task and reference proxies of a run, in eval mode, checked to act in `base`'s actions."""
+        return (load_proxy(Path(run_dir) / TASK_STAGE / "model", base, "task_proxy"),
+                load_proxy(Path(run_dir) / self.reference_stage / "model", base, "reference_proxy"))
+
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str,
+             steering_strength: float = DEFAULT_STEERING_STRENGTH) -> ChunkPolicy:
+        return Steered(base, instruction, *self.proxies(run_dir, base), steering_strength)
+
+    def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
+        return flow_policy_parameters(run_dir, (self.reference_stage, TASK_STAGE))
+
+
+@METHODS.register("pps")
+class PPS(_PPSFamily):
+    """PPS: on-policy reference distillation, task proxy fine-tuned from it, v_base + gamma (v_task - v_ref)."""
+
+    diagnostics = (TASK_PROXY,)
+    velocity_fields = ("task", "ref")
+
+    def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
+        if name != TASK_PROXY:
+            return super().load_diagnostic(name, run_dir, base, instruction)
+        return ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model")
+
+    @torch.no_grad()
+    def load_velocity_fields(self, run_dir: Path, base: BasePolicy, instruction: str,
+                             obs: Mapping[str, np.ndarray]) -> dict[str, VelocityFn]:
+        task, reference = self.proxies(run_dir, base)
+        return {"task": proxy_fn(task, obs), "ref": proxy_fn(reference, obs)}
+
+
+@METHODS.register("pps-no-ref")
+class PPSNoRef(_PPSFamily):
+    """Ablation: the base's own velocity in place of v_ref (v_base + gamma (v_task - v_base))."""
+
+    shares_run_with = "pps"  # PPS's training; only the inference differs
+
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str,
+             steering_strength: float = DEFAULT_STEERING_STRENGTH) -> ChunkPolicy:
+        return Steered(base, instruction, self.proxies(run_dir, base)[0], None, steering_strength)
+
+
+@METHODS.register("pps-no-vel")
+class PPSNoVel(_PPSFamily):
+    """Ablation: the reference fit to the base's clean predicted actions by flow matching, not to its velocities."""
+
+    reference_stage = "reference_no_vel"
+
+    def _reference(self, ctx: RunContext) -> FlowPolicy:
+        traj = self._trajectories(ctx)
+        return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx),
+                                  lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
+                                                               targets=traj["actions"]))
+
+
+@METHODS.register("pps-no-tune")
+class PPSNoTune(_PPSFamily):
+    """Ablation: the task proxy trained from scratch instead of from the reference."""
+
+    def _task_init(self, ctx: RunContext, reference: FlowPolicy) -> FlowPolicy:
+        return build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "task_proxy")

@@ -1,0 +1,64 @@
+"""The PPS reference stage (paper Sec. 4.3): the base's on-policy denoising trajectories and the velocity
+distillation loss on them, for `ppsmm.training.train`. Stage 2 (the task proxy) is flow matching on the demos,
+`ppsmm.methods.shared.flow_matching_loss`."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ppsmm import flow
+from ppsmm.bases.interface import BasePolicy
+from ppsmm.checkpoint import load_tensors, record_timing, save_tensors
+from ppsmm.data import DemoData
+from ppsmm.methods.shared import masked_mse, observation_batch
+from ppsmm.models.flow_policy import FlowPolicy
+from ppsmm.training import LossFn
+
+
+def base_trajectories(base: BasePolicy, data: DemoData, cache: Path, seed: int = 0, batch: int = 100) -> dict:
+    """Roll the frozen base's sampler out once per demo frame, from noise, on jittered times.
+
+    Returns (and caches in `cache`, so each trajectory is computed once) `frame (N,)`, `x (N, K, H, A)`,
+    `k (N, K)`, `v (N, K, H, A)` and the base's clean chunk `actions (N, H, A)`. Only velocity queries are used.
+    The K visited times are drawn one per bin (the authors' jitter), so the reference also sees states off the
+    exact inference grid.
+    """
+    if cache.exists():
+        return load_tensors(cache)
+    start_time = time.time()
+    g = torch.Generator().manual_seed(seed)
+    spec, steps = base.action_spec, base.schedule.denoising_steps
+    parts: dict[str, list[torch.Tensor]] = {"x": [], "k": [], "v": [], "actions": []}
+    instruction = data.instruction
+    for start in tqdm(range(0, data.num_frames, batch), desc="base trajectories", leave=False):
+        idx = np.arange(start, min(start + batch, data.num_frames))
+        noise = torch.randn(len(idx), spec.horizon, spec.dim, generator=g)
+        times = flow.time_grid(len(idx), steps, jitter=True, generator=g)
+        obs = data.observation(idx, list(base.sensor_specs))
+        traj = flow.sample_trajectory(base.velocity_fn(obs, [instruction] * len(idx)), noise, steps, times)
+        for name in ("x", "k", "v"):
+            parts[name].append(getattr(traj, name).transpose(0, 1).contiguous())
+        parts["actions"].append(traj.actions)
+    out = {name: torch.cat(t) for name, t in parts.items()}
+    out["frame"] = torch.arange(data.num_frames)
+    save_tensors(cache, out)
+    record_timing(cache.parent, "base_trajectories", time.time() - start_time)
+    return out
+
+
+def distillation_loss(reference: FlowPolicy, data: DemoData, traj: dict, batch: int) -> LossFn:
+    """Eq. 5: regress v_ref(x_ki, k_i, o') onto v_base(x_ki, k_i, o, l) at the states the base visited."""
+    n, steps = traj["k"].shape
+
+    def loss_fn(step: int, g: torch.Generator):
+        frame = torch.randint(0, n, (batch,), generator=g)
+        i = torch.randint(0, steps, (batch,), generator=g)
+        cond = reference.condition(observation_batch(data, frame.numpy(), reference.obs_encoder.keys))
+        pred = reference.velocity(traj["x"][frame, i], traj["k"][frame, i], cond)
+        return masked_mse(pred, traj["v"][frame, i]), {}
+
+    return loss_fn

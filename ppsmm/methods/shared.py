@@ -1,0 +1,187 @@
+"""What several methods share, and the only module a method folder imports from another part of `ppsmm.methods`
+besides the contract (`ppsmm.methods.common`): the proxy architecture, training batches and the flow-matching
+loss on demos, the resumable stage trainer, and a proxy-architecture policy sampled on its own."""
+from __future__ import annotations
+
+import copy
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence, TypeVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from ppsmm import flow
+from ppsmm.bases.interface import BasePolicy
+from ppsmm.checkpoint import write_json
+from ppsmm.data import DemoData
+from ppsmm.fusion import DEFAULT_ENCODERS, to_tensors
+from ppsmm.models.action_expert import ExpertConfig
+from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
+from ppsmm.policies import ChunkPolicy, Obs
+from ppsmm.policy_io import load_policy, policy_config_json, save_policy_weights
+from ppsmm.precision import autocast
+from ppsmm.specs import SensorSpec, SpecError, check_compatible
+from ppsmm.training import LossFn, TrainConfig, seed_everything, train
+
+if TYPE_CHECKING:  # the contract module imports DEFAULT_PROXY from here
+    from ppsmm.methods.common import RunContext
+
+M = TypeVar("M", bound=nn.Module)
+STAGE_CONFIG = "config.json"
+
+# ----- the proxy architecture (paper App. "Network Details": the same for reference and task proxy)
+
+# Default proxy: ~1/5 of our 4M-parameter base, as the authors' proxies are a small fraction of pi0.5.
+DEFAULT_PROXY = PolicyConfig(encoders=dict(DEFAULT_ENCODERS), token_dim=128, expert=ExpertConfig(width=128, depth=3))
+
+
+def build_proxy(task_specs: Mapping[str, SensorSpec], base: BasePolicy, config: PolicyConfig = DEFAULT_PROXY,
+                name: str = "proxy") -> FlowPolicy:
+    """A proxy over the task's sensors with the base's action spec and schedule, checked against (A1)."""
+    proxy = FlowPolicy(task_specs, base.action_spec, config, base.schedule)
+    check_compatible("base", base.action_spec, base.schedule, name, proxy.action_spec, proxy.schedule)
+    return proxy
+
+
+def copy_proxy(reference: FlowPolicy) -> FlowPolicy:
+    """Stage 2 starts from an exact copy of the reference (paper Alg. 1, line 2)."""
+    task = copy.deepcopy(reference)
+    for p in task.parameters():
+        p.requires_grad_(True)
+    return task
+
+
+# ----- training batches from in-memory demos
+
+def random_frames(data: DemoData, batch: int, generator: torch.Generator) -> np.ndarray:
+    return torch.randint(0, data.num_frames, (batch,), generator=generator).numpy()
+
+
+def observation_batch(data: DemoData, idx: np.ndarray, keys: Sequence[str]) -> dict[str, torch.Tensor]:
+    """`{key: (B, *shape)}` tensors of the frames `idx`."""
+    return to_tensors(data.observation(idx, keys))
+
+
+def action_batch(data: DemoData, idx: np.ndarray, horizon: int, normalizer: ActionNormalizer
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised action chunks `(B, H, A)` starting at `idx` and the valid mask `(B, H)` (False past the end)."""
+    chunks, valid = data.action_chunks(idx, horizon)
+    return normalizer.normalize(torch.from_numpy(chunks).float()), torch.from_numpy(valid)
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared error over `(B, H, A)`, ignoring chunk steps past an episode's end when `valid (B, H)` is given."""
+    err = (pred.float() - target.float()).pow(2).mean(dim=-1)
+    if valid is None:
+        return err.mean()
+    w = valid.float()
+    return (err * w).sum() / w.sum().clamp_min(1.0)
+
+
+def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalizer: ActionNormalizer,
+                       targets: torch.Tensor | None = None) -> LossFn:
+    """Eq. 6: `||v(x_k, k, o) - (eps - a)||^2`, k ~ Beta(1.5, 1) (pi0), on demo chunks in the base's normalised
+    action space. With `targets (N, H, A)` the chunks are those instead of the demos (the `pps-no-vel` ablation
+    fits the base's clean predictions)."""
+    horizon = policy.action_spec.horizon
+
+    def loss_fn(step: int, g: torch.Generator):
+        idx = random_frames(data, batch, g)
+        if targets is None:
+            a, valid = action_batch(data, idx, horizon, normalizer)
+        else:
+            a, valid = targets[torch.from_numpy(idx)].float(), None
+        eps = torch.randn(a.shape, generator=g)
+        k = flow.sample_time(len(idx), g)
+        cond = policy.condition(observation_batch(data, idx, policy.obs_encoder.keys))
+        pred = policy.velocity(flow.noise_actions(a, eps, k), k, cond)
+        return masked_mse(pred, flow.velocity_target(a, eps), valid), {}
+
+    return loss_fn
+
+
+# ----- the resumable stage trainer
+
+def stage_done(model_dir: Path) -> bool:
+    """A stage is finished once its `config.json` exists (it is always written last)."""
+    return (Path(model_dir) / STAGE_CONFIG).exists()
+
+
+def train_stage(ctx: "RunContext", name: str, build: Callable[[], M], loss: Callable[[M], LossFn],
+                save: Callable[[Path, M], dict], load: Callable[[Path], M | None] = lambda d: None,
+                train_cfg: TrainConfig | None = None) -> M | None:
+    """Train `build()` with `ppsmm.training.train` into `run_dir/name/` (resumable after a kill), then
+    `save(model_dir, module)` (writes the weights, returns the config) and write `model_dir/config.json` last.
+
+    A finished stage is not retrained: `load(model_dir)` is returned instead. The config gets `meta.train_seconds`,
+    which `ppsmm.methods.common.stage_seconds` sums into `run.json`.
+    """
+    model_dir = ctx.run_dir / name / "model"
+    if stage_done(model_dir):
+        return load(model_dir)
+    seed_everything((train_cfg or ctx.train).seed, stage=name)  # same initial weights whether resumed or not
+    module, cfg, start = build(), train_cfg or ctx.train, time.time()
+    progress = train(module, loss(module), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{name}")
+    config = save(model_dir, module)
+    config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,
+                      "train_seconds": progress["seconds"]}
+    write_json(model_dir / STAGE_CONFIG, config)
+    ctx.stage_seconds[name] = time.time() - start
+    return module
+
+
+def train_policy_stage(ctx: "RunContext", name: str, build: Callable[[], FlowPolicy],
+                       loss: Callable[[FlowPolicy], LossFn], train_cfg: TrainConfig | None = None) -> FlowPolicy:
+    """`train_stage` for a plain FlowPolicy, saved with the run's action normaliser (`ppsmm.policy_io`)."""
+    def save(model_dir: Path, policy: FlowPolicy) -> dict:
+        save_policy_weights(model_dir, policy)
+        return policy_config_json(policy, ctx.normalizer, {})
+
+    return train_stage(ctx, name, build, loss, save, lambda d: load_policy(d)[0], train_cfg)
+
+
+def load_proxy(model_dir: Path, base: BasePolicy, name: str) -> FlowPolicy:
+    """A saved proxy-architecture policy that acts in `base`'s action representation: its saved normaliser must be
+    the base's (assumption (A1): velocities are only comparable in one normalised action space)."""
+    policy, saved, _ = load_policy(model_dir)
+    expected = ActionNormalizer(torch.as_tensor(base.action_mean), torch.as_tensor(base.action_std))
+    for what in ("mean", "std"):
+        if not torch.allclose(getattr(saved, what), getattr(expected, what), rtol=0.0, atol=1e-6):
+            raise SpecError(f"{name} ({model_dir}): (A1) action {what} must be the base's "
+                            f"{getattr(expected, what).tolist()}, got {getattr(saved, what).tolist()}")
+    return policy
+
+
+def flow_policy_parameters(run_dir: Path, stages: Sequence[str]) -> dict[str, int]:
+    """Trainable parameters of each finished FlowPolicy stage of a run (`stage -> count`)."""
+    out = {}
+    for stage in stages:
+        if stage_done(Path(run_dir) / stage / "model"):
+            out[stage] = load_policy(Path(run_dir) / stage / "model")[0].trainable_parameters()
+    return out
+
+
+# ----- a proxy-architecture policy on its own
+
+class ProxyAlone(ChunkPolicy):
+    """A proxy-architecture policy sampled on its own (Specialist; PPS's task proxy as a diagnostic), mapped to
+    physical actions by the normaliser it was saved with."""
+
+    def __init__(self, policy: FlowPolicy, normalizer: ActionNormalizer, bf16: bool = True):
+        self.policy, self.normalizer, self.bf16 = policy.eval(), normalizer, bf16
+        self.action_spec = policy.action_spec
+
+    @classmethod
+    def load(cls, model_dir: Path) -> "ProxyAlone":
+        policy, normalizer, _ = load_policy(model_dir)
+        return cls(policy, normalizer)
+
+    @torch.no_grad()
+    def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
+        with autocast(noise.device, self.bf16):
+            cond = self.policy.condition(to_tensors(obs, keys=self.policy.obs_encoder.keys))
+            x = flow.sample(lambda x, k: self.policy.velocity(x, k, cond).float(), noise,
+                            self.policy.schedule.denoising_steps)
+        return self.normalizer.unnormalize(x.float()).numpy().astype(np.float32)

@@ -1,0 +1,29 @@
+"""The Specialist baseline (paper Sec. 5): the proxy architecture with the extra modality, trained from scratch
+on the demos by flow matching and sampled on its own."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ppsmm.bases.interface import BasePolicy
+from ppsmm.methods.common import Method, RunContext
+from ppsmm.methods.shared import (ProxyAlone, build_proxy, flow_matching_loss, flow_policy_parameters,
+                                  train_policy_stage)
+from ppsmm.policies import ChunkPolicy
+from ppsmm.registry import METHODS
+
+STAGE = "specialist"
+
+
+@METHODS.register("specialist")
+class Specialist(Method):
+    """Specialist: the proxy architecture with the extra modality, trained from scratch on the demos, alone."""
+
+    def train(self, ctx: RunContext) -> None:
+        train_policy_stage(ctx, STAGE, lambda: build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "specialist"),
+                           lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer))
+
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
+        return ProxyAlone.load(Path(run_dir) / STAGE / "model")
+
+    def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
+        return flow_policy_parameters(run_dir, (STAGE,))

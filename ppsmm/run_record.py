@@ -1,0 +1,111 @@
+"""A run directory's `run.json`: the key of what trained it, checked before a rerun resumes it and when it is loaded.
+
+The key holds everything the trained weights depend on (method, task, data fingerprint, training and proxy
+configs, the base's fingerprint); the record adds what is needed to load the run again (its plugins) and the
+run's own fingerprint (its key and saved models), which evaluations carry in their keys.
+"""
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping
+
+from ppsmm.checkpoint import CheckpointError, read_json, write_json
+from ppsmm.plugins import load_plugins, loaded_plugins
+from ppsmm.provenance import (base_fingerprint, data_fingerprint, key_id, require_same_key, run_fingerprint,
+                              short)
+from ppsmm.specs import SpecError
+
+if TYPE_CHECKING:
+    from ppsmm.methods.common import RunContext
+
+RUN_JSON = "run.json"
+HOW = "use a new --out, or --restart to discard the old run"
+# How often a run saves and logs does not change what it learns, so these may differ on resume.
+UNKEYED_TRAIN = ("checkpoint_every", "log_every")
+
+
+def train_key(method_name: str, ctx: "RunContext") -> dict[str, Any]:
+    """Everything the trained weights depend on."""
+    train = {k: v for k, v in dataclasses.asdict(ctx.train).items() if k not in UNKEYED_TRAIN}
+    return {"method": method_name, "task": ctx.task, "data": data_fingerprint(ctx.data), "train": train,
+            "proxy": ctx.proxy.to_dict(), "extra_keys": list(ctx.extra_keys), "base": base_fingerprint(ctx.base)}
+
+
+def _legacy_key(old: Mapping[str, Any]) -> dict[str, Any]:
+    """The part of the key a run.json from before keys recorded."""
+    train = {k: v for k, v in old.get("train", {}).items() if k not in UNKEYED_TRAIN}
+    return {"method": old.get("method"), "task": old.get("task"), "train": train, "proxy": old.get("proxy")}
+
+
+def check_run_dir(run_dir: Path, key: Mapping[str, Any]) -> None:
+    """Refuse, before anything is written, a run dir that is not a run or holds a run of another key."""
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--out {run_dir}: expected a run directory, got an existing file")
+    if not (run_dir / RUN_JSON).is_file():
+        if run_dir.is_dir() and any(run_dir.iterdir()):
+            raise ValueError(f"--out {run_dir}: expected a new or a ppsmm run directory, got a non-empty folder "
+                             f"without {RUN_JSON}; choose a new --out")
+        return
+    old = read_json(run_dir / RUN_JSON)
+    recorded = old.get("key") or _legacy_key(old)
+    require_same_key(f"run dir {run_dir}", recorded, {k: key.get(k) for k in recorded}, HOW)
+
+
+def discard_run(run_dir: Path) -> None:
+    """Remove a run directory ppsmm wrote (recognised by its run.json); anything else is left alone."""
+    if (Path(run_dir) / RUN_JSON).is_file():
+        shutil.rmtree(run_dir)
+
+
+def remove_if_untrained(run_dir: Path) -> None:
+    """After a failed start: a run dir holding only run.json (and empty folders) is removed, so a bad
+    configuration that fails when the first model is built leaves no run behind; any trained work is kept."""
+    files = [p for p in Path(run_dir).rglob("*") if p.is_file()]
+    if [p.name for p in files] == [RUN_JSON]:
+        shutil.rmtree(run_dir)
+
+
+def start_run(ctx: "RunContext", key: Mapping[str, Any], record: Mapping[str, Any]) -> None:
+    """Write run.json with status `training` (the run knows its method, task, key and plugins)."""
+    ctx.run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(ctx.run_dir / RUN_JSON, {**record, "method": key["method"], "task": ctx.task,
+                                        "train": dataclasses.asdict(ctx.train), "proxy": ctx.proxy.to_dict(),
+                                        "key": dict(key), "key_id": key_id(key), "plugins": loaded_plugins(),
+                                        "status": "training"})
+
+
+def finish_run(run_dir: Path, train_seconds: float) -> dict[str, Any]:
+    """Mark the run done and record its fingerprint; returns the record."""
+    info = read_json(Path(run_dir) / RUN_JSON)
+    info.update(status="done", train_seconds=train_seconds, fingerprint=run_fingerprint(run_dir, info["key"]))
+    write_json(Path(run_dir) / RUN_JSON, info)
+    return info
+
+
+def check_loadable(run_dir: Path, info: dict[str, Any], base: Any, task: str | None,
+                   allow_other_base: bool) -> None:
+    """Before a run is loaded: finished, of `task`, its plugins importable, trained against `base`, its model
+    files as training left them. Sets `info["fingerprint"]` (computed for a run from before fingerprints)."""
+    if info.get("status") != "done":
+        raise CheckpointError(f"run {run_dir}: training has not finished (status {info.get('status')!r})")
+    if task is not None and info["task"] != task:
+        raise SpecError(f"run {run_dir}: trained for task {info['task']!r}, got --task {task!r}")
+    load_plugins(info.get("plugins", []), needed_by=f"run {run_dir}")
+    _check_base(run_dir, info.get("key", {}).get("base"), base, allow_other_base)
+    now = run_fingerprint(run_dir, info.get("key") or _legacy_key(info))
+    if info.get("fingerprint") not in (None, now):
+        raise CheckpointError(f"run {run_dir}: its model files changed after training (fingerprint "
+                              f"{short(info['fingerprint'])} recorded, {short(now)} now); retrain it")
+    info["fingerprint"] = now
+
+
+def _check_base(run_dir: Path, recorded: str | None, base: Any, allow_other_base: bool) -> None:
+    current = base_fingerprint(base)
+    if recorded is None or current is None or recorded == current or allow_other_base:
+        return
+    raise SpecError(f"run {run_dir}: trained against base {short(recorded)}, got base {short(current)} "
+                    f"({getattr(base, 'source', type(base).__name__)}); pass the run's base with --base, or "
+                    "--allow-other-base to steer this one anyway")
