@@ -58,11 +58,27 @@ class AugmentConfig:
     audio_noise: float = 0.001
     extra: Mapping[str, float] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        ranges = {"rgb_crop": (0.5, 1.0), "pointcloud_dropout": (0.0, 0.9)}
+        for name, (lo, hi) in ranges.items():
+            value = getattr(self, name)
+            if not lo <= value <= hi:
+                raise SpecError(f"augment.{name}: expected a number in [{lo}, {hi}], got {value!r}")
+        for name in ("rgb_rotate_deg", "rgb_brightness", "rgb_contrast", "rgb_saturation", "pointcloud_jitter",
+                     "audio_gain_db", "audio_shift", "audio_noise"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise SpecError(f"augment.{name}: expected a finite number >= 0, got {value!r}")
+
     def scale(self, name: str, default: float) -> float:
         return float(self.extra.get(name, default))
 
 
 NO_AUGMENTATION = AugmentConfig(enabled=False)
+# The recipe's default (the authors augment the student in both stages). Measured on Phone at 1,000 stage-2 steps
+# (seeds 1000-1099): the task proxy alone picks the ringing phone in 85% of its lifts with it, 39% without, because
+# without it the 50 demo layouts are memorised through vision (100% right on the demo seeds, deaf to the audio).
+DEFAULT_AUGMENTATION = AugmentConfig()
 
 
 def _uniform(batch: int, half_width: float, g: torch.Generator) -> torch.Tensor:

@@ -30,7 +30,8 @@ def train_key(method_name: str, ctx: "RunContext") -> dict[str, Any]:
     """Everything the trained weights depend on."""
     train = {k: v for k, v in dataclasses.asdict(ctx.train).items() if k not in UNKEYED_TRAIN}
     return {"method": method_name, "task": ctx.task, "data": data_fingerprint(ctx.data), "train": train,
-            "proxy": ctx.proxy.to_dict(), "extra_keys": list(ctx.extra_keys), "base": base_fingerprint(ctx.base)}
+            "proxy": ctx.proxy.to_dict(), "extra_keys": list(ctx.extra_keys), "base": base_fingerprint(ctx.base),
+            "augment": dataclasses.asdict(ctx.augment), "distill": dataclasses.asdict(ctx.distill)}
 
 
 def _legacy_key(old: Mapping[str, Any]) -> dict[str, Any]:

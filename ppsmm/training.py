@@ -78,6 +78,30 @@ def seed_everything(seed: int, stage: str | None = None) -> None:
     torch.manual_seed(seed)
 
 
+@dataclass(frozen=True)
+class DistillConfig:
+    """How stage 1 uses the base's trajectories (paper Sec. 4.3; the authors' public code for the choices).
+
+    Attributes:
+        rollouts: base rollouts per demo frame, each from fresh noise (the authors rerun the teacher every step).
+        all_states: supervise every visited state of a rollout in one step, encoding its observation once
+            (`batch // states` observations per step, so a step sees about `batch` states either way); False: one
+            random state per sampled observation.
+        drop_noise_state: leave out the first visited state, `k = 1` (pure noise), as the authors do.
+    """
+
+    rollouts: int = 1
+    all_states: bool = False
+    drop_noise_state: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("all_states", "drop_noise_state"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"distill.{name}: expected true/false, got {getattr(self, name)!r}")
+        if isinstance(self.rollouts, bool) or not isinstance(self.rollouts, int) or not 1 <= self.rollouts <= 64:
+            raise ValueError(f"distill.rollouts: expected an integer from 1 to 64, got {self.rollouts!r}")
+
+
 def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + step)
 

@@ -95,3 +95,38 @@ def test_plugin_changing_the_shape_is_refused_by_name():
     with AUGMENTATIONS.temporary("sonar", lambda x, c, g: x[:, :2]):
         with pytest.raises(SpecError, match="sonar/left"):
             augment({"sonar/left": torch.ones(2, 5)}, AugmentConfig(), _gen(0))
+
+
+@pytest.mark.parametrize("key, value", [("rgb_crop", 0.2), ("pointcloud_dropout", 1.0), ("audio_noise", -1.0),
+                                        ("rgb_rotate_deg", float("inf"))])
+def test_bad_magnitudes_name_the_key(key, value):
+    with pytest.raises(SpecError, match=f"augment.{key}"):
+        AugmentConfig(**{key: value})
+
+
+def test_training_losses_augment_the_student_only_when_enabled():
+    from ppsmm.data import DemoData
+    from ppsmm.methods.shared import flow_matching_loss
+    from ppsmm.models.action_expert import ExpertConfig
+    from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
+    from ppsmm.specs import ActionSpec, SensorSpec
+
+    import encoders  # noqa: F401
+
+    specs = {"rgb/front": SensorSpec("rgb", (32, 32, 3), "uint8", 15.0), "state/ee": SensorSpec("state", (7,), "float32", 15.0)}
+    g = torch.Generator().manual_seed(0)
+    n = 20
+    obs = {"rgb/front": torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=g).numpy(),
+           "state/ee": torch.randn(n, 7, generator=g).numpy()}
+    data = DemoData(obs, torch.randn(n, 4, generator=g).numpy(), (torch.arange(n) // 10).numpy(),
+                    (torch.arange(n) % 10).numpy(),
+                    {"task": "t", "fps": 15, "sensor_specs": {k: v.to_dict() for k, v in specs.items()},
+                     "episodes": [{"success": True, "instruction": "do it"}] * 2})
+    torch.manual_seed(0)
+    policy = FlowPolicy(specs, ActionSpec(), PolicyConfig(token_dim=32, expert=ExpertConfig(width=32, depth=1)))
+    norm = ActionNormalizer(torch.zeros(4), torch.ones(4))
+    clean = flow_matching_loss(policy, data, 8, norm)(0, _gen(5))[0]
+    off = flow_matching_loss(policy, data, 8, norm, augmentation=NO_AUGMENTATION)(0, _gen(5))[0]
+    on = flow_matching_loss(policy, data, 8, norm, augmentation=AugmentConfig())(0, _gen(5))[0]
+    assert torch.equal(clean, off)
+    assert not torch.equal(clean, on)

@@ -131,3 +131,64 @@ def test_training_time_counts_the_base_trajectories(tiny_base, phone_demos, tmp_
     timings = read_timings(ctx.run_dir)
     assert set(timings) == {"base_trajectories"} and timings["base_trajectories"] > 0
     assert stage_seconds(ctx.run_dir) > timings["base_trajectories"]
+
+
+def test_several_rollouts_per_frame_use_fresh_noise(setup, tmp_path):
+    base, data, _ = setup
+    traj = base_trajectories(base, data, tmp_path / "traj2.safetensors", seed=0, rollouts=2)
+    n = data.num_frames
+    assert traj["x"].shape[0] == 2 * n and torch.equal(traj["frame"], torch.arange(n).repeat(2))
+    assert not torch.allclose(traj["x"][:n, 0], traj["x"][n:, 0])  # other noise for the same frame
+
+
+def test_all_states_batch_equals_the_base_state_by_state(setup, tmp_path):
+    """The all-visited-states distillation batch: each (observation, state) pair is regressed onto exactly what the
+    base returns for that observation at that state; k = 1 is left out when asked."""
+    from ppsmm.training import DistillConfig
+
+    base, data, _ = setup
+    traj = base_trajectories(base, data, tmp_path / "traj3.safetensors", seed=0, rollouts=2)
+    seen = {}
+
+    class Recorder(torch.nn.Module):
+        """A reference whose velocity records its inputs, so the batch the loss builds can be checked."""
+
+        def __init__(self, proxy):
+            super().__init__()
+            self.proxy, self.obs_encoder = proxy, proxy.obs_encoder
+
+        def condition(self, obs):
+            seen["frames"] = obs["state/ee"]
+            return self.proxy.condition(obs)
+
+        def velocity(self, x, k, cond):
+            seen.update(x=x, k=k)
+            return torch.zeros_like(x)
+
+    proxy = build_proxy(data.sensor_specs, base, PolicyConfig(keys=("rgb/front", "state/ee"), token_dim=32,
+                                                              expert=ExpertConfig(width=32, depth=1, heads=2)))
+    loss_fn = distillation_loss(Recorder(proxy), data, traj, 18, config=DistillConfig(all_states=True,
+                                                                                      drop_noise_state=True))
+    loss, _ = loss_fn(0, torch.Generator().manual_seed(0))
+    assert seen["x"].shape == (2 * 9, 15, 4)  # 18 // 9 observations x 9 states (k = 1 dropped)
+    assert (seen["k"] < 1.0).all()
+    state_of_obs = seen["frames"].repeat_interleave(9, dim=0)
+    for j in range(len(seen["x"])):
+        frame = int(np.flatnonzero((data.observation(np.arange(data.num_frames), ["state/ee"])["state/ee"]
+                                    == state_of_obs[j].numpy()).all(1))[0])
+        v = base.velocity(seen["x"][j:j + 1], seen["k"][j:j + 1], data.observation(np.array([frame])),
+                          [data.instruction])
+        row = ((traj["x"] == seen["x"][j]).flatten(2).all(2)).nonzero()[0]
+        assert int(traj["frame"][row[0]]) == frame
+        assert torch.allclose(v, traj["v"][row[0], row[1]][None], atol=1e-5)
+    # the loss is the mean square of the base's velocities at those states (the recorder predicts zero)
+    assert torch.isclose(loss, torch.stack([traj["v"][tuple(((traj["x"] == x).flatten(2).all(2)).nonzero()[0])]
+                                            for x in seen["x"]]).pow(2).mean(), atol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [dict(rollouts=0), dict(rollouts=True), dict(all_states="yes")])
+def test_bad_distill_config_names_the_key(bad):
+    from ppsmm.training import DistillConfig
+
+    with pytest.raises(ValueError, match=f"distill.{next(iter(bad))}"):
+        DistillConfig(**bad)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from ppsmm import overrides
+from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
 from ppsmm.data import load_dataset
@@ -15,7 +16,7 @@ from ppsmm.methods import RunContext, train_run
 from ppsmm.methods.shared import DEFAULT_PROXY
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
-from ppsmm.training import MAX_SEED, TrainConfig
+from ppsmm.training import MAX_SEED, DistillConfig, TrainConfig
 from ppsmm.versioning import git_commit
 
 
@@ -30,7 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help=f"gradient steps per stage, >= 1 (default {TrainConfig.steps})")
     parser.add_argument("--seed", type=int, default=0, help="seeds weights, batches and augmentation")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
-                        help="config override, e.g. proxy.encoders.pointcloud=my_sensor, train.lr=1e-3")
+                        help="config override, e.g. proxy.encoders.pointcloud=my_sensor, train.lr=1e-3, "
+                             "augment.enabled=true")
 
 
 def _configs(args: argparse.Namespace) -> dict:
@@ -42,7 +44,9 @@ def _configs(args: argparse.Namespace) -> dict:
     if not 0 <= args.seed <= MAX_SEED:
         raise CommandError(f"--seed: expected an integer from 0 to {MAX_SEED}, got {args.seed}")
     train_cfg = TrainConfig(seed=args.seed, **({"steps": args.steps} if args.steps is not None else {}))
-    return overrides.apply_all({"proxy": DEFAULT_PROXY, "train": train_cfg}, overrides.parse_sets(args.sets))
+    return overrides.apply_all({"proxy": DEFAULT_PROXY, "train": train_cfg, "augment": DEFAULT_AUGMENTATION,
+                                "distill": DistillConfig()},
+                               overrides.parse_sets(args.sets))
 
 
 def build_context(args: argparse.Namespace) -> RunContext:
@@ -54,7 +58,7 @@ def build_context(args: argparse.Namespace) -> RunContext:
     if proxy.keys is not None:
         data.require_keys(proxy.keys)
     return RunContext(task=args.task, data=data, base=make_base(args.base), run_dir=args.out,
-                      train=sections["train"], proxy=proxy)
+                      train=sections["train"], proxy=proxy, augment=sections["augment"], distill=sections["distill"])
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ppsmm import run_record
+from ppsmm.augment import DEFAULT_AUGMENTATION, AugmentConfig
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import read_json, read_timings
 from ppsmm.data import DemoData
@@ -19,7 +20,7 @@ from ppsmm.models.flow_policy import ActionNormalizer, PolicyConfig
 from ppsmm.policies import ChunkPolicy
 from ppsmm.registry import METHODS
 from ppsmm.specs import SpecError
-from ppsmm.training import TrainConfig, seed_everything
+from ppsmm.training import DistillConfig, TrainConfig, seed_everything
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -35,6 +36,10 @@ class RunContext:
     train: TrainConfig = TrainConfig()
     proxy: PolicyConfig = DEFAULT_PROXY
     extra_keys: tuple[str, ...] = ()
+    augment: AugmentConfig = DEFAULT_AUGMENTATION
+    distill: DistillConfig = DistillConfig()
+    """how stage 1 of PPS uses the base's trajectories."""
+    """student augmentation of the proxy-architecture methods' observations (never the base's)."""
     stage_seconds: dict[str, float] = field(default_factory=dict)
 
     @property

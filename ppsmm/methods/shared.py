@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm import flow
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import write_json
@@ -81,10 +82,11 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | N
 
 
 def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalizer: ActionNormalizer,
-                       targets: torch.Tensor | None = None) -> LossFn:
+                       targets: torch.Tensor | None = None,
+                       augmentation: AugmentConfig = NO_AUGMENTATION) -> LossFn:
     """Eq. 6: `||v(x_k, k, o) - (eps - a)||^2`, k ~ Beta(1.5, 1) (pi0), on demo chunks in the base's normalised
     action space. With `targets (N, H, A)` the chunks are those instead of the demos (the `pps-no-vel` ablation
-    fits the base's clean predictions)."""
+    fits the base's clean predictions). `augmentation` transforms the policy's observations (never the base's)."""
     horizon = policy.action_spec.horizon
 
     def loss_fn(step: int, g: torch.Generator):
@@ -95,7 +97,7 @@ def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalize
             a, valid = targets[torch.from_numpy(idx)].float(), None
         eps = torch.randn(a.shape, generator=g)
         k = flow.sample_time(len(idx), g)
-        cond = policy.condition(observation_batch(data, idx, policy.obs_encoder.keys))
+        cond = policy.condition(augment(observation_batch(data, idx, policy.obs_encoder.keys), augmentation, g))
         pred = policy.velocity(flow.noise_actions(a, eps, k), k, cond)
         return masked_mse(pred, flow.velocity_target(a, eps), valid), {}
 

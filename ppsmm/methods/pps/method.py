@@ -38,7 +38,8 @@ class _PPSFamily(Method):
     uses_steering_strength = True
 
     def _trajectories(self, ctx: RunContext) -> dict:
-        return base_trajectories(ctx.base, ctx.data, ctx.run_dir / "base_trajectories.safetensors", ctx.train.seed)
+        return base_trajectories(ctx.base, ctx.data, ctx.run_dir / "base_trajectories.safetensors", ctx.train.seed,
+                                 rollouts=ctx.distill.rollouts)
 
     def _build_reference(self, ctx: RunContext) -> FlowPolicy:
         return build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "reference_proxy")
@@ -46,7 +47,8 @@ class _PPSFamily(Method):
     def _reference(self, ctx: RunContext) -> FlowPolicy:
         traj = self._trajectories(ctx)
         return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx),
-                                  lambda p: distillation_loss(p, ctx.data, traj, ctx.train.batch_size))
+                                  lambda p: distillation_loss(p, ctx.data, traj, ctx.train.batch_size, ctx.augment,
+                                                              ctx.distill))
 
     def _task_init(self, ctx: RunContext, reference: FlowPolicy) -> FlowPolicy:
         return copy_proxy(reference)
@@ -54,7 +56,8 @@ class _PPSFamily(Method):
     def train(self, ctx: RunContext) -> None:
         reference = self._reference(ctx)
         train_policy_stage(ctx, TASK_STAGE, lambda: self._task_init(ctx, reference),
-                           lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer))
+                           lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
+                                                        augmentation=ctx.augment))
 
     def proxies(self, run_dir: Path, base: BasePolicy) -> tuple[FlowPolicy, FlowPolicy]:
         """The trained task and reference proxies of a run, in eval mode, checked to act in `base`'s actions."""
@@ -109,7 +112,7 @@ class PPSNoVel(_PPSFamily):
         traj = self._trajectories(ctx)
         return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx),
                                   lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
-                                                               targets=traj["actions"]))
+                                                               targets=traj["actions"], augmentation=ctx.augment))
 
 
 @METHODS.register("pps-no-tune")

@@ -11,21 +11,23 @@ import torch
 from tqdm import tqdm
 
 from ppsmm import flow
+from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_tensors, record_timing, save_tensors
 from ppsmm.data import DemoData
 from ppsmm.methods.shared import masked_mse, observation_batch
 from ppsmm.models.flow_policy import FlowPolicy
-from ppsmm.training import LossFn
+from ppsmm.training import DistillConfig, LossFn
 
 
-def base_trajectories(base: BasePolicy, data: DemoData, cache: Path, seed: int = 0, batch: int = 100) -> dict:
-    """Roll the frozen base's sampler out once per demo frame, from noise, on jittered times.
+def base_trajectories(base: BasePolicy, data: DemoData, cache: Path, seed: int = 0, batch: int = 100,
+                      rollouts: int = 1) -> dict:
+    """Roll the frozen base's sampler out `rollouts` times per demo frame, each from fresh noise, on jittered times.
 
-    Returns (and caches in `cache`, so each trajectory is computed once) `frame (N,)`, `x (N, K, H, A)`,
-    `k (N, K)`, `v (N, K, H, A)` and the base's clean chunk `actions (N, H, A)`. Only velocity queries are used.
-    The K visited times are drawn one per bin (the authors' jitter), so the reference also sees states off the
-    exact inference grid.
+    Returns (and caches in `cache`, so each trajectory is computed once) `frame (R N,)` (the demo frame of each
+    row; rollout r of frame f is row `r N + f`), `x (R N, K, H, A)`, `k (R N, K)`, `v (R N, K, H, A)` and the
+    base's clean chunk `actions (R N, H, A)`. Only velocity queries are used. The K visited times are drawn one
+    per bin (the authors' jitter), so the reference also sees states off the exact inference grid.
     """
     if cache.exists():
         return load_tensors(cache)
@@ -34,31 +36,43 @@ def base_trajectories(base: BasePolicy, data: DemoData, cache: Path, seed: int =
     spec, steps = base.action_spec, base.schedule.denoising_steps
     parts: dict[str, list[torch.Tensor]] = {"x": [], "k": [], "v": [], "actions": []}
     instruction = data.instruction
-    for start in tqdm(range(0, data.num_frames, batch), desc="base trajectories", leave=False):
-        idx = np.arange(start, min(start + batch, data.num_frames))
-        noise = torch.randn(len(idx), spec.horizon, spec.dim, generator=g)
-        times = flow.time_grid(len(idx), steps, jitter=True, generator=g)
-        obs = data.observation(idx, list(base.sensor_specs))
-        traj = flow.sample_trajectory(base.velocity_fn(obs, [instruction] * len(idx)), noise, steps, times)
-        for name in ("x", "k", "v"):
-            parts[name].append(getattr(traj, name).transpose(0, 1).contiguous())
-        parts["actions"].append(traj.actions)
+    for _ in range(rollouts):
+        for start in tqdm(range(0, data.num_frames, batch), desc="base trajectories", leave=False):
+            idx = np.arange(start, min(start + batch, data.num_frames))
+            noise = torch.randn(len(idx), spec.horizon, spec.dim, generator=g)
+            times = flow.time_grid(len(idx), steps, jitter=True, generator=g)
+            obs = data.observation(idx, list(base.sensor_specs))
+            traj = flow.sample_trajectory(base.velocity_fn(obs, [instruction] * len(idx)), noise, steps, times)
+            for name in ("x", "k", "v"):
+                parts[name].append(getattr(traj, name).transpose(0, 1).contiguous())
+            parts["actions"].append(traj.actions)
     out = {name: torch.cat(t) for name, t in parts.items()}
-    out["frame"] = torch.arange(data.num_frames)
+    out["frame"] = torch.arange(data.num_frames).repeat(rollouts)
     save_tensors(cache, out)
     record_timing(cache.parent, "base_trajectories", time.time() - start_time)
     return out
 
 
-def distillation_loss(reference: FlowPolicy, data: DemoData, traj: dict, batch: int) -> LossFn:
-    """Eq. 5: regress v_ref(x_ki, k_i, o') onto v_base(x_ki, k_i, o, l) at the states the base visited."""
-    n, steps = traj["k"].shape
+def distillation_loss(reference: FlowPolicy, data: DemoData, traj: dict, batch: int,
+                      augmentation: AugmentConfig = NO_AUGMENTATION,
+                      config: DistillConfig = DistillConfig()) -> LossFn:
+    """Eq. 5: regress v_ref(x_ki, k_i, o') onto v_base(x_ki, k_i, o, l) at the states the base visited. The base's
+    trajectories came from the clean observation; `augmentation` applies to the student's `o'` only."""
+    rows, steps = traj["k"].shape
+    states = torch.arange(1 if config.drop_noise_state else 0, steps)  # visited-state indices in the loss
 
     def loss_fn(step: int, g: torch.Generator):
-        frame = torch.randint(0, n, (batch,), generator=g)
-        i = torch.randint(0, steps, (batch,), generator=g)
-        cond = reference.condition(observation_batch(data, frame.numpy(), reference.obs_encoder.keys))
-        pred = reference.velocity(traj["x"][frame, i], traj["k"][frame, i], cond)
-        return masked_mse(pred, traj["v"][frame, i]), {}
+        if config.all_states:
+            row = torch.randint(0, rows, (max(1, batch // len(states)),), generator=g)
+            i = states.expand(len(row), -1)  # (b, S)
+        else:
+            row = torch.randint(0, rows, (batch,), generator=g)
+            i = states[torch.randint(0, len(states), (batch,), generator=g)][:, None]  # (B, 1)
+        obs = observation_batch(data, traj["frame"][row].numpy(), reference.obs_encoder.keys)
+        cond = reference.condition(augment(obs, augmentation, g))  # one encoding per observation
+        r = row[:, None].expand_as(i).reshape(-1)
+        cond = cond.repeat_interleave(i.shape[1], dim=0)
+        pred = reference.velocity(traj["x"][r, i.reshape(-1)], traj["k"][r, i.reshape(-1)], cond)
+        return masked_mse(pred, traj["v"][r, i.reshape(-1)]), {}
 
     return loss_fn

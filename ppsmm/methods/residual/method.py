@@ -47,7 +47,7 @@ class Residual(Method):
             return
         chunks = base_chunks(ctx.base, ctx.data, ctx.run_dir / "base_chunks.safetensors", ctx.train.seed)
         train_stage(ctx, STAGE, lambda: self.build(ctx),
-                    lambda p: residual_loss(p, ctx.data, chunks, ctx.train.batch_size, ctx.normalizer),
+                    lambda p: residual_loss(p, ctx.data, chunks, ctx.train.batch_size, ctx.normalizer, ctx.augment),
                     lambda d, p: save_residual(d, p, ctx))
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm import flow
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.data import DemoData
@@ -75,7 +76,7 @@ class ResidualPolicy(nn.Module):
 
 
 def residual_loss(policy: ResidualPolicy, data: DemoData, base_chunks: torch.Tensor, batch: int,
-                  normalizer: ActionNormalizer) -> LossFn:
+                  normalizer: ActionNormalizer, augmentation: AugmentConfig = NO_AUGMENTATION) -> LossFn:
     """`||v(x_k, k, o, a_base) - (a_base - a_demo)||^2` on `x_k = k a_base + (1 - k) a_demo`, k ~ Beta(1.5, 1)
     (pi0), steps past an episode's end masked. `base_chunks (N, H, A)`: the base's cached chunk per demo frame."""
     horizon = policy.proxy.action_spec.horizon
@@ -85,7 +86,7 @@ def residual_loss(policy: ResidualPolicy, data: DemoData, base_chunks: torch.Ten
         a_demo, valid = action_batch(data, idx, horizon, normalizer)
         a_base = base_chunks[torch.from_numpy(idx)].float()
         k = flow.sample_time(len(idx), g)
-        cond = policy.condition(observation_batch(data, idx, policy.obs_keys), a_base)
+        cond = policy.condition(augment(observation_batch(data, idx, policy.obs_keys), augmentation, g), a_base)
         # flow.noise_actions / velocity_target with the base chunk in the place of eps: the bridge path above.
         pred = policy.velocity(flow.noise_actions(a_demo, a_base, k), k, cond)
         return masked_mse(pred, flow.velocity_target(a_demo, a_base), valid), {}

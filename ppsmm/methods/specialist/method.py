@@ -20,7 +20,8 @@ class Specialist(Method):
 
     def train(self, ctx: RunContext) -> None:
         train_policy_stage(ctx, STAGE, lambda: build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "specialist"),
-                           lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer))
+                           lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
+                                                        augmentation=ctx.augment))
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
         return ProxyAlone.load(Path(run_dir) / STAGE / "model")
