@@ -18,7 +18,9 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # (out_channels, kernel, stride, padding) per conv layer: 64x64 -> 32 -> 16 -> 8 -> 8 feature map.
 CONV_LAYERS = ((32, 5, 2, 2), (64, 3, 2, 1), (128, 3, 2, 1), (128, 3, 1, 1))
 # A permuted NHWC frame is a channels-last view; copying it to plain NCHW first makes the conv + GroupNorm stack
-# faster on CPU (same values; measured by `python -m ppsmm.benchmarks.train_step`). A flag so the benchmark compares.
+# faster to train on CPU (`python -m ppsmm.benchmarks.train_step`). The kernels then differ in rounding (up to 1e-3
+# under bf16), so it applies only in training mode: inference (eval mode), and so every evaluation of the shipped
+# base, stays bit-identical. A flag so the benchmark can compare.
 CONTIGUOUS_NCHW = True
 
 
@@ -102,7 +104,7 @@ class RGBEncoder(SensorEncoder):
         """`(B, H, W, 3)` uint8 -> `(B, out_dim)` or `(B, token_grid**2, out_dim)`."""
         self.check_input(x, "rgb")
         image = x.permute(0, 3, 1, 2).float().div(255.0)
-        if CONTIGUOUS_NCHW:
+        if CONTIGUOUS_NCHW and self.training:
             image = image.contiguous()
         features = self.backbone((image - self.mean) / self.std)  # (B, C, h, w)
         if self.tokens:

@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import functools
-import hashlib
 import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import torch
 
+from ppsmm.provenance import file_sha256
 from ppsmm.bases.interface import BasePolicy, Context
 from ppsmm.fusion import to_tensors
 from ppsmm.policy_io import load_policy
@@ -38,11 +38,7 @@ def check_checkpoint_folder(path: Path) -> None:
 @functools.lru_cache(maxsize=16)
 def _sha256(path: Path, size: int, mtime_ns: int) -> str:
     """Keyed on size and mtime too, so a checkpoint rewritten in place is hashed again."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return file_sha256(path)
 
 
 def weights_sha256(path: Path) -> str:

@@ -15,15 +15,16 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 
 # On CPU under bf16 autocast PyTorch's default fused attention is slow in the backward pass; the plain MATH kernel
 # (same maths) makes the expert's forward + backward about 2x faster there, while in fp32 the default kernel is the
-# faster one (measured by `python -m ppsmm.benchmarks.train_step`). A module flag so the benchmark can compare.
+# faster one (`python -m ppsmm.benchmarks.train_step`). Its rounding differs, so it is used only in training mode:
+# inference (eval mode, so every evaluation of the shipped base) stays bit-identical. A flag so the benchmark can compare.
 CPU_BF16_MATH_ATTENTION = True
 
 
-def attention_kernel(x: torch.Tensor) -> contextlib.AbstractContextManager:
-    """The scaled-dot-product attention kernel to use for tokens `x`: MATH for bf16 on CPU, else the default."""
+def attention_kernel(x: torch.Tensor, training: bool) -> contextlib.AbstractContextManager:
+    """The scaled-dot-product attention kernel for tokens `x`: MATH for bf16 training on CPU, else the default."""
     bf16 = x.dtype == torch.bfloat16 or (torch.is_autocast_enabled("cpu")
                                          and torch.get_autocast_dtype("cpu") == torch.bfloat16)
-    if CPU_BF16_MATH_ATTENTION and x.device.type == "cpu" and bf16:
+    if CPU_BF16_MATH_ATTENTION and x.device.type == "cpu" and bf16 and training:
         return sdpa_kernel([SDPBackend.MATH])
     return contextlib.nullcontext()
 
@@ -77,6 +78,6 @@ class ActionExpert(nn.Module):
         b, h, _ = x.shape
         t = time_embedding(k, self.config.width).to(x.dtype)[:, None].expand(b, h, -1)
         tokens = self.fuse(torch.cat([self.action_in(x), t], dim=-1)) + self.position
-        with attention_kernel(tokens):
+        with attention_kernel(tokens, self.training):
             out = self.blocks(torch.cat([cond.to(tokens.dtype), tokens], dim=1))
         return self.action_out(self.norm(out[:, -h:]))

@@ -8,7 +8,6 @@ the new encoder, the base's path and the SHA-256 of its weights file (checked on
 """
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
@@ -16,6 +15,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
+from ppsmm.provenance import file_sha256
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import CheckpointError, load_state, read_json, save_tensors
 from ppsmm.fusion import resolve_encoder_name, to_tensors
@@ -39,14 +39,6 @@ class LoRAMMConfig:
     rank: int | None = None
     alpha: float | None = None
     encoder_width: int | None = None
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def base_path(base: BasePolicy) -> Path:
