@@ -1,0 +1,161 @@
+"""Stage-2 diagnostics on Phone: does the task proxy learn the new sensor, and how much of it does steering pass on?
+
+One reference proxy (stage 1) is trained once; stage-2 variants start from it and a Specialist from scratch is the
+control. Each is measured by
+- audio sensitivity: the first clean chunk for the same RGB and state with each phone ringing in turn, 16 noises
+  each; variance between ringing phones of the per-phone mean chunk over the mean variance between noises, averaged
+  over 12 seeds (2000-2011, not demo seeds);
+- closed loop, the proxy alone: successes, lifts (a clean success is a right first lift; any episode that lifted a
+  silent phone a wrong one) and the pick rate right / lifts;
+- with `--steer G,...`: PPS (the shared reference and the variant's task proxy) at each steering strength.
+
+    python -m ppsmm.diagnostics.stage2 --data data/phone --out runs/stage2 --steps 1000 --variants copy,copy-aug
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ppsmm import flow
+from ppsmm.augment import DEFAULT_AUGMENTATION, NO_AUGMENTATION, AugmentConfig
+from ppsmm.checkpoint import write_json
+from ppsmm.episode_log import EpisodeLog
+from ppsmm.evaluation import chunk_noise, count_outcomes, run_episodes
+from ppsmm.methods.pps.policy import Steered
+from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
+from ppsmm.methods.shared import DEFAULT_PROXY, ProxyAlone, build_proxy, copy_proxy, flow_matching_loss
+from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
+from ppsmm.policies import ChunkPolicy
+from ppsmm.policy_io import load_policy, save_policy
+from ppsmm.training import TrainConfig, train
+
+EVAL_SEEDS = range(1000, 1100)
+SENSITIVITY_SEEDS = range(2000, 2012)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A stage-2 recipe: start from the reference (`copy`) or from scratch, learning-rate factor, augmentation."""
+
+    init: str = "copy"
+    lr_factor: float = 1.0
+    augment: AugmentConfig = NO_AUGMENTATION
+
+
+VARIANTS = {
+    "copy": Variant(),                                            # stage 2 as the bench ran it
+    "copy-aug": Variant(augment=DEFAULT_AUGMENTATION),
+    "lr3": Variant(lr_factor=3.0),
+    "lr3-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION),
+    "specialist": Variant(init="scratch"),
+    "specialist-aug": Variant(init="scratch", augment=DEFAULT_AUGMENTATION),
+    "specialist-lr3": Variant(init="scratch", lr_factor=3.0),
+}
+
+
+def audio_sensitivity(policy: FlowPolicy, seeds=SENSITIVITY_SEEDS, noises: int = 16, phones: int = 3) -> float:
+    """Spread of the first clean chunk between ringing phones over its spread between noises (same RGB, state)."""
+    import tasks
+
+    ratios = []
+    for seed in seeds:
+        chunks = []
+        for ring in range(phones):
+            env = tasks.make("phone", ringing_index=ring)
+            obs, _ = env.reset(seed=seed)
+            env.close()
+            batch = {k: torch.as_tensor(np.repeat(v[None], noises, 0)) for k, v in obs.items()
+                     if k in policy.obs_encoder.keys}
+            noise = torch.stack([chunk_noise(seed + 97 * j, 0, policy.action_spec.horizon, policy.action_spec.dim)
+                                 for j in range(noises)])
+            with torch.no_grad():
+                cond = policy.condition(batch)
+                chunks.append(flow.sample(lambda x, k: policy.velocity(x, k, cond), noise,
+                                          policy.schedule.denoising_steps).float().numpy())
+        c = np.stack(chunks)  # (phones, noises, H, A)
+        ratios.append(float(c.mean(1).var(0).mean() / max(c.var(1).mean(), 1e-12)))
+    return float(np.mean(ratios))
+
+
+def closed_loop(policy: ChunkPolicy, out: Path, key: dict, seeds=EVAL_SEEDS, num_envs: int = 4) -> dict:
+    """Phone episodes on `seeds` (resumable in `out`, keyed by `key`): successes, lifts and the share of lifts that
+    were the ringing phone."""
+    from tasks.vector import VectorTask
+
+    with VectorTask("phone", {}, num_envs) as pool:
+        rows = run_episodes(pool, policy, list(seeds), pool.num_envs, EpisodeLog(out, key), desc=out.stem)
+    outcomes = count_outcomes(rows)
+    right = outcomes.get("success", 0)
+    wrong = sum(v for k, v in outcomes.items() if "silent" in k)
+    return {"episodes": len(rows), "success": sum(r["success"] for r in rows), "lifted": right + wrong,
+            "pick_rate": right / max(right + wrong, 1), "outcomes": outcomes}
+
+
+def _train_stage(policy: FlowPolicy, loss, cfg: TrainConfig, out: Path, normalizer: ActionNormalizer) -> FlowPolicy:
+    if not (out / "model" / "config.json").exists():
+        progress = train(policy, loss, cfg, out, desc=out.name)
+        save_policy(out / "model", policy, normalizer, {"stage": out.name, "final_loss": progress["final_loss"]})
+    return load_policy(out / "model")[0]
+
+
+def _variant_policy(name: str, reference: FlowPolicy, ctx: dict) -> FlowPolicy:
+    v, cfg = VARIANTS[name], ctx["cfg"]
+    torch.manual_seed(1)
+    start = build_proxy(ctx["specs"], ctx["base"], DEFAULT_PROXY, name) if v.init == "scratch" \
+        else copy_proxy(reference)
+    loss = flow_matching_loss(start, ctx["data"], cfg.batch_size, ctx["normalizer"], augmentation=v.augment)
+    stage_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, seed=cfg.seed, lr=cfg.lr * v.lr_factor)
+    return _train_stage(start, loss, stage_cfg, ctx["out"] / name, ctx["normalizer"])
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, required=True, help="Phone demos written by `ppsmm collect`")
+    p.add_argument("--out", type=Path, required=True, help="folder for the proxies and results.json (resumable)")
+    p.add_argument("--steps", type=int, default=1000, help="steps per stage (default 1000)")
+    p.add_argument("--variants", default="copy,copy-aug,lr3-aug,specialist",
+                   help=f"comma-separated, from {', '.join(VARIANTS)}")
+    p.add_argument("--steer", default="", help="steering strengths for PPS with each variant, e.g. 0.4,1.0")
+    p.add_argument("--episodes", type=int, default=100, help="closed-loop episodes, seeds 1000.. (default 100)")
+    p.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from ppsmm.bases import make_base
+    from ppsmm.data import load_dataset
+
+    data, base = load_dataset(args.data), make_base(args.base)
+    normalizer = ActionNormalizer(torch.as_tensor(base.action_mean), torch.as_tensor(base.action_std))
+    ctx = {"data": data, "base": base, "normalizer": normalizer, "specs": dict(data.sensor_specs), "out": args.out,
+           "cfg": TrainConfig(steps=args.steps, seed=0)}
+    args.out.mkdir(parents=True, exist_ok=True)
+    traj = base_trajectories(base, data, args.out / "base_trajectories.safetensors", 0)
+    torch.manual_seed(0)
+    first = build_proxy(ctx["specs"], base, DEFAULT_PROXY, "reference_proxy")
+    reference = _train_stage(first, distillation_loss(first, data, traj, ctx["cfg"].batch_size), ctx["cfg"],
+                             args.out / "reference", normalizer)
+    path = args.out / "results.json"
+    results = json.loads(path.read_text()) if path.exists() else {}
+    results.setdefault("reference", {"sensitivity": audio_sensitivity(reference)})
+    for name in args.variants.split(","):
+        policy = _variant_policy(name, reference, ctx)
+        entry = results.setdefault(name, {})
+        entry.setdefault("sensitivity", audio_sensitivity(policy))
+        seeds = range(EVAL_SEEDS.start, EVAL_SEEDS.start + args.episodes)
+        key = {"diagnostic": "stage2", "variant": name, "steps": args.steps, "data": str(args.data)}
+        entry.setdefault("alone", closed_loop(ProxyAlone(policy, normalizer), args.out / name / "alone.jsonl",
+                                              {**key, "policy": "alone"}, seeds))
+        for gamma in [float(g) for g in args.steer.split(",") if g]:
+            steered = Steered(base, data.instruction, policy, reference, gamma)
+            entry.setdefault(f"pps@{gamma}", closed_loop(steered, args.out / name / f"pps-{gamma}.jsonl",
+                                                         {**key, "policy": "pps", "gamma": gamma}, seeds))
+        print(name, json.dumps(entry), flush=True)
+        write_json(path, results)
+
+
+if __name__ == "__main__":
+    main()
