@@ -7,9 +7,9 @@ from __future__ import annotations
 from typing import Any
 
 from ppsmm.registry import TASKS
-from tasks.base import TableTopTask, TaskConfig, config_with
-from tasks import marble, phone, pretrain  # noqa: F401  (registrations)
-from tasks.pretrain import PRETRAIN_TASKS
+from tasks.tabletop import TableTopTask, TaskConfig, config_with
+from tasks import marble, phone, suite  # noqa: F401  (registrations)
+from tasks.suite import PRETRAIN_TASKS
 
 
 def make(name: str, **overrides: Any) -> TableTopTask:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from tasks import scene
-from tasks.base import ObjectHandle, TableTopTask
+from tasks.tabletop import ObjectHandle, TableTopTask
 from tasks.robot import FINGER_OPEN, MAX_STEP
 
 SAFE_Z = scene.TABLE_Z + scene.CUP_HEIGHT + 0.045

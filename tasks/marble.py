@@ -14,7 +14,7 @@ import numpy as np
 from ppsmm.registry import TASKS
 from ppsmm.specs import SensorSpec, SpecError
 from tasks import scene
-from tasks.base import ObjectHandle, TaskConfig
+from tasks.tabletop import ObjectHandle, TaskConfig
 from tasks.expert import ScriptedExpert
 from tasks.objects import GRASP_DZ, ObjectTask, PickExpert
 from tasks.pointcloud import crop_points, depth_to_world_points, farthest_point_sample

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 
 from tasks import scene
-from tasks.base import ObjectHandle, TableTopTask
+from tasks.tabletop import ObjectHandle, TableTopTask
 from tasks.expert import PickSkill, ScriptedExpert
 from tasks.layout import random_quat, sample_xy, yaw_quat
 

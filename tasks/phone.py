@@ -14,7 +14,7 @@ from ppsmm.registry import TASKS
 from ppsmm.specs import SensorSpec, SpecError
 from tasks import scene
 from tasks.audio import AudioConfig, AudioSimulator
-from tasks.base import ObjectHandle, TaskConfig
+from tasks.tabletop import ObjectHandle, TaskConfig
 from tasks.expert import ScriptedExpert
 from tasks.objects import GRASP_DZ, ObjectTask, PickExpert
 from tasks.render import Frame

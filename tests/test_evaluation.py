@@ -116,7 +116,7 @@ def test_model_card_lists_success_and_how_episodes_ended(tmp_path):
 
 def test_base_comparison_figure_reads_only_base_evaluations(tmp_path, capsys):
     from ppsmm.checkpoint import write_json
-    from ppsmm.report.bases import main as compare
+    from ppsmm.plots.bases import main as compare
 
     for run, k in (("a", 1), ("b", 3)):
         folder = tmp_path / run

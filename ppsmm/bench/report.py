@@ -7,7 +7,7 @@ from typing import Any
 
 from ppsmm.bench.config import ALL_METHODS, diagnostic_owner, run_owner
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
-from ppsmm.report.figures import curve, success_bars
+from ppsmm.plots.figures import curve, success_bars
 
 # Authors' reference values (DESIGN.md section 1, from the paper's project page and analysis section).
 PAPER = {"success": {"marble": 0.82, "phone": 0.86},

@@ -181,7 +181,7 @@ class Bench:
         """Velocity alignment along PPS's steered denoising paths (and the steering figure). `tuned=True` adds
         the LoRA-tuned base's velocity (tuned-base) as a separate stage, so the PPS-only part need not wait for
         that extra training."""
-        from ppsmm.report.steering import steering_figure
+        from ppsmm.plots.steering import steering_figure
 
         parts = {"pps": self.train_key(task, "pps"), "gamma": self.cfg.gamma, "frames": self.cfg.alignment_frames,
                  "shown": self.cfg.steering_frames, "version": 2}

@@ -16,8 +16,8 @@ from ppsmm.evaluation import evaluate
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, load_run, train_run
 from ppsmm.policies import BaseAlone
-from ppsmm.report.figures import success_bars
-from ppsmm.report.frames import EpisodeVideos
+from ppsmm.plots.figures import success_bars
+from ppsmm.plots.frames import EpisodeVideos
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import git_commit

@@ -12,7 +12,7 @@ from ppsmm.overrides import parse_sets
 from ppsmm.policies import BaseAlone
 from ppsmm.provenance import base_fingerprint
 from ppsmm.registry import METHODS, TASKS
-from ppsmm.report.frames import EpisodeVideos
+from ppsmm.plots.frames import EpisodeVideos
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
 
 

@@ -15,7 +15,7 @@ import torch
 from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.policy_io import save_policy
-from ppsmm.pretrain import BASE_POLICY, base_config, load_suite, train_base
+from ppsmm.base_pretraining import BASE_POLICY, base_config, load_suite, train_base
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import git_commit
 

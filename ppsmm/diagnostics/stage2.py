@@ -14,6 +14,7 @@ control. Each is measured by
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -106,7 +107,7 @@ def _train_stage(policy: FlowPolicy, loss, cfg: TrainConfig, out: Path, normaliz
 def _variant_policy(name: str, reference: FlowPolicy, ctx: dict) -> FlowPolicy:
     v, cfg = VARIANTS[name], ctx["cfg"]
     torch.manual_seed(1)
-    start = build_proxy(ctx["specs"], ctx["base"], DEFAULT_PROXY, name) if v.init == "scratch" \
+    start = build_proxy(ctx["specs"], ctx["base"], ctx["proxy"], name) if v.init == "scratch" \
         else copy_proxy(reference)
     loss = flow_matching_loss(start, ctx["data"], cfg.batch_size, ctx["normalizer"], augmentation=v.augment)
     stage_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, seed=cfg.seed, lr=cfg.lr * v.lr_factor)
@@ -121,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--variants", default="copy,copy-aug,lr3-aug,specialist",
                    help=f"comma-separated, from {', '.join(VARIANTS)}")
     p.add_argument("--steer", default="", help="steering strengths for PPS with each variant, e.g. 0.4,1.0")
+    p.add_argument("--audio-tokens", action="store_true",
+                   help="proxies read the audio as an 8 x 4 grid of tokens instead of one pooled feature")
     p.add_argument("--episodes", type=int, default=100, help="closed-loop episodes, seeds 1000.. (default 100)")
     p.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
     args = p.parse_args(argv)
@@ -130,12 +133,14 @@ def main(argv: list[str] | None = None) -> None:
 
     data, base = load_dataset(args.data), make_base(args.base)
     normalizer = ActionNormalizer(torch.as_tensor(base.action_mean), torch.as_tensor(base.action_std))
+    proxy = dataclasses.replace(DEFAULT_PROXY, encoder_kwargs={"audio": {"tokens": True}}) if args.audio_tokens \
+        else DEFAULT_PROXY
     ctx = {"data": data, "base": base, "normalizer": normalizer, "specs": dict(data.sensor_specs), "out": args.out,
-           "cfg": TrainConfig(steps=args.steps, seed=0)}
+           "cfg": TrainConfig(steps=args.steps, seed=0), "proxy": proxy}
     args.out.mkdir(parents=True, exist_ok=True)
     traj = base_trajectories(base, data, args.out / "base_trajectories.safetensors", 0)
     torch.manual_seed(0)
-    first = build_proxy(ctx["specs"], base, DEFAULT_PROXY, "reference_proxy")
+    first = build_proxy(ctx["specs"], base, proxy, "reference_proxy")
     reference = _train_stage(first, distillation_loss(first, data, traj, ctx["cfg"].batch_size), ctx["cfg"],
                              args.out / "reference", normalizer)
     path = args.out / "results.json"

@@ -1,6 +1,6 @@
 """Compare base checkpoints task by task from their evaluation JSONs (`ppsmm eval` / `pretrain-base --eval-episodes`).
 
-    python -m ppsmm.report.bases --run "8k=results/base-suite" --run "16k=ppsmm/assets/base/eval" \
+    python -m ppsmm.plots.bases --run "8k=results/base-suite" --run "16k=ppsmm/assets/base/eval" \
         --out results/figures/base-runs.png
 
 Each `--run NAME=PATH[,PATH...]` names one base; a PATH is an evaluation JSON or a folder of them. Only the
@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 
 from ppsmm.checkpoint import read_json
-from ppsmm.report.figures import grouped_success_bars
+from ppsmm.plots.figures import grouped_success_bars
 from ppsmm.specs import SpecError
 
 TARGET = 0.8  # issue 5: at least 80% on every pretraining-suite task

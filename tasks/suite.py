@@ -14,7 +14,7 @@ import numpy as np
 from ppsmm.registry import TASKS
 from ppsmm.specs import SpecError
 from tasks import scene
-from tasks.base import ObjectHandle, TaskConfig
+from tasks.tabletop import ObjectHandle, TaskConfig
 from tasks.expert import PushSkill, ScriptedExpert
 from tasks.objects import GRASP_DZ, PUCK_RADIUS, ObjectTask, PickExpert
 from tasks.layout import sample_xy

@@ -1,0 +1,1 @@
+"""Figures and videos: bar charts, curves, the steering figure, base runs compared, episode videos."""
