@@ -7,6 +7,7 @@ import importlib
 import os
 import re
 import sys
+import warnings
 import traceback
 from typing import NoReturn
 
@@ -34,10 +35,25 @@ class CommandError(Exception):
     """A user-facing failure: printed as one line, exit code 2."""
 
 
+def _quiet_dependencies() -> None:
+    # peft 0.22 warns at import that transformers < 5.6 is deprecated; the pinned stack needs transformers 4.57
+    # (DESIGN.md section 5), so the warning tells a user nothing they can act on.
+    warnings.filterwarnings("ignore", category=FutureWarning, module=r"peft(\.|$)")
+
+
 def _set_threads() -> None:
     # 2-core machines stall ~16 ms in OpenBLAS with its default threading (DESIGN.md section 2).
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Help that shows each option's default, unless it has none or the help text already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = action.default not in (None, False, argparse.SUPPRESS, []) and "default" not in text
+        return f"{text} (default: %(default)s)".strip() if shown and action.option_strings else text
 
 
 class _Parser(argparse.ArgumentParser):
@@ -56,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ppsmm", description="Cross-modality Proxy Policy Steering.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_DefaultsFormatter)
         p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
                        help="import a user module (registering encoders/tasks/methods) before anything is built")
         p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
@@ -75,6 +91,7 @@ USER_ERRORS = (RegistryError, SpecError, CommandError, ValueError, OSError, Impo
 
 def main(argv: list[str] | None = None) -> int:
     _set_threads()
+    _quiet_dependencies()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

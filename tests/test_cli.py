@@ -128,3 +128,23 @@ def test_library_code_never_imports_the_command_line():
                  if p.parent.name != "commands" and p.name != "cli.py"
                  and re.search(r"^\s*(from ppsmm\.commands|import ppsmm\.commands)", p.read_text(), re.M)]
     assert offenders == []
+
+
+def test_help_shows_defaults_and_documents_every_option():
+    from ppsmm.cli import build_parser
+
+    parser = build_parser()
+    for command in ("eval", "train", "bench", "demo", "pretrain-base", "collect"):
+        sub = parser._subparsers._group_actions[0].choices[command]
+        undocumented = [a.option_strings[0] for a in sub._actions if a.option_strings and not a.help]
+        assert not undocumented, (command, undocumented)
+    text = parser._subparsers._group_actions[0].choices["eval"].format_help()
+    assert "(default: 1000)" in text and "(default: 4)" in text
+
+
+def test_the_cli_silences_peft_s_transformers_future_warning():
+    code = "import sys; from ppsmm.cli import _quiet_dependencies; {} import peft"
+    for call, expected in (("", True), ("_quiet_dependencies();", False)):
+        proc = subprocess.run([sys.executable, "-W", "default", "-c", code.format(call)], capture_output=True,
+                              text=True)
+        assert proc.returncode == 0 and ("FutureWarning" in proc.stderr) == expected, proc.stderr[-500:]

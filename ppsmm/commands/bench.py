@@ -39,15 +39,17 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--robustness", default=",".join(ROBUSTNESS_METHODS),
                         help="methods evaluated under perturbation ('' for none)")
     parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
-    parser.add_argument("--demos", type=int, default=50)
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed-start", type=int, default=1000)
+    parser.add_argument("--demos", type=int, default=50, help="scripted demos per task (seeds 0..N-1)")
+    parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per method and task")
+    parser.add_argument("--seed-start", type=int, default=1000, help="episode i uses seed S+i (every method)")
     parser.add_argument("--steps", type=int, default=1000, help="gradient steps of every trained stage")
-    parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH)
+    parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH,
+                        help="steering strength of the main PPS rows (the sweep covers the others)")
     parser.add_argument("--gammas", default=",".join(f"{g:g}" for g in GAMMAS), help="PPS sweep")
-    parser.add_argument("--num-envs", type=int, default=4)
-    parser.add_argument("--alignment-frames", type=int, default=32)
-    parser.add_argument("--latency-chunks", type=int, default=10)
+    parser.add_argument("--num-envs", type=int, default=4, help="environments stepped in lockstep per evaluation")
+    parser.add_argument("--alignment-frames", type=int, default=32,
+                        help="held-out frames of the velocity-alignment measurement")
+    parser.add_argument("--latency-chunks", type=int, default=10, help="timed chunks per latency measurement")
     parser.add_argument("--latency-batches", default="1,100", help="batch sizes of the chunk-latency measurement")
     parser.add_argument("--only", default="", help="comma-separated stage names or groups to run, e.g. 'eval/' (every "
                         "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only)")

@@ -27,10 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="work directory (resumable)")
     parser.add_argument("--task", default="phone", help="cross-modality task (phone or marble)")
     parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
-    parser.add_argument("--demos", type=int, default=50)
+    parser.add_argument("--demos", type=int, default=50, help="scripted Phone demos to collect")
     parser.add_argument("--steps", type=int, default=600, help="gradient steps per PPS stage")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")
-    parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH)
+    parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH, help="steering strength")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
     parser.add_argument("--allow-other-base", action="store_true",
                         help="steer a base other than the one the run was trained against")
-    parser.add_argument("--episodes", type=int, required=True)
+    parser.add_argument("--episodes", type=int, required=True, help="episodes to run, seeds S..S+N-1")
     parser.add_argument("--seed-start", type=int, default=1000, help="episode i uses seed S+i (every method)")
     parser.add_argument("--out", type=Path, required=True, help="result JSON; episodes stream to OUT.jsonl")
     parser.add_argument("--restart", action="store_true", help="discard an earlier evaluation in --out")

@@ -24,10 +24,10 @@ SUITE_SEED = 100_000  # pretraining seeds never overlap the evaluation seeds (10
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--out", required=True, type=Path, help="work directory (data/, train/, model/)")
-    parser.add_argument("--episodes-per-task", type=int, default=400)
-    parser.add_argument("--steps", type=int, default=12_000)
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--episodes-per-task", type=int, default=400, help="scripted demos per suite task")
+    parser.add_argument("--steps", type=int, default=12_000, help="gradient steps of the base")
+    parser.add_argument("--batch-size", type=int, default=64, help="batch size")
+    parser.add_argument("--lr", type=float, default=3e-4, help="peak AdamW learning rate (warm-up, cosine decay)")
     parser.add_argument("--workers", type=int, default=2, help="parallel collection processes")
     parser.add_argument("--tasks", default=None, help="comma-separated suite tasks (default: all pre-* tasks)")
     parser.add_argument("--width", type=int, default=BASE_POLICY.token_dim,
