@@ -41,15 +41,9 @@ def file_sha256(path: Path) -> str:
 
 
 def base_fingerprint(base: Any) -> str | None:
-    """The base's own `fingerprint()` where it has one, else the sha256 of a local checkpoint's weights; None
-    for a base that can say neither (it is then not checked)."""
-    own = getattr(base, "fingerprint", None)
-    if own is not None:
-        return own() if callable(own) else str(own)
-    path = getattr(base, "path", None)
-    if path is not None and (Path(path) / "model.safetensors").is_file():
-        return file_sha256(Path(path) / "model.safetensors")
-    return None
+    """The base's `fingerprint()`; None when there is no base (a proxy evaluated alone), which is then not
+    checked."""
+    return None if base is None else base.fingerprint()
 
 
 def data_fingerprint(data: "DemoData") -> str:

@@ -32,3 +32,21 @@ def phone_demos(tmp_path_factory):
     out = tmp_path_factory.mktemp("phone_demos") / "phone"
     assert main(["collect", "--task", "phone", "--episodes", "2", "--out", str(out)]) == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def local(tiny_base):
+    """The tiny base, loaded in fp32 (bit-exact against a served copy)."""
+    from ppsmm.bases import LocalBase
+
+    return LocalBase(tiny_base, bf16=False)
+
+
+@pytest.fixture(scope="module")
+def server(local):
+    """`local` served on a free loopback port in a background thread."""
+    from ppsmm.bases.server import ServerThread
+
+    running = ServerThread(local)
+    yield running
+    running.stop()

@@ -16,18 +16,6 @@ from ppsmm.registry import BASES
 INSTRUCTION = "pick up the blue phone"
 
 
-@pytest.fixture(scope="module")
-def local(tiny_base):
-    return LocalBase(tiny_base, bf16=False)
-
-
-@pytest.fixture(scope="module")
-def server(local):
-    running = ServerThread(local)
-    yield running
-    running.stop()
-
-
 def copy_base(src, dst, change_weights: bool = False):
     shutil.copytree(src, dst)
     if change_weights:

@@ -31,18 +31,6 @@ def base_path(tiny_base):
 
 
 @pytest.fixture(scope="module")
-def local(base_path):
-    return LocalBase(base_path, bf16=False)
-
-
-@pytest.fixture(scope="module")
-def server(local):
-    running = ServerThread(local)
-    yield running
-    running.stop()
-
-
-@pytest.fixture(scope="module")
 def small_server(local):
     """Tight limits, so oversized batches and messages are cheap to provoke."""
     running = ServerThread(local, limits=ServerLimits.for_base(local, max_batch=4, max_contexts=2))

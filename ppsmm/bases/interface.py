@@ -9,6 +9,7 @@ import torch
 
 from ppsmm import flow
 from ppsmm.flow import VelocityFn
+from ppsmm.models.flow_policy import ActionNormalizer
 from ppsmm.specs import ActionSpec, FlowSchedule, SensorSpec
 
 Context = Any
@@ -65,8 +66,12 @@ class BasePolicy(abc.ABC):
         """The base's own clean chunk `(B, H, A)` (normalised) for `noise`, with its own sampler."""
         return flow.sample(self.velocity_fn(obs, instruction), noise, self.schedule.denoising_steps)
 
-    def to_physical(self, x: torch.Tensor) -> torch.Tensor:
-        return x * torch.as_tensor(self.action_std, dtype=x.dtype) + torch.as_tensor(self.action_mean, dtype=x.dtype)
+    @property
+    def normalizer(self) -> ActionNormalizer:
+        """The affine map between the base's normalised action representation and physical actions: every method
+        trains and acts in it, and saves it with what it trains."""
+        return ActionNormalizer(torch.as_tensor(self.action_mean), torch.as_tensor(self.action_std))
 
-    def to_normalized(self, a: torch.Tensor) -> torch.Tensor:
-        return (a - torch.as_tensor(self.action_mean, dtype=a.dtype)) / torch.as_tensor(self.action_std, dtype=a.dtype)
+    def to_physical(self, x: torch.Tensor) -> torch.Tensor:
+        """A normalised chunk `(B, H, A)` as physical actions."""
+        return self.normalizer.unnormalize(x)

@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
     from ppsmm.data import load_dataset
 
     data, base = load_dataset(args.data), make_base(args.base)
-    normalizer = ActionNormalizer(torch.as_tensor(base.action_mean), torch.as_tensor(base.action_std))
+    normalizer = base.normalizer
     proxy = dataclasses.replace(DEFAULT_PROXY, encoder_kwargs={"audio": {"tokens": True}}) if args.audio_tokens \
         else DEFAULT_PROXY
     ctx = {"data": data, "base": base, "normalizer": normalizer, "specs": dict(data.sensor_specs), "out": args.out,

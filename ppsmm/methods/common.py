@@ -46,7 +46,7 @@ class RunContext:
     def normalizer(self) -> ActionNormalizer:
         """The base's action normaliser: every method trains and acts in the base's normalised action space, and
         saves this normaliser with what it trains."""
-        return ActionNormalizer(torch.as_tensor(self.base.action_mean), torch.as_tensor(self.base.action_std))
+        return self.base.normalizer
 
     def proxy_specs(self) -> dict:
         """The task's sensors the proxy reads: everything the dataset has (RGB, state and the extra sensor)."""

@@ -148,7 +148,7 @@ def load_proxy(model_dir: Path, base: BasePolicy, name: str) -> FlowPolicy:
     """A saved proxy-architecture policy that acts in `base`'s action representation: its saved normaliser must be
     the base's (assumption (A1): velocities are only comparable in one normalised action space)."""
     policy, saved, _ = load_policy(model_dir)
-    expected = ActionNormalizer(torch.as_tensor(base.action_mean), torch.as_tensor(base.action_std))
+    expected = base.normalizer
     for what in ("mean", "std"):
         if not torch.allclose(getattr(saved, what), getattr(expected, what), rtol=0.0, atol=1e-6):
             raise SpecError(f"{name} ({model_dir}): (A1) action {what} must be the base's "

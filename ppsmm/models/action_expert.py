@@ -22,11 +22,11 @@ CPU_BF16_MATH_ATTENTION = True
 
 def attention_kernel(x: torch.Tensor, training: bool) -> contextlib.AbstractContextManager:
     """The scaled-dot-product attention kernel for tokens `x`: MATH for bf16 training on CPU, else the default."""
+    if not (CPU_BF16_MATH_ATTENTION and training and x.device.type == "cpu"):
+        return contextlib.nullcontext()  # inference asks nothing more: this runs at every denoising step
     bf16 = x.dtype == torch.bfloat16 or (torch.is_autocast_enabled("cpu")
                                          and torch.get_autocast_dtype("cpu") == torch.bfloat16)
-    if CPU_BF16_MATH_ATTENTION and x.device.type == "cpu" and bf16 and training:
-        return sdpa_kernel([SDPBackend.MATH])
-    return contextlib.nullcontext()
+    return sdpa_kernel([SDPBackend.MATH]) if bf16 else contextlib.nullcontext()
 
 
 @dataclass(frozen=True)

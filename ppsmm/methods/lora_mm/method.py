@@ -97,7 +97,7 @@ class LoRAMM(Method):
         rank = self.config.rank or build.matched_rank(budget)
         normalizer = ctx.normalizer
         record = {"format": FORMAT, "base_path": str(build.path),
-                  "base_sha256": file_sha256(build.path / "model.safetensors"), "rank": rank,
+                  "base_sha256": ctx.base.fingerprint(), "rank": rank,
                   "alpha": self.config.alpha, "encoder_width": build.width, "encoders": build.encoders,
                   "new_specs": {k: s.to_dict() for k, s in build.new_specs.items()},
                   "action_mean": normalizer.mean.tolist(), "action_std": normalizer.std.tolist(),
