@@ -23,6 +23,15 @@ from ppsmm.versioning import git_commit
 EVAL_FORMAT = 1  # the episode protocol (seeding, chunk noise, execution); bump it and older logs are refused
 MAX_EPISODES = 100_000  # beyond this the per-episode rows alone outgrow memory; split over --seed-start ranges
 MAX_SEED = 2**32 - 1  # environments are seeded through numpy, which takes 32-bit seeds
+PRIVILEGED = "privileged/"
+"""Prefix of the simulator-state entries (the env's `privileged()` dict) that `run_episodes` adds to a chunk's
+observations only for a policy whose `reads_privileged` is True: the oracle task proxy of
+`ppsmm.diagnostics.privileged`. No other policy's observations ever hold them, and no env computes them unasked."""
+
+
+def reads_privileged(policy: ChunkPolicy) -> bool:
+    """Whether `policy` asks for the env's privileged state (an opt-in attribute; learned policies lack it)."""
+    return bool(getattr(policy, "reads_privileged", False))
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -65,8 +74,10 @@ class InlinePool:
             self._pending[index] = env.step(arg)
         elif command == "perturb":
             self._pending[index] = env.perturb()
+        elif command == "privileged":
+            self._pending[index] = env.privileged()
         else:
-            raise ValueError(f"unknown env command {command!r}; expected reset, step or perturb")
+            raise ValueError(f"unknown env command {command!r}; expected reset, step, perturb or privileged")
 
     def result(self, index: int) -> Any:
         return self._pending.pop(index)
@@ -98,6 +109,8 @@ def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequ
             active = [i for i, s in enumerate(slots) if s is not None]
             if not active:
                 break
+            if reads_privileged(policy):
+                _read_privileged(pool, slots, active)
             chunks = _act(policy, [slots[i] for i in active])
             finished = _execute(pool, slots, dict(zip(active, chunks)), policy.action_spec.execute_steps, hooks)
             for i in finished:
@@ -128,9 +141,20 @@ def _reset_free(pool, slots: list[dict | None], queue: list[int]) -> None:
         slots[i]["obs"] = pool.result(i)[0]
 
 
+def _read_privileged(pool, slots: list[dict | None], active: list[int]) -> None:
+    """Each active env's `privileged()` state at this chunk's start, into its slot (the envs work in parallel)."""
+    for i in active:
+        pool.submit(i, "privileged")
+    for i in active:
+        slots[i]["privileged"] = pool.result(i)
+
+
 def _act(policy: ChunkPolicy, slots: list[dict]) -> np.ndarray:
     spec = policy.action_spec
     obs = {k: np.stack([s["obs"][k] for s in slots]) for k in slots[0]["obs"]}
+    if "privileged" in slots[0]:  # only filled by `_read_privileged`, for a policy that asked; used once
+        states = [s.pop("privileged") for s in slots]
+        obs.update({PRIVILEGED + k: np.stack([p[k] for p in states]) for k in states[0]})
     noise = torch.stack([chunk_noise(s["seed"], s["chunk"], spec.horizon, spec.dim) for s in slots])
     for s in slots:
         s["chunk"] += 1

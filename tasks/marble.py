@@ -92,6 +92,11 @@ class MarbleTask(ObjectTask):
         held = [m for m in self.remaining() if self.is_held(m)]
         return (held or self.remaining() or list(self.objects.values()))[0]
 
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """What the point cloud encodes: the marbles' positions `(num_marbles, 3)` and the cup's floor `(3,)`."""
+        marbles = np.stack([m.pos(self.data) for m in self.objects.values()]).astype(np.float32)
+        return {"marbles": marbles, "cup": self.cup_center().astype(np.float32)}
+
     def expert(self, rng: np.random.Generator) -> ScriptedExpert:
         return PickExpert(rng, self.config.perturb_prob, _next_marble, lambda t: t.cup_center(), GRASP_DZ["marble"])
 

@@ -93,6 +93,11 @@ class PhoneTask(ObjectTask):
         return PickExpert(rng, self.config.perturb_prob, lambda t: t.ringing_phone(), lambda t: None,
                           GRASP_DZ["phone"])
 
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """The answer the audio encodes: which phone rings (index, `()` int64) and where it is (`(3,)`)."""
+        return {"ringing": np.array(self.ringing, np.int64),
+                "target": self.ringing_phone().pos(self.data).astype(np.float32)}
+
     def extra_observations(self, front: Frame) -> dict[str, np.ndarray]:
         mic_pos, mic_axis = self.gripper.mics(self.data)
         source = self.ringing_phone().pos(self.data)

@@ -7,6 +7,7 @@ perturbations `default_rng([seed, 2])`, so an extra stream (the Phone's ringing 
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -91,6 +92,7 @@ class TableTopTask(gym.Env):
         self.seed: int | None = None
         self._drop_left = 0
         self._seed_source = np.random.default_rng()
+        self._privileged_expert: "ScriptedExpert | None" = None  # noqa: F821 (made by the first `privileged()`)
 
     # ---- hooks for subclasses -------------------------------------------------------------------------------
     @classmethod
@@ -130,6 +132,10 @@ class TableTopTask(gym.Env):
         """Task sensors beyond RGB + state (point cloud, audio); `front` is this step's front frame."""
         return {}
 
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """Task-specific simulator state for `privileged()` (the ringing phone's position, the marbles' and cup's)."""
+        return {}
+
     def default_max_steps(self) -> int:
         """Step budget used when `config.max_steps` is 0."""
         return 120
@@ -153,6 +159,7 @@ class TableTopTask(gym.Env):
         self.sensor_rng = np.random.default_rng([self.seed, 1])
         self.perturb_rng = np.random.default_rng([self.seed, 2])
         self.steps, self._drop_left = 0, 0
+        self._privileged_expert = None
         mujoco.mj_forward(self.model, self.data)
         return self.observe(), {"success": False, "seed": self.seed}
 
@@ -162,6 +169,8 @@ class TableTopTask(gym.Env):
             action = action.copy()
             action[3] = -1.0
             self._drop_left -= 1
+        if self._privileged_expert is not None:  # keep its phase machine on the real states (see `privileged`)
+            self._privileged_expert.plan(self)
         self.gripper.step(self.model, self.data, action)
         self.steps += 1
         self.track()
@@ -192,6 +201,46 @@ class TableTopTask(gym.Env):
         if self._rig is not None:
             self._rig.close()
             self._rig = None
+
+    # ---- privileged information (diagnostics: the privileged-proxy upper bound) --------------------------------
+    def privileged(self) -> dict[str, np.ndarray]:
+        """What an oracle task proxy may read at the start of a chunk; never part of `observe()`.
+
+        `expert_chunk` (H, 4): the actions of `privileged_expert()` over the next H = action_spec.horizon steps,
+        rolled out on a copy of the simulator; `ee` (3,): the end-effector position; plus `privileged_state()`.
+        The first call of an episode creates the expert; from then on every `step` updates its phases on the
+        real states, so the next chunk's plan continues from where the episode is.
+        """
+        ee = self.gripper.ee_pos(self.data).astype(np.float32)
+        return {"expert_chunk": self.expert_chunk(), "ee": ee, **self.privileged_state()}
+
+    def privileged_expert(self) -> "ScriptedExpert":  # noqa: F821
+        """This episode's scripted expert for `privileged()`: drawn from its own stream `default_rng([seed, 5])`,
+        so the layout, sensor and perturbation streams are untouched; without action noise (noise carries no
+        information about the task) and without perturbations (a rollout must never change the real episode)."""
+        if self.seed is None:
+            raise RuntimeError(f"{type(self).__name__}.privileged_expert(): call reset(seed) first")
+        if self._privileged_expert is None:
+            expert = self.expert(np.random.default_rng([self.seed, 5]))
+            expert.noise_std, expert.perturb_at = 0.0, None
+            self._privileged_expert = expert
+        return self._privileged_expert
+
+    def expert_chunk(self, expert: "ScriptedExpert | None" = None,  # noqa: F821
+                     horizon: int | None = None) -> np.ndarray:
+        """(horizon, 4) float32 actions of a copy of `expert` (default `privileged_expert()`) stepping a copy of
+        the simulator from the current state; neither the env nor `expert` changes."""
+        expert = copy.deepcopy(expert if expert is not None else self.privileged_expert())
+        horizon = self.action_spec.horizon if horizon is None else horizon
+        real, actions = self.data, []
+        self.data = copy.copy(real)  # MjData's copy is a deep copy: the experts read `task.data`, so swap it in
+        try:
+            for _ in range(horizon):
+                actions.append(expert.act(self))
+                self.gripper.step(self.model, self.data, actions[-1])
+        finally:
+            self.data = real
+        return np.stack(actions).astype(np.float32)
 
     # ---- perturbations ---------------------------------------------------------------------------------------
     def perturb(self, kind: str = "default") -> None:

@@ -44,6 +44,8 @@ def _handle(task: Any, state: dict[str, Any], command: str, arg: Any) -> Any:
         return task.step(arg)
     if command == "perturb":
         return task.perturb()
+    if command == "privileged":  # the oracle's simulator state, asked for only by a privileged policy
+        return task.privileged()
     if command == "expert":
         state["expert"] = task.expert(np.random.default_rng(arg))
         return None
@@ -93,8 +95,8 @@ class VectorTask:
         return list(obs), np.array(rew, np.float32), np.array(term), np.array(trunc), list(infos)
 
     def submit(self, index: int, command: str, arg: Any = None) -> None:
-        """Send one command ("reset" with a seed, "step" with an action, "perturb") to environment `index` without
-        waiting: submit to several, then collect each with `result`, and they run in parallel."""
+        """Send one command ("reset" with a seed, "step" with an action, "perturb", "privileged") to environment
+        `index` without waiting: submit to several, then collect each with `result`, and they run in parallel."""
         self._conns[index].send((command, arg))
 
     def result(self, index: int) -> Any:

@@ -55,7 +55,9 @@ def test_both_kinds_are_registered_with_their_schemes():
 
 BAD_SPECS = {  # spec -> (error type, words the message must hold)
     "no/such/folder": (FileNotFoundError, "no such folder"),
-    "lerobot:some/vla": (ValueError, "unknown scheme 'lerobot:'; expected a checkpoint folder or one of ws:"),
+    "hf:some/vla": (ValueError, "unknown scheme 'hf:'; expected a checkpoint folder or one of lerobot:... "
+                                "(lerobot), ws:... (remote)"),
+    "lerobot:no/such/vla": (FileNotFoundError, "expected a folder saved by lerobot, got no such folder"),
     "ws://127.0.0.1": (ValueError, "expected ws://HOST:PORT (a server started by `ppsmm serve-base`), got no port"),
     "ws://127.0.0.1:99999": (ValueError, "got a port outside 1..65535"),
     "ws://127.0.0.1:8765/base": (ValueError, "got path '/base'"),

@@ -12,6 +12,7 @@ import re
 from pathlib import Path
 
 from ppsmm.bases.interface import BasePolicy
+from ppsmm.bases.lerobot_vla import LerobotBase  # noqa: F401  (registers the "lerobot" scheme; lerobot loads lazily)
 from ppsmm.bases.local import LocalBase, default_base_path
 from ppsmm.bases.remote import RemoteBase  # noqa: F401  (registers the "ws" scheme)
 from ppsmm.registry import BASES
