@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from encoders._common import conv_out, require, seeded_generator
+from encoders.backbones import load_backbone
 from ppsmm.encoder import SensorEncoder
 from ppsmm.registry import ENCODERS
 
@@ -57,12 +58,18 @@ class RGBEncoder(SensorEncoder):
             position embedding, for transformer fusion.
         keypoints: number of spatial-softmax keypoints (pooled mode).
         token_grid: side of the token grid (tokens mode); adaptive average pooling makes T independent of H, W.
+        backbone: start the conv backbone from pretrained weights: a shipped backbone `NAME/CAMERA` (e.g.
+            `suite/front`, see `encoders.backbones`) or a `.safetensors` file; None: random initialisation.
+        freeze_backbone: keep the backbone fixed (no gradients). A frozen encoder also accepts its backbone's
+            feature map `(B, C, h, w)` float in place of the image, so training can reuse features computed once
+            per dataset frame (`ppsmm.feature_cache`); the pooling and projection stay trainable.
     """
 
     input_dtypes: ClassVar[tuple[torch.dtype, ...]] = (torch.uint8,)
 
     def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128, tokens: bool = False,
-                 keypoints: int = 32, token_grid: int = 4):
+                 keypoints: int = 32, token_grid: int = 4, backbone: str | None = None,
+                 freeze_backbone: bool = False):
         super().__init__(input_shape, out_dim)
         name = type(self).__name__
         require(len(self.input_shape) == 3 and self.input_shape[2] == 3, name, "input_shape", "(H, W, 3)",
@@ -72,6 +79,11 @@ class RGBEncoder(SensorEncoder):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.backbone = self._make_backbone()
+        self.backbone_source, self.freeze_backbone = backbone, bool(freeze_backbone)
+        if backbone is not None:
+            self.backbone.load_state_dict(load_backbone(backbone))
+        if self.freeze_backbone:
+            self.backbone.requires_grad_(False)
         channels = CONV_LAYERS[-1][0]
         if self.tokens:
             self.pool = nn.AdaptiveAvgPool2d(self.token_grid)
@@ -100,13 +112,27 @@ class RGBEncoder(SensorEncoder):
     def output_shape(self, input_shape: tuple[int, ...] | None = None) -> tuple[int, ...]:
         return (self.token_grid ** 2, self.out_dim) if self.tokens else (self.out_dim,)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """`(B, H, W, 3)` uint8 -> `(B, out_dim)` or `(B, token_grid**2, out_dim)`."""
+    def feature_shape(self) -> tuple[int, int, int]:
+        """Per-sample shape `(C, h, w)` of the backbone's feature map."""
+        return (CONV_LAYERS[-1][0], *self.feature_size())
+
+    def backbone_features(self, x: torch.Tensor) -> torch.Tensor:
+        """`(B, H, W, 3)` uint8 -> the backbone's feature map `(B, C, h, w)` (no gradient if frozen)."""
         self.check_input(x, "rgb")
         image = x.permute(0, 3, 1, 2).float().div(255.0)
         if CONTIGUOUS_NCHW and self.training:
             image = image.contiguous()
-        features = self.backbone((image - self.mean) / self.std)  # (B, C, h, w)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
+            return self.backbone((image - self.mean) / self.std)
+
+    def is_feature_map(self, x: torch.Tensor) -> bool:
+        """True when `x` is a cached feature map this frozen encoder takes in place of the image."""
+        return self.freeze_backbone and x.is_floating_point() and tuple(x.shape[1:]) == self.feature_shape()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """`(B, H, W, 3)` uint8 (or, frozen, the feature map `(B, C, h, w)`) -> `(B, out_dim)` or
+        `(B, token_grid**2, out_dim)`."""
+        features = x.float() if self.is_feature_map(x) else self.backbone_features(x)  # (B, C, h, w)
         if self.tokens:
             grid = self.pool(features).flatten(2).transpose(1, 2)  # (B, T, C)
             return self.proj(grid) + self.pos_embedding

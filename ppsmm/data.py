@@ -167,7 +167,9 @@ def load_dataset(root: Path) -> "DemoData":
             f"tools will not find its cameras or robot state: rewrite it with `ppsmm convert --data {root}`"),
             stacklevel=2)
     with hub_offline():
-        return DemoData.from_columns(read_columns(root), sidecar)
+        data = DemoData.from_columns(read_columns(root), sidecar)
+    data.root = root
+    return data
 
 
 def read_sidecar(root: Path) -> dict[str, Any]:
@@ -245,11 +247,13 @@ class DemoData:
         instructions: E strings, one per episode.
         sensor_specs: `modality/name` -> SensorSpec, from the sidecar.
         meta: the whole sidecar (task name, collect command, seeds, ...).
+        root: the dataset folder `load_dataset` read (None for data built in memory).
     """
 
     def __init__(self, obs: dict[str, np.ndarray], actions: np.ndarray, episode_index: np.ndarray,
                  frame_index: np.ndarray, meta: dict[str, Any]):
         self.obs, self.actions, self.meta = obs, actions, meta
+        self.root: Path | None = None  # the folder it was loaded from (derived caches live there), None in memory
         self.episode_index, self.frame_index = episode_index, frame_index
         self.sensor_specs = {k: SensorSpec.from_dict(d) for k, d in meta["sensor_specs"].items()}
         self.fps = int(meta["fps"])

@@ -26,8 +26,9 @@ import numpy as np
 
 SIDECAR = "ppsmm.json"
 INFO = "meta/info.json"
-OWN_ENTRIES = frozenset({SIDECAR, "meta", "data", "images", "videos"})
-"""what `write_dataset` (lerobot and the sidecar) puts at a dataset's top level."""
+OWN_ENTRIES = frozenset({SIDECAR, "meta", "data", "images", "videos", "cache"})
+"""what `write_dataset` (lerobot and the sidecar) puts at a dataset's top level, and ppsmm's derived `cache/`
+(`ppsmm.feature_cache`)."""
 
 
 @contextlib.contextmanager

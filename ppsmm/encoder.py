@@ -27,6 +27,11 @@ class SensorEncoder(nn.Module):
         """Per-sample output shape, computed without running on data: `(out_dim,)` or `(T, out_dim)`."""
         return (self.out_dim,)
 
+    def is_feature_map(self, x: torch.Tensor) -> bool:
+        """True when `x` is an intermediate this encoder computed earlier and accepts in place of its input (a
+        frozen backbone's cached features, `ppsmm.feature_cache`); False for ordinary encoders."""
+        return False
+
     def check_input(self, x: torch.Tensor, key: str = "input") -> None:
         """Raise SpecError naming `key`, the expected and the actual shape/dtype."""
         if tuple(x.shape[1:]) != self.input_shape:

@@ -174,8 +174,9 @@ class ObservationEncoder(nn.Module):
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Batched observation tensors `{key: (B, *spec.shape)}` -> tokens `(B, T, token_dim)`."""
-        if self.validate:
-            validate_observation(obs, self.specs, batched=True)
+        if self.validate:  # a frozen encoder's cached feature map stands in for its sensor (ppsmm.feature_cache)
+            cached = {k for k in self.keys if k in obs and self.encoders[k].is_feature_map(obs[k])}
+            validate_observation(obs, {k: s for k, s in self.specs.items() if k not in cached}, batched=True)
         tokens = []
         for index, key in enumerate(self.keys):
             out = self.encoders[key](obs[key])

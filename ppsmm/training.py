@@ -1,5 +1,10 @@
 """A short, resumable training loop around a pure `loss_fn(step, generator) -> (loss, info)`.
 
+Snapshots (`TrainConfig.snapshot_steps`, the bench's budget axis): the model's weights at chosen steps, kept in
+`snapshots/` beside the checkpoint with a manifest of their own (`snapshots/snapshots.json`: step, file, sha256),
+written after the file and checked on load like a checkpoint. A snapshot step is checkpointed too, right after its
+snapshot: a resume that falls back to an earlier checkpoint drops the later snapshots and writes them again.
+
 Resuming after `kill -9`: weights and AdamW moments are checkpointed as safetensors, each file named and tagged
 with its step, and `progress.json`, the manifest naming every file of the checkpoint with its step and sha256, is
 written last; older files are removed only after it. A kill therefore always leaves one complete checkpoint, and
@@ -8,14 +13,15 @@ seeded by (seed, step), so a resumed run draws the same batches an uninterrupted
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
@@ -32,7 +38,19 @@ LossFn = Callable[[int, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
 @dataclass(frozen=True)
 class TrainConfig:
     """Attributes: steps, batch_size, lr, weight_decay, warmup (steps of linear LR warm-up, then cosine decay to
-    10%), grad_clip, checkpoint_every, log_every, seed, bf16 (autocast on CPU)."""
+    10%), grad_clip, checkpoint_every, log_every, seed, bf16 (autocast on CPU), stage_lr, snapshot_steps.
+
+    stage_lr: stage name -> peak learning rate of that stage, in place of `lr` (`--set train.stage_lr.task=9e-4`).
+        The rule: a stage trained by `ppsmm.methods.shared.train_stage` (or DSRL's loop) named in `stage_lr` uses
+        that value, every other stage uses `lr`. Stage names: PPS and its ablations `reference` /
+        `reference_no_vel` (stage 1) and `task` (stage 2, also `pps-no-tune`'s from-scratch task proxy);
+        `specialist`; `residual`; `lora_mm` (LoRA-MM and the plain `lora` method); `dsrl`. Default
+        `{"task": 9e-4}`: measured on Phone at 1,000 steps, PPS's task proxy picks the ringing phone in 95% of its
+        lifts at 9e-4 against 85% at 3e-4, while the Specialist does better at 3e-4 (48% against 38% at 9e-4),
+        hence `lr = 3e-4` for every other stage.
+    snapshot_steps: steps after which `train` keeps a snapshot of the weights (`snapshots/`, see the module
+        docstring); steps beyond `steps` are ignored. Part of a run's key: a resumed run must not miss one.
+    """
 
     steps: int = 2000
     batch_size: int = 64
@@ -44,6 +62,8 @@ class TrainConfig:
     log_every: int = 25
     seed: int = 0
     bf16: bool = True
+    stage_lr: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_STAGE_LR))
+    snapshot_steps: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         for name, lo in _INT_FIELDS.items():
@@ -52,19 +72,60 @@ class TrainConfig:
                 top = f" and <= {MAX_SEED}" if name == "seed" else ""
                 raise ValueError(f"train.{name}: expected an integer >= {lo}{top}, got {value!r}")
         for name, positive in _FLOAT_FIELDS.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                    or value < 0 or (positive and value == 0):
-                raise ValueError(f"train.{name}: expected a finite number {'> 0' if positive else '>= 0'}, "
-                                 f"got {value!r}")
+            _check_number(f"train.{name}", getattr(self, name), positive)
         if not isinstance(self.bf16, bool):
             raise ValueError(f"train.bf16: expected true/false, got {self.bf16!r}")
+        if not isinstance(self.stage_lr, Mapping):
+            raise ValueError(f"train.stage_lr: expected a mapping of stage name -> learning rate, got "
+                             f"{self.stage_lr!r}")
+        for stage, value in self.stage_lr.items():
+            if not isinstance(stage, str) or not stage:
+                raise ValueError(f"train.stage_lr: expected stage names as keys, got {stage!r}")
+            _check_number(f"train.stage_lr.{stage}", value, positive=True)
+        if not isinstance(self.snapshot_steps, tuple) or any(type(s) is not int or s < 1
+                                                              for s in self.snapshot_steps):
+            raise ValueError(f"train.snapshot_steps: expected a tuple of integers >= 1, got {self.snapshot_steps!r}")
+
+    def lr_for(self, stage: str) -> float:
+        """The peak learning rate of stage `stage`: `stage_lr[stage]` if given, else `lr`."""
+        return float(self.stage_lr.get(stage, self.lr))
+
+    def for_stage(self, stage: str) -> "TrainConfig":
+        """This config with `lr` set to the stage's learning rate (what `train` is given for that stage)."""
+        return replace(self, lr=self.lr_for(stage))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: `from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg`."""
+        return {**dataclasses.asdict(self), "stage_lr": dict(self.stage_lr),
+                "snapshot_steps": list(self.snapshot_steps)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
+        """The inverse of `to_dict`; an unknown key is a clear error naming the known ones."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"train: unknown keys {unknown}; expected some of {sorted(known)}")
+        values = dict(d)
+        if "snapshot_steps" in values and isinstance(values["snapshot_steps"], list):
+            values["snapshot_steps"] = tuple(values["snapshot_steps"])
+        return cls(**values)
 
 
+def _check_number(name: str, value: Any, positive: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or value < 0 or (positive and value == 0):
+        raise ValueError(f"{name}: expected a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
+
+
+# PPS's stage 2 at 9e-4 (see TrainConfig.stage_lr for the measurement); each config gets its own copy.
+DEFAULT_STAGE_LR: Mapping[str, float] = {"task": 9e-4}
 MAX_SEED = 2**32 - 1  # numpy's seed range; torch takes more
 _INT_FIELDS = {"steps": 1, "batch_size": 1, "warmup": 0, "checkpoint_every": 1, "log_every": 1, "seed": 0}
 _FLOAT_FIELDS = {"lr": True, "weight_decay": False, "grad_clip": True}  # name -> must be > 0
 MANIFEST = "progress.json"
+SNAPSHOTS = "snapshots"
+SNAPSHOT_MANIFEST = "snapshots.json"
 
 
 def seed_everything(seed: int, stage: str | None = None) -> None:
@@ -130,7 +191,8 @@ def _restore_optimizer(opt: torch.optim.Optimizer, params: list[torch.nn.Paramet
 def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Path, desc: str = "train") -> dict:
     """Run (or resume) `cfg.steps` AdamW steps on the trainable parameters of `model`.
 
-    Writes `out_dir/{weights,optimizer}.safetensors`, `progress.json` and appends to `losses.jsonl`. Returns
+    Writes `out_dir/{weights,optimizer}-<step>.safetensors`, `progress.json`, the snapshots of
+    `cfg.snapshot_steps` under `out_dir/snapshots/`, and appends to `losses.jsonl`. Returns
     `{"steps", "seconds", "final_loss"}`; a run that already finished returns at once.
     """
     out_dir = Path(out_dir)
@@ -140,6 +202,8 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
     progress = {"step": 0, "seconds": 0.0, "final_loss": float("nan")}
     if (out_dir / MANIFEST).exists():
         progress = _resume(model, opt, params, out_dir)
+    _prune_snapshots(out_dir, progress["step"])
+    snapshots = {s for s in cfg.snapshot_steps if s <= cfg.steps}
     model.train()
     bar = tqdm(range(progress["step"], cfg.steps), desc=desc, initial=progress["step"], total=cfg.steps,
                dynamic_ncols=True, leave=False)
@@ -162,7 +226,9 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
             log.write(json.dumps({"step": step + 1, "loss": mean, "lr": _lr_at(step, cfg), **info}) + "\n")
             log.flush()
             progress["final_loss"] = mean
-        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+        if step + 1 in snapshots:  # before the checkpoint of the same step: a kill between them redoes both
+            _snapshot(model, step + 1, out_dir)
+        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps or step + 1 in snapshots:
             progress.update(step=step + 1, seconds=time.time() - start)
             _checkpoint(model, opt, params, progress, out_dir)
     log.close()
@@ -207,16 +273,66 @@ def _resume(model, opt, params, out_dir: Path) -> dict[str, Any]:
     return manifest
 
 
-def _check_file(out_dir: Path, entry: dict, step: int) -> None:
+def _check_file(out_dir: Path, entry: dict, step: int, manifest: str = MANIFEST, what: str = "checkpoint") -> None:
     path = out_dir / entry["name"]
     if not path.is_file():
-        raise CheckpointError(f"{out_dir}: checkpoint of step {step} lacks {entry['name']}; delete {out_dir} to "
+        raise CheckpointError(f"{out_dir}: {what} of step {step} lacks {entry['name']}; delete {out_dir} to "
                               "retrain this stage")
     held = tensor_metadata(path).get("step")
     if entry.get("step") != step or held != str(step) or file_sha256(path) != entry.get("sha256"):
-        raise CheckpointError(f"{out_dir}: inconsistent checkpoint: {MANIFEST} is of step {step} but {entry['name']} "
+        raise CheckpointError(f"{out_dir}: inconsistent {what}: {manifest} is of step {step} but {entry['name']} "
                               f"holds step {held} (files of different checkpoints, or a changed file); delete "
                               f"{out_dir} to retrain this stage")
+
+
+# ----- snapshots: the weights at chosen steps (the bench's budget axis)
+
+def _snapshot_manifest(out_dir: Path) -> dict[str, dict]:
+    """`{str(step): {"name", "step", "sha256"}}` of the snapshots a stage directory holds ({} if none)."""
+    path = Path(out_dir) / SNAPSHOTS / SNAPSHOT_MANIFEST
+    return read_json(path) if path.is_file() else {}
+
+
+def _snapshot(model: torch.nn.Module, step: int, out_dir: Path) -> None:
+    """The weights file first, then the manifest naming it (atomic each): a kill never lists a torn file."""
+    folder = Path(out_dir) / SNAPSHOTS
+    name = f"weights-{step:07d}.safetensors"
+    save_tensors(folder / name, model.state_dict(), metadata={"step": str(step)})
+    manifest = _snapshot_manifest(out_dir)
+    manifest[str(step)] = {"name": name, "step": step, "sha256": file_sha256(folder / name)}
+    write_json(folder / SNAPSHOT_MANIFEST, manifest)
+
+
+def _prune_snapshots(out_dir: Path, step: int) -> None:
+    """Before (re)starting at `step`: snapshots of later steps (a kill fell back past them) and files the manifest
+    does not name are removed; training writes them again when it gets there."""
+    folder = Path(out_dir) / SNAPSHOTS
+    if not folder.is_dir():
+        return
+    manifest = {k: v for k, v in _snapshot_manifest(out_dir).items() if v["step"] <= step}
+    write_json(folder / SNAPSHOT_MANIFEST, manifest)
+    keep = {entry["name"] for entry in manifest.values()}
+    for path in folder.glob("weights-[0-9]*.safetensors"):
+        if path.name not in keep:
+            path.unlink(missing_ok=True)
+
+
+def snapshot_steps(out_dir: Path) -> list[int]:
+    """The steps whose snapshots the stage directory `out_dir` (what `train` was given) holds, sorted."""
+    return sorted(entry["step"] for entry in _snapshot_manifest(out_dir).values())
+
+
+def load_snapshot(module: torch.nn.Module, out_dir: Path, step: int) -> torch.nn.Module:
+    """Load the snapshot of `step` of the stage directory `out_dir` into `module` (built as for training), after
+    checking it against its manifest (step tag and sha256). Returns `module`."""
+    entry = _snapshot_manifest(out_dir).get(str(step))
+    if entry is None:
+        raise CheckpointError(f"{out_dir}: snapshot of step {step}: expected one of {snapshot_steps(out_dir)} "
+                              f"(TrainConfig.snapshot_steps of the run), got none of step {step}")
+    folder = Path(out_dir) / SNAPSHOTS
+    _check_file(folder, entry, step, SNAPSHOT_MANIFEST, "snapshot")
+    load_state(module, folder / entry["name"])
+    return module
 
 
 def _truncate_log(path: Path, step: int) -> None:

@@ -199,3 +199,59 @@ def test_dsrl_keeps_the_last_checkpoint_before_divergence(dsrl_run, tmp_path):
                         RLConfig(checkpoint_every=3), tmp_path / "losses.jsonl", on_step=poison)
     assert result == {"steps_run": 4, "kept_step": 3, "diverged_at": 5}
     assert all(torch.isfinite(v).all() for v in agent.state_dict().values())  # the NaN step was never applied
+
+
+# ----- student augmentation: in training batches, never at evaluation
+
+def _record_inputs(module: torch.nn.Module, seen: list) -> None:
+    """Keep each observation dict `module` (an observation encoder) is called with."""
+    module.register_forward_pre_hook(lambda m, args: seen.append({k: v.clone() for k, v in args[0].items()}))
+
+
+def test_lora_mm_augments_its_training_batches_and_not_its_evaluation(tiny, tmp_path):
+    from ppsmm.augment import DEFAULT_AUGMENTATION, NO_AUGMENTATION
+    from ppsmm.methods.lora_mm.policy import LoRAMMAlone, lora_mm_loss
+    from ppsmm.methods.shared import observation_batch, random_frames
+
+    ctx = context(tiny, tmp_path / "run")
+    policy = LoRAMM().builder(ctx)(rank=1)
+    base_seen, new_seen = [], []
+    _record_inputs(policy.base.obs_encoder, base_seen), _record_inputs(policy.new_encoder, new_seen)
+    idx = random_frames(ctx.data, 4, torch.Generator().manual_seed(7))  # the loss's first draw from this seed
+    clean = observation_batch(ctx.data, idx, policy.obs_keys)
+    for augmentation in (NO_AUGMENTATION, DEFAULT_AUGMENTATION):
+        lora_mm_loss(policy, ctx.data, 4, ctx.normalizer, augmentation)(0, torch.Generator().manual_seed(7))
+    (off_base, on_base), (off_new, on_new) = base_seen, new_seen
+    assert torch.equal(off_new["audio/mics"], clean["audio/mics"]) and torch.equal(off_base["rgb/front"], clean["rgb/front"])
+    assert not torch.equal(on_new["audio/mics"], clean["audio/mics"])  # the new sensor ...
+    assert not torch.equal(on_base["rgb/front"], clean["rgb/front"])  # ... and the RGB the adapted encoders read
+    obs = first_frames(ctx)
+    LoRAMMAlone(policy, ctx.data.instruction, ctx.normalizer).act(obs, torch.randn(3, 15, 4))
+    assert torch.equal(new_seen[-1]["audio/mics"], torch.from_numpy(obs["audio/mics"]))
+    assert torch.equal(base_seen[-1]["rgb/front"], torch.from_numpy(obs["rgb/front"]))
+
+
+def test_dsrl_augments_its_networks_training_batches_and_not_its_evaluation(tiny, tmp_path):
+    from ppsmm.augment import DEFAULT_AUGMENTATION, NO_AUGMENTATION
+    from ppsmm.methods.dsrl.data import batch, demo_transitions
+    from ppsmm.methods.dsrl.nets import DSRLAgent
+    from ppsmm.methods.dsrl.train import BaseDecoder, losses
+
+    ctx = context(tiny, tmp_path / "run")
+    spec = ctx.base.action_spec
+    tr = demo_transitions(ctx.data, sorted(ctx.proxy_specs()), spec.horizon, spec.execute_steps, ctx.normalizer)
+    agent = DSRLAgent(ctx.proxy_specs(), ctx.proxy, spec)
+    decode = BaseDecoder(ctx.base, tr, ctx.data.instruction)
+    online, target = [], []
+    _record_inputs(agent.encoder.tokens, online), _record_inputs(agent.target_encoder.tokens, target)
+    rows = torch.arange(min(3, len(tr)))
+    b = batch(tr, rows.numpy())
+    for augmentation in (NO_AUGMENTATION, DEFAULT_AUGMENTATION):
+        losses(agent, decode, b, rows, 0.99, False, torch.Generator().manual_seed(3), augmentation)
+    for seen, side in ((online, "obs"), (target, "next_obs")):  # Q^A(s, a) reads s; its TD target reads s'
+        off, on = seen
+        for key in ("rgb/front", "audio/mics"):
+            assert torch.equal(off[key], b[side][key]) and not torch.equal(on[key], b[side][key]), (side, key)
+    obs = first_frames(ctx)
+    NoiseSteered(ctx.base, ctx.data.instruction, agent).act(obs, torch.randn(3, 15, 4))
+    assert all(torch.equal(online[-1][k], torch.from_numpy(obs[k])) for k in online[-1])

@@ -6,8 +6,8 @@ import pytest
 
 from ppsmm.cli import main
 
-SECTIONS = ("## Main comparison", "## Steering strength", "## Ablations", "## Robustness", "## Velocity alignment",
-            "## Cost", "## Reproduce")
+SECTIONS = ("## Main comparison", "## Steering strength", "## Ablations", "## Training budget", "## Robustness",
+            "## Velocity alignment", "## Cost", "## Reproduce")
 
 
 def bench_args(out, base, episodes="2"):
@@ -15,7 +15,7 @@ def bench_args(out, base, episodes="2"):
             "--robustness", "base,pps,task-proxy", "--demos", "2", "--episodes", episodes, "--steps", "2",
             "--gammas", "0,0.4,1", "--set", "train.batch_size=8", "--set", "train.checkpoint_every=1",
             "--set", "eval.max_steps=10", "--alignment-frames", "4", "--latency-chunks", "1",
-            "--latency-batches", "1,2", "--num-envs", "2"]
+            "--latency-batches", "1,2", "--num-envs", "2", "--budget-steps", "1,5"]  # 5: clipped to --steps
 
 
 def stage_mtimes(out):
@@ -49,8 +49,28 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert set(phone["robustness"]) == {"base", "pps", "task-proxy"}
     assert set(phone["alignment"]) == {"ref-base", "task-ref", "task-base", "tuned-base"}
     assert all(-1 <= v <= 1 for v in phone["alignment"].values())
-    for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone"):
+    for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
+
+
+def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(tiny_bench):
+    out, _ = tiny_bench
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["steps_per_stage"], summary["batch_size"], summary["budget_steps"]) == (2, 8, [1, 2])
+    assert summary["stage_lr"] == {"task": 9e-4} and summary["lr"] == 3e-4
+    phone = summary["tasks"]["phone"]
+    assert phone["stages"]["pps"] == {"reference": {"steps": 2, "lr": 3e-4}, "task": {"steps": 2, "lr": 9e-4}}
+    assert set(phone["budget"]) == {"pps", "task-proxy"}  # the budget methods whose run this bench trains
+    for label, points in phone["budget"].items():
+        assert set(points) == {"1", "2"}
+        final = {k: phone["methods"][label][k] for k in ("success_rate", "ci95", "episodes")}
+        assert points["2"] == final  # the last step is the main evaluation, not a second one
+        early = json.loads((out / "stages" / f"eval__phone__{label}@1.json").read_text())["result"]
+        assert early["checkpoint"] == 1 and early["episodes"] == 2 and points["1"]["success_rate"] == early["success_rate"]
+    report = (out / "REPORT.md").read_text()
+    assert "| phone | pps | reference | 2 | 0.0003 |" in report and "| phone | pps | task | 2 | 0.0009 |" in report
+    assert "*final* reference" in report and "| task | method | step 1 | step 2 |" in report
+    assert "![phone budget](figures/budget-phone.png)" in report
 
 
 def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(tiny_bench):

@@ -148,3 +148,119 @@ def test_training_killed_with_sigkill_resumes_to_the_same_weights(tmp_path):
                                                                  "weights-0000030.safetensors"]
     steps = [json.loads(line)["step"] for line in (out / "losses.jsonl").read_text().splitlines()]
     assert steps == [5, 10, 15, 20, 25, 30]  # rows logged after the checkpoint a kill fell back to are not doubled
+
+
+# ----- per-stage learning rate
+
+def test_stage_lr_default_bad_values_and_json_round_trip():
+    import json
+
+    cfg = TrainConfig()
+    assert cfg.stage_lr == {"task": 9e-4} and cfg.lr == 3e-4
+    assert cfg.lr_for("task") == 9e-4 and cfg.lr_for("specialist") == 3e-4 and cfg.for_stage("task").lr == 9e-4
+    assert TrainConfig().stage_lr is not TrainConfig().stage_lr  # no mapping shared between configs
+    for value in (0, -1e-3, float("inf"), "fast", True):
+        with pytest.raises(ValueError, match=rf"train\.stage_lr\.task: expected a finite number > 0, got {value!r}"):
+            TrainConfig(stage_lr={"task": value})
+    with pytest.raises(ValueError, match="train.stage_lr: expected a mapping"):
+        TrainConfig(stage_lr=[("task", 1e-3)])
+    with pytest.raises(ValueError, match=r"train\.snapshot_steps: expected a tuple of integers >= 1, got \(0,\)"):
+        TrainConfig(snapshot_steps=(0,))
+    custom = TrainConfig(steps=7, stage_lr={"task": 1e-3, "reference": 2e-4}, snapshot_steps=(2, 5))
+    assert TrainConfig.from_dict(json.loads(json.dumps(custom.to_dict()))) == custom
+    with pytest.raises(ValueError, match=r"train: unknown keys \['stage_lrs'\]"):
+        TrainConfig.from_dict({"stage_lrs": {}})
+
+
+def test_stage_lr_is_settable_with_set():
+    from ppsmm import overrides
+
+    sections = overrides.apply_all({"train": TrainConfig()}, overrides.parse_sets(["train.stage_lr.task=1e-3",
+                                                                                   "train.stage_lr.reference=2e-4"]))
+    assert sections["train"].stage_lr == {"task": 1e-3, "reference": 2e-4}
+    with pytest.raises(ValueError, match=r"train\.stage_lr\.task: expected a finite number > 0, got 0"):
+        overrides.apply_all({"train": TrainConfig()}, overrides.parse_sets(["train.stage_lr.task=0"]))
+
+
+def test_train_stage_trains_each_stage_at_its_own_peak_lr(tmp_path):
+    """`ppsmm.methods.shared.train_stage` hands `train` the stage's lr: the first logged step (warm-up of one step
+    reaches the peak) and the saved stage config show it."""
+    import json
+    from types import SimpleNamespace
+
+    from ppsmm.methods.shared import train_stage
+
+    cfg = TrainConfig(steps=2, warmup=1, log_every=1, checkpoint_every=1, bf16=False, stage_lr={"task": 9e-4})
+    ctx = SimpleNamespace(run_dir=tmp_path, task="t", train=cfg, stage_seconds={})
+    for stage, expected in (("task", 9e-4), ("specialist", 3e-4)):
+        model, loss_fn = _problem()
+        train_stage(ctx, stage, lambda m=model: m, lambda m, f=loss_fn: f, lambda d, m: {})
+        first = json.loads((tmp_path / stage / "losses.jsonl").read_text().splitlines()[0])
+        meta = json.loads((tmp_path / stage / "model" / "config.json").read_text())["meta"]
+        assert first["lr"] == pytest.approx(expected) and meta["lr"] == pytest.approx(expected)
+
+
+# ----- snapshots (the bench's budget axis)
+
+SNAP = TrainConfig(steps=30, batch_size=32, lr=1e-2, warmup=5, checkpoint_every=10, log_every=5, bf16=False,
+                   snapshot_steps=(12, 20, 99))
+
+
+def _recording(loss_fn, model, seen):
+    """`loss_fn` that records the weights it sees before each step: after `step` updates."""
+    def loss(step, g):
+        seen[step] = {k: v.clone() for k, v in model.state_dict().items()}
+        return loss_fn(step, g)
+    return loss
+
+
+def test_snapshots_hold_the_weights_at_their_steps_and_are_checked_on_load(tmp_path):
+    from ppsmm.training import load_snapshot, snapshot_steps
+
+    model, loss_fn = _problem()
+    seen = {}
+    train(model, _recording(loss_fn, model, seen), SNAP, tmp_path)
+    assert snapshot_steps(tmp_path) == [12, 20]  # 99 lies past the last step
+    for step in (12, 20):
+        fresh, _ = _problem()
+        load_snapshot(fresh, tmp_path, step)
+        assert all(torch.equal(fresh.state_dict()[k], v) for k, v in seen[step].items())
+    with pytest.raises(CheckpointError, match=r"snapshot of step 5: expected one of \[12, 20\]"):
+        load_snapshot(_problem()[0], tmp_path, 5)
+    path = tmp_path / "snapshots" / "weights-0000020.safetensors"
+    path.write_bytes((tmp_path / "snapshots" / "weights-0000012.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="inconsistent snapshot: snapshots.json is of step 20 but "
+                                              "weights-0000020.safetensors holds step 12"):
+        load_snapshot(_problem()[0], tmp_path, 20)
+
+
+def test_an_interrupted_run_writes_the_same_snapshots(tmp_path):
+    import json
+
+    from ppsmm.training import load_snapshot, snapshot_steps
+
+    model, loss_fn = _problem()
+    train(model, loss_fn, SNAP, tmp_path / "straight")
+    model2, loss_fn2 = _problem()
+
+    def dying(step, g):
+        if step == 17:
+            raise KeyboardInterrupt  # after snapshot 12 (checkpointed with it), before snapshot 20
+        return loss_fn2(step, g)
+
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        train(model2, dying, SNAP, out)
+    assert json.loads((out / "progress.json").read_text())["step"] == 12 and snapshot_steps(out) == [12]
+    # As if a kill fell between a later snapshot and its checkpoint: a listed snapshot past the checkpoint.
+    (out / "snapshots" / "weights-0000020.safetensors").write_bytes(b"torn")
+    manifest = json.loads((out / "snapshots" / "snapshots.json").read_text())
+    manifest["20"] = {"name": "weights-0000020.safetensors", "step": 20, "sha256": "0" * 64}
+    (out / "snapshots" / "snapshots.json").write_text(json.dumps(manifest))
+    model3, loss_fn3 = _problem()
+    train(model3, loss_fn3, SNAP, out)
+    assert snapshot_steps(out) == [12, 20]
+    for step in (12, 20):
+        a, b = _problem()[0], _problem()[0]
+        load_snapshot(a, tmp_path / "straight", step), load_snapshot(b, out, step)
+        assert all(torch.equal(a.state_dict()[k], v) for k, v in b.state_dict().items())

@@ -10,6 +10,7 @@ from typing import Any, Mapping
 from ppsmm.methods.shared import DEFAULT_PROXY
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.registry import METHODS, RegistryError
+from ppsmm.specs import SpecError
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.training import TrainConfig
 
@@ -19,6 +20,9 @@ ALL_METHODS = ("base", "pps", "specialist", "lora-mm", "dsrl", "residual", "pps-
 # "the proxy breaks under the perturbation" from "the combination breaks" when a steered variant collapses.
 ROBUSTNESS_METHODS = ("base", "pps", "lora-mm", "pps-no-ref", "task-proxy")
 GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+# The budget axis: these are evaluated again at earlier training steps (their runs keep snapshots there).
+BUDGET_METHODS = ("pps", "task-proxy", "specialist", "lora-mm", "residual")
+BUDGET_STEPS = (1000, 5000, 20000)
 
 
 def diagnostic_owner(label: str) -> str | None:
@@ -43,6 +47,11 @@ def velocity_field_owner(field_name: str) -> str:
     return owners[0]
 
 
+def budget_label(label: str, step: int) -> str:
+    """The row label of `label` evaluated at training step `step` (its stage `eval/<task>/<label>@<step>`)."""
+    return f"{label}@{step}"
+
+
 def needs_training(label: str) -> bool:
     return METHODS.get(run_owner(label)).needs_training
 
@@ -56,6 +65,11 @@ class BenchConfig:
         demos: demonstrations per task (collected with seeds 0..demos-1, the same for every method).
         episodes: evaluation episodes per method; episode i uses seed `seed_start + i` for every method.
         train: the budget of every trained stage (the same for every method; DSRL caps its own, see its module).
+            The paper's protocol: 20,000 steps of batch 64 per stage; `train.stage_lr` sets a stage's own lr.
+        budget_steps: the budget axis: steps of each stage at which `budget_methods` are evaluated again (their
+            runs keep snapshots there, `TrainConfig.snapshot_steps`); clipped to `train.steps`; () for none.
+        budget_methods: methods (or diagnostics) of the budget axis; only those whose run the bench trains anyway
+            are evaluated, and each must load snapshots (`Method.loads_snapshots`).
         proxy: the proxy architecture (PPS, ablations, Specialist, Residual; the LoRA-MM budget).
         gamma: steering strength of the main table; gammas: the PPS sweep.
         robustness: methods evaluated again with the task's perturbation applied mid-rollout.
@@ -74,7 +88,7 @@ class BenchConfig:
     demos: int = 50
     episodes: int = 100
     seed_start: int = 1000
-    train: TrainConfig = TrainConfig(steps=1000)
+    train: TrainConfig = TrainConfig(steps=20000)
     proxy: PolicyConfig = DEFAULT_PROXY
     gamma: float = DEFAULT_STEERING_STRENGTH
     gammas: tuple[float, ...] = GAMMAS
@@ -86,6 +100,8 @@ class BenchConfig:
     latency_batches: tuple[int, ...] = (1, 100)
     num_envs: int = 4
     task_overrides: Mapping[str, Any] = field(default_factory=dict)
+    budget_steps: tuple[int, ...] = BUDGET_STEPS
+    budget_methods: tuple[str, ...] = BUDGET_METHODS
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -98,6 +114,35 @@ class BenchConfig:
         shared = [run_owner(m) for m in labels if run_owner(m) != m]
         order = list(dict.fromkeys([*shared, *(run_owner(m) for m in labels)]))
         return [m for m in order if METHODS.get(m).needs_training]
+
+    def budget_points(self) -> tuple[int, ...]:
+        """The budget axis's steps, each clipped to the stage's `train.steps`, sorted, without repeats."""
+        for s in self.budget_steps:
+            if type(s) is not int or s < 1:
+                raise SpecError(f"budget_steps: expected integers >= 1, got {self.budget_steps!r}")
+        return tuple(sorted({min(s, self.train.steps) for s in self.budget_steps}))
+
+    def budget_labels(self) -> list[str]:
+        """The budget axis's rows: `budget_methods` whose run is trained anyway (a method of the main table or of
+        the robustness study), in that order; an owner that cannot load snapshots is a clear error."""
+        if not self.budget_points():
+            return []
+        trained = set(self.methods_to_train())
+        labels = [m for m in self.budget_methods if run_owner(m) in trained]
+        for label in labels:
+            if not METHODS.get(run_owner(label)).loads_snapshots:
+                raise SpecError(f"budget_methods: expected methods that load training snapshots "
+                                f"(Method.loads_snapshots), got {label!r} (its run is {run_owner(label)!r}'s)")
+        return labels
+
+    def run_train(self, method: str) -> TrainConfig:
+        """The training config of `method`'s run: `train`, plus snapshots at the budget steps before the last for
+        a run the budget axis evaluates (the last is the final model itself)."""
+        owner = run_owner(method)
+        if owner not in {run_owner(m) for m in self.budget_labels()}:
+            return self.train
+        return dataclasses.replace(self.train, snapshot_steps=tuple(s for s in self.budget_points()
+                                                                    if s < self.train.steps))
 
 
 def stage_key(**parts: Any) -> str:

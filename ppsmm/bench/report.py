@@ -5,8 +5,9 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from ppsmm.bench.config import ALL_METHODS, diagnostic_owner, run_owner
+from ppsmm.bench.config import ALL_METHODS, budget_label, diagnostic_owner, run_owner
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
+from ppsmm.plots.budget import budget_curves
 from ppsmm.plots.figures import curve, success_bars
 
 # Authors' reference values (DESIGN.md section 1, from the paper's project page and analysis section).
@@ -71,6 +72,8 @@ def summarize(bench) -> dict[str, Any]:
                                "pending": [n for n, _ in bench.plan() if n not in results],
                                "errors": dict(bench.errors)}
     summary.update({k: v for k, v in read_json(bench.out / "bench.json").items() if k in ("commit", "command")})
+    summary.update(steps_per_stage=cfg.train.steps, batch_size=cfg.train.batch_size, lr=cfg.train.lr,
+                   stage_lr=dict(cfg.train.stage_lr), budget_steps=list(cfg.budget_points()))
     for task in cfg.tasks:
         entry: dict[str, Any] = {"methods": {}, "gamma": {}, "robustness": {}, "alignment": None,
                                  "data": results.get(f"data/{task}")}
@@ -106,8 +109,23 @@ def summarize(bench) -> dict[str, Any]:
         if cosine:
             entry["alignment"] = {pair: v["mean"] for pair, v in cosine.items()}
             entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in cosine.items()}
+        entry["budget"] = _budget(bench, results, task)
+        entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
+                           and "stages" in r for m in [k.rsplit("/", 1)[1]]}
         summary["tasks"][task] = entry
     return summary
+
+
+def _budget(bench, results: dict, task: str) -> dict[str, dict[str, dict]]:
+    """`{label: {step: {success_rate, ci95, episodes}}}` of the budget axis (the last step is the final model)."""
+    out: dict[str, dict[str, dict]] = {}
+    for m in bench.cfg.budget_labels():
+        for step in bench.cfg.budget_points():
+            final = step >= bench.cfg.train.steps
+            ev = results.get(f"eval/{task}/{m}" if final else f"eval/{task}/{budget_label(m, step)}")
+            if ev is not None:
+                out.setdefault(m, {})[str(step)] = {k: ev[k] for k in ("success_rate", "ci95", "episodes")}
+    return out
 
 
 def _figures(bench, summary: dict) -> list[str]:
@@ -124,6 +142,11 @@ def _figures(bench, summary: dict) -> list[str]:
             curve([float(g) for g in gs], [entry["gamma"][g] for g in gs], "steering strength gamma",
                   f"{task}: PPS over gamma", out / f"gamma-{task}.png")
             figs.append(f"gamma-{task}")
+        series = {m: [(int(s), r) for s, r in points.items()] for m, points in entry["budget"].items()}
+        if any(len(points) >= 2 for points in series.values()):
+            budget_curves(series, f"{task}: success over training steps, {bench.cfg.episodes} episodes, "
+                          f"seeds {bench.cfg.seed_start}+", out / f"budget-{task}.png")
+            figs.append(f"budget-{task}")
         if entry["robustness"]:
             rows = [{"method": f"{m} (perturbed)", "success_rate": r["perturbed"], "ci95": r["perturbed_ci95"],
                      "episodes": bench.cfg.episodes} for m, r in entry["robustness"].items()]
@@ -181,8 +204,10 @@ def render(bench, summary: dict, figs: list[str]) -> str:
              f"{time.strftime('%Y-%m-%d %H:%M')}.",
              f"- Base: sha256 `{bench.base_sha[:16]}...`; demos: {cfg.demos} per task (seeds 0..{cfg.demos - 1}); "
              f"evaluation: {cfg.episodes} episodes, episode i uses seed {cfg.seed_start} + i for every method.",
-             f"- Budget per trained stage: {cfg.train.steps} steps, batch {cfg.train.batch_size}, lr {cfg.train.lr}; "
-             f"proxy {cfg.proxy.expert.width} wide x {cfg.proxy.expert.depth} layers; gamma {cfg.gamma}.",
+             f"- Budget per trained stage: {cfg.train.steps} steps, batch {cfg.train.batch_size}, peak lr "
+             f"{cfg.train.lr}{_stage_lr_text(cfg.train.stage_lr)} (DSRL caps its own steps; each run's stages as "
+             f"trained are under \"Training budget\"); proxy {cfg.proxy.expert.width} wide x "
+             f"{cfg.proxy.expert.depth} layers; gamma {cfg.gamma}.",
              f"- Stages finished: {done} of {len(bench.plan())}."
              + (f" Pending: {', '.join(summary['pending'][:12])}{' ...' if len(summary['pending']) > 12 else ''}."
                 if summary["pending"] else ""), ""]
@@ -200,7 +225,8 @@ def render(bench, summary: dict, figs: list[str]) -> str:
             lines += [f"![{task} success](figures/success-{task}.png)", ""]
         lines += _outcome_table(task, entry)
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
-    lines += _gamma_section(summary, figs) + _ablation_section(summary) + _robustness_section(summary, figs)
+    lines += _gamma_section(summary, figs) + _ablation_section(summary) + _budget_section(bench, summary, figs)
+    lines += _robustness_section(summary, figs)
     lines += _alignment_section(bench, summary) + _cost_section(summary, cfg.latency_batches)
     lines += ["## Reproduce", "", "```", info.get("command", "ppsmm bench"), "```",
               "Rerunning the same command continues where it stopped; finished stages (datasets, trained runs, "
@@ -233,6 +259,42 @@ def _ablation_section(summary: dict) -> list[str]:
                   if m in entry["methods"] else "pending") for m in ABLATIONS]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     return lines + [""]
+
+
+def _stage_lr_text(stage_lr) -> str:
+    return "".join(f", {stage} stage {lr:g}" for stage, lr in sorted(stage_lr.items()))
+
+
+def _budget_section(bench, summary: dict, figs: list[str]) -> list[str]:
+    cfg, points = bench.cfg, bench.cfg.budget_points()
+    lines = ["## Training budget", "", "Steps and peak learning rate of every trained stage, as each run recorded "
+             "them.", "", "| task | method | stage | steps | peak lr |", "|---|---|---|---|---|"]
+    for task, entry in summary["tasks"].items():
+        for m, stages in entry["stages"].items():
+            for stage, b in stages.items():
+                lr = "-" if b.get("lr") is None else f"{b['lr']:g}"
+                lines.append(f"| {task} | {m} | {stage} | {b.get('steps')} | {lr} |")
+    lines.append("")
+    if not cfg.budget_labels():
+        return lines
+    lines += [f"Success at {', '.join(f'{s:,}' for s in points)} steps of each stage (Wilson 95% intervals; "
+              f"{cfg.episodes} episodes, the main table's seeds). The {points[-1]:,}-step column is the main "
+              "evaluation when it is the stage's last step. PPS at step s is the *final* reference (stage 1 "
+              "always runs to its end, and stage 2 starts from it) plus the task proxy after s steps of stage 2; "
+              "`task-proxy` is that task proxy alone.", "",
+              "| task | method | " + " | ".join(f"step {s:,}" for s in points) + " |",
+              "|---|---|" + "---|" * len(points)]
+    for task, entry in summary["tasks"].items():
+        for m in cfg.budget_labels():
+            got = entry["budget"].get(m, {})
+            cells = [f"{_pct(got[str(s)]['success_rate'])} {_ci(got[str(s)])}" if str(s) in got else "pending"
+                     for s in points]
+            lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for task in summary["tasks"]:
+        if f"budget-{task}" in figs:
+            lines += [f"![{task} budget](figures/budget-{task}.png)", ""]
+    return lines
 
 
 def _robustness_section(summary: dict, figs: list[str]) -> list[str]:

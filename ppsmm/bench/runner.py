@@ -1,10 +1,10 @@
 """The bench's stages, in the order that makes a partial run most useful: data, the base, PPS, its ablation that
-needs no training, the baselines and other ablations, the gamma sweep, velocity alignment, robustness. Every stage is
+needs no training, the baselines and other ablations, the gamma sweep, velocity alignment, robustness, and last the
+budget axis (methods evaluated again at earlier training steps, from snapshots their runs keep). Every stage is
 recorded in the ledger with a key over its inputs, so a rerun of the same command skips finished stages and a
 killed one continues (training and evaluation also resume inside a stage). The report is rewritten after each."""
 from __future__ import annotations
 
-import dataclasses
 import shutil
 import time
 import traceback
@@ -16,14 +16,16 @@ import torch
 from filelock import FileLock
 
 from ppsmm.bases import make_base
-from ppsmm.bench.config import (BenchConfig, diagnostic_owner, needs_training, run_owner, stage_key,
-                                velocity_field_owner)
+from ppsmm.bench.config import (BenchConfig, budget_label, diagnostic_owner, needs_training, run_owner,
+                                stage_key, velocity_field_owner)
 from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.measure import alignment, frame_sample, steered_path, time_policies
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.methods import RunContext, load_method_policy, train_run
+from ppsmm.methods.common import snapshot_option, stage_budgets
 from ppsmm.policies import BaseAlone, ChunkPolicy
+from ppsmm.provenance import canonical
 from ppsmm.registry import METHODS
 from ppsmm.versioning import git_commit
 
@@ -47,8 +49,8 @@ class Bench:
         if not needs_training(method):
             return stage_key(base=self.base_sha)
         method = run_owner(method)
-        return stage_key(data=self.data_key(task), method=method, train=self.cfg.train, proxy=self.cfg.proxy,
-                         base=self.base_sha)
+        return stage_key(data=self.data_key(task), method=method, train=self.cfg.run_train(method),
+                         proxy=self.cfg.proxy, base=self.base_sha)
 
     def run_dir(self, task: str, method: str) -> Path:
         return self.out / "runs" / task / run_owner(method)
@@ -93,14 +95,14 @@ class Bench:
         def work() -> dict:
             data = self.dataset(task)
             self._adopt_or_clear(run_dir, task, method)
-            ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=self.cfg.train,
+            ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=self.cfg.run_train(method),
                              proxy=self.cfg.proxy)
             train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
                                     "base": self.base.source, "command": self.command, "commit": git_commit()})
             info = read_json(run_dir / "run.json")
             parameters = METHODS.get(method)().trainable_parameters(run_dir)
             return {"train_seconds": info["train_seconds"], "parameters": parameters,
-                    "commit": info.get("commit")}
+                    "commit": info.get("commit"), "stages": stage_budgets(run_dir)}
 
         # Two bench processes may share a directory (one training, one evaluating): one trains a run at a time.
         run_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -115,45 +117,57 @@ class Bench:
             return
         info = read_json(info_path)
         same = (info.get("method") == method and info.get("task") == task
-                and info.get("train") == dataclasses.asdict(self.cfg.train)
+                and canonical(info.get("train")) == canonical(self.cfg.run_train(method).to_dict())
                 and info.get("proxy") == self.cfg.proxy.to_dict()
                 and Path(info.get("data", "")).resolve() == (self.out / "data" / task).resolve())
         if not same:
             print(f"[bench] {run_dir}: configured differently from this bench; retraining")
             shutil.rmtree(run_dir)
 
-    def policy(self, task: str, method: str, gamma: float) -> ChunkPolicy:
+    def policy(self, task: str, method: str, gamma: float, checkpoint: int | None = None) -> ChunkPolicy:
+        """`method`'s (or a diagnostic's) policy; with `checkpoint`, as it was at that training step (its run's
+        snapshot, loaded through the method: the bench never reads a run's layout)."""
         data = self.dataset(task)
         if needs_training(method):
             self.train(task, method)
         run = self.run_dir(task, method)
         if diagnostic_owner(method) is not None and method not in METHODS:
-            return METHODS.get(run_owner(method))().load_diagnostic(method, run, self.base, data.instruction)
-        return load_method_policy(METHODS.get(method)(), run, self.base, data.instruction, gamma)
+            owner = METHODS.get(run_owner(method))()
+            return owner.load_diagnostic(method, run, self.base, data.instruction, **snapshot_option(owner, checkpoint))
+        return load_method_policy(METHODS.get(method)(), run, self.base, data.instruction, gamma, checkpoint)
 
     def evaluate(self, task: str, method: str, gamma: float | None = None, perturb_at: int | None = None,
-                 label: str | None = None) -> dict:
+                 label: str | None = None, checkpoint: int | None = None) -> dict:
         from ppsmm.evaluation import evaluate
 
         gamma = self.cfg.gamma if gamma is None else gamma
         label = label or method
         path = self.out / "evals" / task / f"{label}.json"
+        parts = {} if checkpoint is None else {"checkpoint": checkpoint}
         key = stage_key(train=self.train_key(task, method), gamma=gamma, episodes=self.cfg.episodes,
                         seed_start=self.cfg.seed_start, perturb_at=perturb_at,
-                        overrides=dict(self.cfg.task_overrides))
+                        overrides=dict(self.cfg.task_overrides), **parts)
 
         def clear() -> None:
             path.unlink(missing_ok=True)
             path.with_suffix(".jsonl").unlink(missing_ok=True)
 
         def work() -> dict:
-            result = evaluate(task, self.policy(task, method, gamma), method, self.cfg.episodes,
+            result = evaluate(task, self.policy(task, method, gamma, checkpoint), method, self.cfg.episodes,
                               self.cfg.seed_start, path, gamma, self.cfg.num_envs, dict(self.cfg.task_overrides),
                               perturb_at)
             return {k: result[k] for k in ("task", "method", "gamma", "episodes", "successes", "success_rate",
-                                           "ci95", "perturb_at", "seed_start", "commit", "outcomes")} | {"file": path.name}
+                                           "ci95", "perturb_at", "seed_start", "commit", "outcomes")} | {
+                "file": path.name, "checkpoint": checkpoint}
 
         return self.ledger.run(f"eval/{task}/{label}", key, work, on_stale=clear)
+
+    def budget(self, task: str, label: str, step: int) -> dict:
+        """`label` evaluated at training step `step` (the budget axis); the last step is the final model, i.e. the
+        main evaluation `eval/<task>/<label>`."""
+        if step >= self.cfg.train.steps:
+            return self.evaluate(task, label)
+        return self.evaluate(task, label, label=budget_label(label, step), checkpoint=step)
 
     def latency(self, task: str, method: str) -> dict:
         key = stage_key(train=self.train_key(task, method), batches=self.cfg.latency_batches,
@@ -259,7 +273,20 @@ class Bench:
         for m in rest[2:]:
             method_stages(m)
         robustness_stages([m for m in cfg.robustness if m not in first])
+        self._budget_stages(stages)
         return stages
+
+    def _budget_stages(self, stages: list[tuple[str, Callable[[], Any]]]) -> None:
+        """The budget axis last: each label at each budget step (the final step's stage is the main evaluation,
+        added here only if the main plan lacks it)."""
+        planned = {name for name, _ in stages}
+        for t in self.cfg.tasks:
+            for m in self.cfg.budget_labels():
+                for s in self.cfg.budget_points():
+                    name = f"eval/{t}/{m}" if s >= self.cfg.train.steps else f"eval/{t}/{budget_label(m, s)}"
+                    if name not in planned:
+                        stages.append((name, lambda t=t, m=m, s=s: self.budget(t, m, s)))
+                        planned.add(name)
 
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",

@@ -3,7 +3,8 @@
     python -m ppsmm.benchmarks.train_step --task phone [--batch 64] [--threads 1] [--repeats 10]
 
 For each setting (`before`: the step as it was, NHWC-strided images into the conv nets and PyTorch's default
-attention kernel; `after`: contiguous NCHW images and the kernel choice of `ppsmm.models.action_expert`) and each
+attention kernel; `after`: contiguous NCHW images and the kernel choice of `ppsmm.models.action_expert`, the RGB
+backbones fine-tuned; `frozen`: as `after` with the RGB backbones frozen and their features cached) and each
 dtype (fp32, bf16 autocast) it prints the median ms of one step split into data (batch assembly), each encoder
 (forward + backward), the action expert (forward + backward), the optimizer, and the whole step; then the loss after
 50 steps from the same initial weights in fp32 and bf16, which must agree to within 1%.
@@ -30,6 +31,9 @@ from ppsmm.specs import ActionSpec, SensorSpec
 # The default proxy's shape (token width 128, a 3-layer expert), written out so the benchmark does not depend on
 # where a method keeps its defaults.
 PROXY = PolicyConfig(token_dim=128, expert=ExpertConfig(width=128, depth=3))
+# The same proxy with its RGB backbones frozen, trained on cached feature maps (`ppsmm.feature_cache`).
+FROZEN = PolicyConfig(token_dim=128, expert=ExpertConfig(width=128, depth=3),
+                      encoder_kwargs={"rgb": {"freeze_backbone": True}})
 
 
 def task_specs(task: str) -> dict[str, SensorSpec]:
@@ -38,6 +42,14 @@ def task_specs(task: str) -> dict[str, SensorSpec]:
 
     cls = tasks.TASKS.get(task)
     return dict(cls.specs_for(cls.Config()))
+
+
+def cached_bank(frozen: FlowPolicy, bank: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """`bank` with each frozen camera as its backbone feature maps, as `ppsmm.feature_cache` stores them."""
+    from ppsmm.feature_cache import compute_features, frozen_encoders
+
+    encoders = frozen_encoders(frozen)
+    return {k: compute_features(encoders[k], v.numpy()) if k in encoders else v for k, v in bank.items()}
 
 
 def fake_bank(policy: FlowPolicy, frames: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -144,16 +156,22 @@ def main(argv: list[str] | None = None) -> None:
         torch.manual_seed(0)
         return FlowPolicy(specs, action, PROXY)
 
-    policy = make()
+    def make_frozen() -> FlowPolicy:
+        torch.manual_seed(0)
+        return FlowPolicy(specs, action, FROZEN)
+
+    policy, frozen = make(), make_frozen()
     bank = fake_bank(policy, 256)
+    cached = cached_bank(frozen, bank)
     rows = {}
-    for setting in ("before", "after"):
+    for setting in ("before", "after", "frozen"):
         for bf16 in (False, True):
             ctx = legacy_step() if setting == "before" else contextlib.nullcontext()
+            net, frames = (frozen, cached) if setting == "frozen" else (policy, bank)
             with ctx:
                 g = torch.Generator().manual_seed(0)
-                profile_step(policy, bank, args.batch, bf16, g)  # warm-up
-                samples = [profile_step(policy, bank, args.batch, bf16, g) for _ in range(args.repeats)]
+                profile_step(net, frames, args.batch, bf16, g)  # warm-up
+                samples = [profile_step(net, frames, args.batch, bf16, g) for _ in range(args.repeats)]
             rows[(setting, bf16)] = {key: statistics.median(s[key] for s in samples) for key in samples[0]}
     keys = list(next(iter(rows.values())))
     print(f"{args.task}: batch {args.batch}, {args.threads} thread(s), median ms over {args.repeats} steps")
@@ -161,8 +179,9 @@ def main(argv: list[str] | None = None) -> None:
     for key in keys:
         print(f"{key:<20}" + "".join(f"{rows[r][key]:>14.1f}" for r in rows))
     for bf16 in (False, True):
-        print(f"step speed-up ({'bf16' if bf16 else 'fp32'}): "
-              f"{rows[('before', bf16)]['step'] / rows[('after', bf16)]['step']:.2f}x")
+        name = "bf16" if bf16 else "fp32"
+        print(f"step speed-up ({name}): fine-tuned {rows[('before', bf16)]['step'] / rows[('after', bf16)]['step']:.2f}x,"
+              f" frozen cached backbone {rows[('before', bf16)]['step'] / rows[('frozen', bf16)]['step']:.2f}x")
     fp32, bf16 = loss_after(make, bank, args.batch, False), loss_after(make, bank, args.batch, True)
     print(f"loss after 50 steps: fp32 {fp32:.4f}, bf16 {bf16:.4f} ({100 * abs(bf16 - fp32) / fp32:.2f}% apart)")
 

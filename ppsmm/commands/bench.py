@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ppsmm import overrides
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
-from ppsmm.bench.config import GAMMAS, ROBUSTNESS_METHODS, run_owner
+from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.cli import CommandError
 from ppsmm.registry import TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
@@ -32,6 +32,16 @@ def _batches(text: str) -> tuple[int, ...]:
     return batches
 
 
+def _steps(text: str) -> tuple[int, ...]:
+    try:
+        steps = tuple(int(s) for s in _names(text))
+    except ValueError as err:
+        raise CommandError(f"--budget-steps: expected comma-separated integers, got {text!r}") from err
+    if any(s < 1 for s in steps):
+        raise CommandError(f"--budget-steps: expected integers >= 1, got {text!r}")
+    return steps
+
+
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--tasks", default="marble,phone", help="comma-separated tasks")
     parser.add_argument("--out", type=Path, required=True, help="benchmark directory (resumed if it exists)")
@@ -42,7 +52,13 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--demos", type=int, default=50, help="scripted demos per task (seeds 0..N-1)")
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per method and task")
     parser.add_argument("--seed-start", type=int, default=1000, help="episode i uses seed S+i (every method)")
-    parser.add_argument("--steps", type=int, default=1000, help="gradient steps of every trained stage")
+    parser.add_argument("--steps", type=int, default=BenchConfig.train.steps,
+                        help="gradient steps of every trained stage (DSRL caps its own)")
+    parser.add_argument("--budget-steps", default=",".join(map(str, BUDGET_STEPS)),
+                        help="steps of each stage at which the budget-axis methods are evaluated again, clipped to "
+                        "--steps ('' for none)")
+    parser.add_argument("--budget-methods", default=",".join(BUDGET_METHODS),
+                        help="methods (or diagnostics) of the budget axis; those the bench trains anyway are evaluated")
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH,
                         help="steering strength of the main PPS rows (the sweep covers the others)")
     parser.add_argument("--gammas", default=",".join(f"{g:g}" for g in GAMMAS), help="PPS sweep")
@@ -59,11 +75,12 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 
 def build_config(args: argparse.Namespace) -> BenchConfig:
     tasks, methods, robust = _names(args.tasks), _names(args.methods), _names(args.robustness)
+    budget_methods = _names(args.budget_methods)
     if not tasks:
         raise CommandError("--tasks: expected at least one task, got none")
     for t in tasks:
         TASKS.get(t)
-    for m in set(methods) | set(robust):
+    for m in set(methods) | set(robust) | set(budget_methods):
         run_owner(m)  # a registered method or a method's diagnostic; an unknown name raises with close matches
     for what, value in (("--demos", args.demos), ("--episodes", args.episodes), ("--steps", args.steps),
                         ("--num-envs", args.num_envs)):
@@ -76,14 +93,17 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     cfg = BenchConfig(tasks=tasks, methods=methods, robustness=robust, demos=args.demos, episodes=args.episodes,
                       seed_start=args.seed_start, gamma=check_strength(args.gamma), gammas=gammas,
                       num_envs=args.num_envs, alignment_frames=args.alignment_frames,
-                      latency_chunks=args.latency_chunks, latency_batches=_batches(args.latency_batches))
+                      latency_chunks=args.latency_chunks, latency_batches=_batches(args.latency_batches),
+                      budget_steps=_steps(args.budget_steps), budget_methods=budget_methods)
     sets = overrides.parse_sets(args.sets)
     task_sets = {k.split(".", 1)[1]: v for k, v in sets.items() if k.startswith("eval.")}
     other = {k: v for k, v in sets.items() if not k.startswith("eval.")}
     train = cfg.train.__class__(**{**cfg.train.__dict__, "steps": args.steps})
     sections = overrides.apply_all({"proxy": cfg.proxy, "train": train}, other)
-    return cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
-                            "task_overrides": task_sets})
+    cfg = cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
+                           "task_overrides": task_sets})
+    cfg.budget_labels()  # every budget-axis method must load snapshots: refused here, not after training
+    return cfg
 
 
 def _stage_filter(items: tuple[str, ...]):

@@ -5,6 +5,7 @@ import argparse
 import concurrent.futures as cf
 import json
 import multiprocessing
+import os
 import shlex
 import shutil
 import sys
@@ -33,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--width", type=int, default=BASE_POLICY.token_dim,
                         help="token and action-expert width (a multiple of the 8 heads)")
     parser.add_argument("--depth", type=int, default=BASE_POLICY.expert.depth, help="action-expert layers")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1,
+                        help="torch threads for training (default: every core; 1 beside other runs)")
     parser.add_argument("--eval-episodes", type=int, default=0,
                         help="then evaluate the base on every suite task, Marble and Phone and write MODEL_CARD.md")
 
@@ -62,7 +65,9 @@ def collect_suite(data_dir: Path, names: list[str], episodes: int, workers: int)
 def run(args: argparse.Namespace) -> int:
     import tasks
 
-    torch.set_num_threads(2)
+    if args.threads < 1:
+        raise ValueError(f"--threads: expected at least 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
     names = args.tasks.split(",") if args.tasks else list(tasks.PRETRAIN_TASKS)
     for n in names:
         tasks.TASKS.get(n)

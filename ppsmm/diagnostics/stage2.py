@@ -24,7 +24,7 @@ import torch
 
 from ppsmm import flow
 from ppsmm.augment import DEFAULT_AUGMENTATION, NO_AUGMENTATION, AugmentConfig
-from ppsmm.checkpoint import write_json
+from ppsmm.checkpoint import read_json, write_json
 from ppsmm.episode_log import EpisodeLog
 from ppsmm.evaluation import chunk_noise, count_outcomes, run_episodes
 from ppsmm.methods.pps.policy import Steered
@@ -33,6 +33,7 @@ from ppsmm.methods.shared import DEFAULT_PROXY, ProxyAlone, build_proxy, copy_pr
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy, save_policy
+from ppsmm.overrides import apply_all, parse_sets
 from ppsmm.training import TrainConfig, train
 
 EVAL_SEEDS = range(1000, 1100)
@@ -83,18 +84,22 @@ def audio_sensitivity(policy: FlowPolicy, seeds=SENSITIVITY_SEEDS, noises: int =
     return float(np.mean(ratios))
 
 
-def closed_loop(policy: ChunkPolicy, out: Path, key: dict, seeds=EVAL_SEEDS, num_envs: int = 4) -> dict:
-    """Phone episodes on `seeds` (resumable in `out`, keyed by `key`): successes, lifts and the share of lifts that
-    were the ringing phone."""
+def closed_loop(policy: ChunkPolicy, out: Path, key: dict, seeds=EVAL_SEEDS, num_envs: int = 4,
+                task: str = "phone") -> dict:
+    """Episodes of `task` on `seeds` (resumable in `out`, keyed by `key`): successes and outcomes; on Phone the
+    lifts and the share of lifts that were the ringing phone, on Marble the episodes with a marble in the cup."""
     from tasks.vector import VectorTask
 
-    with VectorTask("phone", {}, num_envs) as pool:
+    with VectorTask(task, {}, num_envs) as pool:
         rows = run_episodes(pool, policy, list(seeds), pool.num_envs, EpisodeLog(out, key), desc=out.stem)
     outcomes = count_outcomes(rows)
+    result = {"episodes": len(rows), "success": sum(r["success"] for r in rows), "outcomes": outcomes}
+    if task == "marble":
+        none = sum(v for k, v in outcomes.items() if k.startswith("0 of"))
+        return {**result, "placed_any": len(rows) - none}
     right = outcomes.get("success", 0)
     wrong = sum(v for k, v in outcomes.items() if "silent" in k)
-    return {"episodes": len(rows), "success": sum(r["success"] for r in rows), "lifted": right + wrong,
-            "pick_rate": right / max(right + wrong, 1), "outcomes": outcomes}
+    return {**result, "lifted": right + wrong, "pick_rate": right / max(right + wrong, 1)}
 
 
 def _train_stage(policy: FlowPolicy, loss, cfg: TrainConfig, out: Path, normalizer: ActionNormalizer) -> FlowPolicy:
@@ -126,6 +131,10 @@ def main(argv: list[str] | None = None) -> None:
                    help="proxies read the audio as an 8 x 4 grid of tokens instead of one pooled feature")
     p.add_argument("--episodes", type=int, default=100, help="closed-loop episodes, seeds 1000.. (default 100)")
     p.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
+    p.add_argument("--task", default="phone", choices=("phone", "marble"),
+                   help="the demos' task (default: phone; the audio sensitivity is measured on Phone only)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="proxy override for every proxy, e.g. proxy.encoder_kwargs.rgb/front.backbone=suite/front")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     from ppsmm.bases import make_base
@@ -135,9 +144,16 @@ def main(argv: list[str] | None = None) -> None:
     normalizer = base.normalizer
     proxy = dataclasses.replace(DEFAULT_PROXY, encoder_kwargs={"audio": {"tokens": True}}) if args.audio_tokens \
         else DEFAULT_PROXY
+    proxy = apply_all({"proxy": proxy}, parse_sets(args.sets))["proxy"]
+    sensitivity = audio_sensitivity if args.task == "phone" else (lambda policy: None)
     ctx = {"data": data, "base": base, "normalizer": normalizer, "specs": dict(data.sensor_specs), "out": args.out,
            "cfg": TrainConfig(steps=args.steps, seed=0), "proxy": proxy}
     args.out.mkdir(parents=True, exist_ok=True)
+    setup = {"task": args.task, "data": str(args.data), "steps": args.steps, "proxy": proxy.to_dict(),
+             "base": base.fingerprint()}
+    if (args.out / "setup.json").exists() and read_json(args.out / "setup.json") != json.loads(json.dumps(setup)):
+        raise ValueError(f"{args.out} holds stages of another setup ({args.out / 'setup.json'}); use a new --out")
+    write_json(args.out / "setup.json", setup)
     traj = base_trajectories(base, data, args.out / "base_trajectories.safetensors", 0)
     torch.manual_seed(0)
     first = build_proxy(ctx["specs"], base, proxy, "reference_proxy")
@@ -145,19 +161,21 @@ def main(argv: list[str] | None = None) -> None:
                              args.out / "reference", normalizer)
     path = args.out / "results.json"
     results = json.loads(path.read_text()) if path.exists() else {}
-    results.setdefault("reference", {"sensitivity": audio_sensitivity(reference)})
+    results.setdefault("reference", {"sensitivity": sensitivity(reference)})
     for name in args.variants.split(","):
         policy = _variant_policy(name, reference, ctx)
         entry = results.setdefault(name, {})
-        entry.setdefault("sensitivity", audio_sensitivity(policy))
+        entry.setdefault("sensitivity", sensitivity(policy))
         seeds = range(EVAL_SEEDS.start, EVAL_SEEDS.start + args.episodes)
-        key = {"diagnostic": "stage2", "variant": name, "steps": args.steps, "data": str(args.data)}
+        key = {"diagnostic": "stage2", "variant": name, "steps": args.steps, "data": str(args.data),
+               "task": args.task, "proxy": proxy.to_dict()}
         entry.setdefault("alone", closed_loop(ProxyAlone(policy, normalizer), args.out / name / "alone.jsonl",
-                                              {**key, "policy": "alone"}, seeds))
+                                              {**key, "policy": "alone"}, seeds, task=args.task))
         for gamma in [float(g) for g in args.steer.split(",") if g]:
             steered = Steered(base, data.instruction, policy, reference, gamma)
             entry.setdefault(f"pps@{gamma}", closed_loop(steered, args.out / name / f"pps-{gamma}.jsonl",
-                                                         {**key, "policy": "pps", "gamma": gamma}, seeds))
+                                                         {**key, "policy": "pps", "gamma": gamma}, seeds,
+                                                         task=args.task))
         print(name, json.dumps(entry), flush=True)
         write_json(path, results)
 

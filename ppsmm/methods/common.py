@@ -64,6 +64,10 @@ class Method(abc.ABC):
         diagnostics: names of extra policies built from the same run (`load_diagnostic`), e.g. PPS's task proxy
             sampled alone.
         velocity_fields: names of the velocity fields `load_velocity_fields` gives for the alignment analysis.
+        loads_snapshots: `load` and `load_diagnostic` take `checkpoint: int | None`, the training step whose
+            snapshot (`TrainConfig.snapshot_steps`) to load instead of the final weights (the bench's budget
+            axis); `snapshot_steps(run_dir)` lists the steps a run holds. For a method of several stages the step
+            is one of its last stage; the earlier stages are their final weights.
     """
 
     needs_training: bool = True
@@ -71,6 +75,7 @@ class Method(abc.ABC):
     uses_steering_strength: bool = False
     diagnostics: tuple[str, ...] = ()
     velocity_fields: tuple[str, ...] = ()
+    loads_snapshots: bool = False
 
     @abc.abstractmethod
     def train(self, ctx: RunContext) -> None: ...
@@ -83,7 +88,13 @@ class Method(abc.ABC):
         """Trainable parameters of each trained stage of a run (`stage -> count`); the base alone has none."""
         return {}
 
-    def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
+    def snapshot_steps(self, run_dir: Path) -> list[int]:
+        """The training steps whose snapshots `load(..., checkpoint=step)` can load from this run (sorted)."""
+        return []
+
+    def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str,
+                        **options: Any) -> ChunkPolicy:
+        """The diagnostic policy `name`; a method with `loads_snapshots` takes `checkpoint` as in `load`."""
         raise SpecError(f"diagnostic: expected one of {list(self.diagnostics)} for {type(self).__name__}, "
                         f"got {name!r}")
 
@@ -98,11 +109,33 @@ class Method(abc.ABC):
 
 
 def load_method_policy(method: Method, run_dir: Path, base: BasePolicy, instruction: str,
-                       steering_strength: float) -> ChunkPolicy:
-    """`method.load(...)`, passing the steering strength only to a method that uses it."""
+                       steering_strength: float, checkpoint: int | None = None) -> ChunkPolicy:
+    """`method.load(...)`, passing the steering strength only to a method that uses it, and `checkpoint` (a
+    training step's snapshot, None for the final weights) only when given."""
+    options: dict[str, Any] = snapshot_option(method, checkpoint)
     if method.uses_steering_strength:
-        return method.load(Path(run_dir), base, instruction, steering_strength=steering_strength)
-    return method.load(Path(run_dir), base, instruction)
+        options["steering_strength"] = steering_strength
+    return method.load(Path(run_dir), base, instruction, **options)
+
+
+def snapshot_option(method: Method, checkpoint: int | None) -> dict[str, Any]:
+    """`{"checkpoint": step}` for a method that loads snapshots, `{}` for None; a clear error otherwise."""
+    if checkpoint is None:
+        return {}
+    if not method.loads_snapshots:
+        raise SpecError(f"checkpoint: {type(method).__name__} loads only its final weights (loads_snapshots is "
+                        f"False), got checkpoint={checkpoint!r}")
+    return {"checkpoint": int(checkpoint)}
+
+
+def stage_budgets(run_dir: Path) -> dict[str, dict[str, Any]]:
+    """What each finished stage of a run was trained with, from its saved config: `{stage: {"steps", "lr"}}`
+    (`lr` None for a stage saved before stages recorded it)."""
+    out = {}
+    for cfg in sorted(Path(run_dir).glob("*/model/config.json")):
+        meta = read_json(cfg).get("meta", {})
+        out[meta.get("stage", cfg.parent.parent.name)] = {"steps": meta.get("steps"), "lr": meta.get("lr")}
+    return out
 
 
 def stage_seconds(run_dir: Path) -> float:

@@ -17,6 +17,7 @@ from ppsmm import flow
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import write_json
 from ppsmm.data import DemoData
+from ppsmm.feature_cache import frozen_features, with_features
 from ppsmm.fusion import DEFAULT_ENCODERS, to_tensors
 from ppsmm.models.action_expert import ExpertConfig
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
@@ -65,6 +66,14 @@ def observation_batch(data: DemoData, idx: np.ndarray, keys: Sequence[str]) -> d
     return to_tensors(data.observation(idx, keys))
 
 
+def student_observations(data: DemoData, idx: np.ndarray, policy: FlowPolicy, features: Mapping[str, torch.Tensor],
+                         augmentation: AugmentConfig, g: torch.Generator) -> dict[str, torch.Tensor]:
+    """What a training student sees of frames `idx`: its sensors augmented, frozen cameras as their cached feature
+    maps (`ppsmm.feature_cache.frozen_features`; unaugmented, since a cached map cannot be)."""
+    live = [k for k in policy.obs_encoder.keys if k not in features]
+    return with_features(augment(observation_batch(data, idx, live), augmentation, g), features, idx)
+
+
 def action_batch(data: DemoData, idx: np.ndarray, horizon: int, normalizer: ActionNormalizer
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Normalised action chunks `(B, H, A)` starting at `idx` and the valid mask `(B, H)` (False past the end)."""
@@ -88,6 +97,7 @@ def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalize
     action space. With `targets (N, H, A)` the chunks are those instead of the demos (the `pps-no-vel` ablation
     fits the base's clean predictions). `augmentation` transforms the policy's observations (never the base's)."""
     horizon = policy.action_spec.horizon
+    features = frozen_features(policy, data)
 
     def loss_fn(step: int, g: torch.Generator):
         idx = random_frames(data, batch, g)
@@ -97,7 +107,7 @@ def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalize
             a, valid = targets[torch.from_numpy(idx)].float(), None
         eps = torch.randn(a.shape, generator=g)
         k = flow.sample_time(len(idx), g)
-        cond = policy.condition(augment(observation_batch(data, idx, policy.obs_encoder.keys), augmentation, g))
+        cond = policy.condition(student_observations(data, idx, policy, features, augmentation, g))
         pred = policy.velocity(flow.noise_actions(a, eps, k), k, cond)
         return masked_mse(pred, flow.velocity_target(a, eps), valid), {}
 
@@ -123,12 +133,13 @@ def train_stage(ctx: "RunContext", name: str, build: Callable[[], M], loss: Call
     model_dir = ctx.run_dir / name / "model"
     if stage_done(model_dir):
         return load(model_dir)
-    seed_everything((train_cfg or ctx.train).seed, stage=name)  # same initial weights whether resumed or not
-    module, cfg, start = build(), train_cfg or ctx.train, time.time()
+    cfg = (train_cfg or ctx.train).for_stage(name)  # the stage's own peak lr (TrainConfig.stage_lr)
+    seed_everything(cfg.seed, stage=name)  # same initial weights whether resumed or not
+    module, start = build(), time.time()
     progress = train(module, loss(module), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{name}")
     config = save(model_dir, module)
     config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,
-                      "train_seconds": progress["seconds"]}
+                      "lr": cfg.lr, "train_seconds": progress["seconds"]}
     write_json(model_dir / STAGE_CONFIG, config)
     ctx.stage_seconds[name] = time.time() - start
     return module

@@ -2,9 +2,11 @@
 Hyperparameters"; DESIGN.md section 1): a latent-noise policy over the frozen base's initial noise, with the
 extra modality, trained by offline RL on the demos plus labelled base rollouts.
 
-Authors' prescriptions that override ctx.train: at most 1,000 steps (`min(ctx.train.steps, 1000)`), keeping the
-last checkpoint before the critic loss diverges; DSRL-NA's constants (`ppsmm.methods.dsrl.nets`). Same data and
-batch size as one PPS stage otherwise.
+Authors' prescriptions that override ctx.train: at most 1,000 steps (`min(ctx.train.steps, RLConfig.max_steps)`,
+so the bench's 20,000-step budget trains DSRL for 1,000), keeping the last checkpoint before the critic loss
+diverges; DSRL-NA's constants (`ppsmm.methods.dsrl.nets`). Same data, batch size and student augmentation
+(`ctx.augment`, of the networks' observations) as one PPS stage otherwise; its learning rate is
+`ctx.train.lr_for("dsrl")`.
 """
 from __future__ import annotations
 
@@ -85,9 +87,11 @@ class DSRL(Method):
         agent = build_agent(specs, ctx.proxy, ctx.base.action_spec, self.config.nets)
         decode = BaseDecoder(ctx.base, data, ctx.data.instruction)
         steps = min(ctx.train.steps, self.config.rl.max_steps)
+        lr = ctx.train.lr_for(STAGE)
         start = time.time()
-        result = train_dsrl(agent, decode, data, steps, ctx.train.batch_size, ctx.train.lr, self.config.rl,
-                            ctx.run_dir / STAGE / "losses.jsonl", ctx.train.seed, ctx.train.bf16)
+        result = train_dsrl(agent, decode, data, steps, ctx.train.batch_size, lr, self.config.rl,
+                            ctx.run_dir / STAGE / "losses.jsonl", ctx.train.seed, ctx.train.bf16,
+                            augmentation=ctx.augment)
         seconds = time.time() - start
         save_tensors(model_dir / "agent.safetensors", agent.state_dict())
         write_json(model_dir / "config.json", {
@@ -95,7 +99,7 @@ class DSRL(Method):
             "proxy": ctx.proxy.to_dict(), "action_spec": vars(ctx.base.action_spec),
             "nets": dataclasses.asdict(self.config.nets), "transitions": len(data),
             "rewarded": int(data.reward.sum()), "trainable": agent.trainable_counts(), **result,
-            "meta": {"stage": STAGE, "task": ctx.task, "steps": steps, "train_seconds": seconds}})
+            "meta": {"stage": STAGE, "task": ctx.task, "steps": steps, "lr": lr, "train_seconds": seconds}})
         ctx.stage_seconds[STAGE] = seconds
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:

@@ -8,6 +8,8 @@ One step on a batch of transitions `(s, a, r, s', done)`:
    learns the value of a noise through the base action it decodes to).
 3. The actor maximises `min_i Q^W(s, w) - alpha log pi^W(w | s)` (SAC), alpha tuned to the target entropy.
 The base's clean chunks come from its own sampler (`base.velocity_from` on cached observation encodings).
+The networks' observations `s` and `s'` are augmented per batch (DrQ's recipe for image-based actor-critics, and
+the student augmentation every proxy-architecture method gets); the base's cached encodings never are.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import numpy as np
 import torch
 
 from ppsmm import flow
+from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.methods.dsrl.data import Transitions, batch
 from ppsmm.methods.dsrl.nets import DSRLAgent
@@ -107,9 +110,22 @@ def _features(agent: DSRLAgent, obs: dict, bf16: bool, target: bool = False) -> 
         return encoder(obs).float()
 
 
+def augmented(agent: DSRLAgent, b: dict, augmentation: AugmentConfig, g: torch.Generator) -> dict:
+    """The batch with the networks' observations `obs` and `next_obs` (`{key: (B, *shape)}`) augmented,
+    independently per row and per side; actions, rewards and the base's encodings are untouched."""
+    if not augmentation.enabled:
+        return b
+    out = dict(b)
+    for side in ("obs", "next_obs"):
+        out[side] = augment({k: b[side][k] for k in agent.obs_keys}, augmentation, g)
+    return out
+
+
 def losses(agent: DSRLAgent, decode: BaseDecoder, b: dict, rows: torch.Tensor, discount: float, bf16: bool,
-           g: torch.Generator) -> dict[str, torch.Tensor]:
-    """The DSRL-NA losses of one batch: `td` (Q^A), `distill` (Q^W), `actor`, `temperature`; `q` is the mean target."""
+           g: torch.Generator, augmentation: AugmentConfig = NO_AUGMENTATION) -> dict[str, torch.Tensor]:
+    """The DSRL-NA losses of one batch: `td` (Q^A), `distill` (Q^W), `actor`, `temperature`; `q` is the mean target.
+    `augmentation` applies to the networks' observations only (`augmented`)."""
+    b = augmented(agent, b, augmentation, g)
     f = _features(agent, b["obs"], bf16)
     fd = f.detach()  # only the TD loss trains the encoder (DrQ convention: actor and Q^W read detached features)
     alpha = agent.log_alpha.exp().detach()
@@ -155,9 +171,11 @@ def snapshot(agent: DSRLAgent) -> dict[str, torch.Tensor]:
 
 def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: int, batch_size: int, lr: float,
                cfg: RLConfig, log_path: Path, seed: int = 0, bf16: bool = True, grad_clip: float = 1.0,
-               on_step: Callable[[int, dict], None] | None = None) -> dict[str, Any]:
+               on_step: Callable[[int, dict], None] | None = None,
+               augmentation: AugmentConfig = NO_AUGMENTATION) -> dict[str, Any]:
     """Run up to `steps` updates; keep the weights of the last healthy checkpoint (every `checkpoint_every` steps,
-    and step 0) before the critic loss diverges. Returns `{"steps_run", "kept_step", "diverged_at"}`."""
+    and step 0) before the critic loss diverges. `augmentation`: of the networks' observations (`augmented`).
+    Returns `{"steps_run", "kept_step", "diverged_at"}`."""
     opts, monitor = optimizers(agent, lr), DivergenceMonitor(cfg)
     kept, kept_step, diverged_at, done = snapshot(agent), 0, None, 0
     log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -165,7 +183,7 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
         for step in range(steps):
             g = torch.Generator().manual_seed(seed * 1_000_003 + step)
             rows = torch.randint(0, len(tr), (batch_size,), generator=g)
-            out = losses(agent, decode, batch(tr, rows.numpy()), rows, cfg.discount, bf16, g)
+            out = losses(agent, decode, batch(tr, rows.numpy()), rows, cfg.discount, bf16, g, augmentation)
             if on_step is not None:
                 on_step(step, out)  # a test hook (e.g. to inject a NaN loss)
             if monitor.update(float((out["td"] + out["distill"]).detach())):

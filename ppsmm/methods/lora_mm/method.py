@@ -26,6 +26,7 @@ from ppsmm.models.flow_policy import ActionNormalizer
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy
 from ppsmm.registry import METHODS
+from ppsmm.training import load_snapshot, snapshot_steps
 from ppsmm.specs import SensorSpec, SpecError
 
 STAGE, WEIGHTS, FORMAT = "lora_mm", "adapters.safetensors", "ppsmm.lora_mm.v1"
@@ -79,6 +80,8 @@ class _Builder:
 class LoRAMM(Method):
     """LoRA-MM: LoRA in the base's encoders and transformer + a new-modality encoder, end to end, on a proxy's budget."""
 
+    loads_snapshots = True
+
     def __init__(self, config: LoRAMMConfig = LoRAMMConfig()):
         self.config = config
 
@@ -108,11 +111,16 @@ class LoRAMM(Method):
             return {**record, "trainable": policy.trainable_counts()}
 
         train_stage(ctx, STAGE, lambda: build(rank, self.config.alpha),
-                    lambda p: lora_mm_loss(p, ctx.data, ctx.train.batch_size, normalizer), save)
+                    lambda p: lora_mm_loss(p, ctx.data, ctx.train.batch_size, normalizer, ctx.augment), save)
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None) -> ChunkPolicy:
         policy, cfg = load_lora_mm(Path(run_dir) / STAGE / "model")
+        if checkpoint is not None:  # a snapshot holds what the stage saves: the adapters and the new encoder
+            load_snapshot(policy, Path(run_dir) / STAGE, checkpoint)
         return LoRAMMAlone(policy, instruction, saved_normalizer(cfg))
+
+    def snapshot_steps(self, run_dir: Path) -> list[int]:
+        return snapshot_steps(Path(run_dir) / STAGE)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         """Adapters plus the new-modality encoder, as recorded when the stage was saved."""

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from ppsmm import flow
+from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.data import DemoData
 from ppsmm.fusion import ObservationEncoder, to_tensors
 from ppsmm.methods.lora_mm.lora import add_lora, adapter_count, is_adapter
@@ -90,8 +91,14 @@ class LoRAMMPolicy(nn.Module):
         return result
 
 
-def lora_mm_loss(policy: LoRAMMPolicy, data: DemoData, batch: int, normalizer: ActionNormalizer) -> LossFn:
-    """Flow matching on the demos (Eq. 6, k ~ Beta(1.5, 1), pi0) with the data's instruction as the base's."""
+def lora_mm_loss(policy: LoRAMMPolicy, data: DemoData, batch: int, normalizer: ActionNormalizer,
+                 augmentation: AugmentConfig = NO_AUGMENTATION) -> LossFn:
+    """Flow matching on the demos (Eq. 6, k ~ Beta(1.5, 1), pi0) with the data's instruction as the base's.
+
+    `augmentation` transforms every observation the adapted policy reads (its RGB through the adapted encoders
+    and the new sensor through the new encoder), as the proxy-architecture methods' student observations are:
+    LoRA-MM is trained on the same 50 demos and would otherwise memorise their layouts through vision alone.
+    Training only; `LoRAMMAlone` never augments."""
     horizon, instruction = policy.action_spec.horizon, data.instruction
 
     def loss_fn(step: int, g: torch.Generator):
@@ -99,7 +106,8 @@ def lora_mm_loss(policy: LoRAMMPolicy, data: DemoData, batch: int, normalizer: A
         a, valid = action_batch(data, idx, horizon, normalizer)
         eps = torch.randn(a.shape, generator=g)
         k = flow.sample_time(len(idx), g)
-        cond = policy.condition(observation_batch(data, idx, policy.obs_keys), [instruction] * len(idx))
+        obs = augment(observation_batch(data, idx, policy.obs_keys), augmentation, g)
+        cond = policy.condition(obs, [instruction] * len(idx))
         pred = policy.velocity(flow.noise_actions(a, eps, k), k, cond)
         return masked_mse(pred, flow.velocity_target(a, eps), valid), {}
 

@@ -20,6 +20,7 @@ from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import ChunkPolicy
 from ppsmm.registry import METHODS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
+from ppsmm.training import load_snapshot, snapshot_steps
 
 TASK_STAGE = "task"
 TASK_PROXY = "task-proxy"  # diagnostic: the task proxy sampled on its own (can the proxy do the task at all?)
@@ -36,6 +37,9 @@ class _PPSFamily(Method):
 
     reference_stage = "reference"
     uses_steering_strength = True
+    # A snapshot step is one of stage 2: stage 2 starts from the *final* reference, so PPS at step s is the final
+    # reference with the task proxy after s steps of stage 2.
+    loads_snapshots = True
 
     def _trajectories(self, ctx: RunContext) -> dict:
         return base_trajectories(ctx.base, ctx.data, ctx.run_dir / "base_trajectories.safetensors", ctx.train.seed,
@@ -59,14 +63,21 @@ class _PPSFamily(Method):
                            lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
                                                         augmentation=ctx.augment))
 
-    def proxies(self, run_dir: Path, base: BasePolicy) -> tuple[FlowPolicy, FlowPolicy]:
-        """The trained task and reference proxies of a run, in eval mode, checked to act in `base`'s actions."""
-        return (load_proxy(Path(run_dir) / TASK_STAGE / "model", base, "task_proxy"),
-                load_proxy(Path(run_dir) / self.reference_stage / "model", base, "reference_proxy"))
+    def proxies(self, run_dir: Path, base: BasePolicy, checkpoint: int | None = None
+                ) -> tuple[FlowPolicy, FlowPolicy]:
+        """The trained task and reference proxies of a run, in eval mode, checked to act in `base`'s actions; with
+        `checkpoint`, the task proxy as it was at that step of stage 2 (the reference is always the final one)."""
+        task = load_proxy(Path(run_dir) / TASK_STAGE / "model", base, "task_proxy")
+        if checkpoint is not None:
+            load_snapshot(task, Path(run_dir) / TASK_STAGE, checkpoint)
+        return task, load_proxy(Path(run_dir) / self.reference_stage / "model", base, "reference_proxy")
+
+    def snapshot_steps(self, run_dir: Path) -> list[int]:
+        return snapshot_steps(Path(run_dir) / TASK_STAGE)
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
-             steering_strength: float = DEFAULT_STEERING_STRENGTH) -> ChunkPolicy:
-        return Steered(base, instruction, *self.proxies(run_dir, base), steering_strength)
+             steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None) -> ChunkPolicy:
+        return Steered(base, instruction, *self.proxies(run_dir, base, checkpoint), steering_strength)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         return flow_policy_parameters(run_dir, (self.reference_stage, TASK_STAGE))
@@ -79,10 +90,14 @@ class PPS(_PPSFamily):
     diagnostics = (TASK_PROXY,)
     velocity_fields = ("task", "ref")
 
-    def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
+    def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str,
+                        checkpoint: int | None = None) -> ChunkPolicy:
         if name != TASK_PROXY:
             return super().load_diagnostic(name, run_dir, base, instruction)
-        return ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model")
+        alone = ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model")
+        if checkpoint is not None:
+            load_snapshot(alone.policy, Path(run_dir) / TASK_STAGE, checkpoint)
+        return alone
 
     @torch.no_grad()
     def load_velocity_fields(self, run_dir: Path, base: BasePolicy, instruction: str,
@@ -98,8 +113,8 @@ class PPSNoRef(_PPSFamily):
     shares_run_with = "pps"  # PPS's training; only the inference differs
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
-             steering_strength: float = DEFAULT_STEERING_STRENGTH) -> ChunkPolicy:
-        return Steered(base, instruction, self.proxies(run_dir, base)[0], None, steering_strength)
+             steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None) -> ChunkPolicy:
+        return Steered(base, instruction, self.proxies(run_dir, base, checkpoint)[0], None, steering_strength)
 
 
 @METHODS.register("pps-no-vel")

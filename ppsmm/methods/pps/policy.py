@@ -5,6 +5,7 @@ import numpy as np
 import torch
 
 from ppsmm import flow
+from ppsmm.feature_cache import share_backbones, shared_frozen_keys
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.pps.paired import PairedExpert, can_pair
@@ -48,6 +49,8 @@ class Steered(ChunkPolicy):
         self.base, self.instruction = base, instruction
         self.task_proxy, self.reference = task_proxy.eval(), (reference.eval() if reference is not None else None)
         self.gamma, self.bf16, self.action_spec = check_strength(steering_strength), bf16, base.action_spec
+        # Cameras whose frozen backbone both proxies share: encoded once per chunk for both.
+        self._shared = shared_frozen_keys(self.task_proxy, self.reference) if self.reference is not None else ()
         self._paired: dict[torch.dtype, PairedExpert] = {}
         if paired and self.reference is not None and can_pair(self.task_proxy.expert, self.reference.expert):
             for dtype in (torch.float32, torch.bfloat16):
@@ -58,6 +61,7 @@ class Steered(ChunkPolicy):
         tensors = to_tensors(obs, keys=keys)
         device = next(iter(tensors.values())).device
         with autocast(device, self.bf16):
+            tensors = share_backbones(self.task_proxy, tensors, self._shared)
             cond_task = self.task_proxy.condition(tensors)
             cond_ref = self.reference.condition(tensors) if self.reference is not None else None
         batch = cond_task.shape[0]

@@ -11,11 +11,12 @@ import torch
 from tqdm import tqdm
 
 from ppsmm import flow
-from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
+from ppsmm.augment import NO_AUGMENTATION, AugmentConfig
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_tensors, record_timing, save_tensors
 from ppsmm.data import DemoData
-from ppsmm.methods.shared import masked_mse, observation_batch
+from ppsmm.feature_cache import frozen_features
+from ppsmm.methods.shared import masked_mse, student_observations
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.training import DistillConfig, LossFn
 
@@ -60,6 +61,7 @@ def distillation_loss(reference: FlowPolicy, data: DemoData, traj: dict, batch: 
     trajectories came from the clean observation; `augmentation` applies to the student's `o'` only."""
     rows, steps = traj["k"].shape
     states = torch.arange(1 if config.drop_noise_state else 0, steps)  # visited-state indices in the loss
+    features = frozen_features(reference, data)
 
     def loss_fn(step: int, g: torch.Generator):
         if config.all_states:
@@ -68,8 +70,8 @@ def distillation_loss(reference: FlowPolicy, data: DemoData, traj: dict, batch: 
         else:
             row = torch.randint(0, rows, (batch,), generator=g)
             i = states[torch.randint(0, len(states), (batch,), generator=g)][:, None]  # (B, 1)
-        obs = observation_batch(data, traj["frame"][row].numpy(), reference.obs_encoder.keys)
-        cond = reference.condition(augment(obs, augmentation, g))  # one encoding per observation
+        obs = student_observations(data, traj["frame"][row].numpy(), reference, features, augmentation, g)
+        cond = reference.condition(obs)  # one encoding per observation
         r = row[:, None].expand_as(i).reshape(-1)
         cond = cond.repeat_interleave(i.shape[1], dim=0)
         pred = reference.velocity(traj["x"][r, i.reshape(-1)], traj["k"][r, i.reshape(-1)], cond)

@@ -12,6 +12,7 @@ from ppsmm.methods.shared import build_proxy, load_proxy, stage_done, train_stag
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy, policy_config_json, save_policy_weights
 from ppsmm.registry import METHODS
+from ppsmm.training import load_snapshot, snapshot_steps
 
 STAGE = "residual"
 CHUNK_ENCODER = "chunk_encoder.safetensors"
@@ -39,6 +40,8 @@ class Residual(Method):
     its own sampler with a fixed noise seed (`ctx.train.seed`), cached in `run_dir/base_chunks.safetensors`.
     """
 
+    loads_snapshots = True
+
     def build(self, ctx: RunContext) -> ResidualPolicy:
         return ResidualPolicy(build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "residual"))
 
@@ -50,8 +53,14 @@ class Residual(Method):
                     lambda p: residual_loss(p, ctx.data, chunks, ctx.train.batch_size, ctx.normalizer, ctx.augment),
                     lambda d, p: save_residual(d, p, ctx))
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
-        return ResidualOnBase(base, instruction, load_residual(Path(run_dir) / STAGE / "model", base))
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None) -> ChunkPolicy:
+        policy = load_residual(Path(run_dir) / STAGE / "model", base)
+        if checkpoint is not None:  # the snapshot holds the whole module trained: proxy and chunk encoder
+            load_snapshot(policy, Path(run_dir) / STAGE, checkpoint)
+        return ResidualOnBase(base, instruction, policy)
+
+    def snapshot_steps(self, run_dir: Path) -> list[int]:
+        return snapshot_steps(Path(run_dir) / STAGE)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         """The proxy and the chunk encoder."""

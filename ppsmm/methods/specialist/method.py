@@ -10,6 +10,7 @@ from ppsmm.methods.shared import (ProxyAlone, build_proxy, flow_matching_loss, f
                                   train_policy_stage)
 from ppsmm.policies import ChunkPolicy
 from ppsmm.registry import METHODS
+from ppsmm.training import load_snapshot, snapshot_steps
 
 STAGE = "specialist"
 
@@ -18,13 +19,21 @@ STAGE = "specialist"
 class Specialist(Method):
     """Specialist: the proxy architecture with the extra modality, trained from scratch on the demos, alone."""
 
+    loads_snapshots = True
+
     def train(self, ctx: RunContext) -> None:
         train_policy_stage(ctx, STAGE, lambda: build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "specialist"),
                            lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
                                                         augmentation=ctx.augment))
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
-        return ProxyAlone.load(Path(run_dir) / STAGE / "model")
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None) -> ChunkPolicy:
+        policy = ProxyAlone.load(Path(run_dir) / STAGE / "model")
+        if checkpoint is not None:
+            load_snapshot(policy.policy, Path(run_dir) / STAGE, checkpoint)
+        return policy
+
+    def snapshot_steps(self, run_dir: Path) -> list[int]:
+        return snapshot_steps(Path(run_dir) / STAGE)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         return flow_policy_parameters(run_dir, (STAGE,))

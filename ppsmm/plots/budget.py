@@ -1,0 +1,35 @@
+"""The budget-axis figure: success over training steps, one line per method, Wilson 95% intervals as bands."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def budget_curves(series: Mapping[str, Sequence[tuple[int, dict]]], title: str, out: Path) -> None:
+    """`series`: method -> `[(step, result), ...]` (result: `success_rate`, `ci95 [lo, hi]`), drawn against the
+    step on a log axis when the steps span a factor of 4 or more (1k / 5k / 20k), else a linear one."""
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    steps = sorted({s for points in series.values() for s, _ in points})
+    for name, points in series.items():
+        points = sorted(points, key=lambda p: p[0])
+        xs = [s for s, _ in points]
+        (line,) = ax.plot(xs, [100 * r["success_rate"] for _, r in points], marker="o", label=name)
+        ax.fill_between(xs, [100 * r["ci95"][0] for _, r in points], [100 * r["ci95"][1] for _, r in points],
+                        color=line.get_color(), alpha=0.15)
+    if steps and steps[0] > 0 and steps[-1] >= 4 * steps[0]:
+        ax.set_xscale("log")
+    ax.set_xticks(steps, [f"{s:,}" for s in steps])
+    ax.minorticks_off()
+    ax.set_xlabel("training steps per stage")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
