@@ -47,6 +47,12 @@ def _commit() -> str:
         return "unknown"
 
 
+def _portable(command: str) -> str:
+    """The pretraining command with its work directory written as RUN (where it ran is nobody's business)."""
+    words = command.split()
+    return " ".join("RUN" if i and words[i - 1] == "--out" else w for i, w in enumerate(words))
+
+
 def card_text(name: str, info: dict) -> str:
     cams = ", ".join(info["cameras"])
     return f"""# Proxy RGB backbone `{name}`
@@ -85,7 +91,7 @@ def export(run: Path, out_dir: Path, name: str) -> dict:
         "parameters_per_camera": sum(t.numel() for k, t in tensors.items() if k.startswith(cameras[0] + ".")),
         "tasks": list(info["tasks"]), "episodes_per_task": info["episodes_per_task"], "frames": info["frames"],
         "steps": info["steps"], "batch_size": info["batch_size"], "final_loss": info["final_loss"],
-        "train_seconds": info["train_seconds"], "command": info["command"],
+        "train_seconds": info["train_seconds"], "command": _portable(info["command"]),
         "width": policy.get("token_dim"), "depth": policy.get("expert", {}).get("depth"),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
