@@ -4,12 +4,17 @@
 """
 from __future__ import annotations
 
+import os
 from typing import Any
 
-from ppsmm.registry import TASKS
-from tasks.tabletop import TableTopTask, TaskConfig, config_with
-from tasks import marble, phone, suite  # noqa: F401  (registrations)
-from tasks.suite import PRETRAIN_TASKS
+# Headless rendering unless the user chose a backend: MuJoCo reads MUJOCO_GL when it is first imported, and every
+# entry point (the CLI, `python -m` diagnostics, spawned env workers) imports this package before it.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from ppsmm.registry import TASKS  # noqa: E402
+from tasks.tabletop import TableTopTask, TaskConfig, config_with  # noqa: E402
+from tasks import marble, phone, suite  # noqa: F401,E402  (registrations)
+from tasks.suite import PRETRAIN_TASKS  # noqa: E402
 
 
 def make(name: str, **overrides: Any) -> TableTopTask:

@@ -142,8 +142,8 @@ def main(argv: list[str] | None = None) -> None:
 
     data, base = load_dataset(args.data), make_base(args.base)
     normalizer = base.normalizer
-    proxy = dataclasses.replace(DEFAULT_PROXY, encoder_kwargs={"audio": {"tokens": True}}) if args.audio_tokens \
-        else DEFAULT_PROXY
+    proxy = dataclasses.replace(DEFAULT_PROXY, encoder_kwargs={**DEFAULT_PROXY.encoder_kwargs, "audio": {"tokens": True}}) \
+        if args.audio_tokens else DEFAULT_PROXY
     proxy = apply_all({"proxy": proxy}, parse_sets(args.sets))["proxy"]
     sensitivity = audio_sensitivity if args.task == "phone" else (lambda policy: None)
     ctx = {"data": data, "base": base, "normalizer": normalizer, "specs": dict(data.sensor_specs), "out": args.out,

@@ -35,8 +35,18 @@ STAGE_CONFIG = "config.json"
 
 # ----- the proxy architecture (paper App. "Network Details": the same for reference and task proxy)
 
+# The RGB encoders start from the shipped suite-pretrained backbones (the role DINOv3 plays for the authors) and keep
+# them frozen, their features cached per dataset frame (`ppsmm.feature_cache`): on Phone at 1,000 steps per stage
+# frozen, fine-tuned and from-scratch proxies are within one training's spread of each other (task proxy alone
+# 41 / 49 / 49%, PPS at gamma 1.0 47 / 58 / 53%; results/proxy-recipe), and the frozen step is about 2.5x cheaper,
+# which is what makes the 20,000-step comparison affordable on two cores. Fine-tune with
+# `--set proxy.encoder_kwargs.rgb.freeze_backbone=false`; train from scratch with `...rgb/front.backbone=null`.
+PRETRAINED_RGB = {"rgb": {"freeze_backbone": True}, "rgb/front": {"backbone": "suite/front"},
+                  "rgb/wrist": {"backbone": "suite/wrist"}}
+
 # Default proxy: ~1/5 of our 4M-parameter base, as the authors' proxies are a small fraction of pi0.5.
-DEFAULT_PROXY = PolicyConfig(encoders=dict(DEFAULT_ENCODERS), token_dim=128, expert=ExpertConfig(width=128, depth=3))
+DEFAULT_PROXY = PolicyConfig(encoders=dict(DEFAULT_ENCODERS), token_dim=128, expert=ExpertConfig(width=128, depth=3),
+                             encoder_kwargs=PRETRAINED_RGB)
 
 
 def build_proxy(task_specs: Mapping[str, SensorSpec], base: BasePolicy, config: PolicyConfig = DEFAULT_PROXY,
