@@ -29,7 +29,8 @@ from tqdm import tqdm
 
 from ppsmm.checkpoint import (CheckpointError, atomic_write_bytes, load_state, load_tensors, read_json,
                               save_tensors, tensor_metadata, write_json)
-from ppsmm.precision import autocast
+from ppsmm import distributed
+from ppsmm.precision import autocast, module_device
 from ppsmm.provenance import file_sha256
 
 LossFn = Callable[[int, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
@@ -194,44 +195,65 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
     Writes `out_dir/{weights,optimizer}-<step>.safetensors`, `progress.json`, the snapshots of
     `cfg.snapshot_steps` under `out_dir/snapshots/`, and appends to `losses.jsonl`. Returns
     `{"steps", "seconds", "final_loss"}`; a run that already finished returns at once.
+
+    Inside a process group (`ppsmm.distributed`, e.g. under torchrun) every rank calls this with the same
+    arguments: gradients are averaged over the ranks each step and only rank 0 writes; alone, nothing changes.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    world = distributed.current()
+    writer = world is None or world.is_writer
+    if writer:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    distributed.barrier()  # every rank sees the checkpoint the previous stage (or run) left
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     progress = {"step": 0, "seconds": 0.0, "final_loss": float("nan")}
     if (out_dir / MANIFEST).exists():
-        progress = _resume(model, opt, params, out_dir)
-    _prune_snapshots(out_dir, progress["step"])
+        progress = _resume(model, opt, params, out_dir, tidy=writer)
+    if writer:
+        _prune_snapshots(out_dir, progress["step"])
+    if world is not None:
+        distributed.broadcast_parameters(model)
     snapshots = {s for s in cfg.snapshot_steps if s <= cfg.steps}
     model.train()
     bar = tqdm(range(progress["step"], cfg.steps), desc=desc, initial=progress["step"], total=cfg.steps,
-               dynamic_ncols=True, leave=False)
+               dynamic_ncols=True, leave=False, disable=not writer)
     start, running = time.time() - progress["seconds"], []
-    log = (out_dir / "losses.jsonl").open("a")
+    log = (out_dir / "losses.jsonl").open("a") if writer else None
+    device = module_device(model)
     for step in bar:
         for group in opt.param_groups:
             group["lr"] = _lr_at(step, cfg)
-        with autocast(params[0].device if params else "cpu", cfg.bf16):
+        distributed.reset_shard_count()
+        with autocast(device, cfg.bf16):
             loss, info = loss_fn(step, step_generator(cfg.seed, step))
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if world is None:
+            running.append(loss.item())
+        else:
+            if step == progress["step"]:
+                distributed.check_sharded(world)
+            running.append(distributed.average_gradients(params, loss))
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
-        running.append(loss.item())
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             mean = sum(running) / len(running)
             running = []
             bar.set_postfix(loss=f"{mean:.4f}")
-            log.write(json.dumps({"step": step + 1, "loss": mean, "lr": _lr_at(step, cfg), **info}) + "\n")
-            log.flush()
+            if log is not None:
+                log.write(json.dumps({"step": step + 1, "loss": mean, "lr": _lr_at(step, cfg), **info}) + "\n")
+                log.flush()
             progress["final_loss"] = mean
-        if step + 1 in snapshots:  # before the checkpoint of the same step: a kill between them redoes both
+        if step + 1 in snapshots and writer:  # before the checkpoint of the same step: a kill redoes both
             _snapshot(model, step + 1, out_dir)
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps or step + 1 in snapshots:
             progress.update(step=step + 1, seconds=time.time() - start)
-            _checkpoint(model, opt, params, progress, out_dir)
-    log.close()
+            if writer:
+                _checkpoint(model, opt, params, progress, out_dir)
+    if log is not None:
+        log.close()
+    distributed.barrier()  # the final checkpoint exists before any rank moves on
     model.eval()
     return progress
 
@@ -257,8 +279,9 @@ def _remove_unlisted(out_dir: Path, files: dict) -> None:
                 path.unlink(missing_ok=True)
 
 
-def _resume(model, opt, params, out_dir: Path) -> dict[str, Any]:
-    """Load the checkpoint the manifest names (checked to be one consistent unit); returns the progress."""
+def _resume(model, opt, params, out_dir: Path, tidy: bool = True) -> dict[str, Any]:
+    """Load the checkpoint the manifest names (checked to be one consistent unit); returns the progress.
+    `tidy=False` (ranks other than 0) only reads: files the manifest does not name and cut log rows stay."""
     manifest = read_json(out_dir / MANIFEST)
     files = manifest.pop("files", None)
     if files is None:  # written before manifests: fixed file names, nothing to check them against
@@ -266,10 +289,12 @@ def _resume(model, opt, params, out_dir: Path) -> dict[str, Any]:
     else:
         for entry in files.values():
             _check_file(out_dir, entry, manifest["step"])
-        _remove_unlisted(out_dir, files)
+        if tidy:
+            _remove_unlisted(out_dir, files)
     load_state(model, out_dir / files["weights"]["name"])
     _restore_optimizer(opt, params, load_tensors(out_dir / files["optimizer"]["name"]))
-    _truncate_log(out_dir / "losses.jsonl", manifest["step"])
+    if tidy:
+        _truncate_log(out_dir / "losses.jsonl", manifest["step"])
     return manifest
 
 

@@ -262,7 +262,10 @@ def test_serve_base_command_prints_address_and_stops_on_sigterm(base_path, local
         url = line.split(" at ", 1)[1].split()[0]
         obs, x, k = fake_obs(local.sensor_specs, 1), *chunk(1, 0)
         with RemoteBase(url, timeout=60.0) as remote:  # a fresh process's first forward pass, on a busy machine
-            assert torch.equal(remote.velocity(x, k, obs, [INSTRUCTION]), local.velocity(x, k, obs, [INSTRUCTION]))
+            # Another process may pick other CPU kernels (its thread settings come from the environment, e.g.
+            # OMP_NUM_THREADS), so agreement to rounding here; the in-process server tests above are bit-exact.
+            torch.testing.assert_close(remote.velocity(x, k, obs, [INSTRUCTION]),
+                                       local.velocity(x, k, obs, [INSTRUCTION]), atol=1e-5, rtol=1e-5)
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=15) == 0
         assert "base server stopped" in process.stdout.read()

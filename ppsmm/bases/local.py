@@ -12,7 +12,7 @@ from ppsmm.provenance import file_sha256
 from ppsmm.bases.interface import BasePolicy, Context
 from ppsmm.fusion import to_tensors
 from ppsmm.policy_io import load_policy
-from ppsmm.precision import autocast
+from ppsmm.precision import autocast, module_device
 from ppsmm.registry import BASES
 
 SHIPPED_BASE = Path(__file__).resolve().parent.parent / "assets" / "base"
@@ -77,15 +77,27 @@ class LocalBase(BasePolicy):
         """Hex sha256 of `model.safetensors` as loaded."""
         return self._fingerprint
 
+    @property
+    def device(self) -> torch.device:
+        return module_device(self.policy)
+
+    def to(self, device: torch.device | str) -> "LocalBase":
+        """Run the network on `device` (`--device`); callers keep passing and receiving tensors where they are:
+        inputs are moved to the network, velocities come back on the device of `x`."""
+        self.policy.to(device)
+        return self
+
     def _autocast(self):
-        return autocast(next(self.policy.parameters()).device, self.bf16)
+        return autocast(self.device, self.bf16)
 
     @torch.no_grad()
     def encode(self, obs: Mapping[str, Any], instruction: Sequence[str]) -> Context:
         with self._autocast():
-            return self.policy.condition(to_tensors(obs, keys=list(self.sensor_specs)), list(instruction))
+            return self.policy.condition(to_tensors(obs, device=self.device, keys=list(self.sensor_specs)),
+                                         list(instruction))
 
     @torch.no_grad()
     def velocity_from(self, x: torch.Tensor, k: torch.Tensor, context: Context) -> torch.Tensor:
+        device = self.device
         with self._autocast():
-            return self.policy.velocity(x, k, context).float()
+            return self.policy.velocity(x.to(device), k.to(device), context).float().to(x.device)

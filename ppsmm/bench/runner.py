@@ -290,9 +290,13 @@ class Bench:
 
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
-              only: Callable[[str], bool] | None = None) -> dict:
+              only: Callable[[str], bool] | None = None, executor: Any = None) -> dict:
     """Run (or continue) every stage, rewriting the report after each; a failed stage is reported and retried on
-    the next run while the others go on. Returns the summary."""
+    the next run while the others go on. Returns the summary.
+
+    `executor`: None runs the stages here, in plan order; otherwise an object with
+    `run(bench, base_path, stage_names, after_each)` that runs them elsewhere and records failures in
+    `bench.errors` (`ppsmm.bench.ray_executor.RayExecutor`)."""
     from ppsmm.bench.report import write_report
 
     out = Path(out)
@@ -302,6 +306,10 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
         write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": git_commit(),
                                         "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})
     stages = [(n, fn) for n, fn in bench.plan() if only is None or only(n)]
+    if executor is not None:
+        executor.run(bench, None if base_path is None else str(base_path), [n for n, _ in stages],
+                     lambda: write_report(bench))
+        return write_report(bench)
     for i, (name, fn) in enumerate(stages):
         print(f"[bench] stage {i + 1}/{len(stages)}: {name}", flush=True)
         try:

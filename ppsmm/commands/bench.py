@@ -14,8 +14,13 @@ from ppsmm import overrides
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.cli import CommandError
+from ppsmm.commands.options import add_device_argument
+from ppsmm.precision import resolve_device
 from ppsmm.registry import TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
+
+
+EXECUTORS = ("inprocess", "ray")
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -71,6 +76,17 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="config override: proxy.<key>, train.<key>, eval.<task option> (e.g. eval.max_steps=10)")
+    parser.add_argument("--executor", choices=EXECUTORS, default="inprocess",
+                        help="inprocess: stages one after another in this process; ray: each stage a Ray task "
+                        "(pip install 'ppsmm[ray]'), in parallel where their dependencies allow")
+    parser.add_argument("--address", default=None,
+                        help="with --executor ray: the cluster to join (e.g. HEAD:6379 or auto; default: start a "
+                        "local Ray instance)")
+    parser.add_argument("--retries", type=int, default=2,
+                        help="with --executor ray: runs again of a failed or killed stage before it is reported")
+    parser.add_argument("--stage-cpus", type=int, default=1,
+                        help="with --executor ray: CPUs (and torch threads) of each stage task")
+    add_device_argument(parser)
 
 
 def build_config(args: argparse.Namespace) -> BenchConfig:
@@ -128,10 +144,29 @@ def _command_without_only(argv: list[str]) -> str:
     return shlex.join(["ppsmm", *kept])
 
 
+def build_executor(args: argparse.Namespace):
+    """None for the in-process executor; the Ray executor (ray imported only when it runs) otherwise."""
+    device = resolve_device(args.device)
+    if args.retries < 0:
+        raise CommandError(f"--retries: expected an integer >= 0, got {args.retries}")
+    if args.stage_cpus < 1:
+        raise CommandError(f"--stage-cpus: expected an integer >= 1, got {args.stage_cpus}")
+    if args.executor == "inprocess":
+        if args.address is not None:
+            raise CommandError(f"--address: expected with --executor ray, got --executor {args.executor}")
+        return None
+    from ppsmm.bench.ray_executor import RayExecutor
+
+    return RayExecutor(address=args.address, retries=args.retries, plugins=tuple(args.plugin),
+                       cpus_per_stage=args.stage_cpus,
+                       gpus_per_stage=1 if device.type == "cuda" else 0, device=device.type)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
+    executor = build_executor(args)
     only = _stage_filter(_names(args.only))
-    summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only)
+    summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor)
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
             lo, hi = r["ci95"]

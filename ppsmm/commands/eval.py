@@ -6,10 +6,12 @@ from pathlib import Path
 
 from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
+from ppsmm.commands.options import add_device_argument
 from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
 from ppsmm.overrides import parse_sets
 from ppsmm.policies import BaseAlone
+from ppsmm.precision import resolve_device
 from ppsmm.provenance import base_fingerprint
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.plots.frames import EpisodeVideos
@@ -35,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="save mp4s of the first K episodes with every sensor stream (OUT-seed<S>.mp4)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="task option, e.g. --set num_phones=2")
+    add_device_argument(parser)
 
 
 def _check_args(args: argparse.Namespace) -> float:
@@ -45,6 +48,7 @@ def _check_args(args: argparse.Namespace) -> float:
     except ValueError as err:
         raise CommandError(f"--gamma: {err}") from err
     check_request(args.episodes, args.seed_start, args.out, args.num_envs, args.perturb_at)
+    resolve_device(args.device)
     if args.videos < 0:
         raise CommandError(f"--videos: expected an integer >= 0, got {args.videos}")
     return gamma
@@ -54,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     gamma = _check_args(args)
     overrides = parse_sets(args.sets)
     base = make_base(args.base)
+    if hasattr(base, "to"):  # a served base runs where its server put it
+        base.to(resolve_device(args.device))
     run_fingerprint = None
     if args.run is not None:
         policy, info = load_run(args.run, base, gamma, task=args.task, allow_other_base=args.allow_other_base)

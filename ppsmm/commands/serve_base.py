@@ -14,6 +14,8 @@ from ppsmm.bases.auth import TOKEN_ENV, check_bind, is_loopback, read_token
 from ppsmm.bases.factory import make_base
 from ppsmm.bases.server import BaseServer, ServerLimits, serve_forever, url_of
 from ppsmm.cli import CommandError
+from ppsmm.commands.options import add_device_argument
+from ppsmm.precision import resolve_device
 
 MAX_PORT = 65535
 
@@ -32,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--max-connections", type=int, default=8, help="clients served at once; more are refused")
     parser.add_argument("--bf16", action="store_true",
                         help="run the base under bf16 autocast (~2.6x faster on CPU; fp32 by default, bit-exact)")
+    add_device_argument(parser)
 
 
 def check_args(args: argparse.Namespace) -> str | None:
@@ -42,6 +45,7 @@ def check_args(args: argparse.Namespace) -> str | None:
         if value < 1:
             raise CommandError(f"{option}: expected an integer >= 1, got {value}")
     check_bind(args.host, args.allow_remote)
+    resolve_device(args.device)
     return read_token(args.token_file)
 
 
@@ -56,6 +60,9 @@ def warn_if_exposed(host: str, token: str | None) -> None:
 def run(args: argparse.Namespace) -> int:
     token = check_args(args)
     base = make_base(args.base, bf16=args.bf16)
+    device = resolve_device(args.device)
+    if hasattr(base, "to"):
+        base.to(device)
     limits = ServerLimits.for_base(base, max_batch=args.max_batch, max_connections=args.max_connections)
     server = BaseServer(base, limits, token=token)
     warn_if_exposed(args.host, token)
@@ -63,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     def ready(port: int) -> None:
         print(f"serving base {base.source} (sha256 {base.fingerprint()[:12]}) at {url_of(args.host, port)} "
               f"(max batch {args.max_batch}, max connections {args.max_connections}, "
-              f"{'bf16' if args.bf16 else 'fp32'}, {'token required' if token else 'no token'}); Ctrl-C to stop",
+              f"{'bf16' if args.bf16 else 'fp32'} on {device}, {'token required' if token else 'no token'}); "
+              "Ctrl-C to stop",
               flush=True)
 
     try:

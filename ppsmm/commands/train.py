@@ -1,4 +1,7 @@
-"""`ppsmm train --task T --method M --data DIR --out RUN`: train a method's stages (resumable)."""
+"""`ppsmm train --task T --method M --data DIR --out RUN`: train a method's stages (resumable).
+
+Data-parallel: `torchrun --nproc_per_node N -m ppsmm.commands.train --task T ...` (or `ppsmm train --ddp ...` under
+torchrun) trains on N ranks with the same global batch (`ppsmm.distributed`); rank 0 writes the run."""
 from __future__ import annotations
 
 import argparse
@@ -7,13 +10,15 @@ import shlex
 import sys
 from pathlib import Path
 
-from ppsmm import overrides
+from ppsmm import distributed, overrides
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, train_run
 from ppsmm.methods.shared import DEFAULT_PROXY
+from ppsmm.commands.options import add_device_argument
+from ppsmm.precision import resolve_device
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
 from ppsmm.training import MAX_SEED, DistillConfig, TrainConfig
@@ -33,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="config override, e.g. proxy.encoders.pointcloud=my_sensor, train.lr=1e-3, "
                              "augment.enabled=true")
+    add_device_argument(parser)
+    parser.add_argument("--ddp", action="store_true",
+                        help="join the data-parallel process group torchrun set up (automatic under torchrun)")
+
 
 
 def _configs(args: argparse.Namespace) -> dict:
@@ -49,7 +58,8 @@ def _configs(args: argparse.Namespace) -> dict:
                                overrides.parse_sets(args.sets))
 
 
-def build_context(args: argparse.Namespace) -> RunContext:
+def build_context(args: argparse.Namespace, world: distributed.World | None = None) -> RunContext:
+    resolve_device(args.device)  # an unknown or absent device fails before anything is loaded
     sections = _configs(args)
     data = load_dataset(args.data)
     if data.meta.get("task") not in (None, args.task):
@@ -57,16 +67,41 @@ def build_context(args: argparse.Namespace) -> RunContext:
     proxy = sections["proxy"]
     if proxy.keys is not None:
         data.require_keys(proxy.keys)
-    return RunContext(task=args.task, data=data, base=make_base(args.base), run_dir=args.out,
+    base = make_base(args.base)
+    if hasattr(base, "to"):  # a served base runs where its server put it
+        base.to(resolve_device(args.device) if world is None else world.device)
+    return RunContext(task=args.task, data=data, base=base, run_dir=args.out,
                       train=sections["train"], proxy=proxy, augment=sections["augment"], distill=sections["distill"])
 
 
 def run(args: argparse.Namespace) -> int:
-    ctx = build_context(args)
+    if not (args.ddp or distributed.launched_by_torchrun()):
+        return _train(args, None)
+    if args.restart:  # every rank would delete the run directory the others are reading
+        raise CommandError("--restart: expected a single-process run, got --ddp; delete --out instead")
+    world = distributed.init(args.device)
+    try:
+        return _train(args, world)
+    finally:
+        distributed.shutdown()
+
+
+def _train(args: argparse.Namespace, world: distributed.World | None) -> int:
+    ctx = build_context(args, world)
     record = {"instruction": ctx.data.instruction, "data": str(args.data), "base": getattr(ctx.base, "source", None),
               "overrides": overrides.parse_sets(args.sets), "command": shlex.join(["ppsmm", *sys.argv[1:]]),
               "commit": git_commit()}
+    if world is not None:
+        record["ranks"] = world.size
     train_run(args.method, ctx, record, restart=args.restart)
     info = json.loads((args.out / "run.json").read_text())
-    print(f"trained {args.method} on {args.task} in {info['train_seconds']:.0f} s -> {args.out}")
+    if world is None or world.is_writer:
+        ranks = f" on {world.size} ranks" if world is not None else ""
+        print(f"trained {args.method} on {args.task}{ranks} in {info['train_seconds']:.0f} s -> {args.out}")
     return 0
+
+
+if __name__ == "__main__":  # `torchrun ... -m ppsmm.commands.train --task T ...`
+    from ppsmm.cli import main
+
+    sys.exit(main(["train", *sys.argv[1:]]))

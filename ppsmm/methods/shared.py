@@ -17,6 +17,7 @@ from ppsmm import flow
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import write_json
 from ppsmm.data import DemoData
+from ppsmm.distributed import shard
 from ppsmm.feature_cache import frozen_features, with_features
 from ppsmm.fusion import DEFAULT_ENCODERS, to_tensors
 from ppsmm.models.action_expert import ExpertConfig
@@ -117,6 +118,9 @@ def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalize
             a, valid = targets[torch.from_numpy(idx)].float(), None
         eps = torch.randn(a.shape, generator=g)
         k = flow.sample_time(len(idx), g)
+        # Under torchrun each rank keeps its slice of the global batch (`ppsmm.distributed`; alone: all of it).
+        idx, a, eps, k = shard(idx), shard(a), shard(eps), shard(k)
+        valid = None if valid is None else shard(valid)
         cond = policy.condition(student_observations(data, idx, policy, features, augmentation, g))
         pred = policy.velocity(flow.noise_actions(a, eps, k), k, cond)
         return masked_mse(pred, flow.velocity_target(a, eps), valid), {}

@@ -15,6 +15,7 @@ from ppsmm.augment import NO_AUGMENTATION, AugmentConfig
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_tensors, record_timing, save_tensors
 from ppsmm.data import DemoData
+from ppsmm.distributed import shard
 from ppsmm.feature_cache import frozen_features
 from ppsmm.methods.shared import masked_mse, student_observations
 from ppsmm.models.flow_policy import FlowPolicy
@@ -70,6 +71,7 @@ def distillation_loss(reference: FlowPolicy, data: DemoData, traj: dict, batch: 
         else:
             row = torch.randint(0, rows, (batch,), generator=g)
             i = states[torch.randint(0, len(states), (batch,), generator=g)][:, None]  # (B, 1)
+        row, i = shard(row), shard(i)  # under torchrun: this rank's slice of the global batch
         obs = student_observations(data, traj["frame"][row].numpy(), reference, features, augmentation, g)
         cond = reference.condition(obs)  # one encoding per observation
         r = row[:, None].expand_as(i).reshape(-1)

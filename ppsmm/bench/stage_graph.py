@@ -1,0 +1,82 @@
+"""Which finished stages a bench stage needs, from the stage names of the plan (`Bench.plan`): data before
+training, training before what evaluates or measures the trained run. An executor that runs stages out of plan
+order (`ppsmm.bench.ray_executor`) waits on these; the ledger still decides what is already done."""
+from __future__ import annotations
+
+import re
+from typing import Sequence
+
+from ppsmm.bench.config import needs_training, run_owner, velocity_field_owner
+from ppsmm.registry import RegistryError
+
+# Row labels the plan derives from a method's label: `<m>-perturbed` (robustness), `<m>@<step>` (budget axis),
+# `pps-g<gamma>` (the steering-strength sweep); each evaluates the run of `<m>`.
+_DERIVED = (re.compile(r"@\d+$"), re.compile(r"-perturbed$"), re.compile(r"-g[0-9.eE+-]+$"))
+
+
+def label_owner(label: str) -> str | None:
+    """The method whose run an evaluation row `label` loads, or None if the label names no registered method."""
+    for candidate in _candidates(label):
+        try:
+            return run_owner(candidate)
+        except RegistryError:
+            continue
+    return None
+
+
+def _candidates(label: str) -> list[str]:
+    out = [label]
+    for pattern in _DERIVED:
+        label = pattern.sub("", label)
+        out.append(label)
+    return out
+
+
+def dependencies(names: Sequence[str]) -> dict[str, list[str]]:
+    """`{stage: [stages it needs]}` over the plan `names` (in plan order); only stages in `names` are listed, so a
+    partial plan (`--only`) waits on nothing it does not run. A stage of a kind this module does not know waits on
+    every stage planned before it (the in-process order)."""
+    planned = set(names)
+    out = {}
+    for i, name in enumerate(names):
+        needs = _needs(name)
+        out[name] = list(names[:i]) if needs is None else [n for n in needs if n in planned and n != name]
+    return out
+
+
+def _needs(name: str) -> list[str] | None:
+    kind, _, rest = name.partition("/")
+    task, _, label = rest.partition("/")
+    data = [f"data/{task}"]
+    if kind == "data":
+        return []
+    if kind == "train":
+        return data
+    if kind == "alignment":
+        owners = ["pps"] + ([velocity_field_owner("tuned")] if label == "tuned" else [])
+        return data + [f"train/{task}/{run_owner(o)}" for o in owners]
+    if kind in ("eval", "latency"):
+        owner = label_owner(label)
+        if owner is None:
+            return None
+        return data + ([f"train/{task}/{owner}"] if needs_training(owner) else [])
+    return None
+
+
+def dependency_order(names: Sequence[str], needs: dict[str, list[str]]) -> list[str]:
+    """`names` in plan order, except that a stage is moved after what it needs (a robustness row of a baseline
+    may be planned before that baseline's training), so an executor can submit each after its dependencies."""
+    placed: set[str] = set()
+    order: list[str] = []
+
+    def place(name: str) -> None:
+        if name in placed:
+            return
+        placed.add(name)
+        for need in needs[name]:
+            place(need)
+        order.append(name)
+
+    for name in names:
+        place(name)
+    return order
