@@ -39,7 +39,7 @@ STAGE_CONFIG = "config.json"
 # The RGB encoders start from the shipped suite-pretrained backbones (the role DINOv3 plays for the authors) and keep
 # them frozen, their features cached per dataset frame (`ppsmm.feature_cache`): on Phone at 1,000 steps per stage
 # frozen, fine-tuned and from-scratch proxies are within one training's spread of each other (task proxy alone
-# 41 / 49 / 49%, PPS at gamma 1.0 47 / 58 / 53%; results/proxy-recipe), and the frozen step is about 2.5x cheaper,
+# 41 / 49 / 49%, PPS at gamma 1.0 47 / 58 / 53%; results/proxy-recipe), and the frozen step is about 3x cheaper,
 # which is what makes the 20,000-step comparison affordable on two cores. Fine-tune with
 # `--set proxy.encoder_kwargs.rgb.freeze_backbone=false`; train from scratch with `...rgb/front.backbone=null`.
 PRETRAINED_RGB = {"rgb": {"freeze_backbone": True}, "rgb/front": {"backbone": "suite/front"},
