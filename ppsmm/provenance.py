@@ -27,6 +27,35 @@ def canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
+KEYED_WHEN_SET = "keyed_when_set"
+"""Field metadata of an option added after long runs were started: it enters keys only when it differs from its
+default, so adding it leaves every earlier key (and the runs and evaluations they name) valid."""
+
+
+def config_key(config: Any) -> Any:
+    """A dataclass config as the plain dict keys hold: `dataclasses.asdict`, except that fields marked
+    `KEYED_WHEN_SET` are left out while they equal their default (nested dataclasses alike)."""
+    import dataclasses
+
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        return config
+    full, out = dataclasses.asdict(config), {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if f.metadata.get(KEYED_WHEN_SET) and value == _default(f):
+            continue
+        out[f.name] = config_key(value) if dataclasses.is_dataclass(value) else full[f.name]
+    return out
+
+
+def _default(f) -> Any:
+    import dataclasses
+
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING
+
+
 def key_id(key: Mapping[str, Any]) -> str:
     """Short sha256 of a key: the tag every row of a resumable log carries."""
     return hashlib.sha256(canonical(key).encode()).hexdigest()[:SHORT]

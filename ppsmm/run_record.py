@@ -13,8 +13,8 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.plugins import load_plugins, loaded_plugins
-from ppsmm.provenance import (base_fingerprint, data_fingerprint, key_id, require_same_key, run_fingerprint,
-                              short)
+from ppsmm.provenance import (base_fingerprint, config_key, data_fingerprint, key_id, require_same_key,
+                              run_fingerprint, short)
 from ppsmm.specs import SpecError
 
 if TYPE_CHECKING:
@@ -28,10 +28,10 @@ UNKEYED_TRAIN = ("checkpoint_every", "log_every")
 
 def train_key(method_name: str, ctx: "RunContext") -> dict[str, Any]:
     """Everything the trained weights depend on."""
-    train = {k: v for k, v in dataclasses.asdict(ctx.train).items() if k not in UNKEYED_TRAIN}
+    train = {k: v for k, v in config_key(ctx.train).items() if k not in UNKEYED_TRAIN}
     return {"method": method_name, "task": ctx.task, "data": data_fingerprint(ctx.data), "train": train,
             "proxy": ctx.proxy.to_dict(), "extra_keys": list(ctx.extra_keys), "base": base_fingerprint(ctx.base),
-            "augment": dataclasses.asdict(ctx.augment), "distill": dataclasses.asdict(ctx.distill)}
+            "augment": config_key(ctx.augment), "distill": config_key(ctx.distill)}
 
 
 def _legacy_key(old: Mapping[str, Any]) -> dict[str, Any]:

@@ -31,7 +31,7 @@ from ppsmm.checkpoint import (CheckpointError, atomic_write_bytes, load_state, l
                               save_tensors, tensor_metadata, write_json)
 from ppsmm import distributed
 from ppsmm.precision import autocast, module_device
-from ppsmm.provenance import file_sha256
+from ppsmm.provenance import KEYED_WHEN_SET, file_sha256
 
 LossFn = Callable[[int, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
 
@@ -150,11 +150,15 @@ class DistillConfig:
             (`batch // states` observations per step, so a step sees about `batch` states either way); False: one
             random state per sampled observation.
         drop_noise_state: leave out the first visited state, `k = 1` (pure noise), as the authors do.
+        closed_loop_episodes: episodes of the base's own closed loop on the task whose chunk-start observations
+            join the demo frames as stage-1 observations (`ppsmm.methods.pps.closed_loop`), so the reference also
+            matches the base where the base itself goes; 0: the demo frames only.
     """
 
     rollouts: int = 1
     all_states: bool = False
     drop_noise_state: bool = False
+    closed_loop_episodes: int = field(default=0, metadata={KEYED_WHEN_SET: True})
 
     def __post_init__(self) -> None:
         for name in ("all_states", "drop_noise_state"):
@@ -162,6 +166,9 @@ class DistillConfig:
                 raise ValueError(f"distill.{name}: expected true/false, got {getattr(self, name)!r}")
         if isinstance(self.rollouts, bool) or not isinstance(self.rollouts, int) or not 1 <= self.rollouts <= 64:
             raise ValueError(f"distill.rollouts: expected an integer from 1 to 64, got {self.rollouts!r}")
+        episodes = self.closed_loop_episodes
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or not 0 <= episodes <= 10_000:
+            raise ValueError(f"distill.closed_loop_episodes: expected an integer from 0 to 10000, got {episodes!r}")
 
 
 def step_generator(seed: int, step: int) -> torch.Generator:

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from ppsmm.methods.shared import DEFAULT_PROXY
+from ppsmm.provenance import config_key
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.registry import METHODS, RegistryError
 from ppsmm.specs import SpecError
@@ -153,7 +154,7 @@ def stage_key(**parts: Any) -> str:
 
 def _plain(value: Any) -> Any:
     if dataclasses.is_dataclass(value):
-        return dataclasses.asdict(value)
+        return config_key(value)
     if isinstance(value, (set, frozenset)):
         return sorted(value)
     return str(value)

@@ -12,6 +12,8 @@ import torch
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.common import Method, RunContext, VelocityFn
+from ppsmm.data import DemoData
+from ppsmm.methods.pps.closed_loop import base_observations, with_observations
 from ppsmm.methods.pps.policy import Steered
 from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
 from ppsmm.methods.shared import (ProxyAlone, build_proxy, copy_proxy, flow_matching_loss, flow_policy_parameters,
@@ -41,17 +43,26 @@ class _PPSFamily(Method):
     # reference with the task proxy after s steps of stage 2.
     loads_snapshots = True
 
-    def _trajectories(self, ctx: RunContext) -> dict:
-        return base_trajectories(ctx.base, ctx.data, ctx.run_dir / "base_trajectories.safetensors", ctx.train.seed,
+    def _distill_data(self, ctx: RunContext) -> DemoData:
+        """Stage 1's observations: the demo frames, plus the base's own closed-loop frames when asked for."""
+        if not ctx.distill.closed_loop_episodes:
+            return ctx.data
+        extra = base_observations(ctx.base, ctx.task, ctx.data.instruction, list(ctx.data.obs),
+                                  ctx.distill.closed_loop_episodes, ctx.run_dir / "closed_loop_observations.safetensors")
+        return with_observations(ctx.data, extra)
+
+    def _trajectories(self, ctx: RunContext, data: DemoData) -> dict:
+        return base_trajectories(ctx.base, data, ctx.run_dir / "base_trajectories.safetensors", ctx.train.seed,
                                  rollouts=ctx.distill.rollouts)
 
     def _build_reference(self, ctx: RunContext) -> FlowPolicy:
         return build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "reference_proxy")
 
     def _reference(self, ctx: RunContext) -> FlowPolicy:
-        traj = self._trajectories(ctx)
+        data = self._distill_data(ctx)
+        traj = self._trajectories(ctx, data)
         return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx),
-                                  lambda p: distillation_loss(p, ctx.data, traj, ctx.train.batch_size, ctx.augment,
+                                  lambda p: distillation_loss(p, data, traj, ctx.train.batch_size, ctx.augment,
                                                               ctx.distill))
 
     def _task_init(self, ctx: RunContext, reference: FlowPolicy) -> FlowPolicy:
@@ -124,9 +135,10 @@ class PPSNoVel(_PPSFamily):
     reference_stage = "reference_no_vel"
 
     def _reference(self, ctx: RunContext) -> FlowPolicy:
-        traj = self._trajectories(ctx)
+        data = self._distill_data(ctx)
+        traj = self._trajectories(ctx, data)
         return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx),
-                                  lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
+                                  lambda p: flow_matching_loss(p, data, ctx.train.batch_size, ctx.normalizer,
                                                                targets=traj["actions"], augmentation=ctx.augment))
 
 
