@@ -21,6 +21,15 @@ def _problem():
 CFG = TrainConfig(steps=30, batch_size=32, lr=1e-2, warmup=5, checkpoint_every=10, log_every=5, bf16=False)
 
 
+def _killed_at(loss_fn, at: int):
+    """`loss_fn` that raises KeyboardInterrupt at step `at`, as if the run were killed there."""
+    def dying(step, g):
+        if step == at:
+            raise KeyboardInterrupt
+        return loss_fn(step, g)
+    return dying
+
+
 def test_loss_decreases_and_progress_is_written(tmp_path):
     model, loss_fn = _problem()
     first = loss_fn(0, torch.Generator().manual_seed(5))[0].item()
@@ -35,10 +44,7 @@ def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
 
     model2, loss_fn2 = _problem()
 
-    def dying(step, g):
-        if step == 17:
-            raise KeyboardInterrupt  # as if killed between checkpoints 10 and 20
-        return loss_fn2(step, g)
+    dying = _killed_at(loss_fn2, 17)  # as if killed between checkpoints 10 and 20
 
     with pytest.raises(KeyboardInterrupt):
         train(model2, dying, CFG, tmp_path / "resumed")
@@ -243,10 +249,7 @@ def test_an_interrupted_run_writes_the_same_snapshots(tmp_path):
     train(model, loss_fn, SNAP, tmp_path / "straight")
     model2, loss_fn2 = _problem()
 
-    def dying(step, g):
-        if step == 17:
-            raise KeyboardInterrupt  # after snapshot 12 (checkpointed with it), before snapshot 20
-        return loss_fn2(step, g)
+    dying = _killed_at(loss_fn2, 17)  # after snapshot 12 (checkpointed with it), before snapshot 20
 
     out = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
