@@ -83,14 +83,8 @@ def test_bad_train_config_values_are_clear_errors():
 
 def _checkpoint_at(out, fail_at):
     model, loss_fn = _problem()
-
-    def dying(step, g):
-        if step == fail_at:
-            raise KeyboardInterrupt
-        return loss_fn(step, g)
-
     with pytest.raises(KeyboardInterrupt):
-        train(model, dying, CFG, out)
+        train(model, _killed_at(loss_fn, fail_at), CFG, out)
 
 
 def test_checkpoint_files_of_different_steps_are_detected_on_resume(tmp_path):
