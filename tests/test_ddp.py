@@ -188,3 +188,31 @@ def test_the_methods_losses_take_their_rank_slice_of_the_global_batch(monkeypatc
     loss(0, torch.Generator().manual_seed(3))
     half = GLOBAL_BATCH // 2
     assert torch.equal(seen.pop(), whole[rank * half:(rank + 1) * half])
+
+
+
+@pytest.mark.parametrize("rank", [0, 1])
+def test_the_residual_loss_takes_its_rank_slice_too(monkeypatch, rank):
+    from ppsmm.data import DemoData
+    from ppsmm.methods.residual.policy import ResidualPolicy, residual_loss
+    from ppsmm.models.flow_policy import ActionNormalizer
+
+    n = 40
+    g = torch.Generator().manual_seed(0)
+    data = DemoData({"state/ee": torch.randn(n, 7, generator=g).numpy()}, torch.randn(n, 4, generator=g).numpy(),
+                    (torch.arange(n) // 20).numpy(), (torch.arange(n) % 20).numpy(),
+                    {"task": "t", "fps": 15, "sensor_specs": {k: v.to_dict() for k, v in SPECS.items()},
+                     "episodes": [{"success": True, "instruction": "x"}] * 2})
+    policy, seen = ResidualPolicy(_proxy()), []
+    original = policy.condition
+    monkeypatch.setattr(policy, "condition", lambda obs, chunk: (seen.append((obs["state/ee"], chunk)),
+                                                                 original(obs, chunk))[1])
+    loss = residual_loss(policy, data, torch.randn(n, 15, 4, generator=g), GLOBAL_BATCH,
+                         ActionNormalizer(torch.zeros(4), torch.ones(4)))
+    loss(0, torch.Generator().manual_seed(3))
+    whole = seen.pop()
+    monkeypatch.setattr(distributed, "current", lambda: distributed.World(rank, 2, torch.device("cpu")))
+    loss(0, torch.Generator().manual_seed(3))
+    half, part = GLOBAL_BATCH // 2, seen.pop()
+    rows = slice(rank * half, (rank + 1) * half)
+    assert torch.equal(part[0], whole[0][rows]) and torch.equal(part[1], whole[1][rows])

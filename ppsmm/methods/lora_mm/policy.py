@@ -15,6 +15,7 @@ from torch import nn
 from ppsmm import flow
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.data import DemoData
+from ppsmm.distributed import shard
 from ppsmm.fusion import ObservationEncoder, to_tensors
 from ppsmm.methods.lora_mm.lora import add_lora, adapter_count, is_adapter
 from ppsmm.methods.shared import action_batch, masked_mse, observation_batch, random_frames
@@ -106,6 +107,8 @@ def lora_mm_loss(policy: LoRAMMPolicy, data: DemoData, batch: int, normalizer: A
         a, valid = action_batch(data, idx, horizon, normalizer)
         eps = torch.randn(a.shape, generator=g)
         k = flow.sample_time(len(idx), g)
+        # Under torchrun each rank keeps its slice of the global batch (`ppsmm.distributed`; alone: all of it).
+        idx, a, valid, eps, k = shard(idx), shard(a), shard(valid), shard(eps), shard(k)
         obs = augment(observation_batch(data, idx, policy.obs_keys), augmentation, g)
         cond = policy.condition(obs, [instruction] * len(idx))
         pred = policy.velocity(flow.noise_actions(a, eps, k), k, cond)

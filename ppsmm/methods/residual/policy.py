@@ -24,6 +24,7 @@ from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm import flow
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.data import DemoData
+from ppsmm.distributed import shard
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.shared import action_batch, masked_mse, observation_batch, random_frames
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
@@ -86,6 +87,8 @@ def residual_loss(policy: ResidualPolicy, data: DemoData, base_chunks: torch.Ten
         a_demo, valid = action_batch(data, idx, horizon, normalizer)
         a_base = base_chunks[torch.from_numpy(idx)].float()
         k = flow.sample_time(len(idx), g)
+        # Under torchrun each rank keeps its slice of the global batch (`ppsmm.distributed`; alone: all of it).
+        idx, a_demo, valid, a_base, k = shard(idx), shard(a_demo), shard(valid), shard(a_base), shard(k)
         cond = policy.condition(augment(observation_batch(data, idx, policy.obs_keys), augmentation, g), a_base)
         # flow.noise_actions / velocity_target with the base chunk in the place of eps: the bridge path above.
         pred = policy.velocity(flow.noise_actions(a_demo, a_base, k), k, cond)
