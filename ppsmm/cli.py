@@ -44,7 +44,6 @@ def _quiet_dependencies() -> None:
 def _set_threads() -> None:
     # 2-core machines stall ~16 ms in OpenBLAS with its default threading (DESIGN.md section 2).
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 class _DefaultsFormatter(argparse.HelpFormatter):

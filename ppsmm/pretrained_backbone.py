@@ -14,12 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 from pathlib import Path
 
 import torch
 
 from ppsmm.checkpoint import read_json, write_json
+from ppsmm.versioning import git_commit
 
 ENCODER_PREFIX = "obs_encoder.encoders."
 BACKBONE_PART = ".backbone."
@@ -37,14 +37,6 @@ def backbone_tensors(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         raise ValueError(f"expected rgb/CAMERA encoder backbones ({ENCODER_PREFIX}rgb/...{BACKBONE_PART}...), "
                          "found none")
     return out
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def _portable(command: str) -> str:
@@ -87,7 +79,7 @@ def export(run: Path, out_dir: Path, name: str) -> dict:
     config = read_json(model / "config.json")
     policy = config.get("policy", config)
     summary = {
-        "name": name, "cameras": cameras, "source": "ppsmm pretrain-base (suite demos)", "commit": _commit(),
+        "name": name, "cameras": cameras, "source": "ppsmm pretrain-base (suite demos)", "commit": git_commit(),
         "parameters_per_camera": sum(t.numel() for k, t in tensors.items() if k.startswith(cameras[0] + ".")),
         "tasks": list(info["tasks"]), "episodes_per_task": info["episodes_per_task"], "frames": info["frames"],
         "steps": info["steps"], "batch_size": info["batch_size"], "final_loss": info["final_loss"],

@@ -8,7 +8,6 @@ come from scipy.
 from __future__ import annotations
 
 import argparse
-import os
 
 import numpy as np
 
@@ -84,7 +83,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=12, help="expert steps before the picture")
     parser.add_argument("--image-size", type=int, default=64)
     args = parser.parse_args(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")
     obs, instruction = collect(args.task, args.seed, args.steps, args.image_size)
     draw(obs, instruction, args.out)
     print(f"wrote {args.out}")

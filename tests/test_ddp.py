@@ -164,20 +164,25 @@ def test_torchrun_trains_a_method_through_the_cli_like_one_process(tiny_base, ph
         _assert_close(load_tensors(path), tmp_path / "two" / path.relative_to(tmp_path / "one"))
 
 
+def _state_demos(n: int, g: torch.Generator):
+    """Two in-memory episodes of `n // 2` frames: a random state and action per frame."""
+    from ppsmm.data import DemoData
+
+    return DemoData({"state/ee": torch.randn(n, 7, generator=g).numpy()}, torch.randn(n, 4, generator=g).numpy(),
+                    (torch.arange(n) // (n // 2)).numpy(), (torch.arange(n) % (n // 2)).numpy(),
+                    {"task": "t", "fps": 15, "sensor_specs": {k: v.to_dict() for k, v in SPECS.items()},
+                     "episodes": [{"success": True, "instruction": "x"}] * 2})
+
+
 @pytest.mark.parametrize("rank", [0, 1])
 def test_the_methods_losses_take_their_rank_slice_of_the_global_batch(monkeypatch, rank):
     """PPS's stage-2 loss (and every method built on it) draws the whole global batch, then keeps this rank's rows:
     the two ranks' rows together are one process's batch."""
-    from ppsmm.data import DemoData
     from ppsmm.methods.shared import flow_matching_loss
     from ppsmm.models.flow_policy import ActionNormalizer
 
-    n = 40
-    g = torch.Generator().manual_seed(0)
-    data = DemoData({"state/ee": torch.randn(n, 7, generator=g).numpy()}, torch.randn(n, 4, generator=g).numpy(),
-                    (torch.arange(n) // 20).numpy(), (torch.arange(n) % 20).numpy(),
-                    {"task": "t", "fps": 15, "sensor_specs": {k: v.to_dict() for k, v in SPECS.items()},
-                     "episodes": [{"success": True, "instruction": "x"}] * 2})
+    n, g = 40, torch.Generator().manual_seed(0)
+    data = _state_demos(n, g)
     policy, seen = _proxy(), []
     original = policy.condition
     monkeypatch.setattr(policy, "condition", lambda obs, *a: (seen.append(obs["state/ee"]), original(obs, *a))[1])
@@ -190,19 +195,13 @@ def test_the_methods_losses_take_their_rank_slice_of_the_global_batch(monkeypatc
     assert torch.equal(seen.pop(), whole[rank * half:(rank + 1) * half])
 
 
-
 @pytest.mark.parametrize("rank", [0, 1])
 def test_the_residual_loss_takes_its_rank_slice_too(monkeypatch, rank):
-    from ppsmm.data import DemoData
     from ppsmm.methods.residual.policy import ResidualPolicy, residual_loss
     from ppsmm.models.flow_policy import ActionNormalizer
 
-    n = 40
-    g = torch.Generator().manual_seed(0)
-    data = DemoData({"state/ee": torch.randn(n, 7, generator=g).numpy()}, torch.randn(n, 4, generator=g).numpy(),
-                    (torch.arange(n) // 20).numpy(), (torch.arange(n) % 20).numpy(),
-                    {"task": "t", "fps": 15, "sensor_specs": {k: v.to_dict() for k, v in SPECS.items()},
-                     "episodes": [{"success": True, "instruction": "x"}] * 2})
+    n, g = 40, torch.Generator().manual_seed(0)
+    data = _state_demos(n, g)
     policy, seen = ResidualPolicy(_proxy()), []
     original = policy.condition
     monkeypatch.setattr(policy, "condition", lambda obs, chunk: (seen.append((obs["state/ee"], chunk)),
