@@ -14,7 +14,7 @@ def bench_args(out, base, episodes="2"):
     return ["bench", "--tasks", "phone", "--out", str(out), "--base", str(base), "--methods", "base,pps",
             "--robustness", "base,pps,task-proxy", "--demos", "2", "--episodes", episodes, "--steps", "2",
             "--gammas", "0,0.4,1", "--set", "train.batch_size=8", "--set", "train.checkpoint_every=1",
-            "--set", "eval.max_steps=10", "--alignment-frames", "4", "--latency-chunks", "1",
+            "--set", "eval.max_steps=10", "--alignment-frames", "4", "--held-out-demos", "1", "--latency-chunks", "1",
             "--latency-batches", "1,2", "--num-envs", "2", "--budget-steps", "1,5"]  # 5: clipped to --steps
 
 
@@ -49,6 +49,8 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert set(phone["robustness"]) == {"base", "pps", "task-proxy"}
     assert set(phone["alignment"]) == {"ref-base", "task-ref", "task-base", "tuned-base"}
     assert all(-1 <= v <= 1 for v in phone["alignment"].values())
+    aligned = json.loads((out / "stages" / "alignment__phone.json").read_text())["result"]
+    assert aligned["held_out_seeds"][0] == 200_000 and len(aligned["frames"]) == 4  # frames no method trained on
     for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
 

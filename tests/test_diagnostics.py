@@ -43,3 +43,26 @@ def test_stage2_runs_on_tiny_settings_and_refuses_another_setup_in_the_same_fold
     assert any((phone_demos / "cache").glob("rgb-features-rgb-front-*.safetensors"))  # frozen: features cached
     with pytest.raises(ValueError, match="another setup"):
         stage2.main(args[:-1] + ["proxy.encoder_kwargs.rgb.freeze_backbone=false"])
+
+
+def test_alignment_on_held_out_frames_gives_every_pair_and_refuses_a_run_without_velocity_fields(
+        tmp_path, phone_demos, tiny_base):
+    import json
+
+    import pytest
+
+    from ppsmm.cli import main as cli
+    from ppsmm.diagnostics import alignment
+
+    for method in ("pps", "specialist"):
+        assert cli(["train", "--task", "phone", "--method", method, "--data", str(phone_demos), "--steps", "2",
+                    "--out", str(tmp_path / method), "--base", str(tiny_base)]) == 0
+    out = tmp_path / "alignment.json"
+    assert alignment.main(["--run", str(tmp_path / "pps"), "--held-out", str(phone_demos), "--frames", "3",
+                           "--base", str(tiny_base), "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert len(result["frames"]) == 3 and set(result["cosine"]) == {"ref-base", "task-ref", "task-base"}
+    for value in result["cosine"].values():
+        assert -1 <= value["mean"] <= 1 and len(value["per_step"]) == 10  # one cosine per denoising step
+    with pytest.raises(ValueError, match="no velocity fields"):
+        alignment.run_alignment(tmp_path / "specialist", phone_demos, alignment.make_base(str(tiny_base)))

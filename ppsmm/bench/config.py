@@ -24,6 +24,9 @@ GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 # The budget axis: these are evaluated again at earlier training steps (their runs keep snapshots there).
 BUDGET_METHODS = ("pps", "task-proxy", "specialist", "lora-mm", "residual")
 BUDGET_STEPS = (1000, 5000, 20000)
+# First seed of the held-out expert episodes of the alignment study: apart from the demos (0..), the evaluation
+# seeds (1000..) and the base's closed-loop stage-1 episodes (500,000..), so no method has trained on its frames.
+HELD_OUT_SEED = 200_000
 
 
 def diagnostic_owner(label: str) -> str | None:
@@ -75,7 +78,9 @@ class BenchConfig:
         gamma: steering strength of the main table; gammas: the PPS sweep.
         robustness: methods evaluated again with the task's perturbation applied mid-rollout.
         perturb_fraction: the perturbation step as a fraction of the mean demo length.
-        alignment_frames: demo frames whose steered denoising paths the velocity-alignment study follows.
+        alignment_frames: frames whose steered denoising paths the velocity-alignment study follows, drawn from
+            `held_out_demos` expert episodes of seeds `HELD_OUT_SEED...` that no method trains on.
+        held_out_demos: expert episodes collected for the alignment study only.
         steering_frames: observations shown in the steering figure.
         latency_chunks: timed chunks per policy and batch size (after 3 untimed ones).
         latency_batches: batch sizes of the latency measurement.
@@ -96,6 +101,7 @@ class BenchConfig:
     robustness: tuple[str, ...] = ROBUSTNESS_METHODS
     perturb_fraction: float = 0.4
     alignment_frames: int = 32
+    held_out_demos: int = 4
     steering_frames: int = 3
     latency_chunks: int = 10
     latency_batches: tuple[int, ...] = (1, 100)

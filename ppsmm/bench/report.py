@@ -317,7 +317,8 @@ def _robustness_section(summary: dict, figs: list[str]) -> list[str]:
 def _alignment_section(bench, summary: dict) -> list[str]:
     pairs = list(PAPER["cosine"])
     lines = ["## Velocity alignment", "", "Mean cosine similarity of chunk velocities at the states the steered "
-             f"sampler visits (gamma {bench.cfg.gamma}, {bench.cfg.alignment_frames} demo frames, 10 steps); tuned = "
+             f"sampler visits (gamma {bench.cfg.gamma}, {bench.cfg.alignment_frames} frames of "
+             f"{bench.cfg.held_out_demos} held-out expert episodes no method trained on, 10 steps); tuned = "
              "the base LoRA-fine-tuned on the demos without the new modality (the `lora` method, same budget).", "",
              "| task | " + " | ".join(pairs) + " |", "|---|" + "---|" * len(pairs),
              "| paper | " + " | ".join(f"{PAPER['cosine'][p]:.3f}" for p in pairs) + " |"]

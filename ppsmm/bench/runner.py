@@ -16,8 +16,8 @@ import torch
 from filelock import FileLock
 
 from ppsmm.bases import make_base
-from ppsmm.bench.config import (BenchConfig, budget_label, diagnostic_owner, needs_training, run_owner,
-                                stage_key, velocity_field_owner)
+from ppsmm.bench.config import (HELD_OUT_SEED, BenchConfig, budget_label, diagnostic_owner, needs_training,
+                                run_owner, stage_key, velocity_field_owner)
 from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.measure import alignment, frame_sample, steered_path, time_policies
 from ppsmm.checkpoint import read_json, write_json
@@ -81,6 +81,26 @@ class Bench:
         meta = data.meta
         return (meta.get("task") == task and data.num_episodes == self.cfg.demos and meta.get("only_success", True)
                 and not meta.get("task_overrides") and (meta.get("attempted_seeds") or [None])[0] == 0)
+
+    def held_out(self, task: str) -> DemoData:
+        """`cfg.held_out_demos` successful expert episodes from seed `HELD_OUT_SEED` (frames no method trains on,
+        for the alignment study), collected once into `data/<task>-held-out`; a lock keeps two stages of a
+        parallel executor from collecting them at once."""
+        from ppsmm.collection import collect
+
+        path = self.out / "data" / f"{task}-held-out"
+        with FileLock(str(path) + ".lock"):
+            try:
+                data = load_dataset(path)
+                fits = (data.meta.get("task") == task and data.num_episodes == self.cfg.held_out_demos
+                        and (data.meta.get("attempted_seeds") or [None])[0] == HELD_OUT_SEED)
+            except (FileNotFoundError, ValueError, KeyError, OSError):
+                fits = False
+            if not fits:
+                collect(task, self.cfg.held_out_demos, path, seed=HELD_OUT_SEED, overwrite=path.exists(),
+                        command=self.command)
+                data = load_dataset(path)
+        return data
 
     def dataset(self, task: str) -> DemoData:
         if task not in self._data:
@@ -198,13 +218,14 @@ class Bench:
         from ppsmm.plots.steering import steering_figure
 
         parts = {"pps": self.train_key(task, "pps"), "gamma": self.cfg.gamma, "frames": self.cfg.alignment_frames,
-                 "shown": self.cfg.steering_frames, "version": 2}
+                 "shown": self.cfg.steering_frames, "held_out": [HELD_OUT_SEED, self.cfg.held_out_demos],
+                 "version": 3}
         if tuned:
             parts["tuned"] = self.train_key(task, velocity_field_owner("tuned"))
         figure = self.out / "figures" / f"steering-{task}.png"
 
         def work() -> dict:
-            data = self.dataset(task)
+            data = self.held_out(task)  # frames of episodes no method trained on
             idx = frame_sample(data, self.cfg.alignment_frames)
             obs = data.observation(idx)
             owners = ["pps", velocity_field_owner("tuned")] if tuned else ["pps"]
@@ -215,7 +236,8 @@ class Bench:
                                                                         data.instruction, obs))
             with torch.no_grad():
                 path = steered_path(self.base, data.instruction, fields, obs, self.cfg.gamma)
-            result = {"frames": idx.tolist(), "gamma": self.cfg.gamma, "cosine": alignment(path)}
+            result = {"frames": idx.tolist(), "held_out_seeds": data.meta.get("attempted_seeds"),
+                      "gamma": self.cfg.gamma, "cosine": alignment(path)}
             if not tuned:
                 shown = np.arange(min(self.cfg.steering_frames, len(idx)))
                 steering_figure(path, shown, self.base, f"{task}: steered denoising (gamma {self.cfg.gamma})", figure)

@@ -69,7 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--gammas", default=",".join(f"{g:g}" for g in GAMMAS), help="PPS sweep")
     parser.add_argument("--num-envs", type=int, default=4, help="environments stepped in lockstep per evaluation")
     parser.add_argument("--alignment-frames", type=int, default=32,
-                        help="held-out frames of the velocity-alignment measurement")
+                        help="frames of the velocity-alignment measurement, drawn from the held-out episodes")
+    parser.add_argument("--held-out-demos", type=int, default=BenchConfig.held_out_demos,
+                        help="expert episodes (seeds 200000..) collected for the alignment study only")
     parser.add_argument("--latency-chunks", type=int, default=10, help="timed chunks per latency measurement")
     parser.add_argument("--latency-batches", default="1,100", help="batch sizes of the chunk-latency measurement")
     parser.add_argument("--only", default="", help="comma-separated stage names or groups to run, e.g. 'eval/' (every "
@@ -99,7 +101,8 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     for m in set(methods) | set(robust) | set(budget_methods):
         run_owner(m)  # a registered method or a method's diagnostic; an unknown name raises with close matches
     for what, value in (("--demos", args.demos), ("--episodes", args.episodes), ("--steps", args.steps),
-                        ("--num-envs", args.num_envs)):
+                        ("--num-envs", args.num_envs), ("--held-out-demos", args.held_out_demos),
+                        ("--alignment-frames", args.alignment_frames)):
         if value < 1:
             raise CommandError(f"{what} must be >= 1, got {value}")
     try:
@@ -109,6 +112,7 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     cfg = BenchConfig(tasks=tasks, methods=methods, robustness=robust, demos=args.demos, episodes=args.episodes,
                       seed_start=args.seed_start, gamma=check_strength(args.gamma), gammas=gammas,
                       num_envs=args.num_envs, alignment_frames=args.alignment_frames,
+                      held_out_demos=args.held_out_demos,
                       latency_chunks=args.latency_chunks, latency_batches=_batches(args.latency_batches),
                       budget_steps=_steps(args.budget_steps), budget_methods=budget_methods)
     sets = overrides.parse_sets(args.sets)
