@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 import warnings
 from dataclasses import dataclass
-from typing import Sequence, TypeVar
+from typing import Callable, Sequence, TypeVar
 
 import numpy as np
 import torch
@@ -24,6 +24,7 @@ import torch
 from ppsmm.precision import resolve_device
 
 T = TypeVar("T", torch.Tensor, np.ndarray)
+R = TypeVar("R")
 TORCHRUN_VARIABLES = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
 _shard_calls = 0  # how often `shard` split a batch since the last `reset_shard_count` (see `check_sharded`)
 
@@ -75,6 +76,12 @@ def current() -> World | None:
     backend = dist.get_backend()
     device = torch.device("cuda", torch.cuda.current_device()) if backend == "nccl" else torch.device("cpu")
     return World(dist.get_rank(), dist.get_world_size(), device)
+
+
+def world_size() -> int:
+    """The number of ranks training together (1 alone)."""
+    world = current()
+    return 1 if world is None else world.size
 
 
 def shutdown() -> None:
@@ -137,6 +144,20 @@ def average_gradients(params: Sequence[torch.nn.Parameter], loss: torch.Tensor) 
     return float(bucket[-1])
 
 
+def mean_over_ranks(values: torch.Tensor) -> torch.Tensor:
+    """The ranks' mean of `values` (float32, on this rank's communication device: cuda under nccl), returned on
+    the device of `values`; `values` itself when training alone. E.g. DSRL's losses, so every rank sees the same
+    divergence test and rank 0 logs the global batch's loss."""
+    import torch.distributed as dist
+
+    world = current()
+    if world is None:
+        return values
+    bucket = values.detach().float().to(world.device).clone()
+    dist.all_reduce(bucket)
+    return (bucket / world.size).to(values.device)
+
+
 def broadcast_parameters(module: torch.nn.Module) -> None:
     """Rank 0's parameters and buffers on every rank (as DistributedDataParallel does at construction)."""
     import torch.distributed as dist
@@ -151,3 +172,15 @@ def barrier() -> None:
 
     if current() is not None:
         dist.barrier()
+
+
+def writer_first(compute_or_load: Callable[[], R]) -> R:
+    """Run a function that computes a cached file if it is missing and reads it otherwise (the base's
+    trajectories, chunks or rollouts of a run): rank 0 first, then, once its file exists, the other ranks, which
+    read it. So one rank writes it, and every rank gets the same content. Alone: just the call."""
+    world = current()
+    if world is None:
+        return compute_or_load()
+    result = compute_or_load() if world.is_writer else None
+    barrier()
+    return result if world.is_writer else compute_or_load()

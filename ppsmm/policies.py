@@ -16,12 +16,24 @@ Obs = Mapping[str, np.ndarray]
 
 
 class ChunkPolicy(abc.ABC):
-    """`act(obs {key: (B, ...)}, noise (B, H, A)) -> (B, H, A)` physical actions (float32 numpy)."""
+    """`act(obs {key: (B, ...)}, noise (B, H, A)) -> (B, H, A)` physical actions (float32 numpy, on the CPU
+    wherever the networks run)."""
 
     action_spec: ActionSpec
 
     @abc.abstractmethod
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray: ...
+
+
+def base_device(base: BasePolicy) -> torch.device:
+    """Where a base's network runs (`LocalBase.device`); cpu for a base that does not say (a served base)."""
+    device = getattr(base, "device", None)
+    return torch.device("cpu") if device is None else torch.device(device)
+
+
+def policy_device(base: BasePolicy, device: torch.device | str | None) -> torch.device:
+    """The device a method's trained networks run on at inference: `device` if given, else the base's."""
+    return base_device(base) if device is None else torch.device(device)
 
 
 class BaseAlone(ChunkPolicy):
@@ -33,4 +45,4 @@ class BaseAlone(ChunkPolicy):
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
         x = self.base.sample(obs, [self.instruction] * noise.shape[0], noise)
-        return self.base.to_physical(x).numpy()
+        return self.base.to_physical(x.cpu()).numpy()

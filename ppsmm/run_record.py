@@ -3,6 +3,9 @@
 The key holds everything the trained weights depend on (method, task, data fingerprint, training and proxy
 configs, the base's fingerprint); the record adds what is needed to load the run again (its plugins) and the
 run's own fingerprint (its key and saved models), which evaluations carry in their keys.
+
+Under torchrun (`ppsmm.distributed`) every rank calls these functions; rank 0 alone writes `run.json` and removes
+run directories, the other ranks wait for it at a barrier and read what it wrote.
 """
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
+from ppsmm import distributed
 from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.plugins import load_plugins, loaded_plugins
 from ppsmm.provenance import (base_fingerprint, config_key, data_fingerprint, key_id, require_same_key,
@@ -61,29 +65,46 @@ def discard_run(run_dir: Path) -> None:
         shutil.rmtree(run_dir)
 
 
+def _is_writer() -> bool:
+    world = distributed.current()
+    return world is None or world.is_writer
+
+
 def remove_if_untrained(run_dir: Path) -> None:
     """After a failed start: a run dir holding only run.json (and empty folders) is removed, so a bad
-    configuration that fails when the first model is built leaves no run behind; any trained work is kept."""
+    configuration that fails when the first model is built leaves no run behind; any trained work is kept.
+    Rank 0 only (no barrier: a rank that failed cannot count on the others reaching one)."""
+    if not _is_writer():
+        return
     files = [p for p in Path(run_dir).rglob("*") if p.is_file()]
     if [p.name for p in files] == [RUN_JSON]:
         shutil.rmtree(run_dir)
 
 
 def start_run(ctx: "RunContext", key: Mapping[str, Any], record: Mapping[str, Any]) -> None:
-    """Write run.json with status `training` (the run knows its method, task, key and plugins)."""
-    ctx.run_dir.mkdir(parents=True, exist_ok=True)
-    write_json(ctx.run_dir / RUN_JSON, {**record, "method": key["method"], "task": ctx.task,
-                                        "train": dataclasses.asdict(ctx.train), "proxy": ctx.proxy.to_dict(),
-                                        "key": dict(key), "key_id": key_id(key), "plugins": loaded_plugins(),
-                                        "status": "training"})
+    """Write run.json with status `training` (the run knows its method, task, key and plugins). Under torchrun
+    rank 0 writes it once every rank has checked the run dir (`check_run_dir`), and every rank returns once it
+    exists."""
+    distributed.barrier()  # no rank still reads the run.json of an earlier start while rank 0 replaces it
+    if _is_writer():
+        ctx.run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(ctx.run_dir / RUN_JSON, {**record, "method": key["method"], "task": ctx.task,
+                                            "train": dataclasses.asdict(ctx.train), "proxy": ctx.proxy.to_dict(),
+                                            "key": dict(key), "key_id": key_id(key), "plugins": loaded_plugins(),
+                                            "status": "training"})
+    distributed.barrier()
 
 
 def finish_run(run_dir: Path, train_seconds: float) -> dict[str, Any]:
-    """Mark the run done and record its fingerprint; returns the record."""
-    info = read_json(Path(run_dir) / RUN_JSON)
-    info.update(status="done", train_seconds=train_seconds, fingerprint=run_fingerprint(run_dir, info["key"]))
-    write_json(Path(run_dir) / RUN_JSON, info)
-    return info
+    """Mark the run done and record its fingerprint; returns the record (under torchrun: rank 0 writes it, every
+    rank returns what rank 0 wrote)."""
+    distributed.barrier()  # every rank's training has finished
+    if _is_writer():
+        info = read_json(Path(run_dir) / RUN_JSON)
+        info.update(status="done", train_seconds=train_seconds, fingerprint=run_fingerprint(run_dir, info["key"]))
+        write_json(Path(run_dir) / RUN_JSON, info)
+    distributed.barrier()
+    return read_json(Path(run_dir) / RUN_JSON)
 
 
 def check_loadable(run_dir: Path, info: dict[str, Any], base: Any, task: str | None,

@@ -25,6 +25,8 @@ def steered_velocity(v_base: torch.Tensor, v_task: torch.Tensor, v_ref: torch.Te
     if not v_base.shape == v_task.shape == v_ref.shape:
         raise ValueError(f"velocity shapes differ: base {tuple(v_base.shape)}, task {tuple(v_task.shape)}, "
                          f"ref {tuple(v_ref.shape)}")
+    if not v_base.device == v_task.device == v_ref.device:  # a proxy left on another device than the sampler's
+        raise ValueError(f"velocity devices differ: base {v_base.device}, task {v_task.device}, ref {v_ref.device}")
     return v_base + gamma * (v_task - v_ref)
 
 

@@ -13,6 +13,7 @@ seeded by (seed, step), so a resumed run draws the same batches an uninterrupted
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -30,6 +31,7 @@ from tqdm import tqdm
 from ppsmm.checkpoint import (CheckpointError, atomic_write_bytes, load_state, load_tensors, read_json,
                               save_tensors, tensor_metadata, write_json)
 from ppsmm import distributed
+from ppsmm.flops import StepFlops
 from ppsmm.precision import autocast, module_device
 from ppsmm.provenance import KEYED_WHEN_SET, file_sha256
 
@@ -51,6 +53,9 @@ class TrainConfig:
         hence `lr = 3e-4` for every other stage.
     snapshot_steps: steps after which `train` keeps a snapshot of the weights (`snapshots/`, see the module
         docstring); steps beyond `steps` are ignored. Part of a run's key: a resumed run must not miss one.
+    count_flops: count the FLOPs of the first step `train` runs (`ppsmm.flops`) into its progress and the stage's
+        config (`flops_per_step`). Off by default: under the counting mode some kernels take another path, so
+        a counted step is not bit-identical to an uncounted one; the bench counts in throwaway one-step runs.
     """
 
     steps: int = 2000
@@ -65,6 +70,7 @@ class TrainConfig:
     bf16: bool = True
     stage_lr: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_STAGE_LR))
     snapshot_steps: tuple[int, ...] = ()
+    count_flops: bool = field(default=False, metadata={KEYED_WHEN_SET: True})
 
     def __post_init__(self) -> None:
         for name, lo in _INT_FIELDS.items():
@@ -74,8 +80,9 @@ class TrainConfig:
                 raise ValueError(f"train.{name}: expected an integer >= {lo}{top}, got {value!r}")
         for name, positive in _FLOAT_FIELDS.items():
             _check_number(f"train.{name}", getattr(self, name), positive)
-        if not isinstance(self.bf16, bool):
-            raise ValueError(f"train.bf16: expected true/false, got {self.bf16!r}")
+        for name in ("bf16", "count_flops"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"train.{name}: expected true/false, got {getattr(self, name)!r}")
         if not isinstance(self.stage_lr, Mapping):
             raise ValueError(f"train.stage_lr: expected a mapping of stage name -> learning rate, got "
                              f"{self.stage_lr!r}")
@@ -193,7 +200,9 @@ def _optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Paramet
 def _restore_optimizer(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], tensors: dict) -> None:
     for key, value in tensors.items():
         i, name = key.split(".", 1)
-        opt.state[params[int(i)]][name] = value
+        # Moments live beside their parameter (a resumed GPU run); AdamW keeps its `step` count on the CPU.
+        param = params[int(i)]
+        opt.state[param][name] = value if name == "step" else value.to(param.device)
 
 
 def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Path, desc: str = "train") -> dict:
@@ -227,15 +236,21 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
                dynamic_ncols=True, leave=False, disable=not writer)
     start, running = time.time() - progress["seconds"], []
     log = (out_dir / "losses.jsonl").open("a") if writer else None
-    device = module_device(model)
+    device, counter = module_device(model), StepFlops()
     for step in bar:
         for group in opt.param_groups:
             group["lr"] = _lr_at(step, cfg)
         distributed.reset_shard_count()
-        with autocast(device, cfg.bf16):
-            loss, info = loss_fn(step, step_generator(cfg.seed, step))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+        # With `cfg.count_flops`, the first step this process runs is counted (`ppsmm.flops`).
+        counting = (counter.counting() if cfg.count_flops and "flops_per_step" not in progress
+                    else contextlib.nullcontext())
+        with counting:
+            with autocast(device, cfg.bf16):
+                loss, info = loss_fn(step, step_generator(cfg.seed, step))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+        if "flops_per_step" not in progress and counter.total is not None:  # all ranks' shards: the global batch
+            progress["flops_per_step"] = counter.total * (1 if world is None else world.size)
         if world is None:
             running.append(loss.item())
         else:

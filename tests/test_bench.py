@@ -7,7 +7,7 @@ import pytest
 from ppsmm.cli import main
 
 SECTIONS = ("## Main comparison", "## Steering strength", "## Ablations", "## Training budget", "## Robustness",
-            "## Velocity alignment", "## Cost", "## Reproduce")
+            "## Upper bound and first-chunk picks", "## Velocity alignment", "## Cost", "## Reproduce")
 
 
 def bench_args(out, base, episodes="2"):
@@ -51,6 +51,14 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert all(-1 <= v <= 1 for v in phone["alignment"].values())
     aligned = json.loads((out / "stages" / "alignment__phone.json").read_text())["result"]
     assert aligned["held_out_seeds"][0] == 200_000 and len(aligned["frames"]) == 4  # frames no method trained on
+    assert {row: r["episodes"] for row, r in phone["upper_bound"].items()} == {"pps-privileged": 2,
+                                                                            "pps-privileged-ref-base": 2}
+    picks = phone["first_chunk"]["rows"]
+    assert set(picks) == {"base", "task-proxy", "pps@0", "pps@0.4", "pps@1", "privileged",
+                          "pps-privileged-ref-base@0.4", "pps-privileged@0.4"}
+    assert picks["privileged"]["right_share"] == 1.0  # the oracle's first chunk is the expert's own
+    assert picks["pps@0"]["picks"] == picks["base"]["picks"]  # gamma 0 is the base
+    assert "## Upper bound and first-chunk picks" in report and "| phone | pps-privileged@0.4 | " in report
     for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
 
@@ -61,7 +69,13 @@ def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(
     assert (summary["steps_per_stage"], summary["batch_size"], summary["budget_steps"]) == (2, 8, [1, 2])
     assert summary["stage_lr"] == {"task": 9e-4} and summary["lr"] == 3e-4
     phone = summary["tasks"]["phone"]
-    assert phone["stages"]["pps"] == {"reference": {"steps": 2, "lr": 3e-4}, "task": {"steps": 2, "lr": 9e-4}}
+    stages = phone["stages"]["pps"]
+    assert {s: (b["steps"], b["lr"]) for s, b in stages.items()} == {"reference": (2, 3e-4), "task": (2, 9e-4)}
+    # FLOPs come from the cost stage's one-step trainings (counting is off in real runs: it is not bit-neutral).
+    assert all(b["flops_per_step"] is None for b in stages.values())
+    assert set(phone["flops_per_step"]) == {"pps"} and set(phone["flops_per_step"]["pps"]) == {"reference", "task"}
+    assert all(n > 0 for n in phone["flops_per_step"]["pps"].values())
+    assert not (out / "scratch" / "cost-phone-pps").exists()
     assert set(phone["budget"]) == {"pps", "task-proxy"}  # the budget methods whose run this bench trains
     for label, points in phone["budget"].items():
         assert set(points) == {"1", "2"}
@@ -71,6 +85,7 @@ def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(
         assert early["checkpoint"] == 1 and early["episodes"] == 2 and points["1"]["success_rate"] == early["success_rate"]
     report = (out / "REPORT.md").read_text()
     assert "| phone | pps | reference | 2 | 0.0003 |" in report and "| phone | pps | task | 2 | 0.0009 |" in report
+    assert " GFLOP" in report.split("## Cost")[1]
     assert "*final* reference" in report and "| task | method | step 1 | step 2 |" in report
     assert "![phone budget](figures/budget-phone.png)" in report
 

@@ -48,6 +48,10 @@ def test_cached_features_equal_the_live_frozen_encoder(tmp_path):
         cached = policy.condition(with_features({"state/ee": raw["state/ee"]}, features, idx))
     torch.testing.assert_close(cached, live, atol=2e-3, rtol=2e-3)  # float16 storage of the maps
     assert len(list((tmp_path / CACHE_DIR).glob("*.safetensors"))) == 1
+    # A run that builds the cache trains on exactly what a later run reads back: same values, same memory layout
+    # (a channels-last map gave other kernels, so a fresh run and a resumed one differed in the last bits).
+    again = frozen_features(policy, data)["rgb/front"]
+    assert torch.equal(again, features["rgb/front"]) and features["rgb/front"].is_contiguous()
 
 
 def test_stale_caches_are_rebuilt_never_reused(tmp_path):

@@ -120,6 +120,12 @@ def test_every_eval_stage_waits_for_the_training_of_the_run_it_loads():
     for name in names[3:9]:
         assert needs[name] == ["data/phone", "train/phone/pps"], name
     assert needs["mystery/phone"] == names[:-1]  # unknown kind: everything planned before it
+    analysis = ["data/phone", "train/phone/pps", "train/phone/specialist", "upper-bound/phone/pps-privileged",
+                "first-chunk/phone", "cost/phone"]
+    needs = dependencies(analysis)
+    assert needs["upper-bound/phone/pps-privileged"] == ["data/phone", "train/phone/pps"]
+    assert needs["first-chunk/phone"] == ["data/phone", "train/phone/pps", "train/phone/specialist"]
+    assert needs["cost/phone"] == ["data/phone"]  # its one-step trainings are its own
     late = ["eval/phone/specialist-perturbed", "data/phone", "train/phone/specialist"]
     assert dependency_order(late, dependencies(late)) == ["data/phone", "train/phone/specialist",
                                                           "eval/phone/specialist-perturbed"]

@@ -1,4 +1,6 @@
 """The resumable training loop: a run interrupted mid-way and resumed ends bit-identical to an uninterrupted one."""
+import dataclasses
+
 import pytest
 import torch
 
@@ -191,7 +193,7 @@ def test_train_stage_trains_each_stage_at_its_own_peak_lr(tmp_path):
     from ppsmm.methods.shared import train_stage
 
     cfg = TrainConfig(steps=2, warmup=1, log_every=1, checkpoint_every=1, bf16=False, stage_lr={"task": 9e-4})
-    ctx = SimpleNamespace(run_dir=tmp_path, task="t", train=cfg, stage_seconds={})
+    ctx = SimpleNamespace(run_dir=tmp_path, task="t", train=cfg, stage_seconds={}, device=torch.device("cpu"))
     for stage, expected in (("task", 9e-4), ("specialist", 3e-4)):
         model, loss_fn = _problem()
         train_stage(ctx, stage, lambda m=model: m, lambda m, f=loss_fn: f, lambda d, m: {})
@@ -261,3 +263,20 @@ def test_an_interrupted_run_writes_the_same_snapshots(tmp_path):
         a, b = _problem()[0], _problem()[0]
         load_snapshot(a, tmp_path / "straight", step), load_snapshot(b, out, step)
         assert all(torch.equal(a.state_dict()[k], v) for k, v in b.state_dict().items())
+
+
+def test_first_step_is_counted_in_flops_and_kept_across_a_resume(tmp_path):
+    # By hand, 2 FLOPs per multiply-add at batch 32: forward 3->16 (3072), x @ w (192), 16->1 (1024); backward the
+    # 16->1 layer's input and weight gradients (1024 + 1024) and the 3->16 layer's weight gradient (3072; its input
+    # needs none, nor does the constant w).
+    counted = dataclasses.replace(CFG, count_flops=True)
+    model, loss_fn = _problem()
+    assert "flops_per_step" not in train(model, loss_fn, CFG, tmp_path / "uncounted")  # off by default
+    model, loss_fn = _problem()
+    progress = train(model, loss_fn, counted, tmp_path / "straight")
+    assert progress["flops_per_step"] == 3072 + 192 + 1024 + 1024 + 1024 + 3072
+    model2, loss_fn2 = _problem()
+    with pytest.raises(KeyboardInterrupt):
+        train(model2, _killed_at(loss_fn2, 15), counted, tmp_path / "resumed")
+    model3, loss_fn3 = _problem()
+    assert train(model3, loss_fn3, counted, tmp_path / "resumed")["flops_per_step"] == progress["flops_per_step"]

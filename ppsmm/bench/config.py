@@ -27,6 +27,11 @@ BUDGET_STEPS = (1000, 5000, 20000)
 # First seed of the held-out expert episodes of the alignment study: apart from the demos (0..), the evaluation
 # seeds (1000..) and the base's closed-loop stage-1 episodes (500,000..), so no method has trained on its frames.
 HELD_OUT_SEED = 200_000
+# Methods whose training step the cost study counts in FLOPs (the paper compares PPS's training cost with LoRA-MM's).
+FLOP_METHODS = ("pps", "lora-mm")
+# Closed-loop rows of the steering upper bound (`Bench.upper_bound`): the privileged task proxy with PPS's trained
+# reference, and with the base as a perfect reference.
+UPPER_BOUND_ROWS = ("pps-privileged", "pps-privileged-ref-base")
 
 
 def diagnostic_owner(label: str) -> str | None:

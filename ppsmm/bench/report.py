@@ -5,8 +5,9 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from ppsmm.bench.config import ALL_METHODS, budget_label, diagnostic_owner, run_owner
+from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diagnostic_owner, run_owner
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
+from ppsmm.flops import gflops
 from ppsmm.plots.budget import budget_curves
 from ppsmm.plots.figures import curve, success_bars
 
@@ -110,6 +111,13 @@ def summarize(bench) -> dict[str, Any]:
             entry["alignment"] = {pair: v["mean"] for pair, v in cosine.items()}
             entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in cosine.items()}
         entry["budget"] = _budget(bench, results, task)
+        entry["flops_per_step"] = results.get(f"cost/{task}")  # {method: {stage: FLOPs of one training step}}
+        entry["upper_bound"] = {row: {k: r[k] for k in ("success_rate", "ci95", "episodes")}
+                                for row in UPPER_BOUND_ROWS if (r := results.get(f"upper-bound/{task}/{row}"))}
+        picks = results.get(f"first-chunk/{task}")
+        entry["first_chunk"] = None if picks is None else {
+            "candidates": picks["candidates"],
+            "rows": {n: {k: v for k, v in r.items() if k != "per_seed"} for n, r in picks["rows"].items()}}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
                            and "stages" in r for m in [k.rsplit("/", 1)[1]]}
         summary["tasks"][task] = entry
@@ -227,12 +235,13 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
     lines += _gamma_section(summary, figs) + _ablation_section(summary) + _budget_section(bench, summary, figs)
     lines += _robustness_section(summary, figs)
+    lines += _upper_bound_section(bench, summary)
     lines += _alignment_section(bench, summary) + _cost_section(summary, cfg.latency_batches)
     lines += ["## Reproduce", "", "```", info.get("command", "ppsmm bench"), "```",
               "Rerunning the same command continues where it stopped; finished stages (datasets, trained runs, "
               "evaluations) are reused while their configuration is unchanged (`stages/*.json` hold the keys). "
               "On 2 cores, two processes share the work: the same command with `--only train/` in one and "
-              "`--only data/,eval/,alignment/` in the other, each with `OMP_NUM_THREADS=1` (latency stages: "
+              "`--only data/,eval/,alignment/,upper-bound/,first-chunk/,cost/` in the other, each with `OMP_NUM_THREADS=1` (latency stages: "
               "`--only latency/` while nothing else runs).", ""]
     return "\n".join(lines)
 
@@ -314,6 +323,34 @@ def _robustness_section(summary: dict, figs: list[str]) -> list[str]:
     return lines
 
 
+def _closed_loop_of(entry: dict, row: str, gamma: float) -> dict | None:
+    """The closed-loop evaluation behind a first-chunk row, if the bench ran one."""
+    if row.startswith("pps@"):
+        return entry["gamma"].get(row[4:])
+    if row.startswith("pps-privileged"):
+        return entry["upper_bound"].get(row.rsplit("@", 1)[0]) if row.endswith(f"@{gamma}") else None
+    return entry["methods"].get(row)
+
+
+def _upper_bound_section(bench, summary: dict) -> list[str]:
+    lines = ["## Upper bound and first-chunk picks", "",
+             "`privileged` is an oracle task proxy: the flow toward the scripted expert's next chunk given the "
+             "simulator state (`ppsmm.diagnostics.privileged`); `pps-privileged` steers the base with it and PPS's "
+             "trained reference, `pps-privileged-ref-base` with the base as a perfect reference, both at gamma "
+             f"{bench.cfg.gamma}. First chunk: on each evaluation seed, the object the policy's first clean chunk "
+             "heads for (nearest expert chunk toward each object, `ppsmm.diagnostics.first_chunk`), open loop.", "",
+             "| task | policy | first chunk heads for the right object | closed-loop success |", "|---|---|---|---|"]
+    for task, entry in summary["tasks"].items():
+        picks = entry.get("first_chunk")
+        rows = list(picks["rows"]) if picks else [f"{r}@{bench.cfg.gamma}" for r in entry["upper_bound"]]
+        for row in rows:
+            share = _pct(picks["rows"][row]["right_share"]) if picks else "pending"
+            loop = _closed_loop_of(entry, row, bench.cfg.gamma)
+            lines.append(f"| {task} | {row} | {share} | "
+                         + (f"{_pct(loop['success_rate'])} {_ci(loop)}" if loop else "n/a") + " |")
+    return lines + [""]
+
+
 def _alignment_section(bench, summary: dict) -> list[str]:
     pairs = list(PAPER["cosine"])
     lines = ["## Velocity alignment", "", "Mean cosine similarity of chunk velocities at the states the steered "
@@ -334,17 +371,23 @@ def _alignment_section(bench, summary: dict) -> list[str]:
 
 
 def _cost_section(summary: dict, batches: tuple[int, ...]) -> list[str]:
-    lines = ["## Cost", "", "Training wall time of all stages (same machine, same bench run) and PPS's chunk latency "
-             "over the base's, measured side by side.", "",
-             "| task | PPS train (s) | LoRA-MM train (s) | LoRA-MM / PPS | "
+    lines = ["## Cost", "", "Training wall time of all stages (same machine, same bench run), FLOPs of one training "
+             "step of each stage (forward and backward, matrix products, convolutions and attention, counted by "
+             "PyTorch's `FlopCounterMode`; the same batch for every method), and PPS's chunk latency over the "
+             "base's, measured side by side.", "",
+             "| task | PPS train (s) | LoRA-MM train (s) | LoRA-MM / PPS | PPS step (per stage) | LoRA-MM step | "
              + " | ".join(f"PPS / base chunk, batch {b}" for b in batches) + " |",
-             "|---|---|---|---|" + "---|" * len(batches)]
+             "|---|---|---|---|---|---|" + "---|" * len(batches)]
     for task, entry in summary["tasks"].items():
         pps, lora = entry["methods"].get("pps"), entry["methods"].get("lora-mm")
         cells = [f"{pps['train_seconds']:.0f}" if pps and pps["train_seconds"] else "pending",
                  f"{lora['train_seconds']:.0f}" if lora and lora["train_seconds"] else "pending",
                  f"{lora['train_seconds'] / pps['train_seconds']:.2f}x" if pps and lora and pps["train_seconds"]
                  and lora["train_seconds"] else "pending"]
+        flops = entry.get("flops_per_step") or {}
+        for method in ("pps", "lora-mm"):
+            stages = flops.get(method)
+            cells.append(", ".join(f"{stage} {gflops(n)}" for stage, n in stages.items()) if stages else "pending")
         for b in batches:
             mine, base = (pps or {}).get("chunk_latency_ms") or {}, (pps or {}).get("base_chunk_latency_ms_same_run") or {}
             key = f"batch_{b}"

@@ -5,6 +5,7 @@ recorded in the ledger with a key over its inputs, so a rerun of the same comman
 killed one continues (training and evaluation also resume inside a stage). The report is rewritten after each."""
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 import traceback
@@ -16,15 +17,15 @@ import torch
 from filelock import FileLock
 
 from ppsmm.bases import make_base
-from ppsmm.bench.config import (HELD_OUT_SEED, BenchConfig, budget_label, diagnostic_owner, needs_training,
-                                run_owner, stage_key, velocity_field_owner)
+from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, UPPER_BOUND_ROWS, BenchConfig, budget_label,
+                                diagnostic_owner, needs_training, run_owner, stage_key, velocity_field_owner)
 from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.measure import alignment, frame_sample, steered_path, time_policies
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.methods import RunContext, load_method_policy, train_run
 from ppsmm.methods.common import snapshot_option, stage_budgets
-from ppsmm.policies import BaseAlone, ChunkPolicy
+from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
 from ppsmm.provenance import canonical
 from ppsmm.registry import METHODS
 from ppsmm.versioning import git_commit
@@ -116,7 +117,7 @@ class Bench:
             data = self.dataset(task)
             self._adopt_or_clear(run_dir, task, method)
             ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=self.cfg.run_train(method),
-                             proxy=self.cfg.proxy)
+                             proxy=self.cfg.proxy, device=base_device(self.base))  # proxies train where the base runs
             train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
                                     "base": self.base.source, "command": self.command, "commit": git_commit()})
             info = read_json(run_dir / "run.json")
@@ -158,29 +159,80 @@ class Bench:
 
     def evaluate(self, task: str, method: str, gamma: float | None = None, perturb_at: int | None = None,
                  label: str | None = None, checkpoint: int | None = None) -> dict:
-        from ppsmm.evaluation import evaluate
-
         gamma = self.cfg.gamma if gamma is None else gamma
         label = label or method
-        path = self.out / "evals" / task / f"{label}.json"
         parts = {} if checkpoint is None else {"checkpoint": checkpoint}
-        key = stage_key(train=self.train_key(task, method), gamma=gamma, episodes=self.cfg.episodes,
-                        seed_start=self.cfg.seed_start, perturb_at=perturb_at,
-                        overrides=dict(self.cfg.task_overrides), **parts)
+        return self._episodes(f"eval/{task}/{label}", task, method, lambda: self.policy(task, method, gamma, checkpoint),
+                              gamma, dict(train=self.train_key(task, method), **parts), perturb_at, checkpoint)
+
+    def _episodes(self, stage: str, task: str, method: str, make_policy: Callable[[], ChunkPolicy], gamma: float,
+                  parts: dict, perturb_at: int | None = None, checkpoint: int | None = None) -> dict:
+        """The closed-loop evaluation stage `stage` (`<kind>/<task>/<label>`) of the policy `make_policy()` builds:
+        `cfg.episodes` episodes from `cfg.seed_start`, resumable in `evals/<task>/<label>.jsonl`."""
+        from ppsmm.evaluation import evaluate
+
+        path = self.out / "evals" / task / f"{stage.split('/', 2)[2]}.json"
+        key = stage_key(**parts, gamma=gamma, episodes=self.cfg.episodes, seed_start=self.cfg.seed_start,
+                        perturb_at=perturb_at, overrides=dict(self.cfg.task_overrides))
 
         def clear() -> None:
             path.unlink(missing_ok=True)
             path.with_suffix(".jsonl").unlink(missing_ok=True)
 
         def work() -> dict:
-            result = evaluate(task, self.policy(task, method, gamma, checkpoint), method, self.cfg.episodes,
-                              self.cfg.seed_start, path, gamma, self.cfg.num_envs, dict(self.cfg.task_overrides),
-                              perturb_at)
+            result = evaluate(task, make_policy(), method, self.cfg.episodes, self.cfg.seed_start, path, gamma,
+                              self.cfg.num_envs, dict(self.cfg.task_overrides), perturb_at)
             return {k: result[k] for k in ("task", "method", "gamma", "episodes", "successes", "success_rate",
                                            "ci95", "perturb_at", "seed_start", "commit", "outcomes")} | {
                 "file": path.name, "checkpoint": checkpoint}
 
-        return self.ledger.run(f"eval/{task}/{label}", key, work, on_stale=clear)
+        return self.ledger.run(stage, key, work, on_stale=clear)
+
+    def upper_bound(self, task: str, row: str) -> dict:
+        """PPS with the privileged task proxy (`ppsmm.diagnostics.privileged`: the scripted expert's next chunk,
+        given the simulator state) at `cfg.gamma`: `row` "pps-privileged" with the PPS run's trained reference,
+        "pps-privileged-ref-base" with the base as a perfect reference. How far steering this base can go."""
+        from ppsmm.diagnostics.privileged import PrivilegedSteered
+
+        learned = row == "pps-privileged"
+
+        def make_policy() -> ChunkPolicy:
+            reference = None
+            if learned:
+                self.train(task, "pps")
+                reference = METHODS.get("pps")().proxies(self.run_dir(task, "pps"), self.base)[1]
+            return PrivilegedSteered(self.base, self.dataset(task).instruction, reference, self.cfg.gamma)
+
+        parts = {"row": row, "reference": self.train_key(task, "pps") if learned else None, "base": self.base_sha}
+        return self._episodes(f"upper-bound/{task}/{row}", task, row, make_policy, self.cfg.gamma, parts)
+
+    def first_chunk(self, task: str) -> dict:
+        """Which object each policy's first clean chunk heads for (`ppsmm.diagnostics.first_chunk`), open loop on
+        the evaluation seeds: the base, PPS's task proxy alone, the Specialist (if trained), PPS at every gamma,
+        and the privileged rows at `cfg.gamma`. `{"candidates", "rows": {name: pick shares}}`."""
+        from ppsmm.diagnostics.first_chunk import first_chunk_set, pick_share
+        from ppsmm.diagnostics.privileged import privileged_policies
+
+        owners = [m for m in ("pps", "specialist") if m in self.cfg.methods_to_train()]
+        parts = {m: self.train_key(task, m) for m in owners}
+        key = stage_key(**parts, gammas=self.cfg.gammas, gamma=self.cfg.gamma, episodes=self.cfg.episodes,
+                        seed_start=self.cfg.seed_start, base=self.base_sha, version=1)
+
+        def work() -> dict:
+            seeds = range(self.cfg.seed_start, self.cfg.seed_start + self.cfg.episodes)
+            picks = first_chunk_set(task, seeds, self.base.normalizer)
+            instruction = self.dataset(task).instruction
+            rows: dict[str, ChunkPolicy] = {"base": BaseAlone(self.base, instruction),
+                                            "task-proxy": self.policy(task, "task-proxy", self.cfg.gamma)}
+            if "specialist" in owners:
+                rows["specialist"] = self.policy(task, "specialist", self.cfg.gamma)
+            rows.update({f"pps@{g:g}": self.policy(task, "pps", g) for g in self.cfg.gammas})
+            reference = METHODS.get("pps")().proxies(self.run_dir(task, "pps"), self.base)[1]
+            rows.update(privileged_policies(self.base, instruction, [self.cfg.gamma], reference))
+            return {"candidates": picks.names, "right": picks.right.tolist(),
+                    "rows": {name: pick_share(policy, picks, self.base.normalizer) for name, policy in rows.items()}}
+
+        return self.ledger.run(f"first-chunk/{task}", key, work)
 
     def budget(self, task: str, label: str, step: int) -> dict:
         """`label` evaluated at training step `step` (the budget axis); the last step is the final model, i.e. the
@@ -203,6 +255,30 @@ class Bench:
             return result
 
         return self.ledger.run(f"latency/{task}/{method}", key, work)
+
+    def cost(self, task: str) -> dict:
+        """FLOPs of one training step of each stage of `FLOP_METHODS` (those this bench trains), counted by a
+        one-step training of the same configuration in a scratch folder (so stages trained before steps were
+        counted get a figure too): `{method: {stage: flops}}`."""
+        methods = [m for m in FLOP_METHODS if m in self.cfg.methods_to_train()]
+        key = stage_key(**{m: self.train_key(task, m) for m in methods}, version=1)
+
+        def work() -> dict:
+            data, out = self.dataset(task), {}
+            for method in methods:
+                scratch = self.out / "scratch" / f"cost-{task}-{method}"
+                shutil.rmtree(scratch, ignore_errors=True)
+                train = dataclasses.replace(self.cfg.run_train(method), steps=1, snapshot_steps=(),
+                                            count_flops=True)
+                ctx = RunContext(task=task, data=data, base=self.base, run_dir=scratch, train=train,
+                                 proxy=self.cfg.proxy, device=base_device(self.base))
+                train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
+                                        "base": self.base.source, "command": self.command, "commit": git_commit()})
+                out[method] = {stage: b.get("flops_per_step") for stage, b in stage_budgets(scratch).items()}
+                shutil.rmtree(scratch, ignore_errors=True)
+            return out
+
+        return self.ledger.run(f"cost/{task}", key, work)
 
     def perturb_step(self, task: str) -> int:
         data = self.dataset(task)
@@ -295,6 +371,14 @@ class Bench:
         for m in rest[2:]:
             method_stages(m)
         robustness_stages([m for m in cfg.robustness if m not in first])
+        if "pps" in cfg.methods_to_train():  # the upper bound of steering and the first-chunk picks
+            for t in tasks:
+                for row in UPPER_BOUND_ROWS:
+                    add(f"upper-bound/{t}/{row}", lambda t=t, row=row: self.upper_bound(t, row))
+                add(f"first-chunk/{t}", lambda t=t: self.first_chunk(t))
+        if any(m in cfg.methods_to_train() for m in FLOP_METHODS):
+            for t in tasks:
+                add(f"cost/{t}", lambda t=t: self.cost(t))
         self._budget_stages(stages)
         return stages
 

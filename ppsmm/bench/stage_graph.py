@@ -50,8 +50,10 @@ def _needs(name: str) -> list[str] | None:
     data = [f"data/{task}"]
     if kind == "data":
         return []
-    if kind == "train":
+    if kind in ("train", "cost"):  # cost: one-step trainings of its own in a scratch folder
         return data
+    if kind in ("upper-bound", "first-chunk"):  # PPS's reference; the pick study also loads the Specialist
+        return data + [f"train/{task}/pps"] + ([f"train/{task}/specialist"] if kind == "first-chunk" else [])
     if kind == "alignment":
         owners = ["pps"] + ([velocity_field_owner("tuned")] if label == "tuned" else [])
         return data + [f"train/{task}/{run_owner(o)}" for o in owners]

@@ -10,7 +10,7 @@ from ppsmm.commands.options import add_device_argument
 from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
 from ppsmm.overrides import parse_sets
-from ppsmm.policies import BaseAlone
+from ppsmm.policies import BaseAlone, base_device
 from ppsmm.precision import resolve_device
 from ppsmm.provenance import base_fingerprint
 from ppsmm.registry import METHODS, TASKS
@@ -57,12 +57,17 @@ def _check_args(args: argparse.Namespace) -> float:
 def run(args: argparse.Namespace) -> int:
     gamma = _check_args(args)
     overrides = parse_sets(args.sets)
-    base = make_base(args.base)
-    if hasattr(base, "to"):  # a served base runs where its server put it
-        base.to(resolve_device(args.device))
+    base, device = make_base(args.base), resolve_device(args.device)
+    movable = hasattr(base, "to")  # a served base runs where its server put it
+    if movable:
+        base.to(device)
     run_fingerprint = None
     if args.run is not None:
-        policy, info = load_run(args.run, base, gamma, task=args.task, allow_other_base=args.allow_other_base)
+        # The run's networks follow a local base onto --device; beside a served base they are sent there (named
+        # only where that is not the default, so a plugin method without a `device` option still loads).
+        explicit = None if movable or device == base_device(base) else device
+        policy, info = load_run(args.run, base, gamma, task=args.task, allow_other_base=args.allow_other_base,
+                                device=explicit)
         method, run_fingerprint = info["method"], info["fingerprint"]
     else:
         import tasks

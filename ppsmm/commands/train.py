@@ -59,7 +59,8 @@ def _configs(args: argparse.Namespace) -> dict:
 
 
 def build_context(args: argparse.Namespace, world: distributed.World | None = None) -> RunContext:
-    resolve_device(args.device)  # an unknown or absent device fails before anything is loaded
+    """The run context of the arguments: the base and the proxies on `--device` (under torchrun: the rank's)."""
+    device = resolve_device(args.device) if world is None else world.device  # fails before anything is loaded
     sections = _configs(args)
     data = load_dataset(args.data)
     if data.meta.get("task") not in (None, args.task):
@@ -69,9 +70,9 @@ def build_context(args: argparse.Namespace, world: distributed.World | None = No
         data.require_keys(proxy.keys)
     base = make_base(args.base)
     if hasattr(base, "to"):  # a served base runs where its server put it
-        base.to(resolve_device(args.device) if world is None else world.device)
-    return RunContext(task=args.task, data=data, base=base, run_dir=args.out,
-                      train=sections["train"], proxy=proxy, augment=sections["augment"], distill=sections["distill"])
+        base.to(device)
+    return RunContext(task=args.task, data=data, base=base, run_dir=args.out, train=sections["train"], proxy=proxy,
+                      augment=sections["augment"], distill=sections["distill"], device=device)
 
 
 def run(args: argparse.Namespace) -> int:

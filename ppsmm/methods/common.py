@@ -41,6 +41,9 @@ class RunContext:
     """how stage 1 of PPS uses the base's trajectories."""
     """student augmentation of the proxy-architecture methods' observations (never the base's)."""
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    device: torch.device = torch.device("cpu")
+    """where the trainable networks are trained (`--device`; under torchrun the rank's device). Not part of the
+    run's key: the same run trained on another device is the same run (`ppsmm.run_record.train_key`)."""
 
     @property
     def normalizer(self) -> ActionNormalizer:
@@ -82,7 +85,9 @@ class Method(abc.ABC):
 
     @abc.abstractmethod
     def load(self, run_dir: Path, base: BasePolicy, instruction: str, **options: Any) -> ChunkPolicy:
-        """The trained policy; a method with `uses_steering_strength` takes `steering_strength: float`."""
+        """The trained policy; a method with `uses_steering_strength` takes `steering_strength: float`. The
+        shipped methods also take `device`, where their own networks run (None, the default: where the base runs;
+        actions come back as CPU numpy either way)."""
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         """Trainable parameters of each trained stage of a run (`stage -> count`); the base alone has none."""
@@ -109,12 +114,16 @@ class Method(abc.ABC):
 
 
 def load_method_policy(method: Method, run_dir: Path, base: BasePolicy, instruction: str,
-                       steering_strength: float, checkpoint: int | None = None) -> ChunkPolicy:
+                       steering_strength: float, checkpoint: int | None = None,
+                       device: torch.device | None = None) -> ChunkPolicy:
     """`method.load(...)`, passing the steering strength only to a method that uses it, and `checkpoint` (a
-    training step's snapshot, None for the final weights) only when given."""
+    training step's snapshot, None for the final weights) and `device` (None: where the base runs) only when
+    given."""
     options: dict[str, Any] = snapshot_option(method, checkpoint)
     if method.uses_steering_strength:
         options["steering_strength"] = steering_strength
+    if device is not None:
+        options["device"] = device
     return method.load(Path(run_dir), base, instruction, **options)
 
 
@@ -129,12 +138,13 @@ def snapshot_option(method: Method, checkpoint: int | None) -> dict[str, Any]:
 
 
 def stage_budgets(run_dir: Path) -> dict[str, dict[str, Any]]:
-    """What each finished stage of a run was trained with, from its saved config: `{stage: {"steps", "lr"}}`
-    (`lr` None for a stage saved before stages recorded it)."""
+    """What each finished stage of a run was trained with, from its saved config: `{stage: {"steps", "lr",
+    "flops_per_step"}}` (None for what a stage saved before stages recorded it)."""
     out = {}
     for cfg in sorted(Path(run_dir).glob("*/model/config.json")):
         meta = read_json(cfg).get("meta", {})
-        out[meta.get("stage", cfg.parent.parent.name)] = {"steps": meta.get("steps"), "lr": meta.get("lr")}
+        out[meta.get("stage", cfg.parent.parent.name)] = {"steps": meta.get("steps"), "lr": meta.get("lr"),
+                                                           "flops_per_step": meta.get("flops_per_step")}
     return out
 
 
@@ -169,10 +179,11 @@ def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart
 
 
 def load_run(run_dir: Path, base: BasePolicy, gamma: float, task: str | None = None,
-             allow_other_base: bool = False) -> tuple[ChunkPolicy, dict]:
+             allow_other_base: bool = False, device: torch.device | None = None) -> tuple[ChunkPolicy, dict]:
     """The trained method of `run_dir` as a ChunkPolicy, and its record (with `fingerprint`). `task` (if given)
-    must match the run's task; a base other than the run's is refused unless `allow_other_base`."""
+    must match the run's task; a base other than the run's is refused unless `allow_other_base`. The method's
+    networks run on `device` (None: where the base runs)."""
     info = read_json(Path(run_dir) / "run.json")
     run_record.check_loadable(Path(run_dir), info, base, task, allow_other_base)
     method = METHODS.get(info["method"])()
-    return load_method_policy(method, Path(run_dir), base, info["instruction"], gamma), info
+    return load_method_policy(method, Path(run_dir), base, info["instruction"], gamma, device=device), info

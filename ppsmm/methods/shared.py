@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
-from ppsmm import flow
+from ppsmm import distributed, flow
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import write_json
 from ppsmm.data import DemoData
@@ -93,12 +93,20 @@ def action_batch(data: DemoData, idx: np.ndarray, horizon: int, normalizer: Acti
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean squared error over `(B, H, A)`, ignoring chunk steps past an episode's end when `valid (B, H)` is given."""
-    err = (pred.float() - target.float()).pow(2).mean(dim=-1)
+    """Mean squared error over `(B, H, A)`, ignoring chunk steps past an episode's end when `valid (B, H)` is given.
+    Targets and mask (built on the CPU) are moved to `pred`'s device, where the loss is computed.
+
+    Under torchrun the masked mean is over the *global* batch's valid steps: each rank divides its sum by the
+    ranks' mean count (one all-reduce), so the ranks' losses, averaged as their gradients are, are one process's
+    loss even when the ranks' slices hold different numbers of valid steps."""
+    err = (pred.float() - target.to(pred.device).float()).pow(2).mean(dim=-1)
     if valid is None:
         return err.mean()
-    w = valid.float()
-    return (err * w).sum() / w.sum().clamp_min(1.0)
+    w = valid.to(pred.device).float()
+    if distributed.current() is None:
+        return (err * w).sum() / w.sum().clamp_min(1.0)
+    mean_count = distributed.mean_over_ranks(w.sum().reshape(1))[0]
+    return (err * w).sum() / mean_count.clamp_min(1.0 / distributed.world_size())
 
 
 def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalizer: ActionNormalizer,
@@ -138,8 +146,9 @@ def stage_done(model_dir: Path) -> bool:
 def train_stage(ctx: "RunContext", name: str, build: Callable[[], M], loss: Callable[[M], LossFn],
                 save: Callable[[Path, M], dict], load: Callable[[Path], M | None] = lambda d: None,
                 train_cfg: TrainConfig | None = None) -> M | None:
-    """Train `build()` with `ppsmm.training.train` into `run_dir/name/` (resumable after a kill), then
-    `save(model_dir, module)` (writes the weights, returns the config) and write `model_dir/config.json` last.
+    """Train `build()`, moved to `ctx.device`, with `ppsmm.training.train` into `run_dir/name/` (resumable after a
+    kill), then `save(model_dir, module)` (writes the weights, returns the config) and write `model_dir/config.json`
+    last. Built on the CPU first, so the same seed gives the same initial weights on every device.
 
     A finished stage is not retrained: `load(model_dir)` is returned instead. The config gets `meta.train_seconds`,
     which `ppsmm.methods.common.stage_seconds` sums into `run.json`.
@@ -149,12 +158,16 @@ def train_stage(ctx: "RunContext", name: str, build: Callable[[], M], loss: Call
         return load(model_dir)
     cfg = (train_cfg or ctx.train).for_stage(name)  # the stage's own peak lr (TrainConfig.stage_lr)
     seed_everything(cfg.seed, stage=name)  # same initial weights whether resumed or not
-    module, start = build(), time.time()
+    module, start = build().to(ctx.device), time.time()
     progress = train(module, loss(module), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{name}")
-    config = save(model_dir, module)
-    config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,
-                      "lr": cfg.lr, "train_seconds": progress["seconds"]}
-    write_json(model_dir / STAGE_CONFIG, config)
+    world = distributed.current()
+    if world is None or world.is_writer:  # under torchrun rank 0 saves; every rank holds the same weights
+        config = save(model_dir, module)
+        config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,
+                          "lr": cfg.lr, "train_seconds": progress["seconds"],
+                          "flops_per_step": progress.get("flops_per_step")}
+        write_json(model_dir / STAGE_CONFIG, config)
+    distributed.barrier()  # the stage is saved before any rank moves on
     ctx.stage_seconds[name] = time.time() - start
     return module
 
@@ -196,19 +209,22 @@ class ProxyAlone(ChunkPolicy):
     """A proxy-architecture policy sampled on its own (Specialist; PPS's task proxy as a diagnostic), mapped to
     physical actions by the normaliser it was saved with."""
 
-    def __init__(self, policy: FlowPolicy, normalizer: ActionNormalizer, bf16: bool = True):
-        self.policy, self.normalizer, self.bf16 = policy.eval(), normalizer, bf16
+    def __init__(self, policy: FlowPolicy, normalizer: ActionNormalizer, bf16: bool = True,
+                 device: torch.device | str = "cpu"):
+        self.device = torch.device(device)
+        self.policy, self.normalizer, self.bf16 = policy.to(self.device).eval(), normalizer, bf16
         self.action_spec = policy.action_spec
 
     @classmethod
-    def load(cls, model_dir: Path) -> "ProxyAlone":
+    def load(cls, model_dir: Path, device: torch.device | str = "cpu") -> "ProxyAlone":
         policy, normalizer, _ = load_policy(model_dir)
-        return cls(policy, normalizer)
+        return cls(policy, normalizer, device=device)
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
-        with autocast(noise.device, self.bf16):
+        """Sampled on `self.device` from `noise` (wherever it is); the chunk comes back as CPU numpy."""
+        with autocast(self.device, self.bf16):
             cond = self.policy.condition(to_tensors(obs, keys=self.policy.obs_encoder.keys))
-            x = flow.sample(lambda x, k: self.policy.velocity(x, k, cond).float(), noise,
+            x = flow.sample(lambda x, k: self.policy.velocity(x, k, cond).float(), noise.to(self.device),
                             self.policy.schedule.denoising_steps)
-        return self.normalizer.unnormalize(x.float()).numpy().astype(np.float32)
+        return self.normalizer.unnormalize(x.float().cpu()).numpy().astype(np.float32)

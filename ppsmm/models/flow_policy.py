@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import nn
 
-from ppsmm.fusion import DEFAULT_ENCODERS, ObservationEncoder
+from ppsmm.fusion import DEFAULT_ENCODERS, ObservationEncoder, to_tensors
 from ppsmm.models.action_expert import ActionExpert, ExpertConfig
 from ppsmm.registry import ENCODERS
 from ppsmm.specs import ActionSpec, FlowSchedule, SensorSpec, SpecError
@@ -69,7 +69,8 @@ class FlowPolicy(nn.Module):
     """`condition(obs, instruction) -> cond (B, T, D)`, then `velocity(x (B, H, A), k (B,), cond) -> (B, H, A)`.
 
     Encoding once per chunk and reusing `cond` across the denoising steps halves the cost of a chunk
-    (DESIGN.md section 5).
+    (DESIGN.md section 5). Inputs may live anywhere (training batches are built on the CPU from numpy): both
+    methods move them to the module's device, and their outputs are on that device.
     """
 
     def __init__(self, specs: Mapping[str, SensorSpec], action_spec: ActionSpec, config: PolicyConfig,
@@ -85,9 +86,14 @@ class FlowPolicy(nn.Module):
         self.instruction_encoder = ENCODERS.get("text")((), out_dim=config.token_dim) if config.use_instruction else None
         self.expert = ActionExpert(action_spec.dim, action_spec.horizon, config.expert)
 
+    @property
+    def device(self) -> torch.device:
+        """Where the module's parameters are (read from one of them: cheap enough for every call)."""
+        return self.obs_encoder.key_embedding.device
+
     def condition(self, obs: Observation, instruction: Sequence[str] | None = None) -> torch.Tensor:
-        """Batched observation tensors (and B instruction strings for the base) -> tokens `(B, T, D)`."""
-        tokens = self.obs_encoder(obs)
+        """Batched observation tensors or arrays (and B instruction strings for the base) -> tokens `(B, T, D)`."""
+        tokens = self.obs_encoder(to_tensors(obs, self.device))
         if self.instruction_encoder is not None:
             if instruction is None or len(instruction) != tokens.shape[0]:
                 got = None if instruction is None else len(instruction)
@@ -98,7 +104,8 @@ class FlowPolicy(nn.Module):
     def velocity(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         if tuple(x.shape[1:]) != (self.action_spec.horizon, self.action_spec.dim):
             raise SpecError(f"x: expected (B, {self.action_spec.horizon}, {self.action_spec.dim}), got {tuple(x.shape)}")
-        return self.expert(x, k, cond)
+        device = cond.device
+        return self.expert(x.to(device), k.to(device), cond)
 
     def trainable_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)

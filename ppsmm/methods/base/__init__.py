@@ -18,5 +18,5 @@ class Base(Method):
     def train(self, ctx: RunContext) -> None:
         return None
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
-        return BaseAlone(base, instruction)
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str, device: object = None) -> ChunkPolicy:
+        return BaseAlone(base, instruction)  # no network of its own: `device` is the base's business

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ppsmm import distributed
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_state, read_json, record_timing, save_tensors, write_json
 from ppsmm.fusion import to_tensors
@@ -29,7 +30,7 @@ from ppsmm.methods.dsrl.data import (ROLLOUT_SEED_START, Transitions, concat, de
 from ppsmm.methods.dsrl.nets import DSRLAgent, NetConfig
 from ppsmm.methods.dsrl.train import BaseDecoder, RLConfig, train_dsrl
 from ppsmm.models.flow_policy import PolicyConfig
-from ppsmm.policies import BaseAlone, ChunkPolicy, Obs
+from ppsmm.policies import BaseAlone, ChunkPolicy, Obs, policy_device
 from ppsmm.registry import METHODS
 from ppsmm.specs import ActionSpec, SensorSpec, SpecError, spec_from_dict
 
@@ -49,9 +50,17 @@ class DSRLConfig:
 
 
 def offline_data(ctx: RunContext, config: DSRLConfig) -> Transitions:
-    """Demo transitions plus K base rollouts (seeds 500,000+), the rollouts collected once into `run_dir`."""
+    """Demo transitions plus K base rollouts (seeds 500,000+), the rollouts collected once into `run_dir` (under
+    torchrun by rank 0, the other ranks reading them)."""
     keys, spec = sorted(ctx.proxy_specs()), ctx.base.action_spec
     path = ctx.run_dir / ROLLOUTS
+    distributed.writer_first(lambda: _collect_rollouts(ctx, config, path, keys))
+    demos = demo_transitions(ctx.data, keys, spec.horizon, spec.execute_steps, ctx.normalizer)
+    return concat([demos, load_transitions(path)])
+
+
+def _collect_rollouts(ctx: RunContext, config: DSRLConfig, path: Path, keys: list[str]) -> None:
+    """The base's labelled rollouts into `path`, unless it exists."""
     if not path.exists():
         import tasks  # the task package, only where rollouts are collected (as `ppsmm eval` does)
 
@@ -62,8 +71,6 @@ def offline_data(ctx: RunContext, config: DSRLConfig) -> Transitions:
         start = time.time()
         save_transitions(path, rollout_transitions(make_env, policy, seeds, keys, ctx.normalizer))
         record_timing(ctx.run_dir, "base_rollouts", time.time() - start)
-    demos = demo_transitions(ctx.data, keys, spec.horizon, spec.execute_steps, ctx.normalizer)
-    return concat([demos, load_transitions(path)])
 
 
 def build_agent(specs: dict[str, SensorSpec], proxy: PolicyConfig, action: ActionSpec, nets: NetConfig) -> DSRLAgent:
@@ -84,7 +91,7 @@ class DSRL(Method):
         data = offline_data(ctx, self.config)
         torch.manual_seed(ctx.train.seed)
         specs = ctx.proxy_specs()
-        agent = build_agent(specs, ctx.proxy, ctx.base.action_spec, self.config.nets)
+        agent = build_agent(specs, ctx.proxy, ctx.base.action_spec, self.config.nets).to(ctx.device)
         decode = BaseDecoder(ctx.base, data, ctx.data.instruction)
         steps = min(ctx.train.steps, self.config.rl.max_steps)
         lr = ctx.train.lr_for(STAGE)
@@ -93,6 +100,16 @@ class DSRL(Method):
                             ctx.run_dir / STAGE / "losses.jsonl", ctx.train.seed, ctx.train.bf16,
                             augmentation=ctx.augment)
         seconds = time.time() - start
+        ctx.stage_seconds[STAGE] = seconds
+        world = distributed.current()
+        if world is None or world.is_writer:
+            self._save(ctx, agent, data, result, steps, lr, seconds)
+        distributed.barrier()  # the stage is saved before any rank moves on
+
+    def _save(self, ctx: RunContext, agent: DSRLAgent, data: Transitions, result: dict, steps: int, lr: float,
+              seconds: float) -> None:
+        """The agent's weights, then its config (written last: it marks the stage done)."""
+        specs, model_dir = ctx.proxy_specs(), ctx.run_dir / STAGE / "model"
         save_tensors(model_dir / "agent.safetensors", agent.state_dict())
         write_json(model_dir / "config.json", {
             "format": "ppsmm.dsrl.v1", "specs": {k: s.to_dict() for k, s in specs.items()},
@@ -100,10 +117,10 @@ class DSRL(Method):
             "nets": dataclasses.asdict(self.config.nets), "transitions": len(data),
             "rewarded": int(data.reward.sum()), "trainable": agent.trainable_counts(), **result,
             "meta": {"stage": STAGE, "task": ctx.task, "steps": steps, "lr": lr, "train_seconds": seconds}})
-        ctx.stage_seconds[STAGE] = seconds
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str) -> ChunkPolicy:
-        return NoiseSteered(base, instruction, load_agent(Path(run_dir) / STAGE / "model"))
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str,
+             device: torch.device | str | None = None) -> ChunkPolicy:
+        return NoiseSteered(base, instruction, load_agent(Path(run_dir) / STAGE / "model"), device=device)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         """Encoder, both critics, actor and temperature, as recorded when the agent was saved (not the targets)."""
@@ -125,13 +142,16 @@ class NoiseSteered(ChunkPolicy):
 
     `mode`: "sample" draws `w` reparametrised with the episode noise as the standard-normal draw (DSRL evaluates
     its stochastic policy); "mean" is the deterministic `m tanh(mu(s))`; "identity" passes the episode noise
-    through unchanged, which reproduces the base alone.
+    through unchanged, which reproduces the base alone. The agent runs on `device` (default: where the base
+    runs); the chunk comes back as CPU numpy.
     """
 
-    def __init__(self, base: BasePolicy, instruction: str, agent: DSRLAgent, mode: str = "sample"):
+    def __init__(self, base: BasePolicy, instruction: str, agent: DSRLAgent, mode: str = "sample",
+                 device: torch.device | str | None = None):
         if mode not in NOISE_MODES:
             raise SpecError(f"dsrl noise mode: expected one of {NOISE_MODES}, got {mode!r}")
-        self.base, self.instruction, self.agent, self.mode = base, instruction, agent.eval(), mode
+        self.device = policy_device(base, device)
+        self.base, self.instruction, self.agent, self.mode = base, instruction, agent.to(self.device).eval(), mode
         self.action_spec = base.action_spec
 
     @torch.no_grad()
@@ -147,4 +167,4 @@ class NoiseSteered(ChunkPolicy):
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
         x = self.base.sample(obs, [self.instruction] * noise.shape[0], self.noise(obs, noise))
-        return self.base.to_physical(x).numpy()
+        return self.base.to_physical(x.cpu()).numpy()

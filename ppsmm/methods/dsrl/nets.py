@@ -15,7 +15,7 @@ from typing import Mapping
 import torch
 from torch import nn
 
-from ppsmm.fusion import ObservationEncoder
+from ppsmm.fusion import ObservationEncoder, to_tensors
 from ppsmm.layers import mlp
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.specs import ActionSpec, SensorSpec
@@ -37,15 +37,20 @@ class NetConfig:
 
 
 class FlatFeatures(nn.Module):
-    """Observation dict -> flat features `(B, T * D)` (the proxy's encoder: RGB, state and the extra sensor)."""
+    """Observation dict (anywhere) -> flat features `(B, T * D)` on the module's device (the proxy's encoder:
+    RGB, state and the extra sensor)."""
 
     def __init__(self, specs: Mapping[str, SensorSpec], config: PolicyConfig):
         super().__init__()
         self.tokens = ObservationEncoder(specs, config.encoders, config.keys, config.token_dim, config.encoder_kwargs)
         self.dim = self.tokens.token_count * self.tokens.token_dim
 
+    @property
+    def device(self) -> torch.device:
+        return self.tokens.key_embedding.device
+
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        return self.tokens(obs).flatten(1).float()
+        return self.tokens(to_tensors(obs, self.device)).flatten(1).float()
 
 
 class Critics(nn.Module):
@@ -57,7 +62,7 @@ class Critics(nn.Module):
                                    for _ in range(config.critics))
 
     def forward(self, features: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        z = torch.cat([features, x.flatten(1).float()], dim=1)
+        z = torch.cat([features, x.flatten(1).float().to(features.device)], dim=1)
         return torch.stack([head(z)[:, 0] for head in self.heads])
 
 
@@ -80,7 +85,7 @@ class NoiseActor(nn.Module):
         """Reparametrised `w (B, H, A)` and `log pi(w | s) (B,)`; `eps (B, H, A)` is the standard normal draw
         (fresh if None), so a given noise tensor seeds the sample."""
         mu, log_std = self.gaussian(features)
-        eps = torch.randn_like(mu) if eps is None else eps.reshape(mu.shape).to(mu.dtype)
+        eps = torch.randn_like(mu) if eps is None else eps.reshape(mu.shape).to(mu.device, mu.dtype)
         u = mu + log_std.exp() * eps
         log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         # tanh change of variables, in the stable form log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)).

@@ -10,6 +10,12 @@ One step on a batch of transitions `(s, a, r, s', done)`:
 The base's clean chunks come from its own sampler (`base.velocity_from` on cached observation encodings).
 The networks' observations `s` and `s'` are augmented per batch (DrQ's recipe for image-based actor-critics, and
 the student augmentation every proxy-architecture method gets); the base's cached encodings never are.
+
+Batches are drawn on the CPU and moved to the agent's device. Under torchrun (`ppsmm.distributed`) every rank
+draws the whole global batch and its noises and keeps its slice (`shard`); gradients are averaged over the ranks
+before clipping, the logged losses and the divergence test are the ranks' means, and rank 0 alone writes the log.
+With augmentation off this is one process's step on the global batch up to float summation order; with it on, each
+rank augments its own rows from the step's generator (as the other methods' losses do), so the draws differ.
 """
 from __future__ import annotations
 
@@ -23,7 +29,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from ppsmm import flow
+from ppsmm import distributed, flow
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.methods.dsrl.data import Transitions, batch
@@ -53,7 +59,8 @@ class BaseDecoder:
 
     @torch.no_grad()
     def __call__(self, which: str, rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        context = self.context[which][rows]
+        context = self.context[which]
+        context = context[rows.to(context.device)]
         return flow.sample(lambda x, k: self.base.velocity_from(x, k, context), w.float(), self.steps)
 
 
@@ -106,8 +113,21 @@ def frozen(module: torch.nn.Module) -> Iterator[None]:
 def _features(agent: DSRLAgent, obs: dict, bf16: bool, target: bool = False) -> torch.Tensor:
     encoder = agent.target_encoder if target else agent.encoder
     obs = {k: obs[k] for k in agent.obs_keys}
-    with autocast(next(iter(obs.values())).device, bf16):
+    with autocast(encoder.device, bf16):
         return encoder(obs).float()
+
+
+def _on(b: dict, device: torch.device) -> dict:
+    """A batch (`batch`'s layout) with every tensor on `device`."""
+    return {k: ({n: t.to(device) for n, t in v.items()} if isinstance(v, dict) else v.to(device))
+            for k, v in b.items()}
+
+
+def _standard_normal(rows: int, shape: tuple[int, ...], generator: torch.Generator | None = None) -> torch.Tensor:
+    """This rank's `(rows, *shape)` slice of a standard-normal draw for the whole global batch, on the CPU, from
+    `generator` (None: torch's global one, seeded alike on every rank). Alone it is the plain draw `randn_like`
+    made before, so a single process draws exactly what it always did."""
+    return distributed.shard(torch.randn(rows * distributed.world_size(), *shape, generator=generator))
 
 
 def augmented(agent: DSRLAgent, b: dict, augmentation: AugmentConfig, g: torch.Generator) -> dict:
@@ -125,21 +145,24 @@ def losses(agent: DSRLAgent, decode: BaseDecoder, b: dict, rows: torch.Tensor, d
            g: torch.Generator, augmentation: AugmentConfig = NO_AUGMENTATION) -> dict[str, torch.Tensor]:
     """The DSRL-NA losses of one batch: `td` (Q^A), `distill` (Q^W), `actor`, `temperature`; `q` is the mean target.
     `augmentation` applies to the networks' observations only (`augmented`)."""
-    b = augmented(agent, b, augmentation, g)
+    n, device = len(rows), agent.log_alpha.device
+    flat = (agent.actor.shape[0] * agent.actor.shape[1],)  # the actor's Gaussian draws one flat vector per row
+    b = _on(augmented(agent, b, augmentation, g), device)
     f = _features(agent, b["obs"], bf16)
     fd = f.detach()  # only the TD loss trains the encoder (DrQ convention: actor and Q^W read detached features)
     alpha = agent.log_alpha.exp().detach()
     with torch.no_grad():
         f_next = _features(agent, b["next_obs"], bf16, target=True)
-        w_next, _ = agent.actor.sample(f_next)
+        w_next, _ = agent.actor.sample(f_next, _standard_normal(n, flat))
         q_next = agent.target_q_action(f_next, decode("next_obs", rows, w_next)).min(0).values
         y = b["reward"] + discount * (1 - b["done"]) * q_next
-        w = torch.cat([torch.randn(len(rows), *agent.actor.shape, generator=g), agent.actor.sample(fd)[0]])
+        w_prior = _standard_normal(n, agent.actor.shape, g).to(device)
+        w = torch.cat([w_prior, agent.actor.sample(fd, _standard_normal(n, flat))[0]])
         fd2 = torch.cat([fd, fd])
         q_alias = agent.q_action(fd2, decode("obs", torch.cat([rows, rows]), w)).min(0).values
     td = (agent.q_action(f, b["actions"]) - y).pow(2).mean()
     distill = (agent.q_noise(fd2, w) - q_alias).pow(2).mean()
-    w_pi, log_pi = agent.actor.sample(fd)
+    w_pi, log_pi = agent.actor.sample(fd, _standard_normal(n, flat))
     with frozen(agent.q_noise):
         actor = (alpha * log_pi - agent.q_noise(fd, w_pi).min(0).values).mean()
     temperature = -(agent.log_alpha * (log_pi.detach() + agent.config.target_entropy)).mean()
@@ -156,13 +179,26 @@ def _step(agent: DSRLAgent, opts: dict[str, torch.optim.Optimizer], out: dict[st
           grad_clip: float) -> None:
     for opt in opts.values():
         opt.zero_grad(set_to_none=True)
-    (out["td"] + out["distill"] + out["actor"] + out["temperature"]).backward()
+    total = out["td"] + out["distill"] + out["actor"] + out["temperature"]
+    total.backward()
+    if distributed.current() is not None:  # before clipping, as one process with the global batch would clip
+        distributed.average_gradients([p for p in agent.parameters() if p.requires_grad], total)
     for group in ("critic", "actor"):
         params = [p for g in opts[group].param_groups for p in g["params"]]
         torch.nn.utils.clip_grad_norm_(params, grad_clip)
     for opt in opts.values():
         opt.step()
     agent.update_targets()
+
+
+def _global_stats(out: dict[str, torch.Tensor]) -> dict[str, float]:
+    """The logged values of a step and `monitored` (the critic loss the divergence test reads), as floats: this
+    process's alone, the ranks' means under torchrun (one all-reduce), so every rank takes the same decision."""
+    names = list(out)
+    values = torch.stack([out[k].detach().float() for k in names] + [(out["td"] + out["distill"]).detach()])
+    if distributed.current() is not None:
+        values = distributed.mean_over_ranks(values)
+    return {**{k: float(v) for k, v in zip(names, values)}, "monitored": float(values[-1])}
 
 
 def snapshot(agent: DSRLAgent) -> dict[str, torch.Tensor]:
@@ -177,21 +213,27 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
     and step 0) before the critic loss diverges. `augmentation`: of the networks' observations (`augmented`).
     Returns `{"steps_run", "kept_step", "diverged_at"}`."""
     opts, monitor = optimizers(agent, lr), DivergenceMonitor(cfg)
+    if distributed.current() is not None:
+        distributed.broadcast_parameters(agent)  # rank 0's initial weights everywhere, as DDP does
     kept, kept_step, diverged_at, done = snapshot(agent), 0, None, 0
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    with log_path.open("w") as log:
+    writer = distributed.current() is None or distributed.current().is_writer
+    if writer:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+    with (log_path.open("w") if writer else contextlib.nullcontext()) as log:
         for step in range(steps):
             g = torch.Generator().manual_seed(seed * 1_000_003 + step)
-            rows = torch.randint(0, len(tr), (batch_size,), generator=g)
+            rows = distributed.shard(torch.randint(0, len(tr), (batch_size,), generator=g))  # this rank's rows
             out = losses(agent, decode, batch(tr, rows.numpy()), rows, cfg.discount, bf16, g, augmentation)
             if on_step is not None:
                 on_step(step, out)  # a test hook (e.g. to inject a NaN loss)
-            if monitor.update(float((out["td"] + out["distill"]).detach())):
+            stats = _global_stats(out)
+            if monitor.update(stats.pop("monitored")):
                 diverged_at = step + 1  # 1-based, as in losses.jsonl; this step's update is not applied
                 break
             _step(agent, opts, out, grad_clip)
             done = step + 1
-            log.write(json.dumps({"step": step + 1, **{k: float(v.detach()) for k, v in out.items()}}) + "\n")
+            if log is not None:
+                log.write(json.dumps({"step": step + 1, **stats}) + "\n")
             if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == steps:
                 kept, kept_step = snapshot(agent), step + 1
     agent.load_state_dict(kept)

@@ -23,7 +23,7 @@ from ppsmm.methods.common import Method, RunContext, VelocityFn
 from ppsmm.methods.lora_mm.policy import LoRAMMAlone, LoRAMMPolicy, lora_mm_loss
 from ppsmm.methods.shared import STAGE_CONFIG, build_proxy, stage_done, train_stage
 from ppsmm.models.flow_policy import ActionNormalizer
-from ppsmm.policies import ChunkPolicy
+from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.policy_io import load_policy
 from ppsmm.registry import METHODS
 from ppsmm.training import load_snapshot, snapshot_steps
@@ -113,11 +113,12 @@ class LoRAMM(Method):
         train_stage(ctx, STAGE, lambda: build(rank, self.config.alpha),
                     lambda p: lora_mm_loss(p, ctx.data, ctx.train.batch_size, normalizer, ctx.augment), save)
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None) -> ChunkPolicy:
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None,
+             device: torch.device | str | None = None) -> ChunkPolicy:
         policy, cfg = load_lora_mm(Path(run_dir) / STAGE / "model")
         if checkpoint is not None:  # a snapshot holds what the stage saves: the adapters and the new encoder
             load_snapshot(policy, Path(run_dir) / STAGE, checkpoint)
-        return LoRAMMAlone(policy, instruction, saved_normalizer(cfg))
+        return LoRAMMAlone(policy, instruction, saved_normalizer(cfg), device=policy_device(base, device))
 
     def snapshot_steps(self, run_dir: Path) -> list[int]:
         return snapshot_steps(Path(run_dir) / STAGE)

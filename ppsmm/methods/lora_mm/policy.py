@@ -63,7 +63,7 @@ class LoRAMMPolicy(nn.Module):
         tokens = self.base.condition({k: obs[k] for k in self.base.obs_encoder.keys}, instruction)
         if self.new_encoder is None:
             return tokens
-        extra = self.new_encoder({k: obs[k] for k in self.new_encoder.keys})
+        extra = self.new_encoder(to_tensors(obs, tokens.device, keys=self.new_encoder.keys))  # where it runs
         return torch.cat([tokens, extra.to(tokens.dtype)], dim=1)
 
     def velocity(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -118,18 +118,21 @@ def lora_mm_loss(policy: LoRAMMPolicy, data: DemoData, batch: int, normalizer: A
 
 
 class LoRAMMAlone(ChunkPolicy):
-    """The adapted base with its new encoder, sampled on its own from the episode noise and mapped to physical
-    actions by the normaliser the run was trained with."""
+    """The adapted base with its new encoder, sampled on its own from the episode noise on `device` and mapped to
+    physical actions (CPU numpy) by the normaliser the run was trained with."""
 
-    def __init__(self, policy: LoRAMMPolicy, instruction: str, normalizer: ActionNormalizer, bf16: bool = True):
-        self.policy, self.instruction, self.normalizer, self.bf16 = policy.eval(), instruction, normalizer, bf16
+    def __init__(self, policy: LoRAMMPolicy, instruction: str, normalizer: ActionNormalizer, bf16: bool = True,
+                 device: torch.device | str = "cpu"):
+        self.device = torch.device(device)
+        self.policy = policy.to(self.device).eval()
+        self.instruction, self.normalizer, self.bf16 = instruction, normalizer, bf16
         self.action_spec = policy.action_spec
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
-        with autocast(noise.device, self.bf16):
+        with autocast(self.device, self.bf16):
             cond = self.policy.condition(to_tensors(obs, keys=self.policy.obs_keys),
                                          [self.instruction] * noise.shape[0])
-            x = flow.sample(lambda x, k: self.policy.velocity(x, k, cond).float(), noise,
+            x = flow.sample(lambda x, k: self.policy.velocity(x, k, cond).float(), noise.to(self.device),
                             self.policy.schedule.denoising_steps)
-        return self.normalizer.unnormalize(x.float()).numpy().astype(np.float32)
+        return self.normalizer.unnormalize(x.float().cpu()).numpy().astype(np.float32)

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from ppsmm.bases.interface import BasePolicy
+from ppsmm.distributed import writer_first
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.common import Method, RunContext, VelocityFn
 from ppsmm.data import DemoData
@@ -19,7 +20,7 @@ from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
 from ppsmm.methods.shared import (ProxyAlone, build_proxy, copy_proxy, flow_matching_loss, flow_policy_parameters,
                                   load_proxy, train_policy_stage)
 from ppsmm.models.flow_policy import FlowPolicy
-from ppsmm.policies import ChunkPolicy
+from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.registry import METHODS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.training import load_snapshot, snapshot_steps
@@ -47,13 +48,15 @@ class _PPSFamily(Method):
         """Stage 1's observations: the demo frames, plus the base's own closed-loop frames when asked for."""
         if not ctx.distill.closed_loop_episodes:
             return ctx.data
-        extra = base_observations(ctx.base, ctx.task, ctx.data.instruction, list(ctx.data.obs),
-                                  ctx.distill.closed_loop_episodes, ctx.run_dir / "closed_loop_observations.safetensors")
+        extra = writer_first(lambda: base_observations(
+            ctx.base, ctx.task, ctx.data.instruction, list(ctx.data.obs), ctx.distill.closed_loop_episodes,
+            ctx.run_dir / "closed_loop_observations.safetensors"))
         return with_observations(ctx.data, extra)
 
     def _trajectories(self, ctx: RunContext, data: DemoData) -> dict:
-        return base_trajectories(ctx.base, data, ctx.run_dir / "base_trajectories.safetensors", ctx.train.seed,
-                                 rollouts=ctx.distill.rollouts)
+        # Under torchrun rank 0 rolls the base out and caches the trajectories; the other ranks read them.
+        return writer_first(lambda: base_trajectories(ctx.base, data, ctx.run_dir / "base_trajectories.safetensors",
+                                                      ctx.train.seed, rollouts=ctx.distill.rollouts))
 
     def _build_reference(self, ctx: RunContext) -> FlowPolicy:
         return build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "reference_proxy")
@@ -87,8 +90,9 @@ class _PPSFamily(Method):
         return snapshot_steps(Path(run_dir) / TASK_STAGE)
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
-             steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None) -> ChunkPolicy:
-        return Steered(base, instruction, *self.proxies(run_dir, base, checkpoint), steering_strength)
+             steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None,
+             device: torch.device | str | None = None) -> ChunkPolicy:
+        return Steered(base, instruction, *self.proxies(run_dir, base, checkpoint), steering_strength, device=device)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         return flow_policy_parameters(run_dir, (self.reference_stage, TASK_STAGE))
@@ -102,10 +106,10 @@ class PPS(_PPSFamily):
     velocity_fields = ("task", "ref")
 
     def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str,
-                        checkpoint: int | None = None) -> ChunkPolicy:
+                        checkpoint: int | None = None, device: torch.device | str | None = None) -> ChunkPolicy:
         if name != TASK_PROXY:
             return super().load_diagnostic(name, run_dir, base, instruction)
-        alone = ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model")
+        alone = ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model", policy_device(base, device))
         if checkpoint is not None:
             load_snapshot(alone.policy, Path(run_dir) / TASK_STAGE, checkpoint)
         return alone
@@ -124,8 +128,10 @@ class PPSNoRef(_PPSFamily):
     shares_run_with = "pps"  # PPS's training; only the inference differs
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
-             steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None) -> ChunkPolicy:
-        return Steered(base, instruction, self.proxies(run_dir, base, checkpoint)[0], None, steering_strength)
+             steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None,
+             device: torch.device | str | None = None) -> ChunkPolicy:
+        return Steered(base, instruction, self.proxies(run_dir, base, checkpoint)[0], None, steering_strength,
+                       device=device)
 
 
 @METHODS.register("pps-no-vel")

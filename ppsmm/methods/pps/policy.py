@@ -10,7 +10,7 @@ from ppsmm.bases.interface import BasePolicy
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.pps.paired import PairedExpert, can_pair
 from ppsmm.models.flow_policy import FlowPolicy
-from ppsmm.policies import ChunkPolicy, Obs
+from ppsmm.policies import ChunkPolicy, Obs, policy_device
 from ppsmm.precision import autocast
 from ppsmm.specs import SpecError, check_compatible
 from ppsmm.steering import check_strength, steer_pair
@@ -37,17 +37,23 @@ class Steered(ChunkPolicy):
     batched call per denoising step (`PairedExpert`), in bf16 from `PAIRED_BF16_MIN_BATCH` up and in float32
     below it, where bf16's casts cost more than they save (measured on CPU, 2 threads). Velocities are returned
     as float32.
+
+    The proxies run on `device` (default: where the base runs); the denoising state lives there too, and the
+    chunk comes back as CPU numpy.
     """
 
     PAIRED_BF16_MIN_BATCH = 16
 
     def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
-                 steering_strength: float, bf16: bool = True, paired: bool = True):
+                 steering_strength: float, bf16: bool = True, paired: bool = True,
+                 device: torch.device | str | None = None):
         for name, proxy in (("task_proxy", task_proxy), ("reference_proxy", reference)):
             if proxy is not None:  # assumption (A1): velocities are only addable in a shared representation
                 check_compatible("base", base.action_spec, base.schedule, name, proxy.action_spec, proxy.schedule)
-        self.base, self.instruction = base, instruction
-        self.task_proxy, self.reference = task_proxy.eval(), (reference.eval() if reference is not None else None)
+        self.base, self.instruction, self.device = base, instruction, policy_device(base, device)
+        # Moved before the paired expert below copies their weights (it keeps them on their device).
+        self.task_proxy = task_proxy.to(self.device).eval()
+        self.reference = reference.to(self.device).eval() if reference is not None else None
         self.gamma, self.bf16, self.action_spec = check_strength(steering_strength), bf16, base.action_spec
         # Cameras whose frozen backbone both proxies share: encoded once per chunk for both.
         self._shared = shared_frozen_keys(self.task_proxy, self.reference) if self.reference is not None else ()
@@ -57,9 +63,8 @@ class Steered(ChunkPolicy):
                 self._paired[dtype] = PairedExpert(self.task_proxy.expert, self.reference.expert, dtype)
 
     def _pair_fn(self, obs: Obs, base_fn):
-        keys = self.task_proxy.obs_encoder.keys
-        tensors = to_tensors(obs, keys=keys)
-        device = next(iter(tensors.values())).device
+        keys, device = self.task_proxy.obs_encoder.keys, self.device
+        tensors = to_tensors(obs, device, keys=keys)
         with autocast(device, self.bf16):
             tensors = share_backbones(self.task_proxy, tensors, self._shared)
             cond_task = self.task_proxy.condition(tensors)
@@ -73,21 +78,23 @@ class Steered(ChunkPolicy):
             def paired(x: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
                 if tuple(x.shape) != (batch, spec.horizon, spec.dim):
                     raise SpecError(f"x: expected ({batch}, {spec.horizon}, {spec.dim}), got {tuple(x.shape)}")
-                v = expert(x, k, conds)
+                v = expert(x.to(device), k.to(device), conds).to(x.device)
                 return v[0], v[1]
 
             return paired
 
         def pair(x: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            with autocast(x.device, self.bf16):
-                v_task = self.task_proxy.velocity(x, k, cond_task).float()
-                v_ref = self.reference.velocity(x, k, cond_ref).float() if cond_ref is not None else base_fn(x, k)
+            with autocast(device, self.bf16):
+                v_task = self.task_proxy.velocity(x, k, cond_task).float().to(x.device)
+                v_ref = (self.reference.velocity(x, k, cond_ref).float().to(x.device) if cond_ref is not None
+                         else base_fn(x, k))
             return v_task, v_ref
 
         return pair
 
     @torch.no_grad()
     def velocity_fn(self, obs: Obs) -> flow.VelocityFn:
+        """`v_pps(x, k)` for one chunk's observations, on the device of `x` (the proxies run on `self.device`)."""
         base_fn = self.base.velocity_fn(obs, [self.instruction] * next(iter(obs.values())).shape[0])
         if self.gamma == 0:
             return base_fn
@@ -97,5 +104,5 @@ class Steered(ChunkPolicy):
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
-        x = flow.sample(self.velocity_fn(obs), noise, self.base.schedule.denoising_steps)
-        return self.base.to_physical(x).numpy()
+        x = flow.sample(self.velocity_fn(obs), noise.to(self.device), self.base.schedule.denoising_steps)
+        return self.base.to_physical(x.cpu()).numpy()

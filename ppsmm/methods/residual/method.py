@@ -3,8 +3,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_state, save_tensors
+from ppsmm.distributed import writer_first
 from ppsmm.methods.common import Method, RunContext
 from ppsmm.methods.residual.base_chunks import base_chunks
 from ppsmm.methods.residual.policy import ResidualOnBase, ResidualPolicy, residual_loss
@@ -48,16 +51,18 @@ class Residual(Method):
     def train(self, ctx: RunContext) -> None:
         if stage_done(ctx.run_dir / STAGE / "model"):
             return
-        chunks = base_chunks(ctx.base, ctx.data, ctx.run_dir / "base_chunks.safetensors", ctx.train.seed)
+        chunks = writer_first(lambda: base_chunks(ctx.base, ctx.data, ctx.run_dir / "base_chunks.safetensors",
+                                                  ctx.train.seed))  # rank 0 computes, the others read
         train_stage(ctx, STAGE, lambda: self.build(ctx),
                     lambda p: residual_loss(p, ctx.data, chunks, ctx.train.batch_size, ctx.normalizer, ctx.augment),
                     lambda d, p: save_residual(d, p, ctx))
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None) -> ChunkPolicy:
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None,
+             device: torch.device | str | None = None) -> ChunkPolicy:
         policy = load_residual(Path(run_dir) / STAGE / "model", base)
         if checkpoint is not None:  # the snapshot holds the whole module trained: proxy and chunk encoder
             load_snapshot(policy, Path(run_dir) / STAGE, checkpoint)
-        return ResidualOnBase(base, instruction, policy)
+        return ResidualOnBase(base, instruction, policy, device=device)
 
     def snapshot_steps(self, run_dir: Path) -> list[int]:
         return snapshot_steps(Path(run_dir) / STAGE)

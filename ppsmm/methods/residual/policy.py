@@ -28,7 +28,7 @@ from ppsmm.distributed import shard
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.shared import action_batch, masked_mse, observation_batch, random_frames
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
-from ppsmm.policies import ChunkPolicy, Obs
+from ppsmm.policies import ChunkPolicy, Obs, policy_device
 from ppsmm.precision import autocast
 from ppsmm.specs import SpecError
 from ppsmm.training import LossFn
@@ -64,16 +64,19 @@ class ResidualPolicy(nn.Module):
         return list(self.proxy.obs_encoder.keys)
 
     def condition(self, obs: Mapping[str, torch.Tensor], base_chunk: torch.Tensor) -> torch.Tensor:
+        """Observations and the base chunk (anywhere) -> tokens `(B, T + H, D)` on the module's device."""
         tokens = self.proxy.condition(obs)
-        return torch.cat([tokens, self.chunk_encoder(base_chunk.to(tokens.dtype)).to(tokens.dtype)], dim=1)
+        chunk = base_chunk.to(tokens.device, tokens.dtype)
+        return torch.cat([tokens, self.chunk_encoder(chunk).to(tokens.dtype)], dim=1)
 
     def velocity(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.proxy.velocity(x, k, cond)
 
     def correct(self, base_chunk: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """Integrate from the base chunk `(B, H, A)` (k = 1) to the corrected chunk (k = 0), normalised."""
+        """Integrate from the base chunk `(B, H, A)` (k = 1) to the corrected chunk (k = 0), normalised, on the
+        device of `cond`."""
         steps = self.proxy.schedule.denoising_steps
-        return flow.sample(lambda x, k: self.velocity(x, k, cond).float(), base_chunk.float(), steps)
+        return flow.sample(lambda x, k: self.velocity(x, k, cond).float(), base_chunk.to(cond.device).float(), steps)
 
 
 def residual_loss(policy: ResidualPolicy, data: DemoData, base_chunks: torch.Tensor, batch: int,
@@ -98,16 +101,20 @@ def residual_loss(policy: ResidualPolicy, data: DemoData, base_chunks: torch.Ten
 
 
 class ResidualOnBase(ChunkPolicy):
-    """The base samples its chunk from the episode noise; the residual policy corrects it."""
+    """The base samples its chunk from the episode noise; the residual policy corrects it, on `device` (default:
+    where the base runs)."""
 
-    def __init__(self, base: BasePolicy, instruction: str, policy: ResidualPolicy, bf16: bool = True):
-        self.base, self.instruction, self.policy, self.bf16 = base, instruction, policy.eval(), bf16
+    def __init__(self, base: BasePolicy, instruction: str, policy: ResidualPolicy, bf16: bool = True,
+                 device: torch.device | str | None = None):
+        self.device = policy_device(base, device)
+        self.base, self.instruction, self.bf16 = base, instruction, bf16
+        self.policy = policy.to(self.device).eval()
         self.action_spec = base.action_spec
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
         a_base = self.base.sample(obs, [self.instruction] * noise.shape[0], noise)
-        with autocast(a_base.device, self.bf16):
+        with autocast(self.device, self.bf16):
             cond = self.policy.condition(to_tensors(obs, keys=self.policy.obs_keys), a_base)
             x = self.policy.correct(a_base, cond)
-        return self.base.to_physical(x).numpy()
+        return self.base.to_physical(x.cpu()).numpy()

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.methods.common import Method, RunContext
 from ppsmm.methods.shared import (ProxyAlone, build_proxy, flow_matching_loss, flow_policy_parameters,
                                   train_policy_stage)
-from ppsmm.policies import ChunkPolicy
+from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.registry import METHODS
 from ppsmm.training import load_snapshot, snapshot_steps
 
@@ -26,8 +28,9 @@ class Specialist(Method):
                            lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
                                                         augmentation=ctx.augment))
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None) -> ChunkPolicy:
-        policy = ProxyAlone.load(Path(run_dir) / STAGE / "model")
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None,
+             device: torch.device | str | None = None) -> ChunkPolicy:
+        policy = ProxyAlone.load(Path(run_dir) / STAGE / "model", policy_device(base, device))
         if checkpoint is not None:
             load_snapshot(policy.policy, Path(run_dir) / STAGE, checkpoint)
         return policy
