@@ -10,15 +10,17 @@ run directories, the other ranks wait for it at a barrier and read what it wrote
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 from ppsmm import distributed
 from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.plugins import load_plugins, loaded_plugins
-from ppsmm.provenance import (base_fingerprint, config_key, data_fingerprint, key_id, require_same_key,
-                              run_fingerprint, short)
+from ppsmm.provenance import (base_fingerprint, config_key, data_fingerprint, differences, key_id,
+                              require_same_key, run_fingerprint, short)
 from ppsmm.specs import SpecError
 
 if TYPE_CHECKING:
@@ -57,6 +59,26 @@ def check_run_dir(run_dir: Path, key: Mapping[str, Any]) -> None:
     old = read_json(run_dir / RUN_JSON)
     recorded = old.get("key") or _legacy_key(old)
     require_same_key(f"run dir {run_dir}", recorded, {k: key.get(k) for k in recorded}, HOW)
+
+
+def key_differences(run_dir: Path, key: Mapping[str, Any]) -> list[str]:
+    """What differs between the run recorded in `run_dir` and `key` (`["train.steps: 30 -> 40", ...]`, compared as
+    `check_run_dir` compares, so a config field left at its unkeyed default is no difference); [] for the same run
+    or no run at all."""
+    if not (Path(run_dir) / RUN_JSON).is_file():
+        return []
+    old = read_json(Path(run_dir) / RUN_JSON)
+    recorded = old.get("key") or _legacy_key(old)
+    return differences(recorded, {k: key.get(k) for k in recorded})
+
+
+def set_aside(run_dir: Path) -> Path:
+    """Move a run directory out of the way (`<name>.superseded-<time>` beside it) instead of deleting it: trained
+    work is never lost to a changed configuration. Returns the new path."""
+    run_dir = Path(run_dir)
+    target = run_dir.with_name(f"{run_dir.name}.superseded-{time.strftime('%Y%m%d-%H%M%S')}")
+    os.replace(run_dir, target)
+    return target
 
 
 def discard_run(run_dir: Path) -> None:

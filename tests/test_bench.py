@@ -142,3 +142,32 @@ def test_verdict_says_whether_pps_wins_and_whether_the_intervals_separate():
     close = verdict("phone", {"pps": row(0.5, 0.4, 0.6), "specialist": row(0.45, 0.35, 0.55)})
     assert "overlaps the next best, specialist 45%" in close[0]
     assert verdict("phone", {"base": row(0.2, 0.1, 0.3), "pps": row(0.3, 0.2, 0.4)}) == []
+
+
+def test_an_unfinished_run_is_resumed_when_its_key_matches_and_set_aside_never_deleted_when_not(tiny_bench, tmp_path):
+    # A run the ledger has not recorded as finished (a killed stage) whose run.json predates a config field added
+    # at its unkeyed default (here `train.count_flops`) is the same run: resumed, not retrained.
+    import shutil
+
+    from ppsmm.bench.runner import Bench
+    from ppsmm.cli import build_parser
+    from ppsmm.commands.bench import build_config
+
+    out, base = tiny_bench
+    for part in ("data/phone", "runs/phone/pps"):
+        shutil.copytree(out / part, tmp_path / part)
+    info = json.loads((tmp_path / "runs/phone/pps/run.json").read_text())
+    del info["train"]["count_flops"]
+    (tmp_path / "runs/phone/pps/run.json").write_text(json.dumps(info))
+    weights = tmp_path / "runs/phone/pps/task/model/model.safetensors"
+    before = weights.stat().st_mtime_ns
+    bench = Bench(build_config(build_parser().parse_args(bench_args(tmp_path, base))), tmp_path, base)
+    bench.train("phone", "pps")
+    assert weights.stat().st_mtime_ns == before and not list((tmp_path / "runs/phone").glob("pps.superseded-*"))
+    # Another budget: the finished run is moved aside with its weights, and the new one trained in its place.
+    other = Bench(build_config(build_parser().parse_args(bench_args(tmp_path, base) + ["--steps", "3"])),
+                  tmp_path, base)
+    other.train("phone", "pps")
+    kept = list((tmp_path / "runs/phone").glob("pps.superseded-*"))
+    assert len(kept) == 1 and (kept[0] / "task/model/model.safetensors").stat().st_mtime_ns == before
+    assert json.loads((tmp_path / "runs/phone/pps/run.json").read_text())["train"]["steps"] == 3

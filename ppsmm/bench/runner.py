@@ -26,7 +26,7 @@ from ppsmm.data import DemoData, load_dataset
 from ppsmm.methods import RunContext, load_method_policy, train_run
 from ppsmm.methods.common import snapshot_option, stage_budgets
 from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
-from ppsmm.provenance import canonical
+from ppsmm import run_record
 from ppsmm.registry import METHODS
 from ppsmm.versioning import git_commit
 
@@ -115,9 +115,9 @@ class Bench:
 
         def work() -> dict:
             data = self.dataset(task)
-            self._adopt_or_clear(run_dir, task, method)
             ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=self.cfg.run_train(method),
                              proxy=self.cfg.proxy, device=base_device(self.base))  # proxies train where the base runs
+            self._adopt_or_set_aside(ctx, method)
             train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
                                     "base": self.base.source, "command": self.command, "commit": git_commit()})
             info = read_json(run_dir / "run.json")
@@ -128,22 +128,23 @@ class Bench:
         # Two bench processes may share a directory (one training, one evaluating): one trains a run at a time.
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         with FileLock(str(run_dir.parent / f".{method}.lock")):
-            return self.ledger.run(f"train/{task}/{method}", key, work, on_stale=lambda: shutil.rmtree(run_dir, True))
+            return self.ledger.run(f"train/{task}/{method}", key, work, on_stale=lambda: self._set_aside(run_dir))
 
-    def _adopt_or_clear(self, run_dir: Path, task: str, method: str) -> None:
-        """A run dir written outside this ledger (e.g. `ppsmm train` into the same layout) is resumed only if it
-        was configured exactly as this bench would configure it."""
-        info_path = run_dir / "run.json"
-        if not info_path.exists():
-            return
-        info = read_json(info_path)
-        same = (info.get("method") == method and info.get("task") == task
-                and canonical(info.get("train")) == canonical(self.cfg.run_train(method).to_dict())
-                and info.get("proxy") == self.cfg.proxy.to_dict()
-                and Path(info.get("data", "")).resolve() == (self.out / "data" / task).resolve())
-        if not same:
-            print(f"[bench] {run_dir}: configured differently from this bench; retraining")
-            shutil.rmtree(run_dir)
+    @staticmethod
+    def _set_aside(run_dir: Path) -> None:
+        """A finished run whose stage key changed (another budget, proxy, data or base): kept beside, not deleted."""
+        if run_dir.exists():
+            print(f"[bench] {run_dir}: its stage changed; moved to {run_record.set_aside(run_dir).name}")
+
+    def _adopt_or_set_aside(self, ctx: RunContext, method: str) -> None:
+        """An unfinished run in the bench's place (a killed stage, or `ppsmm train` into the same layout) is
+        resumed when its recorded key is this bench's (`ppsmm.run_record.key_differences`: a config field added at
+        its unkeyed default is no difference); another configuration's run is moved aside, never deleted."""
+        diff = run_record.key_differences(ctx.run_dir, run_record.train_key(method, ctx))
+        if diff:
+            moved = run_record.set_aside(ctx.run_dir)
+            print(f"[bench] {ctx.run_dir}: configured differently ({'; '.join(diff)}); moved to {moved.name}, "
+                  "retraining")
 
     def policy(self, task: str, method: str, gamma: float, checkpoint: int | None = None) -> ChunkPolicy:
         """`method`'s (or a diagnostic's) policy; with `checkpoint`, as it was at that training step (its run's
