@@ -142,3 +142,13 @@ def test_a_steered_chunk_on_cuda_matches_the_same_run_on_the_cpu(tiny_base, demo
     on_cuda = _steered_chunk(LocalBase(tiny_base, bf16=False).to("cuda"), tmp_path, demos)
     assert on_cuda.dtype == np.float32 and on_cuda.shape == on_cpu.shape
     np.testing.assert_allclose(on_cuda, on_cpu, rtol=0.05, atol=0.05)
+
+
+@needs_cuda
+def test_the_in_process_bench_runs_its_base_and_proxies_on_the_device(tiny_base, tmp_path):
+    from ppsmm.bench.config import BenchConfig
+    from ppsmm.bench.runner import Bench
+    from ppsmm.precision import module_device
+
+    bench = Bench(BenchConfig(), tmp_path, tiny_base, device="cuda")
+    assert module_device(bench.base.policy).type == "cuda"

@@ -34,9 +34,12 @@ from ppsmm.versioning import git_commit
 class Bench:
     """One benchmark directory: `data/`, `runs/`, `evals/`, `stages/`, `figures/`, `REPORT.md`, `summary.json`."""
 
-    def __init__(self, cfg: BenchConfig, out: Path, base_path: Path | None, command: str = "ppsmm bench"):
+    def __init__(self, cfg: BenchConfig, out: Path, base_path: Path | None, command: str = "ppsmm bench",
+                 device: torch.device | str | None = None):
         self.cfg, self.out, self.command = cfg, Path(out), command
         self.base = make_base(base_path)
+        if device is not None and hasattr(self.base, "to"):  # every stage's networks then run there too
+            self.base.to(device)
         self.base_sha = self.base.fingerprint()
         self.ledger = Ledger(self.out)
         self._data: dict[str, DemoData] = {}
@@ -397,7 +400,8 @@ class Bench:
 
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
-              only: Callable[[str], bool] | None = None, executor: Any = None) -> dict:
+              only: Callable[[str], bool] | None = None, executor: Any = None,
+              device: torch.device | str | None = None) -> dict:
     """Run (or continue) every stage, rewriting the report after each; a failed stage is reported and retried on
     the next run while the others go on. Returns the summary.
 
@@ -408,7 +412,7 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    bench = Bench(cfg, out, base_path, command)
+    bench = Bench(cfg, out, base_path, command, device)
     if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run does not restart the record
         write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": git_commit(),
                                         "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})

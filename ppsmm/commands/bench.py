@@ -170,7 +170,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     executor = build_executor(args)
     only = _stage_filter(_names(args.only))
-    summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor)
+    device = resolve_device(args.device)  # in-process stages run there; Ray workers get it through the executor
+    summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor,
+                        device if executor is None else None)
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
             lo, hi = r["ci95"]
