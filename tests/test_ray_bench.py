@@ -76,7 +76,8 @@ def _episodes(out):
             for p in sorted((out / "evals" / "phone").glob("*.json"))}
 
 
-@pytest.mark.slow  # two tiny benches and a Ray instance: minutes on 2 cores
+@pytest.mark.slow  # two tiny benches and a Ray instance: minutes on 2 cores (10-20 beside other work)
+@pytest.mark.timeout(2400)
 def test_ray_bench_matches_the_in_process_bench(in_process, on_ray):
     out, code, _ = on_ray
     assert code == 0
@@ -94,14 +95,16 @@ def test_ray_bench_matches_the_in_process_bench(in_process, on_ray):
     assert weights and all((out / w).read_bytes() == (in_process / w).read_bytes() for w in weights)
 
 
-@pytest.mark.slow  # two tiny benches and a Ray instance: minutes on 2 cores
+@pytest.mark.slow  # two tiny benches and a Ray instance: minutes on 2 cores (10-20 beside other work)
+@pytest.mark.timeout(2400)
 def test_a_stage_killed_mid_run_is_retried_and_the_bench_completes(on_ray):
     out, code, killed = on_ray
     assert killed, f"the watcher never saw {KILLED_STAGE} running"
     assert code == 0 and (out / "stages" / f"{KILLED_STAGE.replace('/', '__')}.json").exists()
 
 
-@pytest.mark.slow  # two tiny benches and a Ray instance: minutes on 2 cores
+@pytest.mark.slow  # two tiny benches and a Ray instance: minutes on 2 cores (10-20 beside other work)
+@pytest.mark.timeout(2400)
 def test_a_rerun_on_ray_skips_every_finished_stage(on_ray, tiny_base):
     out, _, _ = on_ray
     before = {p.name: p.stat().st_mtime_ns for p in (out / "stages").glob("*.json")}
