@@ -160,6 +160,11 @@ class DistillConfig:
         closed_loop_episodes: episodes of the base's own closed loop on the task whose chunk-start observations
             join the demo frames as stage-1 observations (`ppsmm.methods.pps.closed_loop`), so the reference also
             matches the base where the base itself goes; 0: the demo frames only.
+
+    The defaults are ppsmm's measured choice: on Phone at 1,000 steps the authors' recipe (4 rollouts, all states,
+    k = 1 dropped) and 50 closed-loop episodes on top changed neither PPS (35 / 39 / 35%) nor the reference's
+    alignment with the base on held-out frames (0.961 / 0.947 / 0.946), and dropping k = 1 lowered it at the first
+    step our sampler takes (0.98 -> 0.91; results/proxy-recipe).
     """
 
     rollouts: int = 1
