@@ -78,6 +78,12 @@ def current() -> World | None:
     return World(dist.get_rank(), dist.get_world_size(), device)
 
 
+def is_writer() -> bool:
+    """True on the rank that writes files (rank 0), and when training alone."""
+    world = current()
+    return world is None or world.is_writer
+
+
 def world_size() -> int:
     """The number of ranks training together (1 alone)."""
     world = current()

@@ -87,16 +87,11 @@ def discard_run(run_dir: Path) -> None:
         shutil.rmtree(run_dir)
 
 
-def _is_writer() -> bool:
-    world = distributed.current()
-    return world is None or world.is_writer
-
-
 def remove_if_untrained(run_dir: Path) -> None:
     """After a failed start: a run dir holding only run.json (and empty folders) is removed, so a bad
     configuration that fails when the first model is built leaves no run behind; any trained work is kept.
     Rank 0 only (no barrier: a rank that failed cannot count on the others reaching one)."""
-    if not _is_writer():
+    if not distributed.is_writer():
         return
     files = [p for p in Path(run_dir).rglob("*") if p.is_file()]
     if [p.name for p in files] == [RUN_JSON]:
@@ -108,7 +103,7 @@ def start_run(ctx: "RunContext", key: Mapping[str, Any], record: Mapping[str, An
     rank 0 writes it once every rank has checked the run dir (`check_run_dir`), and every rank returns once it
     exists."""
     distributed.barrier()  # no rank still reads the run.json of an earlier start while rank 0 replaces it
-    if _is_writer():
+    if distributed.is_writer():
         ctx.run_dir.mkdir(parents=True, exist_ok=True)
         write_json(ctx.run_dir / RUN_JSON, {**record, "method": key["method"], "task": ctx.task,
                                             "train": dataclasses.asdict(ctx.train), "proxy": ctx.proxy.to_dict(),
@@ -121,7 +116,7 @@ def finish_run(run_dir: Path, train_seconds: float) -> dict[str, Any]:
     """Mark the run done and record its fingerprint; returns the record (under torchrun: rank 0 writes it, every
     rank returns what rank 0 wrote)."""
     distributed.barrier()  # every rank's training has finished
-    if _is_writer():
+    if distributed.is_writer():
         info = read_json(Path(run_dir) / RUN_JSON)
         info.update(status="done", train_seconds=train_seconds, fingerprint=run_fingerprint(run_dir, info["key"]))
         write_json(Path(run_dir) / RUN_JSON, info)

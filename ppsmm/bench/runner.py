@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from filelock import FileLock
 
+from ppsmm import run_record
 from ppsmm.bases import make_base
 from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, UPPER_BOUND_ROWS, BenchConfig, budget_label,
                                 diagnostic_owner, needs_training, run_owner, stage_key, velocity_field_owner)
@@ -25,9 +26,10 @@ from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.methods import RunContext, load_method_policy, train_run
 from ppsmm.methods.common import snapshot_option, stage_budgets
+from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
-from ppsmm import run_record
 from ppsmm.registry import METHODS
+from ppsmm.training import TrainConfig
 from ppsmm.versioning import git_commit
 
 
@@ -61,50 +63,39 @@ class Bench:
 
     # ----- stages
     def data(self, task: str) -> dict:
-        from ppsmm.collection import collect
-
         path = self.out / "data" / task
 
         def work() -> dict:
-            if not self._adoptable(path, task):
-                collect(task, self.cfg.demos, path, seed=0, overwrite=path.exists(), command=self.command)
-            data = load_dataset(path)
+            data = self._collected(path, task, self.cfg.demos, seed=0)
             return {"episodes": data.num_episodes, "frames": data.num_frames,
                     "expert_success_rate": data.meta.get("expert_success_rate"),
                     "attempted_seeds": len(data.meta.get("attempted_seeds", []))}
 
         return self.ledger.run(f"data/{task}", self.data_key(task), work)
 
-    def _adoptable(self, path: Path, task: str) -> bool:
-        """A dataset already at `path` (e.g. from `ppsmm collect` into the same layout) is used if it holds this
-        task's successful demos from seed 0 in the requested number."""
+    def _collected(self, path: Path, task: str, episodes: int, seed: int) -> DemoData:
+        """The dataset at `path` if it holds `episodes` successful expert episodes of `task` on its defaults from
+        seed `seed` (e.g. written by `ppsmm collect` into the same layout), else one collected there now."""
+        from ppsmm.collection import collect
+
         try:
             data = load_dataset(path)
+            meta = data.meta
+            if (meta.get("task") == task and data.num_episodes == episodes and meta.get("only_success", True)
+                    and not meta.get("task_overrides") and (meta.get("attempted_seeds") or [None])[0] == seed):
+                return data
         except (FileNotFoundError, ValueError, KeyError, OSError):
-            return False
-        meta = data.meta
-        return (meta.get("task") == task and data.num_episodes == self.cfg.demos and meta.get("only_success", True)
-                and not meta.get("task_overrides") and (meta.get("attempted_seeds") or [None])[0] == 0)
+            pass
+        collect(task, episodes, path, seed=seed, overwrite=path.exists(), command=self.command)
+        return load_dataset(path)
 
     def held_out(self, task: str) -> DemoData:
         """`cfg.held_out_demos` successful expert episodes from seed `HELD_OUT_SEED` (frames no method trains on,
         for the alignment study), collected once into `data/<task>-held-out`; a lock keeps two stages of a
         parallel executor from collecting them at once."""
-        from ppsmm.collection import collect
-
         path = self.out / "data" / f"{task}-held-out"
         with FileLock(str(path) + ".lock"):
-            try:
-                data = load_dataset(path)
-                fits = (data.meta.get("task") == task and data.num_episodes == self.cfg.held_out_demos
-                        and (data.meta.get("attempted_seeds") or [None])[0] == HELD_OUT_SEED)
-            except (FileNotFoundError, ValueError, KeyError, OSError):
-                fits = False
-            if not fits:
-                collect(task, self.cfg.held_out_demos, path, seed=HELD_OUT_SEED, overwrite=path.exists(),
-                        command=self.command)
-                data = load_dataset(path)
-        return data
+            return self._collected(path, task, self.cfg.held_out_demos, seed=HELD_OUT_SEED)
 
     def dataset(self, task: str) -> DemoData:
         if task not in self._data:
@@ -117,12 +108,7 @@ class Bench:
         run_dir, key = self.run_dir(task, method), self.train_key(task, method)
 
         def work() -> dict:
-            data = self.dataset(task)
-            ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=self.cfg.run_train(method),
-                             proxy=self.cfg.proxy, device=base_device(self.base))  # proxies train where the base runs
-            self._adopt_or_set_aside(ctx, method)
-            train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
-                                    "base": self.base.source, "command": self.command, "commit": git_commit()})
+            self._train_into(task, method, run_dir, self.cfg.run_train(method))
             info = read_json(run_dir / "run.json")
             parameters = METHODS.get(method)().trainable_parameters(run_dir)
             return {"train_seconds": info["train_seconds"], "parameters": parameters,
@@ -138,6 +124,21 @@ class Bench:
         """A finished run whose stage key changed (another budget, proxy, data or base): kept beside, not deleted."""
         if run_dir.exists():
             print(f"[bench] {run_dir}: its stage changed; moved to {run_record.set_aside(run_dir).name}")
+
+    def _train_into(self, task: str, method: str, run_dir: Path, train: TrainConfig) -> None:
+        """Train (or resume) `method` on the bench's data into `run_dir` with `train`; proxies train where the
+        base runs."""
+        data = self.dataset(task)
+        ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=train, proxy=self.cfg.proxy,
+                         device=base_device(self.base))
+        self._adopt_or_set_aside(ctx, method)
+        train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
+                                "base": self.base.source, "command": self.command, "commit": git_commit()})
+
+    def _pps_reference(self, task: str) -> FlowPolicy:
+        """The trained reference proxy of the bench's PPS run (trained first if it is not)."""
+        self.train(task, "pps")
+        return METHODS.get("pps")().proxies(self.run_dir(task, "pps"), self.base)[1]
 
     def _adopt_or_set_aside(self, ctx: RunContext, method: str) -> None:
         """An unfinished run in the bench's place (a killed stage, or `ppsmm train` into the same layout) is
@@ -201,10 +202,7 @@ class Bench:
         learned = row == "pps-privileged"
 
         def make_policy() -> ChunkPolicy:
-            reference = None
-            if learned:
-                self.train(task, "pps")
-                reference = METHODS.get("pps")().proxies(self.run_dir(task, "pps"), self.base)[1]
+            reference = self._pps_reference(task) if learned else None
             return PrivilegedSteered(self.base, self.dataset(task).instruction, reference, self.cfg.gamma)
 
         parts = {"row": row, "reference": self.train_key(task, "pps") if learned else None, "base": self.base_sha}
@@ -231,8 +229,7 @@ class Bench:
             if "specialist" in owners:
                 rows["specialist"] = self.policy(task, "specialist", self.cfg.gamma)
             rows.update({f"pps@{g:g}": self.policy(task, "pps", g) for g in self.cfg.gammas})
-            reference = METHODS.get("pps")().proxies(self.run_dir(task, "pps"), self.base)[1]
-            rows.update(privileged_policies(self.base, instruction, [self.cfg.gamma], reference))
+            rows.update(privileged_policies(self.base, instruction, [self.cfg.gamma], self._pps_reference(task)))
             return {"candidates": picks.names, "right": picks.right.tolist(),
                     "rows": {name: pick_share(policy, picks, self.base.normalizer) for name, policy in rows.items()}}
 
@@ -268,16 +265,12 @@ class Bench:
         key = stage_key(**{m: self.train_key(task, m) for m in methods}, version=1)
 
         def work() -> dict:
-            data, out = self.dataset(task), {}
+            out = {}
             for method in methods:
                 scratch = self.out / "scratch" / f"cost-{task}-{method}"
                 shutil.rmtree(scratch, ignore_errors=True)
-                train = dataclasses.replace(self.cfg.run_train(method), steps=1, snapshot_steps=(),
-                                            count_flops=True)
-                ctx = RunContext(task=task, data=data, base=self.base, run_dir=scratch, train=train,
-                                 proxy=self.cfg.proxy, device=base_device(self.base))
-                train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
-                                        "base": self.base.source, "command": self.command, "commit": git_commit()})
+                self._train_into(task, method, scratch, dataclasses.replace(
+                    self.cfg.run_train(method), steps=1, snapshot_steps=(), count_flops=True))
                 out[method] = {stage: b.get("flops_per_step") for stage, b in stage_budgets(scratch).items()}
                 shutil.rmtree(scratch, ignore_errors=True)
             return out

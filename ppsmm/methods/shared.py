@@ -160,8 +160,7 @@ def train_stage(ctx: "RunContext", name: str, build: Callable[[], M], loss: Call
     seed_everything(cfg.seed, stage=name)  # same initial weights whether resumed or not
     module, start = build().to(ctx.device), time.time()
     progress = train(module, loss(module), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{name}")
-    world = distributed.current()
-    if world is None or world.is_writer:  # under torchrun rank 0 saves; every rank holds the same weights
+    if distributed.is_writer():  # under torchrun rank 0 saves; every rank holds the same weights
         config = save(model_dir, module)
         config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,
                           "lr": cfg.lr, "train_seconds": progress["seconds"],

@@ -101,8 +101,7 @@ class DSRL(Method):
                             augmentation=ctx.augment)
         seconds = time.time() - start
         ctx.stage_seconds[STAGE] = seconds
-        world = distributed.current()
-        if world is None or world.is_writer:
+        if distributed.is_writer():
             self._save(ctx, agent, data, result, steps, lr, seconds)
         distributed.barrier()  # the stage is saved before any rank moves on
 

@@ -216,7 +216,7 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
     if distributed.current() is not None:
         distributed.broadcast_parameters(agent)  # rank 0's initial weights everywhere, as DDP does
     kept, kept_step, diverged_at, done = snapshot(agent), 0, None, 0
-    writer = distributed.current() is None or distributed.current().is_writer
+    writer = distributed.is_writer()
     if writer:
         log_path.parent.mkdir(parents=True, exist_ok=True)
     with (log_path.open("w") if writer else contextlib.nullcontext()) as log:
