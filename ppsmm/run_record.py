@@ -73,8 +73,9 @@ def key_differences(run_dir: Path, key: Mapping[str, Any]) -> list[str]:
 
 
 def set_aside(run_dir: Path) -> Path:
-    """Move a run directory out of the way (`<name>.superseded-<time>` beside it) instead of deleting it: trained
-    work is never lost to a changed configuration. Returns the new path."""
+    """Move a run directory (or an evaluation's file) out of the way (`<name>.superseded-<time>` beside it)
+    instead of deleting it: trained or measured work is never lost to a changed configuration. Returns the new
+    path."""
     run_dir = Path(run_dir)
     target = run_dir.with_name(f"{run_dir.name}.superseded-{time.strftime('%Y%m%d-%H%M%S')}")
     os.replace(run_dir, target)

@@ -171,3 +171,27 @@ def test_an_unfinished_run_is_resumed_when_its_key_matches_and_set_aside_never_d
     kept = list((tmp_path / "runs/phone").glob("pps.superseded-*"))
     assert len(kept) == 1 and (kept[0] / "task/model/model.safetensors").stat().st_mtime_ns == before
     assert json.loads((tmp_path / "runs/phone/pps/run.json").read_text())["train"]["steps"] == 3
+
+
+def test_an_evaluation_of_another_key_is_set_aside_not_deleted(tiny_bench, tmp_path):
+    import shutil
+
+    from ppsmm.bench.runner import Bench
+    from ppsmm.cli import build_parser
+    from ppsmm.commands.bench import build_config
+
+    out, base = tiny_bench
+    shutil.copytree(out / "data/phone", tmp_path / "data/phone")
+    (tmp_path / "evals/phone").mkdir(parents=True)
+    for name in ("base.json", "base.jsonl"):
+        shutil.copy(out / "evals/phone" / name, tmp_path / "evals/phone" / name)
+    (tmp_path / "stages").mkdir()
+    record = json.loads((out / "stages/eval__phone__base.json").read_text())
+    (tmp_path / "stages/eval__phone__base.json").write_text(json.dumps(dict(record, key="another-key")))
+    old = (tmp_path / "evals/phone/base.jsonl").read_text()
+    bench = Bench(build_config(build_parser().parse_args(bench_args(tmp_path, base))), tmp_path, base)
+    assert bench.evaluate("phone", "base")["episodes"] == 2
+    kept = sorted(p.name.split(".superseded-")[0] for p in (tmp_path / "evals/phone").glob("base.*.superseded-*"))
+    assert kept == ["base.json", "base.jsonl"]
+    assert next((tmp_path / "evals/phone").glob("base.jsonl.superseded-*")).read_text() == old
+    assert json.loads((tmp_path / "stages/eval__phone__base.json").read_text())["key"] == record["key"]

@@ -180,9 +180,10 @@ class Bench:
         key = stage_key(**parts, gamma=gamma, episodes=self.cfg.episodes, seed_start=self.cfg.seed_start,
                         perturb_at=perturb_at, overrides=dict(self.cfg.task_overrides))
 
-        def clear() -> None:
-            path.unlink(missing_ok=True)
-            path.with_suffix(".jsonl").unlink(missing_ok=True)
+        def clear() -> None:  # an evaluation of another key: kept beside (`.superseded-<time>`), never deleted
+            for done in (path, path.with_suffix(".jsonl")):
+                if done.exists():
+                    run_record.set_aside(done)
 
         def work() -> dict:
             result = evaluate(task, make_policy(), method, self.cfg.episodes, self.cfg.seed_start, path, gamma,
