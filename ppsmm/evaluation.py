@@ -17,6 +17,7 @@ from ppsmm import provenance
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.episode_log import HOW, EpisodeLog
 from ppsmm.policies import ChunkPolicy
+from ppsmm.precision import precision_name
 from ppsmm.steering import check_strength
 from ppsmm.versioning import git_commit
 
@@ -262,7 +263,8 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     rows = _run(task, policy, seeds, num_envs, log, EpisodeHooks(perturb_at, on_frame), task_overrides or {})
     result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
                        task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=git_commit(), key=key,
-                       key_id=log.id, rows_ignored=log.ignored)
+                       key_id=log.id, rows_ignored=log.ignored,
+                       precision=precision_name(getattr(policy, "device", "cpu")))
     write_result(out, result)
     return result
 

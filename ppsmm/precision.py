@@ -3,6 +3,7 @@ in reduced precision (base, proxies, training), and the `--device cpu|cuda|auto`
 from __future__ import annotations
 
 import contextlib
+import functools
 from typing import ContextManager
 
 import torch
@@ -10,15 +11,46 @@ import torch
 DEVICE_CHOICES = ("auto", "cpu", "cuda")
 
 
-def autocast(device: torch.device | str, enabled: bool = True) -> ContextManager:
+@functools.lru_cache(maxsize=None)
+def native_bf16(device: torch.device | str = "cpu") -> bool:
+    """Whether `device`'s hardware computes in bf16 natively: a GPU that supports it, or a CPU with AVX512-BF16
+    or AMX. Elsewhere PyTorch emulates bf16, and autocast costs more than it saves: on a 2-core AVX2 CPU a frozen-
+    backbone proxy training step took 2,583 ms in bf16 against 294 ms in fp32, its audio encoder 1,205 against 170
+    (`python -m ppsmm.benchmarks.train_step --task phone`, batch 64, one thread), where on a CPU with AVX512-BF16
+    bf16 inference was ~2.6x faster than fp32 (DESIGN.md section 5)."""
+    kind = torch.device(device).type
+    if kind == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if kind != "cpu":
+        return False
+    cpu = torch._C._cpu
+    return bool(cpu._is_avx512_bf16_supported() or cpu._is_amx_tile_supported())
+
+
+def runs_bf16(enabled: bool, device: torch.device | str) -> bool:
+    """Whether an inference forward asked for bf16 (`enabled`) runs in it on `device` (only where it is native)."""
+    return bool(enabled) and native_bf16(torch.device(device).type)
+
+
+def autocast(device: torch.device | str, enabled: bool = True, *, only_native: bool = True) -> ContextManager:
     """bf16 autocast on `device` (a tensor's device, or "cpu" / "cuda"), or a no-op when `enabled` is False.
+
+    For inference (`only_native=True`) bf16 is a speed option, so it is also a no-op where the hardware lacks
+    native bf16 (`native_bf16`: there fp32 is faster, and within the tolerance bf16 is held to). Training passes
+    `only_native=False`: its precision is part of the run's key (`TrainConfig.bf16`, which defaults to
+    `native_bf16()`), so what the key says is what runs.
 
     bf16 rather than fp16: the same exponent range as float32, so no loss scaling (DESIGN.md section 5 measures
     its inference speed-up on CPU).
     """
-    if not enabled:
+    if not enabled or (only_native and not runs_bf16(enabled, device)):
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+
+
+def precision_name(device: torch.device | str, enabled: bool = True) -> str:
+    """"bf16" or "fp32": what an inference forward on `device` asked for bf16 (`enabled`) runs in."""
+    return "bf16" if runs_bf16(enabled, device) else "fp32"
 
 
 def resolve_device(choice: str | torch.device | None) -> torch.device:

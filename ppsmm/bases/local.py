@@ -51,8 +51,9 @@ def weights_sha256(path: Path) -> str:
 class LocalBase(BasePolicy):
     """Loads `config.json` + `model.safetensors`; weights stay frozen (no grad, eval mode).
 
-    `bf16=True` runs the network under bf16 autocast (DESIGN.md section 5: ~2.6x faster on CPU); outputs are
-    returned as float32.
+    `bf16=True` runs the network under bf16 autocast where the hardware computes bf16 natively
+    (`precision.native_bf16`: ~2.6x faster than fp32 on a CPU with AVX512-BF16, DESIGN.md section 5; on one
+    without, fp32 runs, which is faster there); outputs are returned as float32.
     """
 
     def __init__(self, path: Path | str | None = None, bf16: bool = False):

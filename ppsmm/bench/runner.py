@@ -28,6 +28,7 @@ from ppsmm.methods import RunContext, load_method_policy, train_run
 from ppsmm.methods.common import snapshot_option, stage_budgets
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
+from ppsmm.precision import precision_name
 from ppsmm.registry import METHODS
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import git_commit
@@ -43,6 +44,9 @@ class Bench:
         if device is not None and hasattr(self.base, "to"):  # every stage's networks then run there too
             self.base.to(device)
         self.base_sha = self.base.fingerprint()
+        # What inference runs in (`precision.native_bf16`): part of every measured stage's key, so a bench
+        # continued on a machine of another kind reruns its evaluations instead of mixing precisions.
+        self.precision = precision_name(base_device(self.base))
         self.ledger = Ledger(self.out)
         self._data: dict[str, DemoData] = {}
         self.errors: dict[str, str] = {}
@@ -178,7 +182,7 @@ class Bench:
 
         path = self.out / "evals" / task / f"{stage.split('/', 2)[2]}.json"
         key = stage_key(**parts, gamma=gamma, episodes=self.cfg.episodes, seed_start=self.cfg.seed_start,
-                        perturb_at=perturb_at, overrides=dict(self.cfg.task_overrides))
+                        perturb_at=perturb_at, overrides=dict(self.cfg.task_overrides), precision=self.precision)
 
         def clear() -> None:  # an evaluation of another key: kept beside (`.superseded-<time>`), never deleted
             for done in (path, path.with_suffix(".jsonl")):
@@ -219,7 +223,7 @@ class Bench:
         owners = [m for m in ("pps", "specialist") if m in self.cfg.methods_to_train()]
         parts = {m: self.train_key(task, m) for m in owners}
         key = stage_key(**parts, gammas=self.cfg.gammas, gamma=self.cfg.gamma, episodes=self.cfg.episodes,
-                        seed_start=self.cfg.seed_start, base=self.base_sha, version=1)
+                        seed_start=self.cfg.seed_start, base=self.base_sha, precision=self.precision, version=1)
 
         def work() -> dict:
             seeds = range(self.cfg.seed_start, self.cfg.seed_start + self.cfg.episodes)
@@ -245,7 +249,7 @@ class Bench:
 
     def latency(self, task: str, method: str) -> dict:
         key = stage_key(train=self.train_key(task, method), batches=self.cfg.latency_batches,
-                        chunks=self.cfg.latency_chunks)
+                        chunks=self.cfg.latency_chunks, precision=self.precision)
 
         def work() -> dict:
             data = self.dataset(task)
@@ -253,7 +257,7 @@ class Bench:
             if needs_training(method):
                 policies[method] = self.policy(task, method, self.cfg.gamma)
             result = time_policies(policies, data, self.cfg.latency_batches, self.cfg.latency_chunks)
-            result["threads"] = torch.get_num_threads()
+            result["threads"], result["precision"] = torch.get_num_threads(), self.precision
             return result
 
         return self.ledger.run(f"latency/{task}/{method}", key, work)
@@ -293,7 +297,7 @@ class Bench:
 
         parts = {"pps": self.train_key(task, "pps"), "gamma": self.cfg.gamma, "frames": self.cfg.alignment_frames,
                  "shown": self.cfg.steering_frames, "held_out": [HELD_OUT_SEED, self.cfg.held_out_demos],
-                 "version": 3}
+                 "precision": self.precision, "version": 3}
         if tuned:
             parts["tuned"] = self.train_key(task, velocity_field_owner("tuned"))
         figure = self.out / "figures" / f"steering-{task}.png"
@@ -409,6 +413,7 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
     bench = Bench(cfg, out, base_path, command, device)
     if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run does not restart the record
         write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": git_commit(),
+                                        "inference_precision": bench.precision,
                                         "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})
     stages = [(n, fn) for n, fn in bench.plan() if only is None or only(n)]
     if executor is not None:

@@ -11,7 +11,7 @@ from ppsmm.fusion import to_tensors
 from ppsmm.methods.pps.paired import PairedExpert, can_pair
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import ChunkPolicy, Obs, policy_device
-from ppsmm.precision import autocast
+from ppsmm.precision import autocast, runs_bf16
 from ppsmm.specs import SpecError, check_compatible
 from ppsmm.steering import check_strength, steer_pair
 
@@ -70,7 +70,8 @@ class Steered(ChunkPolicy):
             cond_task = self.task_proxy.condition(tensors)
             cond_ref = self.reference.condition(tensors) if self.reference is not None else None
         batch = cond_task.shape[0]
-        dtype = torch.bfloat16 if self.bf16 and batch >= self.PAIRED_BF16_MIN_BATCH else torch.float32
+        dtype = (torch.bfloat16 if runs_bf16(self.bf16, device) and batch >= self.PAIRED_BF16_MIN_BATCH
+                 else torch.float32)
         if dtype in self._paired:
             expert, conds = self._paired[dtype], torch.stack([cond_task.float(), cond_ref.float()])
             spec = self.action_spec
