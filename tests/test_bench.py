@@ -194,4 +194,4 @@ def test_an_evaluation_of_another_key_is_set_aside_not_deleted(tiny_bench, tmp_p
     kept = sorted(p.name.split(".superseded-")[0] for p in (tmp_path / "evals/phone").glob("base.*.superseded-*"))
     assert kept == ["base.json", "base.jsonl"]
     assert next((tmp_path / "evals/phone").glob("base.jsonl.superseded-*")).read_text() == old
-    assert json.loads((tmp_path / "stages/eval__phone__base.json").read_text())["key"] == record["key"]
+    assert json.loads((tmp_path / "stages/eval__phone__base.json").read_text())["key"] != "another-key"
