@@ -48,7 +48,7 @@ def test_native_bf16_answers_for_every_device_kind():
         assert precision.native_bf16("cuda") is False
 
 
-def test_the_steered_policy_pairs_in_fp32_where_bf16_is_emulated(native, tiny_base, phone_demos):
+def test_the_steered_policy_pairs_in_bf16_where_native_and_small_batches_in_fp32(native, tiny_base, phone_demos):
     import numpy as np
 
     from ppsmm.bases import LocalBase
@@ -60,10 +60,16 @@ def test_the_steered_policy_pairs_in_fp32_where_bf16_is_emulated(native, tiny_ba
     torch.manual_seed(1)
     task, ref = build_proxy(data.sensor_specs, base), build_proxy(data.sensor_specs, base)
     steered = Steered(base, data.instruction, task, ref, 0.4, bf16=True)
-    batch = Steered.PAIRED_BF16_MIN_BATCH
     seen = []
     for dtype, expert in list(steered._paired.items()):  # record which paired expert each chunk calls
         steered._paired[dtype] = lambda *a, _d=dtype, _e=expert: (seen.append(_d), _e(*a))[1]
-    steered.act(data.observation(np.arange(batch) % data.num_frames),
-                torch.randn(batch, 15, 4, generator=torch.Generator().manual_seed(2)))
-    assert seen and set(seen) == {torch.bfloat16 if native else torch.float32}
+
+    def chunk(batch: int) -> set:
+        seen.clear()
+        steered.act(data.observation(np.arange(batch) % data.num_frames),
+                    torch.randn(batch, 15, 4, generator=torch.Generator().manual_seed(2)))
+        return set(seen)
+
+    large = max(Steered.PAIRED_BF16_MIN_BATCH, Steered.PAIRED_FP32_MAX_BATCH)
+    assert chunk(1) == {torch.float32}  # small batches pair in fp32 everywhere
+    assert chunk(large) == ({torch.bfloat16} if native else set())  # large ones: bf16 pairs, fp32 makes two calls

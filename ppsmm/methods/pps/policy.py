@@ -43,6 +43,10 @@ class Steered(ChunkPolicy):
     """
 
     PAIRED_BF16_MIN_BATCH = 16
+    # In fp32 the paired expert pays off only for small batches: on a 2-core AVX2 CPU (no native bf16) a Phone
+    # chunk took 104 ms paired against 143 ms in two calls at batch 1, but 2,440 against 2,233 ms at batch 100
+    # (`python -m ppsmm.methods.pps.latency`, 2 threads); from this batch on, fp32 chunks make two calls.
+    PAIRED_FP32_MAX_BATCH = 16
 
     def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
                  steering_strength: float, bf16: bool = True, paired: bool = True,
@@ -72,7 +76,7 @@ class Steered(ChunkPolicy):
         batch = cond_task.shape[0]
         dtype = (torch.bfloat16 if runs_bf16(self.bf16, device) and batch >= self.PAIRED_BF16_MIN_BATCH
                  else torch.float32)
-        if dtype in self._paired:
+        if dtype in self._paired and (dtype == torch.bfloat16 or batch < self.PAIRED_FP32_MAX_BATCH):
             expert, conds = self._paired[dtype], torch.stack([cond_task.float(), cond_ref.float()])
             spec = self.action_spec
 
