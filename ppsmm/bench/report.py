@@ -74,7 +74,8 @@ def summarize(bench) -> dict[str, Any]:
                                "errors": dict(bench.errors)}
     summary.update({k: v for k, v in read_json(bench.out / "bench.json").items() if k in ("commit", "command")})
     summary.update(steps_per_stage=cfg.train.steps, batch_size=cfg.train.batch_size, lr=cfg.train.lr,
-                   stage_lr=dict(cfg.train.stage_lr), budget_steps=list(cfg.budget_points()))
+                   stage_lr=dict(cfg.train.stage_lr), budget_steps=list(cfg.budget_points()),
+                   train_bf16=cfg.train.bf16, inference_precision=bench.precision)
     for task in cfg.tasks:
         entry: dict[str, Any] = {"methods": {}, "gamma": {}, "robustness": {}, "alignment": None,
                                  "data": results.get(f"data/{task}")}
@@ -215,7 +216,8 @@ def render(bench, summary: dict, figs: list[str]) -> str:
              f"- Budget per trained stage: {cfg.train.steps} steps, batch {cfg.train.batch_size}, peak lr "
              f"{cfg.train.lr}{_stage_lr_text(cfg.train.stage_lr)} (DSRL caps its own steps; each run's stages as "
              f"trained are under \"Training budget\"); proxy {cfg.proxy.expert.width} wide x "
-             f"{cfg.proxy.expert.depth} layers; gamma {cfg.gamma}.",
+             f"{cfg.proxy.expert.depth} layers; gamma {cfg.gamma}; training in {'bf16' if cfg.train.bf16 else 'fp32'}, "
+             f"inference in {bench.precision} (bf16 only where the CPU computes it natively).",
              f"- Stages finished: {done} of {len(bench.plan())}."
              + (f" Pending: {', '.join(summary['pending'][:12])}{' ...' if len(summary['pending']) > 12 else ''}."
                 if summary["pending"] else ""), ""]
