@@ -14,10 +14,10 @@ DEVICE_CHOICES = ("auto", "cpu", "cuda")
 @functools.lru_cache(maxsize=None)
 def native_bf16(device: torch.device | str = "cpu") -> bool:
     """Whether `device`'s hardware computes in bf16 natively: a GPU that supports it, or a CPU with AVX512-BF16
-    or AMX. Elsewhere PyTorch emulates bf16, and autocast costs more than it saves: on a 2-core AVX2 CPU a frozen-
-    backbone proxy training step took 2,583 ms in bf16 against 294 ms in fp32, its audio encoder 1,205 against 170
-    (`python -m ppsmm.benchmarks.train_step --task phone`, batch 64, one thread), where on a CPU with AVX512-BF16
-    bf16 inference was ~2.6x faster than fp32 (DESIGN.md section 5)."""
+    or AMX. Elsewhere PyTorch emulates bf16, and autocast costs more than it saves: on an idle 2-core AVX2 CPU a
+    frozen-backbone proxy training step took 2,511 ms in bf16 against 329 ms in fp32, its audio encoder 1,210
+    against 217 (`python -m ppsmm.benchmarks.train_step --task phone --repeats 3`, batch 64, one thread), where on
+    a CPU with AVX512-BF16 bf16 inference was ~2.6x faster than fp32 (DESIGN.md section 5)."""
     kind = torch.device(device).type
     if kind == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()

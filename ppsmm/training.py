@@ -42,7 +42,7 @@ LossFn = Callable[[int, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
 class TrainConfig:
     """Attributes: steps, batch_size, lr, weight_decay, warmup (steps of linear LR warm-up, then cosine decay to
     10%), grad_clip, checkpoint_every, log_every, seed, bf16 (autocast; default `precision.native_bf16()`: bf16
-    only where the CPU computes it natively, since emulated bf16 is ~9x slower than fp32), stage_lr, snapshot_steps.
+    only where the CPU computes it natively, since emulated bf16 is ~8x slower than fp32), stage_lr, snapshot_steps.
 
     stage_lr: stage name -> peak learning rate of that stage, in place of `lr` (`--set train.stage_lr.task=9e-4`).
         The rule: a stage trained by `ppsmm.methods.shared.train_stage` (or DSRL's loop) named in `stage_lr` uses
