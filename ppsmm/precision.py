@@ -43,7 +43,7 @@ def autocast(device: torch.device | str, enabled: bool = True, *, only_native: b
     bf16 rather than fp16: the same exponent range as float32, so no loss scaling (DESIGN.md section 5 measures
     its inference speed-up on CPU).
     """
-    if not enabled or (only_native and not runs_bf16(enabled, device)):
+    if not (runs_bf16(enabled, device) if only_native else enabled):
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
 

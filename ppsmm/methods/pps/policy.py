@@ -63,7 +63,9 @@ class Steered(ChunkPolicy):
         self._shared = shared_frozen_keys(self.task_proxy, self.reference) if self.reference is not None else ()
         self._paired: dict[torch.dtype, PairedExpert] = {}
         if paired and self.reference is not None and can_pair(self.task_proxy.expert, self.reference.expert):
-            for dtype in (torch.float32, torch.bfloat16):
+            # A bf16 copy only where bf16 runs (`runs_bf16`); elsewhere it would never be called.
+            dtypes = (torch.float32, torch.bfloat16) if runs_bf16(bf16, self.device) else (torch.float32,)
+            for dtype in dtypes:
                 self._paired[dtype] = PairedExpert(self.task_proxy.expert, self.reference.expert, dtype)
 
     def _pair_fn(self, obs: Obs, base_fn):
