@@ -144,6 +144,30 @@ def test_pointcloud_is_invariant_to_point_order():
         assert not torch.allclose(enc(x), enc(x + 0.05))  # while still sensitive to where the points are
 
 
+def test_pointcloud_pools_before_its_last_relu_exactly():
+    # The encoder applies its last ReLU after the max over points; the textbook order (ReLU per point, then max)
+    # must give the same features and the same parameter gradients.
+    torch.manual_seed(0)
+    enc = PointCloudEncoder((256, 3), out_dim=32)
+    x = enc.fake_input(4)
+
+    def textbook(points: torch.Tensor) -> torch.Tensor:
+        h = points
+        for layer in enc.point_mlp:
+            h = torch.relu(h) if isinstance(layer, torch.nn.ReLU) else layer(h)
+        return enc.proj(h.max(dim=1).values)
+
+    grads = []
+    for forward in (enc, textbook):
+        enc.zero_grad()
+        out = forward(x)
+        (out * torch.linspace(-1, 1, out.shape[-1])).sum().backward()
+        grads.append((out.detach(), [p.grad.clone() for p in enc.parameters()]))
+    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=0, atol=0)
+    for fast, slow in zip(grads[0][1], grads[1][1]):
+        torch.testing.assert_close(fast, slow, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("f_min,f_max", [(0.0, None), (20.0, 6000.0)])
 def test_mel_spectrogram_matches_librosa(f_min, f_max):
     """Power mel spectrograms agree with librosa 0.11 configured identically (Hann, centred reflect padding,
