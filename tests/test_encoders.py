@@ -144,9 +144,11 @@ def test_pointcloud_is_invariant_to_point_order():
         assert not torch.allclose(enc(x), enc(x + 0.05))  # while still sensitive to where the points are
 
 
-def test_pointcloud_pools_before_its_last_relu_exactly():
-    # The encoder applies its last ReLU after the max over points; the textbook order (ReLU per point, then max)
-    # must give the same features and the same parameter gradients.
+def test_pointcloud_pools_before_its_last_relu_exactly(monkeypatch):
+    # The encoder applies its last ReLU after the max over points; the textbook order (ReLU per point, then max),
+    # written out here and behind the benchmark's flag, must give the same features and parameter gradients.
+    from encoders import pointcloud
+
     torch.manual_seed(0)
     enc = PointCloudEncoder((256, 3), out_dim=32)
     x = enc.fake_input(4)
@@ -157,15 +159,23 @@ def test_pointcloud_pools_before_its_last_relu_exactly():
             h = torch.relu(h) if isinstance(layer, torch.nn.ReLU) else layer(h)
         return enc.proj(h.max(dim=1).values)
 
+    def flagged_off(points: torch.Tensor) -> torch.Tensor:
+        monkeypatch.setattr(pointcloud, "POOL_BEFORE_LAST_RELU", False)
+        try:
+            return enc(points)
+        finally:
+            monkeypatch.setattr(pointcloud, "POOL_BEFORE_LAST_RELU", True)
+
     grads = []
-    for forward in (enc, textbook):
+    for forward in (enc, textbook, flagged_off):
         enc.zero_grad()
         out = forward(x)
         (out * torch.linspace(-1, 1, out.shape[-1])).sum().backward()
         grads.append((out.detach(), [p.grad.clone() for p in enc.parameters()]))
-    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=0, atol=0)
-    for fast, slow in zip(grads[0][1], grads[1][1]):
-        torch.testing.assert_close(fast, slow, rtol=0, atol=0)
+    for other in grads[1:]:
+        torch.testing.assert_close(grads[0][0], other[0], rtol=0, atol=0)
+        for fast, slow in zip(grads[0][1], other[1]):
+            torch.testing.assert_close(fast, slow, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("f_min,f_max", [(0.0, None), (20.0, 6000.0)])

@@ -2,12 +2,13 @@
 
     python -m ppsmm.benchmarks.train_step --task phone [--batch 64] [--threads 1] [--repeats 10]
 
-For each setting (`before`: the step as it was, NHWC-strided images into the conv nets and PyTorch's default
-attention kernel; `after`: contiguous NCHW images and the kernel choice of `ppsmm.models.action_expert`, the RGB
-backbones fine-tuned; `frozen`: as `after` with the RGB backbones frozen and their features cached) and each
-dtype (fp32, bf16 autocast) it prints the median ms of one step split into data (batch assembly), each encoder
-(forward + backward), the action expert (forward + backward), the optimizer, and the whole step; then the loss after
-50 steps from the same initial weights in fp32 and bf16, which must agree to within 1%.
+For each setting (`before`: the step as it was, NHWC-strided images into the conv nets, PyTorch's default attention
+kernel and PointNet's last ReLU before its max-pool; `after`: contiguous NCHW images, the kernel choice of
+`ppsmm.models.action_expert` and the max-pool before the last ReLU, the RGB backbones fine-tuned; `frozen`: as
+`after` with the RGB backbones frozen and their features cached) and each dtype (fp32, bf16 autocast) it prints the
+median ms of one step split into data (batch assembly), each encoder (forward + backward), the action expert
+(forward + backward), the optimizer, and the whole step; then the loss after 50 steps from the same initial weights
+in fp32 and bf16, which must agree to within 1%.
 
 A benchmark, not a test: the numbers depend on the machine. Synthetic observations from the task's sensor specs
 (each encoder's `fake_input`), so it needs no dataset; the maths is the stage-2 flow-matching loss.
@@ -59,15 +60,16 @@ def fake_bank(policy: FlowPolicy, frames: int, seed: int = 0) -> dict[str, torch
 
 @contextlib.contextmanager
 def legacy_step() -> Iterator[None]:
-    """The step as it was before the CPU speed-ups: default attention kernel, non-contiguous NCHW views."""
-    from encoders import rgb
+    """The step as it was before the CPU speed-ups: default attention kernel, non-contiguous NCHW views, PointNet's
+    last ReLU per point before the max."""
+    from encoders import pointcloud, rgb
 
-    old_kernel, old_layout = action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW
-    action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW = False, False
+    old = action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW, pointcloud.POOL_BEFORE_LAST_RELU
+    action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW, pointcloud.POOL_BEFORE_LAST_RELU = False, False, False
     try:
         yield
     finally:
-        action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW = old_kernel, old_layout
+        action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW, pointcloud.POOL_BEFORE_LAST_RELU = old
 
 
 def _timed(fn: Callable[[], object]) -> float:
