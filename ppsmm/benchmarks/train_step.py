@@ -147,7 +147,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--batch", type=int, default=64, help="batch size (default: 64, the paper's)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, as the bench runs)")
     p.add_argument("--repeats", type=int, default=10, help="timed steps per setting (default: 10)")
+    p.add_argument("--dtypes", default="fp32,bf16",
+                   help="comma list of fp32, bf16 (default: both; on a CPU without native bf16, emulated bf16 steps "
+                        "take seconds, so `--dtypes fp32` skips them and the fp32-vs-bf16 loss check)")
     args = p.parse_args(argv)
+    names = [d.strip() for d in args.dtypes.split(",") if d.strip()]
+    if not names or any(d not in ("fp32", "bf16") for d in names):
+        p.error(f"--dtypes: expected a comma list of fp32, bf16, got {args.dtypes!r}")
+    dtypes = tuple(dict.fromkeys(d == "bf16" for d in names))
     torch.set_num_threads(args.threads)
     import encoders  # noqa: F401  (registers the built-in encoders)
 
@@ -167,7 +174,7 @@ def main(argv: list[str] | None = None) -> None:
     cached = cached_bank(frozen, bank)
     rows = {}
     for setting in ("before", "after", "frozen"):
-        for bf16 in (False, True):
+        for bf16 in dtypes:
             ctx = legacy_step() if setting == "before" else contextlib.nullcontext()
             net, frames = (frozen, cached) if setting == "frozen" else (policy, bank)
             with ctx:
@@ -180,10 +187,13 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'component':<20}" + "".join(f"{s + (' bf16' if b else ' fp32'):>14}" for s, b in rows))
     for key in keys:
         print(f"{key:<20}" + "".join(f"{rows[r][key]:>14.1f}" for r in rows))
-    for bf16 in (False, True):
+    for bf16 in dtypes:
         name = "bf16" if bf16 else "fp32"
         print(f"step speed-up ({name}): fine-tuned {rows[('before', bf16)]['step'] / rows[('after', bf16)]['step']:.2f}x,"
               f" frozen cached backbone {rows[('before', bf16)]['step'] / rows[('frozen', bf16)]['step']:.2f}x")
+    if len(dtypes) < 2:
+        print("loss after 50 steps: skipped (needs both dtypes)")
+        return
     fp32, bf16 = loss_after(make, bank, args.batch, False), loss_after(make, bank, args.batch, True)
     print(f"loss after 50 steps: fp32 {fp32:.4f}, bf16 {bf16:.4f} ({100 * abs(bf16 - fp32) / fp32:.2f}% apart)")
 

@@ -1,0 +1,26 @@
+"""The step benchmark runs on tiny settings and prints one timed row per component and setting."""
+from __future__ import annotations
+
+import pytest
+
+from ppsmm.benchmarks import train_step
+
+
+def test_fp32_only_run_prints_every_component_and_setting(capsys):
+    train_step.main(["--task", "marble", "--batch", "2", "--repeats", "1", "--dtypes", "fp32"])
+    lines = capsys.readouterr().out.splitlines()
+    header = next(line for line in lines if line.startswith("component"))
+    assert header.split()[1:] == ["before", "fp32", "after", "fp32", "frozen", "fp32"]
+    rows = {line.split()[0]: [float(v) for v in line.split()[1:]] for line in lines
+            if line.split() and line.split()[0] in ("pointcloud/front", "expert", "step") and "speed-up" not in line}
+    assert set(rows) == {"pointcloud/front", "expert", "step"}
+    assert all(len(v) == 3 and all(ms > 0 for ms in v) for v in rows.values())
+    assert any(line.startswith("step speed-up (fp32)") for line in lines)
+    assert "loss after 50 steps: skipped" in lines[-1]
+
+
+def test_unknown_dtype_is_refused_by_name(capsys):
+    with pytest.raises(SystemExit) as exc:
+        train_step.main(["--dtypes", "fp32,fp64"])
+    assert exc.value.code == 2
+    assert "--dtypes: expected a comma list of fp32, bf16, got 'fp32,fp64'" in capsys.readouterr().err
