@@ -1,6 +1,7 @@
 """The stage-2 diagnostic's audio sensitivity: zero for a policy blind to audio, positive for one that hears it."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from ppsmm.diagnostics.stage2 import audio_sensitivity
@@ -66,3 +67,12 @@ def test_alignment_on_held_out_frames_gives_every_pair_and_refuses_a_run_without
         assert -1 <= value["mean"] <= 1 and len(value["per_step"]) == 10  # one cosine per denoising step
     with pytest.raises(ValueError, match="no velocity fields"):
         alignment.run_alignment(tmp_path / "specialist", phone_demos, alignment.make_base(str(tiny_base)))
+
+
+def test_sensitivity_command_refuses_bad_steps_by_name(capsys):
+    from ppsmm.diagnostics import sensitivity
+
+    with pytest.raises(SystemExit) as exc:
+        sensitivity.main(["--run", "runs/phone/pps", "--steps", "1000,five"])
+    assert exc.value.code == 2
+    assert "--steps: expected a comma list of integers, got '1000,five'" in capsys.readouterr().err

@@ -62,9 +62,17 @@ VARIANTS = {
 
 def audio_sensitivity(policy: FlowPolicy, seeds=SENSITIVITY_SEEDS, noises: int = 16, phones: int = 3) -> float:
     """Spread of the first clean chunk between ringing phones over its spread between noises (same RGB, state)."""
+    return audio_sensitivity_parts(policy, seeds, noises, phones)["ratio"]
+
+
+def audio_sensitivity_parts(policy: FlowPolicy, seeds=SENSITIVITY_SEEDS, noises: int = 16,
+                            phones: int = 3) -> dict[str, float]:
+    """`ratio` (as `audio_sensitivity`) and its parts averaged over seeds: `between_phones` (variance of the
+    per-phone mean chunk) and `between_noises` (mean variance over noises). The parts tell a proxy whose chunk
+    follows the ringing phone more from one whose chunks merely stopped depending on the noise."""
     import tasks
 
-    ratios = []
+    ratios, between, within = [], [], []
     for seed in seeds:
         chunks = []
         for ring in range(phones):
@@ -80,8 +88,11 @@ def audio_sensitivity(policy: FlowPolicy, seeds=SENSITIVITY_SEEDS, noises: int =
                 chunks.append(flow.sample(lambda x, k: policy.velocity(x, k, cond), noise,
                                           policy.schedule.denoising_steps).float().numpy())
         c = np.stack(chunks)  # (phones, noises, H, A)
-        ratios.append(float(c.mean(1).var(0).mean() / max(c.var(1).mean(), 1e-12)))
-    return float(np.mean(ratios))
+        between.append(float(c.mean(1).var(0).mean()))
+        within.append(float(c.var(1).mean()))
+        ratios.append(between[-1] / max(within[-1], 1e-12))
+    return {"ratio": float(np.mean(ratios)), "between_phones": float(np.mean(between)),
+            "between_noises": float(np.mean(within))}
 
 
 def closed_loop(policy: ChunkPolicy, out: Path, key: dict, seeds=EVAL_SEEDS, num_envs: int = 4,
