@@ -72,6 +72,42 @@ def key_differences(run_dir: Path, key: Mapping[str, Any]) -> list[str]:
     return differences(recorded, {k: key.get(k) for k in recorded})
 
 
+# What a run adopting another run's stage may differ in: the method's name, and the snapshots the other run keeps
+# for the budget axis (saving a copy of the weights at a step does not change what the stage learns).
+ADOPTION_FREE = ("method", "train.snapshot_steps")
+
+
+def adoptable(donor_run: Path, stage: str, key: Mapping[str, Any]) -> bool:
+    """Whether `donor_run` holds a finished `stage` trained under `key` (up to `ADOPTION_FREE`): the stage a run
+    of `key` would train is then this one, byte for byte in expectation (same code, inputs and seeds)."""
+    donor_run = Path(donor_run)
+    if not (donor_run / stage / "model" / "config.json").is_file() or not (donor_run / RUN_JSON).is_file():
+        return False
+    recorded = read_json(donor_run / RUN_JSON).get("key")
+    return recorded is not None and not differences(_adoption_view(recorded), _adoption_view(key))
+
+
+def _adoption_view(key: Mapping[str, Any]) -> dict[str, Any]:
+    out = {k: v for k, v in key.items() if k != "method"}
+    out["train"] = {k: v for k, v in dict(key.get("train", {})).items() if f"train.{k}" not in ADOPTION_FREE}
+    return out
+
+
+def adopt_stage(donor_run: Path, stage: str, run_dir: Path) -> None:
+    """Copy `donor_run`'s finished `stage/model` into `run_dir` (unless that stage is finished there already):
+    copied beside and renamed into place, so a kill mid-copy leaves no half stage that looks finished. Rank 0
+    copies; every rank returns once it is there."""
+    target = Path(run_dir) / stage / "model"
+    if distributed.is_writer() and not (target / "config.json").is_file():
+        partial = target.with_name("model.adopting")
+        shutil.rmtree(partial, ignore_errors=True)
+        shutil.copytree(Path(donor_run) / stage / "model", partial)
+        shutil.rmtree(target, ignore_errors=True)
+        os.replace(partial, target)
+        print(f"[ppsmm] {run_dir.name}/{stage}: adopted from {Path(donor_run).name}'s run (same key)")
+    distributed.barrier()
+
+
 def set_aside(run_dir: Path) -> Path:
     """Move a run directory (or an evaluation's file) out of the way (`<name>.superseded-<time>` beside it)
     instead of deleting it: trained or measured work is never lost to a changed configuration. Returns the new

@@ -129,6 +129,11 @@ def test_every_eval_stage_waits_for_the_training_of_the_run_it_loads():
     assert needs["upper-bound/phone/pps-privileged"] == ["data/phone", "train/phone/pps"]
     assert needs["first-chunk/phone"] == ["data/phone", "train/phone/pps", "train/phone/specialist"]
     assert needs["cost/phone"] == ["data/phone"]  # its one-step trainings are its own
+    ablations = ["data/phone", "train/phone/pps", "train/phone/pps-no-tune", "train/phone/pps-no-vel"]
+    needs = dependencies(ablations)  # pps-no-tune adopts PPS's reference (Method.adopts_stages)
+    assert needs["train/phone/pps-no-tune"] == ["data/phone", "train/phone/pps"]
+    assert needs["train/phone/pps-no-vel"] == ["data/phone"]
+    assert dependencies(ablations[::3] + ablations[2:3])["train/phone/pps-no-tune"] == ["data/phone"]  # unplanned
     late = ["eval/phone/specialist-perturbed", "data/phone", "train/phone/specialist"]
     assert dependency_order(late, dependencies(late)) == ["data/phone", "train/phone/specialist",
                                                           "eval/phone/specialist-perturbed"]

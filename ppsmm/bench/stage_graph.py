@@ -7,7 +7,7 @@ import re
 from typing import Sequence
 
 from ppsmm.bench.config import needs_training, run_owner, velocity_field_owner
-from ppsmm.registry import RegistryError
+from ppsmm.registry import METHODS, RegistryError
 
 # Row labels the plan derives from a method's label: `<m>-perturbed` (robustness), `<m>@<step>` (budget axis),
 # `pps-g<gamma>` (the steering-strength sweep); each evaluates the run of `<m>`.
@@ -50,8 +50,10 @@ def _needs(name: str) -> list[str] | None:
     data = [f"data/{task}"]
     if kind == "data":
         return []
-    if kind in ("train", "cost"):  # cost: one-step trainings of its own in a scratch folder
+    if kind == "cost":  # one-step trainings of its own in a scratch folder
         return data
+    if kind == "train":  # and the runs it adopts a stage from (`Method.adopts_stages`), when they are planned
+        return data + [f"train/{task}/{owner}" for owner in _adopted_from(label)]
     if kind in ("upper-bound", "first-chunk"):  # PPS's reference; the pick study also loads the Specialist
         return data + [f"train/{task}/pps"] + ([f"train/{task}/specialist"] if kind == "first-chunk" else [])
     if kind == "alignment":
@@ -63,6 +65,13 @@ def _needs(name: str) -> list[str] | None:
             return None
         return data + ([f"train/{task}/{owner}"] if needs_training(owner) else [])
     return None
+
+
+def _adopted_from(method: str) -> list[str]:
+    try:
+        return sorted(set(METHODS.get(method).adopts_stages.values()))
+    except RegistryError:
+        return []
 
 
 def dependency_order(names: Sequence[str], needs: dict[str, list[str]]) -> list[str]:

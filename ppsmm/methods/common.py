@@ -71,6 +71,10 @@ class Method(abc.ABC):
             snapshot (`TrainConfig.snapshot_steps`) to load instead of the final weights (the bench's budget
             axis); `snapshot_steps(run_dir)` lists the steps a run holds. For a method of several stages the step
             is one of its last stage; the earlier stages are their final weights.
+        adopts_stages: stage name -> the registered method whose run trains that stage with the same code and
+            inputs (`pps-no-tune` adopts PPS's reference: only its stage 2 differs). `train_run` given that
+            method's run as a donor copies its finished stage instead of training it again, when the two runs'
+            keys agree apart from the method and the snapshot steps (`run_record.adoptable`).
     """
 
     needs_training: bool = True
@@ -79,6 +83,7 @@ class Method(abc.ABC):
     diagnostics: tuple[str, ...] = ()
     velocity_fields: tuple[str, ...] = ()
     loads_snapshots: bool = False
+    adopts_stages: Mapping[str, str] = {}
 
     @abc.abstractmethod
     def train(self, ctx: RunContext) -> None: ...
@@ -157,18 +162,27 @@ def stage_seconds(run_dir: Path) -> float:
     return total
 
 
-def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart: bool = False) -> None:
+def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart: bool = False,
+              donors: Mapping[str, Path] | None = None) -> None:
     """Train the method's stages into `ctx.run_dir`, resuming a run of the same key; `run.json` records the key.
 
     A run dir of another key is refused (naming what differs) before anything is written, unless `restart`
     discards it. `ctx.train.seed` seeds everything the run creates, so the same key gives the same weights.
+    `donors` (method -> run dir): finished runs whose stages named in `Method.adopts_stages` are copied instead
+    of trained, where `run_record.adoptable` finds the keys in agreement; `run.json` records what was adopted.
     """
     method = METHODS.get(method_name)()
     key = run_record.train_key(method_name, ctx)
     if restart:
         run_record.discard_run(ctx.run_dir)
     run_record.check_run_dir(ctx.run_dir, key)
+    adopted = {stage: Path(donors[owner]) for stage, owner in method.adopts_stages.items()
+               if owner in (donors or {}) and run_record.adoptable(Path(donors[owner]), stage, key)}
+    if adopted:
+        record = {**record, "adopted_stages": {s: str(d) for s, d in adopted.items()}}
     run_record.start_run(ctx, key, record)
+    for stage, donor in adopted.items():
+        run_record.adopt_stage(donor, stage, ctx.run_dir)
     seed_everything(ctx.train.seed)
     try:
         method.train(ctx)

@@ -62,11 +62,14 @@ class _PPSFamily(Method):
         return build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "reference_proxy")
 
     def _reference(self, ctx: RunContext) -> FlowPolicy:
-        data = self._distill_data(ctx)
-        traj = self._trajectories(ctx, data)
-        return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx),
-                                  lambda p: distillation_loss(p, data, traj, ctx.train.batch_size, ctx.augment,
-                                                              ctx.distill))
+        # The base's trajectories are rolled out inside the loss's construction: a finished (or adopted) stage
+        # never runs the base again.
+        def loss(p: FlowPolicy):
+            data = self._distill_data(ctx)
+            return distillation_loss(p, data, self._trajectories(ctx, data), ctx.train.batch_size, ctx.augment,
+                                     ctx.distill)
+
+        return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx), loss)
 
     def _task_init(self, ctx: RunContext, reference: FlowPolicy) -> FlowPolicy:
         return copy_proxy(reference)
@@ -141,16 +144,21 @@ class PPSNoVel(_PPSFamily):
     reference_stage = "reference_no_vel"
 
     def _reference(self, ctx: RunContext) -> FlowPolicy:
-        data = self._distill_data(ctx)
-        traj = self._trajectories(ctx, data)
-        return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx),
-                                  lambda p: flow_matching_loss(p, data, ctx.train.batch_size, ctx.normalizer,
-                                                               targets=traj["actions"], augmentation=ctx.augment))
+        def loss(p: FlowPolicy):
+            data = self._distill_data(ctx)
+            return flow_matching_loss(p, data, ctx.train.batch_size, ctx.normalizer,
+                                      targets=self._trajectories(ctx, data)["actions"], augmentation=ctx.augment)
+
+        return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx), loss)
 
 
 @METHODS.register("pps-no-tune")
 class PPSNoTune(_PPSFamily):
     """Ablation: the task proxy trained from scratch instead of from the reference."""
+
+    # Its reference is PPS's (same stage code, inputs and seed); the bench copies PPS's instead of training it
+    # again, which saves one 20,000-step stage per task.
+    adopts_stages = {"reference": "pps"}
 
     def _task_init(self, ctx: RunContext, reference: FlowPolicy) -> FlowPolicy:
         return build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "task_proxy")
