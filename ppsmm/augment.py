@@ -23,6 +23,7 @@ from typing import Callable, Mapping
 import torch
 import torch.nn.functional as F
 
+from ppsmm.provenance import KEYED_WHEN_SET
 from ppsmm.registry import Registry
 from ppsmm.specs import SpecError, modality_of
 
@@ -43,6 +44,10 @@ class AugmentConfig:
         audio_shift: circular time shift drawn in +-this fraction of the window.
         audio_noise: std of added white noise (the task's own background noise is 0.002).
         extra: options of plugin augmentations, `{name: value}` (see `scale`).
+        cached_views: for cameras whose frozen-backbone features are cached (`ppsmm.feature_cache`), the number of
+            augmented views of every frame whose features are cached as well; each training sample then reads one
+            of them, drawn uniformly. 0 (the default): cached cameras train unaugmented, since a cached map cannot
+            be augmented.
     """
 
     enabled: bool = True
@@ -57,8 +62,11 @@ class AugmentConfig:
     audio_shift: float = 0.1
     audio_noise: float = 0.001
     extra: Mapping[str, float] = field(default_factory=dict)
+    cached_views: int = field(default=0, metadata={KEYED_WHEN_SET: True})
 
     def __post_init__(self) -> None:
+        if type(self.cached_views) is not int or self.cached_views < 0:
+            raise SpecError(f"augment.cached_views: expected an integer >= 0, got {self.cached_views!r}")
         ranges = {"rgb_crop": (0.5, 1.0), "pointcloud_dropout": (0.0, 0.9)}
         for name, (lo, hi) in ranges.items():
             value = getattr(self, name)

@@ -4,8 +4,11 @@ A proxy whose RGB encoders freeze their backbone (`freeze_backbone=True`) sees t
 frame at every step, so training computes it once (`frozen_features`) and feeds the map in place of the image
 (`RGBEncoder.is_feature_map`). The cache file's name carries a key over the backbone's weights, the dataset's content
 and the camera shape: a cache made by another backbone or for other data is never read, and is replaced.
-Student augmentation cannot act on a cached map: cached cameras are trained unaugmented (the other sensors keep
-theirs).
+Student augmentation cannot act on a cached map: by default cached cameras are trained unaugmented (the other
+sensors keep theirs). With `AugmentConfig.cached_views = V` the features of V augmented views of every frame are
+cached as well (`(V, N, C, h, w)`, the views drawn with fixed seeds, so every run on the same data reads the same
+ones) and each training sample reads one view drawn uniformly: a frozen backbone then trains on augmented images
+too, from a fixed pool of V per frame instead of a fresh draw per step.
 
 Features are computed on the encoder's device and the cache is kept on the CPU (and on disk) whatever that device
 is. A cache made on a GPU carries the device type in its name and key: its float16 maps differ from the CPU's by
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import json
 import os
 import re
 from pathlib import Path
@@ -24,12 +28,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.precision import module_device
-from ppsmm.provenance import data_fingerprint
+from ppsmm.provenance import config_key, data_fingerprint
 
 CACHE_DIR = "cache"
 """folder in the dataset's root (listed among the entries `write_dataset` owns)."""
 CHUNK = 256  # frames per backbone forward while filling a cache: bounds peak memory (~256 x 64 KB activations)
+VIEW_SEED = 104_729  # seeds view v's augmentation draws (VIEW_SEED + v): the same views on every run
+VIEWS_DIM = 5  # an augmented-views cache is (V, N, C, h, w); a clean one (N, C, h, w)
 
 
 def frozen_encoders(policy: nn.Module) -> dict[str, nn.Module]:
@@ -54,8 +61,10 @@ def device_tag(encoder: nn.Module) -> str:
     return "" if kind == "cpu" else kind
 
 
-def cache_key(encoder: nn.Module, data_sha: str, key: str) -> str:
+def cache_key(encoder: nn.Module, data_sha: str, key: str, views: str = "") -> str:
+    """`views`: "" for the clean frames' cache, else what the augmented views depend on (`_views_part`)."""
     text = f"{key}|{tuple(encoder.input_shape)}|{weights_fingerprint(encoder.backbone)}|{data_sha}"
+    text += f"|{views}" if views else ""
     tag = device_tag(encoder)
     return hashlib.sha256((text + (f"|{tag}" if tag else "")).encode()).hexdigest()[:16]
 
@@ -77,6 +86,24 @@ def compute_features(encoder: nn.Module, frames: np.ndarray) -> torch.Tensor:
     return torch.cat(parts).contiguous()
 
 
+def compute_view_features(encoder: nn.Module, frames: np.ndarray, key: str, augmentation: AugmentConfig,
+                          views: int) -> torch.Tensor:
+    """`(N, H, W, 3)` uint8 -> `(views, N, C, h, w)` float16: the backbone features of `views` augmented copies of
+    every frame (view v drawn by `augment` from a generator seeded `VIEW_SEED + v`)."""
+    out = []
+    for v in range(views):
+        g = torch.Generator().manual_seed(VIEW_SEED + v)
+        seen = [augment({key: torch.from_numpy(frames[i:i + CHUNK])}, augmentation, g)[key].numpy()
+                for i in range(0, len(frames), CHUNK)]
+        out.append(compute_features(encoder, np.concatenate(seen)))
+    return torch.stack(out)
+
+
+def _views_part(augmentation: AugmentConfig, views: int) -> str:
+    return "" if not views else json.dumps({"views": views, "seed": VIEW_SEED, "augment": config_key(augmentation)},
+                                           sort_keys=True)
+
+
 def _cache_file(root: Path, key: str, digest: str, tag: str = "") -> Path:
     return root / CACHE_DIR / f"rgb-features-{key.replace('/', '-')}-{tag + '-' if tag else ''}{digest}.safetensors"
 
@@ -88,18 +115,26 @@ def _stale_caches(path: Path, key: str, tag: str) -> list[Path]:
     return [p for p in path.parent.iterdir() if pattern.fullmatch(p.name) and p != path]
 
 
-def _load_or_build(encoder: nn.Module, frames: np.ndarray, root: Path | None, key: str, data_sha: str) -> torch.Tensor:
+def _load_or_build(encoder: nn.Module, frames: np.ndarray, root: Path | None, key: str, data_sha: str,
+                   augmentation: AugmentConfig = NO_AUGMENTATION, views: int = 0) -> torch.Tensor:
     from safetensors.torch import load_file, save_file
 
-    digest, tag = cache_key(encoder, data_sha, key), device_tag(encoder)
-    if root is None:
+    def build() -> torch.Tensor:
+        if views:
+            return compute_view_features(encoder, frames, key, augmentation, views)
         return compute_features(encoder, frames)
+
+    digest = cache_key(encoder, data_sha, key, _views_part(augmentation, views))
+    tag = "-".join(t for t in (device_tag(encoder), f"v{views}" if views else "") if t)
+    if root is None:
+        return build()
     path = _cache_file(root, key, digest, tag)
+    expected = (views, len(frames)) if views else (len(frames),)
     if path.is_file():
         cached = load_file(str(path)).get("features")
-        if cached is not None and cached.shape[0] == len(frames):
+        if cached is not None and tuple(cached.shape[:len(expected)]) == expected:
             return cached
-    features = compute_features(encoder, frames)
+    features = build()
     path.parent.mkdir(parents=True, exist_ok=True)
     for stale in _stale_caches(path, key, tag):
         stale.unlink()  # another backbone's or dataset's cache for this camera: never reused
@@ -109,24 +144,38 @@ def _load_or_build(encoder: nn.Module, frames: np.ndarray, root: Path | None, ke
     return features
 
 
-def frozen_features(policy: nn.Module, data) -> dict[str, torch.Tensor]:
+def frozen_features(policy: nn.Module, data, augmentation: AugmentConfig = NO_AUGMENTATION
+                    ) -> dict[str, torch.Tensor]:
     """`key -> (N, C, h, w)` float16 features of every dataset frame for each frozen-backbone camera of `policy`
-    (read from `data.root/cache/` when a valid cache exists, else computed and written there). Empty when nothing
-    is frozen."""
+    (read from `data.root/cache/` when a valid cache exists, else computed and written there); with
+    `augmentation.cached_views = V > 0` (and augmentation enabled) `(V, N, C, h, w)`, the features of V augmented
+    views of every frame instead. Empty when nothing is frozen."""
     frozen = frozen_encoders(policy)
     if not frozen:
         return {}
+    views = augmentation.cached_views if augmentation.enabled else 0
     data_sha = data_fingerprint(data)
     root = getattr(data, "root", None)
-    return {k: _load_or_build(e, data.obs[k], None if root is None else Path(root), k, data_sha)
+    return {k: _load_or_build(e, data.obs[k], None if root is None else Path(root), k, data_sha, augmentation, views)
             for k, e in frozen.items()}
 
 
-def with_features(obs: Mapping[str, torch.Tensor], features: Mapping[str, torch.Tensor], idx: np.ndarray
-                  ) -> dict[str, torch.Tensor]:
-    """`obs` with each cached camera replaced by its feature maps of frames `idx` (float32)."""
+def with_features(obs: Mapping[str, torch.Tensor], features: Mapping[str, torch.Tensor], idx: np.ndarray,
+                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """`obs` with each cached camera replaced by its feature maps of frames `idx` (float32): rows of an
+    `(N, C, h, w)` cache, or of an `(V, N, C, h, w)` cache of augmented views, one view per sample drawn from
+    `generator` (required then)."""
     rows = torch.from_numpy(np.asarray(idx))
-    return {**obs, **{k: f[rows].float() for k, f in features.items()}}
+    out = dict(obs)
+    for k, f in features.items():
+        if f.dim() == VIEWS_DIM:
+            if generator is None:
+                raise ValueError(f"with_features: {k!r} holds {f.shape[0]} augmented views per frame; expected a "
+                                 "generator to draw one per sample, got None")
+            out[k] = f[torch.randint(0, f.shape[0], (len(rows),), generator=generator), rows].float()
+        else:
+            out[k] = f[rows].float()
+    return out
 
 
 def shared_frozen_keys(a: nn.Module, b: nn.Module) -> tuple[str, ...]:

@@ -115,3 +115,57 @@ def test_the_run_key_holds_stage_lr(tiny, tmp_path):
     check_run_dir(tmp_path, train_key("pps", ctx({"task": 9e-4})))
     with pytest.raises(KeyMismatch, match=r"train\.stage_lr\.task: 0\.0009 -> 0\.001"):
         check_run_dir(tmp_path, train_key("pps", ctx({"task": 1e-3})))
+
+
+def test_pps_no_tune_adopts_the_pps_reference_only_under_the_same_key(tiny, tmp_path, capsys):
+    """The ablation's stage 1 is PPS's: copied from a finished PPS run whose key agrees (snapshot steps may differ),
+    trained afresh when anything else differs, and never run against a half-copied stage."""
+    import dataclasses
+
+    from ppsmm.checkpoint import read_json
+    from ppsmm.methods.common import stage_seconds
+    from ppsmm.run_record import adoptable, train_key
+
+    base, data = tiny
+    record = {"instruction": data.instruction}
+    donor = tmp_path / "pps"
+    train_run("pps", RunContext("phone", data, base, donor, SNAPSHOT), record)
+    plain = dataclasses.replace(SNAPSHOT, snapshot_steps=())
+    no_tune = tmp_path / "pps-no-tune"
+    train_run("pps-no-tune", RunContext("phone", data, base, no_tune, plain), record, donors={"pps": donor})
+    weights = "reference/model/model.safetensors"
+    assert (no_tune / weights).read_bytes() == (donor / weights).read_bytes()
+    assert not (no_tune / "reference" / "progress.json").exists()  # copied, not trained
+    assert not (no_tune / "base_trajectories.safetensors").exists()  # nor the base rolled out for it
+    assert (no_tune / "task" / "model" / "config.json").is_file()
+    assert read_json(no_tune / "run.json")["adopted_stages"] == {"reference": str(donor)}
+    assert stage_seconds(no_tune) >= read_json(donor / "reference/model/config.json")["meta"]["train_seconds"]
+    assert "pps-no-tune/reference: adopted from pps's run" in capsys.readouterr().out
+
+    other = RunContext("phone", data, base, tmp_path / "other", dataclasses.replace(plain, lr=1e-3))
+    assert not adoptable(donor, "reference", train_key("pps-no-tune", other))  # another lr: its own stage 1
+    assert not adoptable(donor, "task_missing", train_key("pps-no-tune", other))
+    train_run("pps-no-tune", other, record, donors={"pps": donor})
+    assert (tmp_path / "other" / "reference" / "progress.json").exists()
+    assert "adopted_stages" not in read_json(tmp_path / "other" / "run.json")
+
+
+def test_the_bench_keys_its_augmentation_only_when_it_is_not_the_default(tiny_base, tmp_path):
+    """`--set augment.cached_views=4` retrains every proxy (another key); the default leaves the keys the bench
+    gave its runs before it could change the augmentation."""
+    import dataclasses
+
+    from ppsmm.augment import DEFAULT_AUGMENTATION
+    from ppsmm.bench.config import stage_key
+    from ppsmm.bench.runner import Bench
+    from ppsmm.cli import build_parser
+    from ppsmm.commands.bench import build_config
+
+    plain = Bench(BenchConfig(tasks=("phone",)), tmp_path, tiny_base)
+    args = build_parser().parse_args(["bench", "--tasks", "phone", "--out", "x", "--set", "augment.cached_views=4"])
+    cfg = build_config(args)
+    assert cfg.augment == dataclasses.replace(DEFAULT_AUGMENTATION, cached_views=4)
+    views = Bench(dataclasses.replace(plain.cfg, augment=cfg.augment), tmp_path, tiny_base)
+    old_formula = stage_key(data=plain.data_key("phone"), method="pps", train=plain.cfg.run_train("pps"),
+                            proxy=plain.cfg.proxy, base=plain.base_sha)
+    assert plain.train_key("phone", "pps") == old_formula != views.train_key("phone", "pps")

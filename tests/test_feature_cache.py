@@ -1,6 +1,8 @@
 """Pretrained proxy backbones and the frozen-feature cache: equal to the live encoder, never stale."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -67,6 +69,55 @@ def test_stale_caches_are_rebuilt_never_reused(tmp_path):
                                frozen_features(_policy(seed=1), _data(seed=5))["rgb/front"])
     again = frozen_features(_policy(seed=0), data)["rgb/front"]
     assert torch.equal(again, first)
+
+
+def test_cached_augmented_views_are_the_frozen_encoder_on_augmented_frames(tmp_path):
+    """`augment.cached_views`: V augmented views per frame, the backbone run live on the same augmented images,
+    cached apart from the clean maps (which stay), rebuilt when the augmentation changes; one view per sample."""
+    from ppsmm.augment import DEFAULT_AUGMENTATION, NO_AUGMENTATION, augment
+    from ppsmm.feature_cache import VIEW_SEED
+
+    data, policy = _data(), _policy()
+    data.root = tmp_path
+    clean = frozen_features(policy, data)["rgb/front"]
+    views = dataclasses.replace(DEFAULT_AUGMENTATION, cached_views=3)
+    cached = frozen_features(policy, data, views)["rgb/front"]
+    assert cached.shape == (3, 20, 128, 4, 4)
+    encoder = policy.obs_encoder.encoders["rgb/front"]
+    seen = augment({"rgb/front": torch.from_numpy(data.obs["rgb/front"])}, views,
+                   torch.Generator().manual_seed(VIEW_SEED + 1))["rgb/front"]
+    with torch.no_grad():
+        live = encoder.backbone_features(seen)
+    torch.testing.assert_close(cached[1].float(), live, atol=2e-3, rtol=2e-3)
+    assert not torch.allclose(cached[0].float(), clean.float(), atol=1e-2)  # the views are augmented
+    assert len(list((tmp_path / CACHE_DIR).glob("*.safetensors"))) == 2  # the clean cache is kept
+    assert torch.equal(frozen_features(policy, data, views)["rgb/front"], cached)  # read back, not rebuilt
+    other = frozen_features(policy, data, dataclasses.replace(views, rgb_rotate_deg=0.0))["rgb/front"]
+    assert not torch.equal(other, cached) and len(list((tmp_path / CACHE_DIR).glob("*.safetensors"))) == 2
+    assert frozen_features(policy, data, dataclasses.replace(NO_AUGMENTATION, cached_views=3))["rgb/front"].dim() == 4
+    idx = np.array([2, 2, 5, 9])
+    picked = with_features({}, {"rgb/front": cached}, idx, torch.Generator().manual_seed(0))["rgb/front"]
+    assert picked.shape == (4, 128, 4, 4)
+    assert all(any(torch.equal(picked[j], cached[v, i].float()) for v in range(3)) for j, i in enumerate(idx))
+    with pytest.raises(ValueError, match=r"'rgb/front' holds 3 augmented views .*expected a generator"):
+        with_features({}, {"rgb/front": cached}, idx)
+    with pytest.raises(SpecError, match=r"augment.cached_views: expected an integer >= 0, got -1"):
+        dataclasses.replace(views, cached_views=-1)
+
+
+def test_training_on_cached_views_draws_views_and_leaves_clean_keys_unchanged(tmp_path):
+    """A loss on cached views differs from the clean-cache loss at the same seed; cached_views=0 keys nothing."""
+    from ppsmm.augment import DEFAULT_AUGMENTATION
+    from ppsmm.provenance import config_key
+
+    data, policy = _data(), _policy()
+    data.root = tmp_path
+    norm = ActionNormalizer(torch.zeros(4), torch.ones(4))
+    losses = [flow_matching_loss(policy, data, 8, norm, augmentation=a)(0, torch.Generator().manual_seed(0))[0]
+              for a in (DEFAULT_AUGMENTATION, dataclasses.replace(DEFAULT_AUGMENTATION, cached_views=2))]
+    assert torch.isfinite(losses[1]) and not torch.equal(losses[0], losses[1])
+    assert "cached_views" not in config_key(DEFAULT_AUGMENTATION)  # earlier runs keep their keys
+    assert config_key(dataclasses.replace(DEFAULT_AUGMENTATION, cached_views=2))["cached_views"] == 2
 
 
 def test_a_fine_tuned_encoder_uses_no_cache():

@@ -7,6 +7,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from ppsmm.augment import DEFAULT_AUGMENTATION, AugmentConfig
 from ppsmm.methods.shared import DEFAULT_PROXY
 from ppsmm.provenance import config_key
 from ppsmm.models.flow_policy import PolicyConfig
@@ -80,6 +81,7 @@ class BenchConfig:
         budget_methods: methods (or diagnostics) of the budget axis; only those whose run the bench trains anyway
             are evaluated, and each must load snapshots (`Method.loads_snapshots`).
         proxy: the proxy architecture (PPS, ablations, Specialist, Residual; the LoRA-MM budget).
+        augment: student augmentation of every proxy-architecture method alike (`--set augment.<key>=...`).
         gamma: steering strength of the main table; gammas: the PPS sweep.
         robustness: methods evaluated again with the task's perturbation applied mid-rollout.
         perturb_fraction: the perturbation step as a fraction of the mean demo length.
@@ -101,6 +103,7 @@ class BenchConfig:
     seed_start: int = 1000
     train: TrainConfig = TrainConfig(steps=20000)
     proxy: PolicyConfig = DEFAULT_PROXY
+    augment: AugmentConfig = DEFAULT_AUGMENTATION
     gamma: float = DEFAULT_STEERING_STRENGTH
     gammas: tuple[float, ...] = GAMMAS
     robustness: tuple[str, ...] = ROBUSTNESS_METHODS

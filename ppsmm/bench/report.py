@@ -226,7 +226,8 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += [f"- `{name}`: {msg}" for name, msg in summary["errors"].items()] + [""]
     lines += ["## Main comparison", "", "Success with Wilson 95% intervals; training wall time of all of a method's "
               "stages; chunk latency p50 (10 denoising steps, 2 threads) measured beside the base in the same "
-              "process. `pps-no-ref` uses PPS's trained proxies (its training is identical); `task-proxy` is a diagnostic, "
+              "process. `pps-no-ref` uses PPS's trained proxies (its training is identical); `pps-no-tune` adopts PPS's "
+              "reference (the same stage 1) and counts its training time as its own; `task-proxy` is a diagnostic, "
               "not a method: PPS's task proxy sampled on its own, which tells a proxy that cannot do the task from "
               "steering that does not transfer what it can do.", ""]
     for task, entry in summary["tasks"].items():

@@ -17,6 +17,7 @@ import torch
 from filelock import FileLock
 
 from ppsmm import run_record
+from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
 from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, UPPER_BOUND_ROWS, BenchConfig, budget_label,
                                 diagnostic_owner, needs_training, run_owner, stage_key, velocity_field_owner)
@@ -59,8 +60,11 @@ class Bench:
         if not needs_training(method):
             return stage_key(base=self.base_sha)
         method = run_owner(method)
+        # The augmentation enters the key only when it is not the default, so the keys of runs trained before the
+        # bench could change it stay valid.
+        augment = {} if self.cfg.augment == DEFAULT_AUGMENTATION else {"augment": self.cfg.augment}
         return stage_key(data=self.data_key(task), method=method, train=self.cfg.run_train(method),
-                         proxy=self.cfg.proxy, base=self.base_sha)
+                         proxy=self.cfg.proxy, base=self.base_sha, **augment)
 
     def run_dir(self, task: str, method: str) -> Path:
         return self.out / "runs" / task / run_owner(method)
@@ -116,7 +120,8 @@ class Bench:
             info = read_json(run_dir / "run.json")
             parameters = METHODS.get(method)().trainable_parameters(run_dir)
             return {"train_seconds": info["train_seconds"], "parameters": parameters,
-                    "commit": info.get("commit"), "stages": stage_budgets(run_dir)}
+                    "commit": info.get("commit"), "stages": stage_budgets(run_dir),
+                    "adopted_stages": {s: Path(d).name for s, d in info.get("adopted_stages", {}).items()}}
 
         # Two bench processes may share a directory (one training, one evaluating): one trains a run at a time.
         run_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -134,10 +139,15 @@ class Bench:
         base runs."""
         data = self.dataset(task)
         ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=train, proxy=self.cfg.proxy,
+                         augment=self.cfg.augment,
                          device=base_device(self.base))
         self._adopt_or_set_aside(ctx, method)
+        # A stage another of the bench's runs trains identically (PPS's reference for pps-no-tune) is copied from
+        # it when that run has finished it under the same key (`run_record.adoptable`), not trained twice.
+        donors = {owner: self.run_dir(task, owner) for owner in METHODS.get(method).adopts_stages.values()}
         train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
-                                "base": self.base.source, "command": self.command, "commit": git_commit()})
+                                "base": self.base.source, "command": self.command, "commit": git_commit()},
+                  donors=donors)
 
     def _pps_reference(self, task: str) -> FlowPolicy:
         """The trained reference proxy of the bench's PPS run (trained first if it is not)."""

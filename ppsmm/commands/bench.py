@@ -77,7 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--only", default="", help="comma-separated stage names or groups to run, e.g. 'eval/' (every "
                         "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
-                        help="config override: proxy.<key>, train.<key>, eval.<task option> (e.g. eval.max_steps=10)")
+                        help="config override: proxy.<key>, train.<key>, augment.<key>, eval.<task option> "
+                             "(e.g. eval.max_steps=10, augment.cached_views=8)")
     parser.add_argument("--executor", choices=EXECUTORS, default="inprocess",
                         help="inprocess: stages one after another in this process; ray: each stage a Ray task "
                         "(pip install 'ppsmm[ray]'), in parallel where their dependencies allow")
@@ -119,9 +120,9 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     task_sets = {k.split(".", 1)[1]: v for k, v in sets.items() if k.startswith("eval.")}
     other = {k: v for k, v in sets.items() if not k.startswith("eval.")}
     train = cfg.train.__class__(**{**cfg.train.__dict__, "steps": args.steps})
-    sections = overrides.apply_all({"proxy": cfg.proxy, "train": train}, other)
+    sections = overrides.apply_all({"proxy": cfg.proxy, "train": train, "augment": cfg.augment}, other)
     cfg = cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
-                           "task_overrides": task_sets})
+                           "augment": sections["augment"], "task_overrides": task_sets})
     cfg.budget_labels()  # every budget-axis method must load snapshots: refused here, not after training
     return cfg
 

@@ -80,9 +80,10 @@ def observation_batch(data: DemoData, idx: np.ndarray, keys: Sequence[str]) -> d
 def student_observations(data: DemoData, idx: np.ndarray, policy: FlowPolicy, features: Mapping[str, torch.Tensor],
                          augmentation: AugmentConfig, g: torch.Generator) -> dict[str, torch.Tensor]:
     """What a training student sees of frames `idx`: its sensors augmented, frozen cameras as their cached feature
-    maps (`ppsmm.feature_cache.frozen_features`; unaugmented, since a cached map cannot be)."""
+    maps (`ppsmm.feature_cache.frozen_features`: of the clean frames, or of one of their cached augmented views
+    when `augmentation.cached_views` is set)."""
     live = [k for k in policy.obs_encoder.keys if k not in features]
-    return with_features(augment(observation_batch(data, idx, live), augmentation, g), features, idx)
+    return with_features(augment(observation_batch(data, idx, live), augmentation, g), features, idx, g)
 
 
 def action_batch(data: DemoData, idx: np.ndarray, horizon: int, normalizer: ActionNormalizer
@@ -116,7 +117,7 @@ def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalize
     action space. With `targets (N, H, A)` the chunks are those instead of the demos (the `pps-no-vel` ablation
     fits the base's clean predictions). `augmentation` transforms the policy's observations (never the base's)."""
     horizon = policy.action_spec.horizon
-    features = frozen_features(policy, data)
+    features = frozen_features(policy, data, augmentation)
 
     def loss_fn(step: int, g: torch.Generator):
         idx = random_frames(data, batch, g)

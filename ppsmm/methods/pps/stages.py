@@ -62,7 +62,7 @@ def distillation_loss(reference: FlowPolicy, data: DemoData, traj: dict, batch: 
     trajectories came from the clean observation; `augmentation` applies to the student's `o'` only."""
     rows, steps = traj["k"].shape
     states = torch.arange(1 if config.drop_noise_state else 0, steps)  # visited-state indices in the loss
-    features = frozen_features(reference, data)
+    features = frozen_features(reference, data, augmentation)
 
     def loss_fn(step: int, g: torch.Generator):
         if config.all_states:
