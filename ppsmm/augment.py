@@ -47,7 +47,8 @@ class AugmentConfig:
         cached_views: for cameras whose frozen-backbone features are cached (`ppsmm.feature_cache`), the number of
             augmented views of every frame whose features are cached as well; each training sample then reads one
             of them, drawn uniformly. 0 (the default): cached cameras train unaugmented, since a cached map cannot
-            be augmented.
+            be augmented. Default 0 because, measured on Phone at 1,000 steps per stage, 8 views cut the task
+            proxy's lifts from 47 to 28 of 100 with the same pick rate (`results/proxy-recipe`).
     """
 
     enabled: bool = True
