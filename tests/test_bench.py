@@ -122,9 +122,14 @@ def test_bench_rejects_bad_arguments(tiny_base, tmp_path, capsys):
 def test_only_selects_exact_stages_or_whole_groups():
     from ppsmm.commands.bench import _stage_filter
 
-    only = _stage_filter(("latency/phone/pps", "eval/"))
-    assert only("latency/phone/pps") and only("eval/marble/base")
-    assert not only("latency/phone/pps-no-ref") and not only("train/phone/pps")
+    plan = ["train/phone/pps", "eval/marble/base", "latency/phone/pps", "latency/phone/pps-no-ref", "alignment/phone",
+            "alignment/phone/tuned", "eval/phone/pps", "eval/phone-x/pps"]
+    assert _stage_filter(("latency/phone/pps", "eval/"))(plan) == ["eval/marble/base", "latency/phone/pps",
+                                                                   "eval/phone/pps", "eval/phone-x/pps"]
+    # a planned stage's name selects it alone, not the stages named below it; a trailing '/' asks for the group
+    assert _stage_filter(("alignment/phone",))(plan) == ["alignment/phone"]
+    assert _stage_filter(("alignment/phone/",))(plan) == ["alignment/phone/tuned"]
+    assert _stage_filter(("eval/phone",))(plan) == ["eval/phone/pps"]  # no stage of that name: the group
     assert _stage_filter(()) is None
 
 

@@ -408,10 +408,11 @@ class Bench:
 
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
-              only: Callable[[str], bool] | None = None, executor: Any = None,
+              only: Callable[[list[str]], list[str]] | None = None, executor: Any = None,
               device: torch.device | str | None = None) -> dict:
     """Run (or continue) every stage, rewriting the report after each; a failed stage is reported and retried on
-    the next run while the others go on. Returns the summary.
+    the next run while the others go on. Returns the summary. `only`: the plan's stage names to run, given all of
+    them (None: every stage).
 
     `executor`: None runs the stages here, in plan order; otherwise an object with
     `run(bench, base_path, stage_names, after_each)` that runs them elsewhere and records failures in
@@ -425,7 +426,9 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
         write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": git_commit(),
                                         "inference_precision": bench.precision,
                                         "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})
-    stages = [(n, fn) for n, fn in bench.plan() if only is None or only(n)]
+    plan = bench.plan()
+    chosen = None if only is None else set(only([n for n, _ in plan]))  # `--only` (`commands.bench._stage_filter`)
+    stages = [(n, fn) for n, fn in plan if chosen is None or n in chosen]
     if executor is not None:
         executor.run(bench, None if base_path is None else str(base_path), [n for n, _ in stages],
                      lambda: write_report(bench))

@@ -9,6 +9,7 @@ import argparse
 import shlex
 import sys
 from pathlib import Path
+from typing import Callable, Sequence
 
 from ppsmm import overrides
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
@@ -75,7 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--latency-chunks", type=int, default=10, help="timed chunks per latency measurement")
     parser.add_argument("--latency-batches", default="1,100", help="batch sizes of the chunk-latency measurement")
     parser.add_argument("--only", default="", help="comma-separated stage names or groups to run, e.g. 'eval/' (every "
-                        "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only)")
+                        "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only: a stage's own name "
+                        "never selects the stages below it; end it with '/' for those)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="config override: proxy.<key>, train.<key>, augment.<key>, eval.<task option> "
                              "(e.g. eval.max_steps=10, augment.cached_views=8)")
@@ -127,13 +129,20 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     return cfg
 
 
-def _stage_filter(items: tuple[str, ...]):
-    """A stage name matches an item if it is the item or lies in the group it names (`eval/phone` holds
-    `eval/phone/pps` but not `eval/phone-x/...`); `latency/phone/pps` does not select `latency/phone/pps-no-ref`."""
+def _stage_filter(items: tuple[str, ...]) -> Callable[[Sequence[str]], list[str]] | None:
+    """`--only`: the plan's stage names selected by `items`. An item that is the name of a planned stage selects that
+    stage alone (`alignment/phone` is not also the group of `alignment/phone/tuned`, whose LoRA training costs
+    hours; `latency/phone/pps` does not select `latency/phone/pps-no-ref`); any other item, or one ending in `/`,
+    selects the group it names (`eval/phone` holds `eval/phone/pps` but not `eval/phone-x/...`)."""
     if not items:
         return None
-    groups = tuple(item.rstrip("/") + "/" for item in items)
-    return lambda name: name in items or name.startswith(groups)
+
+    def select(names: Sequence[str]) -> list[str]:
+        planned = set(names)
+        groups = tuple(item.rstrip("/") + "/" for item in items if item.endswith("/") or item not in planned)
+        return [n for n in names if n in items or n.startswith(groups)]
+
+    return select
 
 
 def _command_without_only(argv: list[str]) -> str:
