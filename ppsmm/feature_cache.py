@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
@@ -36,7 +37,14 @@ CACHE_DIR = "cache"
 """folder in the dataset's root (listed among the entries `write_dataset` owns)."""
 CHUNK = 256  # frames per backbone forward while filling a cache: bounds peak memory (~256 x 64 KB activations)
 VIEW_SEED = 104_729  # seeds view v's augmentation draws (VIEW_SEED + v): the same views on every run
-VIEWS_DIM = 5  # an augmented-views cache is (V, N, C, h, w); a clean one (N, C, h, w)
+
+
+@dataclass(frozen=True)
+class AugmentedViews:
+    """The cached backbone features of V augmented views of every frame, `features (V, N, *map_shape)`; a type of its
+    own, so that no feature shape (a conv map or a ViT's tokens) can be mistaken for a view axis."""
+
+    features: torch.Tensor
 
 
 def frozen_encoders(policy: nn.Module) -> dict[str, nn.Module]:
@@ -145,34 +153,37 @@ def _load_or_build(encoder: nn.Module, frames: np.ndarray, root: Path | None, ke
 
 
 def frozen_features(policy: nn.Module, data, augmentation: AugmentConfig = NO_AUGMENTATION
-                    ) -> dict[str, torch.Tensor]:
+                    ) -> dict[str, torch.Tensor | AugmentedViews]:
     """`key -> (N, C, h, w)` float16 features of every dataset frame for each frozen-backbone camera of `policy`
     (read from `data.root/cache/` when a valid cache exists, else computed and written there); with
-    `augmentation.cached_views = V > 0` (and augmentation enabled) `(V, N, C, h, w)`, the features of V augmented
-    views of every frame instead. Empty when nothing is frozen."""
+    `augmentation.cached_views = V > 0` (and augmentation enabled) `AugmentedViews` of `(V, N, C, h, w)`, the
+    features of V augmented views of every frame instead. Empty when nothing is frozen."""
     frozen = frozen_encoders(policy)
     if not frozen:
         return {}
     views = augmentation.cached_views if augmentation.enabled else 0
     data_sha = data_fingerprint(data)
     root = getattr(data, "root", None)
-    return {k: _load_or_build(e, data.obs[k], None if root is None else Path(root), k, data_sha, augmentation, views)
-            for k, e in frozen.items()}
+    out: dict[str, torch.Tensor | AugmentedViews] = {}
+    for k, e in frozen.items():
+        maps = _load_or_build(e, data.obs[k], None if root is None else Path(root), k, data_sha, augmentation, views)
+        out[k] = AugmentedViews(maps) if views else maps
+    return out
 
 
-def with_features(obs: Mapping[str, torch.Tensor], features: Mapping[str, torch.Tensor], idx: np.ndarray,
-                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def with_features(obs: Mapping[str, torch.Tensor], features: Mapping[str, torch.Tensor | AugmentedViews],
+                  idx: np.ndarray, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """`obs` with each cached camera replaced by its feature maps of frames `idx` (float32): rows of an
-    `(N, C, h, w)` cache, or of an `(V, N, C, h, w)` cache of augmented views, one view per sample drawn from
-    `generator` (required then)."""
+    `(N, C, h, w)` cache, or of `AugmentedViews`, one view per sample drawn from `generator` (required then)."""
     rows = torch.from_numpy(np.asarray(idx))
     out = dict(obs)
     for k, f in features.items():
-        if f.dim() == VIEWS_DIM:
+        if isinstance(f, AugmentedViews):
+            views = f.features.shape[0]
             if generator is None:
-                raise ValueError(f"with_features: {k!r} holds {f.shape[0]} augmented views per frame; expected a "
+                raise ValueError(f"with_features: {k!r} holds {views} augmented views per frame; expected a "
                                  "generator to draw one per sample, got None")
-            out[k] = f[torch.randint(0, f.shape[0], (len(rows),), generator=generator), rows].float()
+            out[k] = f.features[torch.randint(0, views, (len(rows),), generator=generator), rows].float()
         else:
             out[k] = f[rows].float()
     return out

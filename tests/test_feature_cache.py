@@ -75,14 +75,15 @@ def test_cached_augmented_views_are_the_frozen_encoder_on_augmented_frames(tmp_p
     """`augment.cached_views`: V augmented views per frame, the backbone run live on the same augmented images,
     cached apart from the clean maps (which stay), rebuilt when the augmentation changes; one view per sample."""
     from ppsmm.augment import DEFAULT_AUGMENTATION, NO_AUGMENTATION, augment
-    from ppsmm.feature_cache import VIEW_SEED
+    from ppsmm.feature_cache import VIEW_SEED, AugmentedViews
 
     data, policy = _data(), _policy()
     data.root = tmp_path
     clean = frozen_features(policy, data)["rgb/front"]
     views = dataclasses.replace(DEFAULT_AUGMENTATION, cached_views=3)
-    cached = frozen_features(policy, data, views)["rgb/front"]
-    assert cached.shape == (3, 20, 128, 4, 4)
+    held = frozen_features(policy, data, views)["rgb/front"]
+    assert isinstance(held, AugmentedViews) and held.features.shape == (3, 20, 128, 4, 4)
+    cached = held.features
     encoder = policy.obs_encoder.encoders["rgb/front"]
     seen = augment({"rgb/front": torch.from_numpy(data.obs["rgb/front"])}, views,
                    torch.Generator().manual_seed(VIEW_SEED + 1))["rgb/front"]
@@ -91,16 +92,16 @@ def test_cached_augmented_views_are_the_frozen_encoder_on_augmented_frames(tmp_p
     torch.testing.assert_close(cached[1].float(), live, atol=2e-3, rtol=2e-3)
     assert not torch.allclose(cached[0].float(), clean.float(), atol=1e-2)  # the views are augmented
     assert len(list((tmp_path / CACHE_DIR).glob("*.safetensors"))) == 2  # the clean cache is kept
-    assert torch.equal(frozen_features(policy, data, views)["rgb/front"], cached)  # read back, not rebuilt
-    other = frozen_features(policy, data, dataclasses.replace(views, rgb_rotate_deg=0.0))["rgb/front"]
+    assert torch.equal(frozen_features(policy, data, views)["rgb/front"].features, cached)  # read back, not rebuilt
+    other = frozen_features(policy, data, dataclasses.replace(views, rgb_rotate_deg=0.0))["rgb/front"].features
     assert not torch.equal(other, cached) and len(list((tmp_path / CACHE_DIR).glob("*.safetensors"))) == 2
     assert frozen_features(policy, data, dataclasses.replace(NO_AUGMENTATION, cached_views=3))["rgb/front"].dim() == 4
     idx = np.array([2, 2, 5, 9])
-    picked = with_features({}, {"rgb/front": cached}, idx, torch.Generator().manual_seed(0))["rgb/front"]
+    picked = with_features({}, {"rgb/front": held}, idx, torch.Generator().manual_seed(0))["rgb/front"]
     assert picked.shape == (4, 128, 4, 4)
     assert all(any(torch.equal(picked[j], cached[v, i].float()) for v in range(3)) for j, i in enumerate(idx))
     with pytest.raises(ValueError, match=r"'rgb/front' holds 3 augmented views .*expected a generator"):
-        with_features({}, {"rgb/front": cached}, idx)
+        with_features({}, {"rgb/front": held}, idx)
     with pytest.raises(SpecError, match=r"augment.cached_views: expected an integer >= 0, got -1"):
         dataclasses.replace(views, cached_views=-1)
 
