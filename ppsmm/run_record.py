@@ -80,16 +80,24 @@ ADOPTION_FREE = ("method", "train.snapshot_steps")
 def adoptable(donor_run: Path, stage: str, key: Mapping[str, Any]) -> bool:
     """Whether `donor_run` holds a finished `stage` trained under `key` (up to `ADOPTION_FREE`): the stage a run
     of `key` would train is then this one, byte for byte in expectation (same code, inputs and seeds)."""
+    from ppsmm.methods.shared import stage_done
+
     donor_run = Path(donor_run)
-    if not (donor_run / stage / "model" / "config.json").is_file() or not (donor_run / RUN_JSON).is_file():
+    if not stage_done(donor_run / stage / "model") or not (donor_run / RUN_JSON).is_file():
         return False
     recorded = read_json(donor_run / RUN_JSON).get("key")
-    return recorded is not None and not differences(_adoption_view(recorded), _adoption_view(key))
+    return recorded is not None and not differences(_without(recorded, ADOPTION_FREE), _without(key, ADOPTION_FREE))
 
 
-def _adoption_view(key: Mapping[str, Any]) -> dict[str, Any]:
-    out = {k: v for k, v in key.items() if k != "method"}
-    out["train"] = {k: v for k, v in dict(key.get("train", {})).items() if f"train.{k}" not in ADOPTION_FREE}
+def _without(key: Mapping[str, Any], paths: tuple[str, ...]) -> dict[str, Any]:
+    """`key` without the entries `paths` name (`"method"`, or `"train.snapshot_steps"` one level down)."""
+    out = dict(key)
+    for path in paths:
+        head, _, leaf = path.partition(".")
+        if not leaf:
+            out.pop(head, None)
+        elif isinstance(out.get(head), Mapping):
+            out[head] = {k: v for k, v in out[head].items() if k != leaf}
     return out
 
 
@@ -97,8 +105,10 @@ def adopt_stage(donor_run: Path, stage: str, run_dir: Path) -> None:
     """Copy `donor_run`'s finished `stage/model` into `run_dir` (unless that stage is finished there already):
     copied beside and renamed into place, so a kill mid-copy leaves no half stage that looks finished. Rank 0
     copies; every rank returns once it is there."""
+    from ppsmm.methods.shared import stage_done
+
     target = Path(run_dir) / stage / "model"
-    if distributed.is_writer() and not (target / "config.json").is_file():
+    if distributed.is_writer() and not stage_done(target):
         partial = target.with_name("model.adopting")
         shutil.rmtree(partial, ignore_errors=True)
         shutil.copytree(Path(donor_run) / stage / "model", partial)
