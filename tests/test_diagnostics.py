@@ -19,6 +19,18 @@ def _policy(keys: tuple[str, ...]) -> FlowPolicy:
                       PolicyConfig(keys=keys, token_dim=32, expert=ExpertConfig(width=32, depth=1, heads=2))).eval()
 
 
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory, phone_demos, tiny_base):
+    """A PPS and a Specialist run on the Phone demos: 2 steps per stage, a snapshot after step 1."""
+    from ppsmm.cli import main as cli
+
+    out = tmp_path_factory.mktemp("tiny_runs")
+    for method in ("pps", "specialist"):
+        assert cli(["train", "--task", "phone", "--method", method, "--data", str(phone_demos), "--steps", "2",
+                    "--set", "train.snapshot_steps=[1]", "--out", str(out / method), "--base", str(tiny_base)]) == 0
+    return out
+
+
 def test_sensitivity_is_zero_without_audio_and_positive_with_it():
     # Which phone rings changes the audio only (the RGB of the layouts is identical), so a policy that does not read
     # the audio gives the same chunks whichever phone rings.
@@ -47,26 +59,22 @@ def test_stage2_runs_on_tiny_settings_and_refuses_another_setup_in_the_same_fold
 
 
 def test_alignment_on_held_out_frames_gives_every_pair_and_refuses_a_run_without_velocity_fields(
-        tmp_path, phone_demos, tiny_base):
+        tmp_path, phone_demos, tiny_base, tiny_runs):
     import json
 
     import pytest
 
-    from ppsmm.cli import main as cli
     from ppsmm.diagnostics import alignment
 
-    for method in ("pps", "specialist"):
-        assert cli(["train", "--task", "phone", "--method", method, "--data", str(phone_demos), "--steps", "2",
-                    "--out", str(tmp_path / method), "--base", str(tiny_base)]) == 0
     out = tmp_path / "alignment.json"
-    assert alignment.main(["--run", str(tmp_path / "pps"), "--held-out", str(phone_demos), "--frames", "3",
+    assert alignment.main(["--run", str(tiny_runs / "pps"), "--held-out", str(phone_demos), "--frames", "3",
                            "--base", str(tiny_base), "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert len(result["frames"]) == 3 and set(result["cosine"]) == {"ref-base", "task-ref", "task-base"}
     for value in result["cosine"].values():
         assert -1 <= value["mean"] <= 1 and len(value["per_step"]) == 10  # one cosine per denoising step
     with pytest.raises(ValueError, match="no velocity fields"):
-        alignment.run_alignment(tmp_path / "specialist", phone_demos, alignment.make_base(str(tiny_base)))
+        alignment.run_alignment(tiny_runs / "specialist", phone_demos, alignment.make_base(str(tiny_base)))
 
 
 def test_sensitivity_command_refuses_bad_steps_by_name(capsys):
@@ -76,3 +84,29 @@ def test_sensitivity_command_refuses_bad_steps_by_name(capsys):
         sensitivity.main(["--run", "runs/phone/pps", "--steps", "1000,five"])
     assert exc.value.code == 2
     assert "--steps: expected a comma list of integers, got '1000,five'" in capsys.readouterr().err
+
+
+def test_sensitivity_measures_pps_and_specialist_runs_at_their_snapshots(tiny_runs, tiny_base, monkeypatch):
+    from ppsmm.bases import make_base
+    from ppsmm.diagnostics import sensitivity, stage2
+
+    monkeypatch.setattr(stage2.audio_sensitivity_parts, "__defaults__", (range(2000, 2001), 2, 3))
+    base = make_base(str(tiny_base))
+    pps = sensitivity.measure(tiny_runs / "pps", [1], base)
+    specialist = sensitivity.measure(tiny_runs / "specialist", [1], base)
+    assert set(pps) == {"run", "method", "reference", "task_proxy@1", "task_proxy"}
+    assert set(specialist) == {"run", "method", "specialist@1", "specialist"}
+    for parts in (pps["task_proxy"], specialist["specialist"], specialist["specialist@1"]):
+        assert parts["ratio"] >= 0 and parts["between_noises"] > 0  # 2 noises give different chunks
+    # the snapshot after 1 step is another network than the one after 2
+    assert specialist["specialist@1"]["between_noises"] != specialist["specialist"]["between_noises"]
+
+
+def test_sensitivity_refuses_a_run_of_another_method_by_name(tmp_path, capsys):
+    from ppsmm.diagnostics import sensitivity
+
+    (tmp_path / "run.json").write_text('{"method": "dsrl"}')
+    with pytest.raises(SystemExit) as exc:
+        sensitivity.main(["--run", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "--run: method must be one of ['pps', 'specialist'], got 'dsrl'" in capsys.readouterr().err
