@@ -97,8 +97,12 @@ def load_tensors(path: Path) -> dict[str, torch.Tensor]:
 
 
 def load_state(module: torch.nn.Module, path: Path) -> None:
-    """Load weights into `module`, casting to its dtypes; missing or unexpected names raise CheckpointError."""
+    """Load weights into `module`, casting to its dtypes; missing or unexpected names raise CheckpointError.
+    A module whose saved names changed between versions maps older files with its `upgrade_state(tensors)`."""
     tensors = load_tensors(path)
+    upgrade = getattr(module, "upgrade_state", None)
+    if callable(upgrade):
+        tensors = upgrade(tensors)
     own = module.state_dict()
     missing, unexpected = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
     if missing or unexpected:

@@ -143,6 +143,41 @@ def test_peft_attention_wrappers_are_not_usable_here():
         m(torch.randn(2, 5, 16)).pow(2).mean().backward()
 
 
+def test_conv_adapters_compute_peft_s_conv_lora_and_load_its_saved_adapters():
+    """The encoders' conv adapters are a parametrized kernel W + (alpha / r) B A (ppsmm/methods/lora_mm/lora.py): the
+    same function as peft's conv LoRA (a second r-channel conv, then a 1x1 one), gradients included, and adapters
+    saved by peft's layers (LoRA-MM v1 runs) load under the new names."""
+    from peft import LoraConfig, inject_adapter_in_model
+    from torch.nn.utils import parametrize
+
+    from ppsmm.methods.lora_mm.lora import LowRankDelta, upgrade_peft_conv_names
+
+    def net():
+        torch.manual_seed(0)
+        return torch.nn.Sequential(torch.nn.Conv2d(3, 8, 5, stride=2, padding=2), torch.nn.ReLU(),
+                                   torch.nn.Conv2d(8, 4, 3, padding=1))
+
+    peft_net = inject_adapter_in_model(LoraConfig(r=6, lora_alpha=3, target_modules=["0", "2"]), net())
+    for n, p in peft_net.named_parameters():
+        if "lora_" in n:
+            torch.nn.init.normal_(p, std=0.1)  # B = 0 at init would make any two adapters agree
+    ours = net()
+    for i in (0, 2):
+        parametrize.register_parametrization(ours[i], "weight", LowRankDelta(tuple(ours[i].weight.shape), 6, 3.0))
+    saved = {n: t for n, t in peft_net.state_dict().items() if "lora_" in n}
+    loaded = ours.load_state_dict(upgrade_peft_conv_names(saved), strict=False)
+    assert not loaded.unexpected_keys and all("lora_" not in n for n in loaded.missing_keys)
+    x = torch.randn(2, 3, 16, 16)
+    torch.testing.assert_close(ours(x), peft_net(x), rtol=1e-5, atol=1e-5)
+    ours(x).square().sum().backward()
+    peft_net(x).square().sum().backward()
+    grads = {n: p.grad for n, p in peft_net.named_parameters() if "lora_" in n}
+    for n, p in ours.named_parameters():
+        if "lora_" in n:
+            part, index = n.rsplit(".", 1)[-1], n.split(".", 1)[0]
+            torch.testing.assert_close(p.grad, grads[f"{index}.{part}.default.weight"], rtol=1e-4, atol=1e-5)
+
+
 @pytest.fixture(scope="module")
 def dsrl_run(tiny, tmp_path_factory):
     ctx = context(tiny, tmp_path_factory.mktemp("dsrl") / "run", TrainConfig(steps=3, batch_size=4))

@@ -1,7 +1,7 @@
 """LoRA adapters (Hu et al. 2022) in a frozen FlowPolicy's observation encoders and transformer layers.
 
 What wraps what (measured with peft 0.22 on torch's `nn.TransformerEncoderLayer`):
-- `linear1` / `linear2` (the MLP) and the encoders' `nn.Linear` / `nn.Conv2d`: peft LoRA layers
+- `linear1` / `linear2` (the MLP) and the encoders' `nn.Linear`: peft LoRA layers
   (`LoraConfig(target_modules=...)` + `inject_adapter_in_model`), which leave the base weights untouched.
 - The attention, `self_attn` (`nn.MultiheadAttention`): its in-projection is one packed parameter and its
   `out_proj` weight is read directly by `F.multi_head_attention_forward`, never through `out_proj.forward`.
@@ -11,11 +11,18 @@ What wraps what (measured with peft 0.22 on torch's `nn.TransformerEncoderLayer`
   parametrization of our own (`LowRankDelta` on `in_proj_weight` and `out_proj.weight`, via
   `torch.nn.utils.parametrize`): the effective weight is `W + (alpha / r) B A`, computed at each access, and `W`
   itself is never written.
+- The encoders' `nn.Conv2d`: the same parametrization of the kernel. peft's conv adapter runs a second
+  convolution with r output channels (then a 1x1 one) beside the frozen one; at the budget-matched rank (70 on
+  Phone, against 32-128 channels) that second convolution costs more than the frozen one. The merged kernel
+  `W + (alpha / r) B A` is the same linear map (tests/test_baselines.py) in one convolution: a LoRA-MM step on
+  Phone (batch 64, one thread) went from 2.79 to 1.94 s. A and B keep peft's shapes, `(r, in, kh, kw)` and
+  `(out, r, 1, 1)`, so adapters saved by peft's conv layers load by renaming (`upgrade_peft_conv_names`).
 Adapters start at zero (B = 0), so before training the adapted policy is the base.
 """
 from __future__ import annotations
 
 import math
+from typing import Mapping
 
 import torch
 from torch import nn
@@ -25,24 +32,28 @@ ATTENTION_WEIGHTS = ("in_proj_weight", "out_proj.weight")
 
 
 class LowRankDelta(nn.Module):
-    """Parametrization `W (out, in) -> W + scale * B (out, r) @ A (r, in)`; B starts at zero (peft's default init)."""
+    """Parametrization `W -> W + scale * B A` of a weight of shape `(out, *rest)`: A `(r, *rest)`, B `(out, r)` for a
+    matrix, `(out, r, 1, 1)` for a conv kernel (peft's shapes); the product is taken over the flattened `rest`.
+    B starts at zero and A as peft / nn.Linear initialise it (Kaiming-uniform over fan-in `prod(rest)`)."""
 
-    def __init__(self, out_features: int, in_features: int, rank: int, alpha: float):
+    def __init__(self, shape: tuple[int, ...], rank: int, alpha: float):
         super().__init__()
-        self.lora_A = nn.Parameter(torch.empty(rank, in_features))
-        nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))  # as peft / nn.Linear
-        self.lora_B = nn.Parameter(torch.zeros(out_features, rank))
+        out_features, rest = shape[0], tuple(shape[1:])
+        self.lora_A = nn.Parameter(torch.empty(rank, *rest))
+        nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
+        self.lora_B = nn.Parameter(torch.zeros(out_features, rank, *(1,) * (len(rest) - 1)))
         self.scale = alpha / rank
 
     def forward(self, weight: torch.Tensor) -> torch.Tensor:
-        return weight + (self.lora_B @ self.lora_A).to(weight.dtype) * self.scale
+        delta = self.lora_B.flatten(1) @ self.lora_A.flatten(1)
+        return weight + delta.view_as(weight).to(weight.dtype) * self.scale
 
 
 def peft_targets(policy: nn.Module) -> list[str]:
-    """Full names of the modules peft wraps: encoder Linear/Conv2d layers and the transformer MLP linears."""
+    """Full names of the modules peft wraps: encoder Linear layers and the transformer MLP linears."""
     names = []
     for name, module in policy.named_modules():
-        encoder = name.startswith("obs_encoder.") and isinstance(module, (nn.Linear, nn.Conv2d))
+        encoder = name.startswith("obs_encoder.") and isinstance(module, nn.Linear)
         mlp = name.startswith("expert.blocks.") and name.rsplit(".", 1)[-1] in ("linear1", "linear2")
         if encoder or mlp:
             names.append(name)
@@ -53,12 +64,15 @@ def attention_modules(policy: nn.Module) -> list[tuple[str, nn.MultiheadAttentio
     return [(n, m) for n, m in policy.named_modules() if isinstance(m, nn.MultiheadAttention)]
 
 
+def encoder_convs(policy: nn.Module) -> list[tuple[str, nn.Conv2d]]:
+    return [(n, m) for n, m in policy.named_modules() if n.startswith("obs_encoder.") and isinstance(m, nn.Conv2d)]
+
+
 def _parametrize_attention(attention: nn.MultiheadAttention, rank: int, alpha: float) -> None:
     if not attention._qkv_same_embed_dim:
         raise ValueError("LoRA on attention: expected a packed in-projection (same q/k/v width), got separate ones")
     for owner, name in ((attention, "in_proj_weight"), (attention.out_proj, "weight")):
-        out_features, in_features = getattr(owner, name).shape
-        parametrize.register_parametrization(owner, name, LowRankDelta(out_features, in_features, rank, alpha))
+        parametrize.register_parametrization(owner, name, LowRankDelta(tuple(getattr(owner, name).shape), rank, alpha))
 
 
 def add_lora(policy: nn.Module, rank: int, alpha: float | None = None) -> nn.Module:
@@ -71,12 +85,15 @@ def add_lora(policy: nn.Module, rank: int, alpha: float | None = None) -> nn.Mod
     alpha = float(rank if alpha is None else alpha)
     for p in policy.parameters():
         p.requires_grad_(False)
+    convs = encoder_convs(policy)  # before peft, which wraps layers in new modules
     targets = peft_targets(policy)
     if targets:
         inject_adapter_in_model(LoraConfig(r=rank, lora_alpha=alpha, target_modules=targets, lora_dropout=0.0),
                                 policy)
     for _, attention in attention_modules(policy):
         _parametrize_attention(attention, rank, alpha)
+    for _, conv in convs:
+        parametrize.register_parametrization(conv, "weight", LowRankDelta(tuple(conv.weight.shape), rank, alpha))
     for name, p in policy.named_parameters():
         p.requires_grad_(is_adapter(name))
     return policy
@@ -103,3 +120,16 @@ def frozen_name(name: str) -> str:
 def frozen_state(policy: nn.Module) -> dict[str, torch.Tensor]:
     """Every non-adapter tensor of an adapted policy under the base checkpoint's names."""
     return {frozen_name(n): t for n, t in policy.state_dict().items() if not is_adapter(n)}
+
+
+def upgrade_peft_conv_names(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Adapters saved when peft wrapped the encoders' convolutions (`<conv>.lora_A.default.weight`, 4-d) under the
+    names of the kernel parametrization (`<conv>.parametrizations.weight.0.lora_A`); the shapes are the same."""
+    out = {}
+    for name, tensor in state.items():
+        for part in ("lora_A", "lora_B"):
+            suffix = f".{part}.default.weight"
+            if name.endswith(suffix) and tensor.ndim == 4:
+                name = name[: -len(suffix)] + f".parametrizations.weight.0.{part}"
+        out[name] = tensor
+    return out

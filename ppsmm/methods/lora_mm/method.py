@@ -29,7 +29,8 @@ from ppsmm.registry import METHODS
 from ppsmm.training import load_snapshot, snapshot_steps
 from ppsmm.specs import SensorSpec, SpecError
 
-STAGE, WEIGHTS, FORMAT = "lora_mm", "adapters.safetensors", "ppsmm.lora_mm.v1"
+STAGE, WEIGHTS, FORMAT = "lora_mm", "adapters.safetensors", "ppsmm.lora_mm.v2"
+READS = ("ppsmm.lora_mm.v1", FORMAT)  # v1: the encoders' conv adapters saved by peft (renamed on load, lora.py)
 
 
 @dataclass(frozen=True)
@@ -154,8 +155,9 @@ def saved_normalizer(cfg: Mapping) -> ActionNormalizer:
 def load_lora_mm(model_dir: Path) -> tuple[LoRAMMPolicy, dict]:
     """Rebuild from the recorded base checkpoint (its SHA-256 must match) plus the saved adapters and encoder."""
     cfg = read_json(model_dir / STAGE_CONFIG)
-    if cfg.get("format") != FORMAT:
-        raise CheckpointError(f"{model_dir / STAGE_CONFIG}: format must be {FORMAT!r}, got {cfg.get('format')!r}")
+    if cfg.get("format") not in READS:
+        raise CheckpointError(f"{model_dir / STAGE_CONFIG}: format must be one of {list(READS)}, "
+                              f"got {cfg.get('format')!r}")
     path = Path(cfg["base_path"])
     digest = file_sha256(path / "model.safetensors")
     if digest != cfg["base_sha256"]:

@@ -17,7 +17,7 @@ from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.data import DemoData
 from ppsmm.distributed import shard
 from ppsmm.fusion import ObservationEncoder, to_tensors
-from ppsmm.methods.lora_mm.lora import add_lora, adapter_count, is_adapter
+from ppsmm.methods.lora_mm.lora import add_lora, adapter_count, is_adapter, upgrade_peft_conv_names
 from ppsmm.methods.shared import action_batch, masked_mse, observation_batch, random_frames
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
 from ppsmm.policies import ChunkPolicy, Obs
@@ -81,7 +81,13 @@ class LoRAMMPolicy(nn.Module):
     def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, torch.Tensor]:  # type: ignore[override]
         return {n: t for n, t in super().state_dict(*args, **kwargs).items() if self._is_own(n)}
 
+    @staticmethod
+    def upgrade_state(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Adapters of `ppsmm.lora_mm.v1` (peft's conv layers) under today's names (`ppsmm.checkpoint.load_state`)."""
+        return upgrade_peft_conv_names(state)
+
     def load_state_dict(self, state: Mapping[str, torch.Tensor], strict: bool = True, assign: bool = False):
+        state = self.upgrade_state(state)
         foreign = sorted(n for n in state if not self._is_own(n))
         if foreign:
             raise SpecError(f"LoRA-MM weights: expected only adapter / new-encoder tensors, got {foreign[:5]}")
