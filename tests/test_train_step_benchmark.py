@@ -24,3 +24,22 @@ def test_unknown_dtype_is_refused_by_name(capsys):
         train_step.main(["--dtypes", "fp32,fp64"])
     assert exc.value.code == 2
     assert "--dtypes: expected a comma list of fp32, bf16, got 'fp32,fp64'" in capsys.readouterr().err
+
+
+def test_lora_step_benchmark_times_both_conv_layouts_and_they_compute_the_same_loss(capsys):
+    from ppsmm.benchmarks import lora_step
+
+    lora_step.main(["--task", "phone", "--batch", "2", "--repeats", "1"])
+    lines = capsys.readouterr().out.splitlines()
+    times = {line.split()[0]: float(line.split()[1]) for line in lines if line.endswith("ms per step")}
+    assert set(times) == {"peft-conv", "merged"} and all(ms > 0 for ms in times.values())
+    assert float(lines[-1].rsplit(" ", 1)[-1]) < 1e-4  # same adapters, same function: rounding only
+
+
+def test_lora_step_benchmark_refuses_a_zero_batch_by_name(capsys):
+    from ppsmm.benchmarks import lora_step
+
+    with pytest.raises(SystemExit) as exc:
+        lora_step.main(["--batch", "0"])
+    assert exc.value.code == 2
+    assert "--batch and --repeats: expected >= 1, got 0 and 5" in capsys.readouterr().err

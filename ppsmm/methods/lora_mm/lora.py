@@ -12,11 +12,13 @@ What wraps what (measured with peft 0.22 on torch's `nn.TransformerEncoderLayer`
   `torch.nn.utils.parametrize`): the effective weight is `W + (alpha / r) B A`, computed at each access, and `W`
   itself is never written.
 - The encoders' `nn.Conv2d`: the same parametrization of the kernel. peft's conv adapter runs a second
-  convolution with r output channels (then a 1x1 one) beside the frozen one; at the budget-matched rank (70 on
-  Phone, against 32-128 channels) that second convolution costs more than the frozen one. The merged kernel
-  `W + (alpha / r) B A` is the same linear map (tests/test_baselines.py) in one convolution: a LoRA-MM step on
-  Phone (batch 64, one thread) went from 2.79 to 1.94 s. A and B keep peft's shapes, `(r, in, kh, kw)` and
-  `(out, r, 1, 1)`, so adapters saved by peft's conv layers load by renaming (`upgrade_peft_conv_names`).
+  convolution with r output channels (then a 1x1 one) beside the frozen one; at the budget-matched ranks (LoRA-MM
+  29, plain LoRA 41 on Phone, against the base encoders' 32-128 channels) that second convolution costs about as
+  much as the frozen one. The merged kernel `W + (alpha / r) B A` is the same linear map (tests/test_baselines.py)
+  in one convolution: `python -m ppsmm.benchmarks.lora_step` (batch 64, one thread, beside two other processes)
+  measured Phone LoRA-MM 1,931 -> 1,676 ms per step (1.15x), plain LoRA 1,781 -> 1,506 ms (1.18x), Marble LoRA-MM
+  1.01x (its step is the point-cloud encoder). A and B keep peft's shapes, `(r, in, kh, kw)` and `(out, r, 1, 1)`,
+  so adapters saved by peft's conv layers load by renaming (`upgrade_peft_conv_names`).
 Adapters start at zero (B = 0), so before training the adapted policy is the base.
 """
 from __future__ import annotations
