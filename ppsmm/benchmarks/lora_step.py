@@ -12,7 +12,6 @@ A benchmark, not a test: the numbers depend on the machine.
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import statistics
 import time
@@ -22,6 +21,7 @@ import torch
 from torch import nn
 
 from ppsmm import flow
+from ppsmm.benchmarks.train_step import step_arguments
 from ppsmm.methods.lora_mm import lora
 
 
@@ -71,11 +71,7 @@ def time_steps(policy, obs, text, repeats: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="phone", help="task whose extra sensor LoRA-MM adds (default: phone)")
-    p.add_argument("--batch", type=int, default=64, help="batch size (default: 64, the paper's)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, as the bench runs)")
-    p.add_argument("--repeats", type=int, default=5, help="timed steps per layout (default: 5)")
+    p = step_arguments(__doc__, "task whose extra sensor LoRA-MM adds", 5)
     p.add_argument("--method", choices=("lora-mm", "lora"), default="lora-mm",
                    help="lora-mm (adapters + the new sensor's encoder) or lora (adapters alone, the base's sensors)")
     p.add_argument("--base", default=None, help="base checkpoint folder (default: the shipped base)")

@@ -141,12 +141,18 @@ def loss_after(policy_factory: Callable[[], FlowPolicy], bank, batch: int, bf16:
     return statistics.fmean(losses[-10:])
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="phone", help="task whose sensors the proxy reads (default: phone)")
+def step_arguments(doc: str, task_help: str, repeats: int) -> argparse.ArgumentParser:
+    """The options every step benchmark takes: --task, --batch, --threads, --repeats."""
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
+    p.add_argument("--task", default="phone", help=f"{task_help} (default: phone)")
     p.add_argument("--batch", type=int, default=64, help="batch size (default: 64, the paper's)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, as the bench runs)")
-    p.add_argument("--repeats", type=int, default=10, help="timed steps per setting (default: 10)")
+    p.add_argument("--repeats", type=int, default=repeats, help=f"timed steps per setting (default: {repeats})")
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = step_arguments(__doc__, "task whose sensors the proxy reads", 10)
     p.add_argument("--dtypes", default="fp32,bf16",
                    help="comma list of fp32, bf16 (default: both; on a CPU without native bf16, emulated bf16 steps "
                         "take seconds, so `--dtypes fp32` skips them and the fp32-vs-bf16 loss check)")
