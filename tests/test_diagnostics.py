@@ -110,3 +110,28 @@ def test_sensitivity_refuses_a_run_of_another_method_by_name(tmp_path, capsys):
         sensitivity.main(["--run", str(tmp_path)])
     assert exc.value.code == 2
     assert "--run: method must be one of ['pps', 'specialist'], got 'dsrl'" in capsys.readouterr().err
+
+
+def test_eval_runs_a_snapshot_and_a_diagnostic_and_records_which(tiny_runs, tiny_base, tmp_path, capsys):
+    import json
+
+    from ppsmm.cli import main as cli
+
+    def evaluate(run: str, out: str, *extra: str) -> int:
+        return cli(["eval", "--task", "phone", "--run", str(tiny_runs / run), "--base", str(tiny_base), "--episodes",
+                    "1", "--num-envs", "1", "--out", str(tmp_path / out), *extra])
+
+    assert evaluate("specialist", "s1.json", "--checkpoint", "1") == 0
+    assert evaluate("pps", "tp1.json", "--diagnostic", "task-proxy", "--checkpoint", "1") == 0
+    assert json.loads((tmp_path / "s1.json").read_text())["method"] == "specialist@1"
+    assert json.loads((tmp_path / "tp1.json").read_text())["method"] == "pps/task-proxy@1"
+    assert "phone pps/task-proxy@1: " in capsys.readouterr().out  # no gamma: the task proxy is not steered
+    # the final weights into the same file: another key, refused before any episode
+    assert evaluate("specialist", "s1.json") == 2
+    assert evaluate("specialist", "s7.json", "--checkpoint", "7") == 2
+    assert "snapshot of step 7: expected one of [1]" in capsys.readouterr().err
+    assert evaluate("specialist", "sd.json", "--diagnostic", "task-proxy") == 2
+    assert "diagnostic: expected one of [] for Specialist, got 'task-proxy'" in capsys.readouterr().err
+    assert cli(["eval", "--task", "phone", "--method", "base", "--checkpoint", "1", "--episodes", "1",
+                "--out", str(tmp_path / "b.json")]) == 2
+    assert "--checkpoint: needs --run" in capsys.readouterr().err

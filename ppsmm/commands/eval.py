@@ -1,4 +1,5 @@
-"""`ppsmm eval --task T (--run RUN | --method base) --episodes N --seed-start S --out FILE.json [--gamma G]`."""
+"""`ppsmm eval --task T (--run RUN | --method base) --episodes N --seed-start S --out FILE.json [--gamma G]
+[--checkpoint STEP] [--diagnostic NAME]`."""
 from __future__ import annotations
 
 import argparse
@@ -9,6 +10,7 @@ from ppsmm.cli import CommandError
 from ppsmm.commands.options import add_device_argument
 from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
+from ppsmm.methods.common import run_label
 from ppsmm.overrides import parse_sets
 from ppsmm.policies import BaseAlone, base_device
 from ppsmm.precision import resolve_device
@@ -33,6 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH, help="steering strength (PPS)")
     parser.add_argument("--num-envs", type=int, default=4, help="environments stepped in lockstep")
     parser.add_argument("--perturb-at", type=int, default=None, help="apply the task's perturbation at this step")
+    parser.add_argument("--checkpoint", type=int, default=None, metavar="STEP",
+                        help="with --run: the snapshot of this training step instead of the final weights")
+    parser.add_argument("--diagnostic", default=None, metavar="NAME",
+                        help="with --run: one of the method's diagnostic policies instead of the method, e.g. "
+                             "task-proxy (PPS's task proxy alone)")
     parser.add_argument("--videos", type=int, default=0, metavar="K",
                         help="save mp4s of the first K episodes with every sensor stream (OUT-seed<S>.mp4)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
@@ -51,6 +58,11 @@ def _check_args(args: argparse.Namespace) -> float:
     resolve_device(args.device)
     if args.videos < 0:
         raise CommandError(f"--videos: expected an integer >= 0, got {args.videos}")
+    for flag, value in (("--checkpoint", args.checkpoint), ("--diagnostic", args.diagnostic)):
+        if value is not None and args.run is None:
+            raise CommandError(f"{flag}: needs --run (a trained run's snapshot or diagnostic), got --method base")
+    if args.checkpoint is not None and args.checkpoint < 1:
+        raise CommandError(f"--checkpoint: expected a training step >= 1, got {args.checkpoint}")
     return gamma
 
 
@@ -67,13 +79,14 @@ def run(args: argparse.Namespace) -> int:
         # only where that is not the default, so a plugin method without a `device` option still loads).
         explicit = None if movable or device == base_device(base) else device
         policy, info = load_run(args.run, base, gamma, task=args.task, allow_other_base=args.allow_other_base,
-                                device=explicit)
+                                device=explicit, checkpoint=args.checkpoint, diagnostic=args.diagnostic)
         method, run_fingerprint = info["method"], info["fingerprint"]
     else:
         import tasks
         policy, method = BaseAlone(base, tasks.make(args.task, **overrides).instruction), "base"
     videos = EpisodeVideos(range(args.seed_start, args.seed_start + min(args.videos, args.episodes)))
-    result = evaluate(args.task, policy, method, args.episodes, args.seed_start, args.out, gamma, args.num_envs,
+    label = run_label(method, args.checkpoint, args.diagnostic)  # in the key: a snapshot's episodes never mix
+    result = evaluate(args.task, policy, label, args.episodes, args.seed_start, args.out, gamma, args.num_envs,
                       overrides, args.perturb_at, on_frame=videos if args.videos else None,
                       run_fingerprint=run_fingerprint, base_fingerprint=base_fingerprint(base), restart=args.restart,
                       rerun_seeds=list(videos.frames))  # recorded episodes must actually run
@@ -88,6 +101,7 @@ def _print(args: argparse.Namespace, method: str, gamma: float, result: dict) ->
         print(f"note: {result['rows_ignored']} rows of {args.out.with_suffix('.jsonl')} failed validation "
               "(edited or damaged) and were run again")
     lo, hi = result["ci95"]
-    steered = f" (gamma {gamma})" if getattr(METHODS.get(method), "uses_steering_strength", False) else ""
-    print(f"{args.task} {method}{steered}: {result['successes']}/{result['episodes']} = "
+    steered = (f" (gamma {gamma})" if getattr(METHODS.get(method), "uses_steering_strength", False)
+               and args.diagnostic is None else "")
+    print(f"{args.task} {run_label(method, args.checkpoint, args.diagnostic)}{steered}: {result['successes']}/{result['episodes']} = "
           f"{100 * result['success_rate']:.0f}% [95% CI {100 * lo:.0f}-{100 * hi:.0f}%] -> {args.out}")

@@ -193,11 +193,23 @@ def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart
 
 
 def load_run(run_dir: Path, base: BasePolicy, gamma: float, task: str | None = None,
-             allow_other_base: bool = False, device: torch.device | None = None) -> tuple[ChunkPolicy, dict]:
+             allow_other_base: bool = False, device: torch.device | None = None, checkpoint: int | None = None,
+             diagnostic: str | None = None) -> tuple[ChunkPolicy, dict]:
     """The trained method of `run_dir` as a ChunkPolicy, and its record (with `fingerprint`). `task` (if given)
     must match the run's task; a base other than the run's is refused unless `allow_other_base`. The method's
-    networks run on `device` (None: where the base runs)."""
+    networks run on `device` (None: where the base runs). `checkpoint`: a training step's snapshot instead of the
+    final weights; `diagnostic`: one of the method's `diagnostics` (e.g. PPS's "task-proxy") instead of the method."""
     info = read_json(Path(run_dir) / "run.json")
     run_record.check_loadable(Path(run_dir), info, base, task, allow_other_base)
     method = METHODS.get(info["method"])()
-    return load_method_policy(method, Path(run_dir), base, info["instruction"], gamma, device=device), info
+    if diagnostic is None:
+        policy = load_method_policy(method, Path(run_dir), base, info["instruction"], gamma, checkpoint, device)
+    else:
+        options = snapshot_option(method, checkpoint) | ({} if device is None else {"device": device})
+        policy = method.load_diagnostic(diagnostic, Path(run_dir), base, info["instruction"], **options)
+    return policy, info
+
+
+def run_label(method: str, checkpoint: int | None = None, diagnostic: str | None = None) -> str:
+    """The name an evaluation records for what it ran: `pps`, `pps/task-proxy`, `specialist@1000`, ..."""
+    return method + (f"/{diagnostic}" if diagnostic else "") + (f"@{checkpoint}" if checkpoint is not None else "")
