@@ -103,5 +103,6 @@ def _print(args: argparse.Namespace, method: str, gamma: float, result: dict) ->
     lo, hi = result["ci95"]
     steered = (f" (gamma {gamma})" if getattr(METHODS.get(method), "uses_steering_strength", False)
                and args.diagnostic is None else "")
-    print(f"{args.task} {run_label(method, args.checkpoint, args.diagnostic)}{steered}: {result['successes']}/{result['episodes']} = "
+    label = run_label(method, args.checkpoint, args.diagnostic)
+    print(f"{args.task} {label}{steered}: {result['successes']}/{result['episodes']} = "
           f"{100 * result['success_rate']:.0f}% [95% CI {100 * lo:.0f}-{100 * hi:.0f}%] -> {args.out}")
