@@ -195,7 +195,7 @@ def _lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
-def _optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter]) -> dict[str, torch.Tensor]:
+def optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter]) -> dict[str, torch.Tensor]:
     out = {}
     for i, p in enumerate(params):
         for name, value in opt.state.get(p, {}).items():
@@ -203,7 +203,7 @@ def _optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Paramet
     return out
 
 
-def _restore_optimizer(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], tensors: dict) -> None:
+def restore_optimizer(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], tensors: dict) -> None:
     for key, value in tensors.items():
         i, name = key.split(".", 1)
         # Moments live beside their parameter (a resumed GPU run); AdamW keeps its `step` count on the CPU.
@@ -287,10 +287,16 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
 
 
 def _checkpoint(model, opt, params, progress: dict, out_dir: Path) -> None:
-    """Step-named files first, the manifest last, then the files it no longer names."""
+    write_checkpoint(out_dir, progress, {"weights": model.state_dict(), "optimizer": optimizer_tensors(opt, params)})
+
+
+def write_checkpoint(out_dir: Path, progress: dict, roles: Mapping[str, Mapping[str, torch.Tensor]]) -> None:
+    """One checkpoint of `progress["step"]`: a step-named safetensors file per role (`{role: {name: tensor}}`)
+    first, the manifest naming them (with `progress`) last, then the files it no longer names. A kill at any
+    point leaves one complete checkpoint (`read_checkpoint` checks the files against the manifest)."""
     step = progress["step"]
     files = {}
-    for role, tensors in (("weights", model.state_dict()), ("optimizer", _optimizer_tensors(opt, params))):
+    for role, tensors in roles.items():
         name = f"{role}-{step:07d}.safetensors"
         save_tensors(out_dir / name, tensors, metadata={"step": str(step)})
         files[role] = {"name": name, "step": step, "sha256": file_sha256(out_dir / name)}
@@ -301,15 +307,15 @@ def _checkpoint(model, opt, params, progress: dict, out_dir: Path) -> None:
 def _remove_unlisted(out_dir: Path, files: dict) -> None:
     """Checkpoint files the manifest does not name: older ones, or newer ones of a checkpoint a kill cut short."""
     keep = {entry["name"] for entry in files.values()}
-    for role in ("weights", "optimizer"):
+    for role in files:
         for path in [out_dir / f"{role}.safetensors", *out_dir.glob(f"{role}-[0-9]*.safetensors")]:
             if path.name not in keep:
                 path.unlink(missing_ok=True)
 
 
-def _resume(model, opt, params, out_dir: Path, tidy: bool = True) -> dict[str, Any]:
-    """Load the checkpoint the manifest names (checked to be one consistent unit); returns the progress.
-    `tidy=False` (ranks other than 0) only reads: files the manifest does not name and cut log rows stay."""
+def read_checkpoint(out_dir: Path, tidy: bool = True) -> tuple[dict[str, Any], dict[str, Path]]:
+    """The manifest of `out_dir`'s checkpoint (without its file list) and `{role: path}` of its files, each
+    checked to hold the manifest's step and sha256. `tidy`: remove the files the manifest does not name."""
     manifest = read_json(out_dir / MANIFEST)
     files = manifest.pop("files", None)
     if files is None:  # written before manifests: fixed file names, nothing to check them against
@@ -319,10 +325,17 @@ def _resume(model, opt, params, out_dir: Path, tidy: bool = True) -> dict[str, A
             _check_file(out_dir, entry, manifest["step"])
         if tidy:
             _remove_unlisted(out_dir, files)
-    load_state(model, out_dir / files["weights"]["name"])
-    _restore_optimizer(opt, params, load_tensors(out_dir / files["optimizer"]["name"]))
+    return manifest, {role: out_dir / entry["name"] for role, entry in files.items()}
+
+
+def _resume(model, opt, params, out_dir: Path, tidy: bool = True) -> dict[str, Any]:
+    """Load the checkpoint the manifest names (checked to be one consistent unit); returns the progress.
+    `tidy=False` (ranks other than 0) only reads: files the manifest does not name and cut log rows stay."""
+    manifest, paths = read_checkpoint(out_dir, tidy)
+    load_state(model, paths["weights"])
+    restore_optimizer(opt, params, load_tensors(paths["optimizer"]))
     if tidy:
-        _truncate_log(out_dir / "losses.jsonl", manifest["step"])
+        truncate_log(out_dir / "losses.jsonl", manifest["step"])
     return manifest
 
 
@@ -388,7 +401,7 @@ def load_snapshot(module: torch.nn.Module, out_dir: Path, step: int) -> torch.nn
     return module
 
 
-def _truncate_log(path: Path, step: int) -> None:
+def truncate_log(path: Path, step: int) -> None:
     """Drop loss rows logged after the checkpoint a resumed run restarts from (they are logged again)."""
     if not path.is_file():
         return

@@ -1,5 +1,6 @@
 """The Residual, LoRA-MM and DSRL baselines: each trains a few steps on tiny data and acts; their invariants."""
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -232,8 +233,44 @@ def test_dsrl_keeps_the_last_checkpoint_before_divergence(dsrl_run, tmp_path):
 
     result = train_dsrl(agent, BaseDecoder(ctx.base, data, ctx.data.instruction), data, 8, 4, 3e-4,
                         RLConfig(checkpoint_every=3), tmp_path / "losses.jsonl", on_step=poison)
+    assert result.pop("seconds") > 0
     assert result == {"steps_run": 4, "kept_step": 3, "diverged_at": 5}
     assert all(torch.isfinite(v).all() for v in agent.state_dict().values())  # the NaN step was never applied
+
+
+def test_dsrl_resumes_a_killed_run_as_if_it_had_never_stopped(dsrl_run, tmp_path):
+    from ppsmm.methods.dsrl.method import offline_data
+    from ppsmm.methods.dsrl.nets import DSRLAgent
+    from ppsmm.methods.dsrl.train import BaseDecoder, train_dsrl
+
+    ctx = dsrl_run
+    data = offline_data(ctx, DSRLConfig())  # the rollouts are already in the run dir
+    decode = BaseDecoder(ctx.base, data, ctx.data.instruction)
+
+    def run(folder: str, on_step=None) -> tuple[DSRLAgent, dict]:
+        torch.manual_seed(0)  # initial weights and torch's global generator, alike in every run
+        agent = DSRLAgent(ctx.proxy_specs(), ctx.proxy, ctx.base.action_spec)
+        result = train_dsrl(agent, decode, data, 4, 4, 3e-4, RLConfig(checkpoint_every=2, warmup=1),
+                            tmp_path / folder / "losses.jsonl", on_step=on_step)
+        return agent, result
+
+    def kill(step, out):
+        if step == 3:  # one step after the checkpoint of step 2 was applied and logged
+            raise KeyboardInterrupt
+
+    whole, whole_result = run("whole")
+    with pytest.raises(KeyboardInterrupt):
+        run("killed", kill)
+    log = (tmp_path / "killed" / "losses.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in log] == [1, 2, 3]
+    resumed, resumed_result = run("killed")
+    assert {k: v for k, v in resumed_result.items() if k != "seconds"} == \
+        {k: v for k, v in whole_result.items() if k != "seconds"} == {"steps_run": 4, "kept_step": 4, "diverged_at": None}
+    for name, value in whole.state_dict().items():
+        assert torch.equal(resumed.state_dict()[name], value), name
+    assert (tmp_path / "killed" / "losses.jsonl").read_text() == (tmp_path / "whole" / "losses.jsonl").read_text()
+    assert sorted(p.name for p in (tmp_path / "killed").glob("*.safetensors")) == \
+        ["optimizer-0000004.safetensors", "rng-0000004.safetensors", "weights-0000004.safetensors"]
 
 
 # ----- student augmentation: in training batches, never at evaluation

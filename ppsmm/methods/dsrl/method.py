@@ -95,11 +95,10 @@ class DSRL(Method):
         decode = BaseDecoder(ctx.base, data, ctx.data.instruction)
         steps = min(ctx.train.steps, self.config.rl.max_steps)
         lr = ctx.train.lr_for(STAGE)
-        start = time.time()
         result = train_dsrl(agent, decode, data, steps, ctx.train.batch_size, lr, self.config.rl,
                             ctx.run_dir / STAGE / "losses.jsonl", ctx.train.seed, ctx.train.bf16,
-                            augmentation=ctx.augment)
-        seconds = time.time() - start
+                            augmentation=ctx.augment)  # resumes from its last checkpoint in run_dir/dsrl
+        seconds = result.pop("seconds")  # the RL loop's own time, over every resumed part
         ctx.stage_seconds[STAGE] = seconds
         if distributed.is_writer():
             self._save(ctx, agent, data, result, steps, lr, seconds)

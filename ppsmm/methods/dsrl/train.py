@@ -22,19 +22,24 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ppsmm import distributed, flow
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
+from ppsmm.checkpoint import load_state, load_tensors
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.methods.dsrl.data import Transitions, batch
 from ppsmm.methods.dsrl.nets import DSRLAgent
 from ppsmm.precision import autocast
+from ppsmm.training import (MANIFEST, optimizer_tensors, read_checkpoint, restore_optimizer, truncate_log,
+                             write_checkpoint)
 
 
 class BaseDecoder:
@@ -95,6 +100,14 @@ class DivergenceMonitor:
             return False
         self.best = min(self.best, self.ema)
         return self.ema > self.cfg.divergence_factor * max(self.best, self.cfg.loss_floor)
+
+    def state(self) -> dict[str, Any]:
+        """JSON-ready: the running minimum is None until warm-up ends (JSON has no infinity)."""
+        return {"ema": self.ema, "best": None if math.isinf(self.best) else self.best, "steps": self.steps}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        self.ema, self.steps = state["ema"], int(state["steps"])
+        self.best = math.inf if state["best"] is None else float(state["best"])
 
 
 @contextlib.contextmanager
@@ -205,22 +218,61 @@ def snapshot(agent: DSRLAgent) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in agent.state_dict().items()}
 
 
+def _save_checkpoint(out_dir: Path, agent: DSRLAgent, opts: dict[str, torch.optim.Optimizer],
+                     monitor: DivergenceMonitor, step: int, seconds: float) -> None:
+    """Everything step `step + 1` needs: the agent (targets included), the three optimizers' moments, the
+    divergence monitor and torch's global generator (the actor's reparametrisation draws come from it)."""
+    moments = {f"{name}/{k}": v for name, opt in opts.items()
+               for k, v in optimizer_tensors(opt, _params(opt)).items()}
+    write_checkpoint(out_dir, {"step": step, "seconds": seconds, "monitor": monitor.state()},
+                     {"weights": agent.state_dict(), "optimizer": moments, "rng": {"torch": torch.get_rng_state()}})
+
+
+def _resume(out_dir: Path, agent: DSRLAgent, opts: dict[str, torch.optim.Optimizer], monitor: DivergenceMonitor,
+            tidy: bool) -> dict[str, Any]:
+    """Load the checkpoint `_save_checkpoint` left in `out_dir`; returns its progress (`step`, `seconds`)."""
+    progress, paths = read_checkpoint(out_dir, tidy)
+    load_state(agent, paths["weights"])
+    moments = load_tensors(paths["optimizer"])
+    for name, opt in opts.items():
+        prefix = f"{name}/"
+        restore_optimizer(opt, _params(opt), {k[len(prefix):]: v for k, v in moments.items() if k.startswith(prefix)})
+    torch.set_rng_state(load_tensors(paths["rng"])["torch"])
+    monitor.restore(progress["monitor"])
+    return progress
+
+
+def _params(opt: torch.optim.Optimizer) -> list[torch.nn.Parameter]:
+    return [p for group in opt.param_groups for p in group["params"]]
+
+
 def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: int, batch_size: int, lr: float,
                cfg: RLConfig, log_path: Path, seed: int = 0, bf16: bool = True, grad_clip: float = 1.0,
                on_step: Callable[[int, dict], None] | None = None,
                augmentation: AugmentConfig = NO_AUGMENTATION) -> dict[str, Any]:
     """Run up to `steps` updates; keep the weights of the last healthy checkpoint (every `checkpoint_every` steps,
     and step 0) before the critic loss diverges. `augmentation`: of the networks' observations (`augmented`).
-    Returns `{"steps_run", "kept_step", "diverged_at"}`."""
+
+    Each checkpoint is also written to `log_path.parent` (`ppsmm.training.write_checkpoint`: agent, optimizers,
+    monitor, generator), so a killed run resumes from its last checkpoint, drawing what an uninterrupted run
+    would, with the log rows after it dropped. Returns `{"steps_run", "kept_step", "diverged_at", "seconds"}`
+    (`seconds`: of training, the resumed parts included)."""
     opts, monitor = optimizers(agent, lr), DivergenceMonitor(cfg)
+    out_dir, writer = log_path.parent, distributed.is_writer()
+    progress = {"step": 0, "seconds": 0.0}
+    distributed.barrier()  # every rank sees the checkpoint a killed run left
+    if (out_dir / MANIFEST).exists():
+        progress = _resume(out_dir, agent, opts, monitor, tidy=writer)
     if distributed.current() is not None:
-        distributed.broadcast_parameters(agent)  # rank 0's initial weights everywhere, as DDP does
-    kept, kept_step, diverged_at, done = snapshot(agent), 0, None, 0
-    writer = distributed.is_writer()
+        distributed.broadcast_parameters(agent)  # rank 0's weights everywhere, as DDP does
+    start = time.time() - progress["seconds"]
+    kept, kept_step, diverged_at, done = snapshot(agent), progress["step"], None, progress["step"]
     if writer:
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-    with (log_path.open("w") if writer else contextlib.nullcontext()) as log:
-        for step in range(steps):
+        out_dir.mkdir(parents=True, exist_ok=True)
+        truncate_log(log_path, done)
+    with (log_path.open("a" if done else "w") if writer else contextlib.nullcontext()) as log:
+        for step in tqdm(range(done, steps), desc="dsrl", initial=done, total=steps, dynamic_ncols=True,
+                         leave=False, disable=not writer):
             g = torch.Generator().manual_seed(seed * 1_000_003 + step)
             rows = distributed.shard(torch.randint(0, len(tr), (batch_size,), generator=g))  # this rank's rows
             out = losses(agent, decode, batch(tr, rows.numpy()), rows, cfg.discount, bf16, g, augmentation)
@@ -234,7 +286,10 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
             done = step + 1
             if log is not None:
                 log.write(json.dumps({"step": step + 1, **stats}) + "\n")
+                log.flush()
             if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == steps:
                 kept, kept_step = snapshot(agent), step + 1
+                if writer:
+                    _save_checkpoint(out_dir, agent, opts, monitor, step + 1, time.time() - start)
     agent.load_state_dict(kept)
-    return {"steps_run": done, "kept_step": kept_step, "diverged_at": diverged_at}
+    return {"steps_run": done, "kept_step": kept_step, "diverged_at": diverged_at, "seconds": time.time() - start}
