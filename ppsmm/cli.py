@@ -13,6 +13,7 @@ from typing import NoReturn
 
 from ppsmm.registry import RegistryError
 from ppsmm.specs import SpecError
+from ppsmm.versioning import commit_at_start
 
 # name -> (module under ppsmm.commands, one-line help). Modules are imported only when their command runs, so
 # `ppsmm --help` is fast and the core works where mujoco or lerobot are absent.
@@ -90,6 +91,7 @@ USER_ERRORS = (RegistryError, SpecError, CommandError, ValueError, OSError, Impo
 
 def main(argv: list[str] | None = None) -> int:
     _set_threads()
+    commit_at_start()  # before any result is written: the commit of the code this process loads
     _quiet_dependencies()
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -19,7 +19,7 @@ from ppsmm.episode_log import HOW, EpisodeLog
 from ppsmm.policies import ChunkPolicy
 from ppsmm.precision import precision_name
 from ppsmm.steering import check_strength
-from ppsmm.versioning import git_commit
+from ppsmm.versioning import commit_at_start
 
 EVAL_FORMAT = 1  # the episode protocol (seeding, chunk noise, execution); bump it and older logs are refused
 MAX_EPISODES = 100_000  # beyond this the per-episode rows alone outgrow memory; split over --seed-start ranges
@@ -262,7 +262,7 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     seeds = list(range(seed_start, seed_start + episodes))
     rows = _run(task, policy, seeds, num_envs, log, EpisodeHooks(perturb_at, on_frame), task_overrides or {})
     result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
-                       task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=git_commit(), key=key,
+                       task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=commit_at_start(), key=key,
                        key_id=log.id, rows_ignored=log.ignored,
                        precision=precision_name(getattr(policy, "device", "cpu")))
     write_result(out, result)

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from ppsmm.checkpoint import read_json, write_json
-from ppsmm.versioning import git_commit
+from ppsmm.versioning import commit_at_start
 
 ENCODER_PREFIX = "obs_encoder.encoders."
 BACKBONE_PART = ".backbone."
@@ -79,7 +79,7 @@ def export(run: Path, out_dir: Path, name: str) -> dict:
     config = read_json(model / "config.json")
     policy = config.get("policy", config)
     summary = {
-        "name": name, "cameras": cameras, "source": "ppsmm pretrain-base (suite demos)", "commit": git_commit(),
+        "name": name, "cameras": cameras, "source": "ppsmm pretrain-base (suite demos)", "commit": commit_at_start(),
         "parameters_per_camera": sum(t.numel() for k, t in tensors.items() if k.startswith(cameras[0] + ".")),
         "tasks": list(info["tasks"]), "episodes_per_task": info["episodes_per_task"], "frames": info["frames"],
         "steps": info["steps"], "batch_size": info["batch_size"], "final_loss": info["final_loss"],

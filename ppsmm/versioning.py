@@ -1,6 +1,7 @@
 """Which code produced a result: the git commit of the checkout (and whether it had local changes)."""
 from __future__ import annotations
 
+import functools
 import subprocess
 from pathlib import Path
 
@@ -19,3 +20,11 @@ def git_commit(root: Path = ROOT) -> str:
         return sha + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+@functools.cache
+def commit_at_start(root: Path = ROOT) -> str:
+    """`git_commit(root)` as it was on this process's first call (the command line makes that call when it
+    starts), kept for the process's life: results record the code the process loaded, not a checkout moved
+    under a long-running bench since."""
+    return git_commit(root)

@@ -32,7 +32,7 @@ from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
 from ppsmm.precision import precision_name
 from ppsmm.registry import METHODS
 from ppsmm.training import TrainConfig
-from ppsmm.versioning import git_commit
+from ppsmm.versioning import commit_at_start
 
 
 class Bench:
@@ -146,7 +146,7 @@ class Bench:
         # it when that run has finished it under the same key (`run_record.adoptable`), not trained twice.
         donors = {owner: self.run_dir(task, owner) for owner in METHODS.get(method).adopts_stages.values()}
         train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
-                                "base": self.base.source, "command": self.command, "commit": git_commit()},
+                                "base": self.base.source, "command": self.command, "commit": commit_at_start()},
                   donors=donors)
 
     def _pps_reference(self, task: str) -> FlowPolicy:
@@ -423,7 +423,7 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
     out.mkdir(parents=True, exist_ok=True)
     bench = Bench(cfg, out, base_path, command, device)
     if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run does not restart the record
-        write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": git_commit(),
+        write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": commit_at_start(),
                                         "inference_precision": bench.precision,
                                         "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})
     plan = bench.plan()

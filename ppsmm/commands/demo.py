@@ -20,7 +20,7 @@ from ppsmm.plots.figures import success_bars
 from ppsmm.plots.frames import EpisodeVideos
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.training import TrainConfig
-from ppsmm.versioning import git_commit
+from ppsmm.versioning import commit_at_start
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     if not (run_dir / "run.json").exists() or "done" not in (run_dir / "run.json").read_text():
         ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, train=TrainConfig(steps=args.steps))
         train_run("pps", ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
-                               "command": "ppsmm demo", "commit": git_commit()})
+                               "command": "ppsmm demo", "commit": commit_at_start()})
     pps, _ = load_run(run_dir, base, args.gamma, task=args.task)
     seeds_from = 1000
     results = []

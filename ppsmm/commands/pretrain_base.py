@@ -18,7 +18,7 @@ from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.policy_io import save_policy
 from ppsmm.base_pretraining import BASE_POLICY, base_config, load_suite, train_base
 from ppsmm.training import TrainConfig
-from ppsmm.versioning import git_commit
+from ppsmm.versioning import commit_at_start
 
 SUITE_SEED = 100_000  # pretraining seeds never overlap the evaluation seeds (1000+) or demo seeds (0+)
 
@@ -102,7 +102,7 @@ def _train_and_export(args: argparse.Namespace, names: list[str], config: Policy
     except CheckpointError as err:
         raise CheckpointError(f"{err}\n  {args.out / 'train'} holds a run of another --width/--depth; "
                               "use another --out, or delete train/ to start over") from err
-    meta = {"command": shlex.join(["ppsmm", *sys.argv[1:]]), "commit": git_commit(), "tasks": names,
+    meta = {"command": shlex.join(["ppsmm", *sys.argv[1:]]), "commit": commit_at_start(), "tasks": names,
             "episodes_per_task": args.episodes_per_task, "frames": suite.num_frames, "steps": cfg.steps,
             "batch_size": cfg.batch_size, "train_seconds": progress["seconds"], "final_loss": progress["final_loss"],
             "parameters": sum(p.numel() for p in policy.parameters())}

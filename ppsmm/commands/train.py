@@ -22,7 +22,7 @@ from ppsmm.precision import resolve_device
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
 from ppsmm.training import MAX_SEED, DistillConfig, TrainConfig
-from ppsmm.versioning import git_commit
+from ppsmm.versioning import commit_at_start
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -91,7 +91,7 @@ def _train(args: argparse.Namespace, world: distributed.World | None) -> int:
     ctx = build_context(args, world)
     record = {"instruction": ctx.data.instruction, "data": str(args.data), "base": getattr(ctx.base, "source", None),
               "overrides": overrides.parse_sets(args.sets), "command": shlex.join(["ppsmm", *sys.argv[1:]]),
-              "commit": git_commit()}
+              "commit": commit_at_start()}
     if world is not None:
         record["ranks"] = world.size
     train_run(args.method, ctx, record, restart=args.restart)

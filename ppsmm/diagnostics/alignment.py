@@ -22,7 +22,7 @@ from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import load_dataset
 from ppsmm.registry import METHODS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
-from ppsmm.versioning import git_commit
+from ppsmm.versioning import commit_at_start
 
 
 def run_alignment(run_dir: Path, held_out: Path, base: BasePolicy, frames: int = 32,
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--frames: expected an integer >= 1, got {args.frames}")
     torch.set_num_threads(1)
     result = run_alignment(args.run, args.held_out, make_base(args.base), args.frames, args.gamma)
-    result.update(run=str(args.run), commit=git_commit())
+    result.update(run=str(args.run), commit=commit_at_start())
     for pair, value in result["cosine"].items():
         print(f"{pair}: {value['mean']:.3f}")
     if args.out is not None:
