@@ -264,8 +264,9 @@ def test_dsrl_resumes_a_killed_run_as_if_it_had_never_stopped(dsrl_run, tmp_path
     log = (tmp_path / "killed" / "losses.jsonl").read_text().splitlines()
     assert [json.loads(line)["step"] for line in log] == [1, 2, 3]
     resumed, resumed_result = run("killed")
-    assert {k: v for k, v in resumed_result.items() if k != "seconds"} == \
-        {k: v for k, v in whole_result.items() if k != "seconds"} == {"steps_run": 4, "kept_step": 4, "diverged_at": None}
+    for result in (whole_result, resumed_result):
+        assert result.pop("seconds") > 0
+    assert resumed_result == whole_result == {"steps_run": 4, "kept_step": 4, "diverged_at": None}
     for name, value in whole.state_dict().items():
         assert torch.equal(resumed.state_dict()[name], value), name
     assert (tmp_path / "killed" / "losses.jsonl").read_text() == (tmp_path / "whole" / "losses.jsonl").read_text()
