@@ -33,8 +33,8 @@ from tqdm import tqdm
 
 from ppsmm import distributed, flow
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
-from ppsmm.checkpoint import load_state, load_tensors
 from ppsmm.bases.interface import BasePolicy
+from ppsmm.checkpoint import load_state, load_tensors
 from ppsmm.methods.dsrl.data import Transitions, batch
 from ppsmm.methods.dsrl.nets import DSRLAgent
 from ppsmm.precision import autocast
@@ -197,8 +197,7 @@ def _step(agent: DSRLAgent, opts: dict[str, torch.optim.Optimizer], out: dict[st
     if distributed.current() is not None:  # before clipping, as one process with the global batch would clip
         distributed.average_gradients([p for p in agent.parameters() if p.requires_grad], total)
     for group in ("critic", "actor"):
-        params = [p for g in opts[group].param_groups for p in g["params"]]
-        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+        torch.nn.utils.clip_grad_norm_(_params(opts[group]), grad_clip)
     for opt in opts.values():
         opt.step()
     agent.update_targets()
@@ -269,8 +268,8 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
     kept, kept_step, diverged_at, done = snapshot(agent), progress["step"], None, progress["step"]
     if writer:
         out_dir.mkdir(parents=True, exist_ok=True)
-        truncate_log(log_path, done)
-    with (log_path.open("a" if done else "w") if writer else contextlib.nullcontext()) as log:
+        truncate_log(log_path, done)  # a fresh run (done = 0) empties it
+    with (log_path.open("a") if writer else contextlib.nullcontext()) as log:
         for step in tqdm(range(done, steps), desc="dsrl", initial=done, total=steps, dynamic_ncols=True,
                          leave=False, disable=not writer):
             g = torch.Generator().manual_seed(seed * 1_000_003 + step)
