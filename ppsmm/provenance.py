@@ -96,12 +96,16 @@ def files_fingerprint(root: Path, paths: Iterable[Path]) -> str:
     return digest.hexdigest()
 
 
-def run_fingerprint(run_dir: Path, key: Mapping[str, Any]) -> str:
-    """A trained run: its training key and the weights its stages saved under `<stage>/model/` (the configs
-    beside them follow from the key, and record timings that differ between identical runs)."""
+def weights_fingerprint(run_dir: Path) -> str:
+    """The weights a run's stages saved under `<stage>/model/` (the configs beside them follow from the key, and
+    record timings that differ between identical runs)."""
     run_dir = Path(run_dir)
-    models = [p for p in run_dir.glob("*/model/**/*.safetensors") if p.is_file()]
-    return hashlib.sha256((canonical(key) + files_fingerprint(run_dir, models)).encode()).hexdigest()
+    return files_fingerprint(run_dir, [p for p in run_dir.glob("*/model/**/*.safetensors") if p.is_file()])
+
+
+def run_fingerprint(run_dir: Path, key: Mapping[str, Any]) -> str:
+    """A trained run: its training key and its weights (`weights_fingerprint`)."""
+    return hashlib.sha256((canonical(key) + weights_fingerprint(run_dir)).encode()).hexdigest()
 
 
 def short(value: Any) -> str:

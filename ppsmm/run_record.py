@@ -159,6 +159,12 @@ def start_run(ctx: "RunContext", key: Mapping[str, Any], record: Mapping[str, An
     distributed.barrier()
 
 
+def is_done(run_dir: Path) -> bool:
+    """Whether `run_dir` holds a run whose training finished (its `run.json` says so)."""
+    path = Path(run_dir) / RUN_JSON
+    return path.is_file() and read_json(path).get("status") == "done"
+
+
 def finish_run(run_dir: Path, train_seconds: float) -> dict[str, Any]:
     """Mark the run done and record its fingerprint; returns the record (under torchrun: rank 0 writes it, every
     rank returns what rank 0 wrote)."""

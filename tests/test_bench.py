@@ -204,3 +204,32 @@ def test_an_evaluation_of_another_key_is_set_aside_not_deleted(tiny_bench, tmp_p
     assert kept == ["base.json", "base.jsonl"]
     assert next((tmp_path / "evals/phone").glob("base.jsonl.superseded-*")).read_text() == old
     assert json.loads((tmp_path / "stages/eval__phone__base.json").read_text())["key"] != "another-key"
+
+
+def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_under_the_same_key(tiny_bench,
+                                                                                                   tmp_path, capsys):
+    # The records are committed, datasets and runs are not: on a new machine a recorded stage whose outputs are gone
+    # is rebuilt (same seeds, same weights), and a dataset that comes out different stops the bench.
+    import shutil
+
+    from ppsmm.bench.runner import Bench
+    from ppsmm.cli import build_parser
+    from ppsmm.commands.bench import build_config
+
+    out, base = tiny_bench
+    shutil.copytree(out / "stages", tmp_path / "stages")
+    data_record = json.loads((tmp_path / "stages/data__phone.json").read_text())
+    tampered = dict(data_record, result=dict(data_record["result"], frames=data_record["result"]["frames"] + 1))
+    (tmp_path / "stages/data__phone.json").write_text(json.dumps(tampered))
+    bench = Bench(build_config(build_parser().parse_args(bench_args(tmp_path, base))), tmp_path, base)
+    with pytest.raises(RuntimeError, match="data/phone: the dataset collected again differs from the recorded one"):
+        bench.data("phone")
+    (tmp_path / "stages/data__phone.json").write_text(json.dumps(data_record))
+    recorded = json.loads((out / "stages/train__phone__pps.json").read_text())
+    rebuilt = bench.train("phone", "pps")
+    printed = capsys.readouterr().out
+    assert "train/phone/pps: recorded as done but its outputs are gone" in printed
+    assert rebuilt["weights"] == recorded["result"]["weights"] and "weights differ" not in printed  # tensor for tensor
+    record = json.loads((tmp_path / "stages/train__phone__pps.json").read_text())
+    assert record["rebuilt_from"] == recorded["result"] and record["key"] == recorded["key"]
+    assert bench.train("phone", "pps") == rebuilt  # present now: not rebuilt again

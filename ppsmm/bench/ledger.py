@@ -1,5 +1,7 @@
 """The bench's record of finished stages: `stages/<name>.json` = {key, result}. A stage whose key matches is
-not rerun; one whose key changed is rerun (and its stale outputs are removed by the caller)."""
+not rerun; one whose key changed is rerun (and its stale outputs are removed by the caller). The records are
+committed but a stage's outputs (datasets, trained runs) are not: a record whose outputs are gone (a new machine)
+is rebuilt under the same key, the earlier result kept in the record as `rebuilt_from`."""
 from __future__ import annotations
 
 import time
@@ -29,19 +31,27 @@ class Ledger:
         path = self._path(name)
         return path.exists() and read_json(path).get("key") != key
 
-    def put(self, name: str, key: str, result: Any, seconds: float) -> None:
-        write_json(self._path(name), {"key": key, "seconds": seconds, "result": result})
+    def put(self, name: str, key: str, result: Any, seconds: float, rebuilt_from: Any | None = None) -> None:
+        record = {"key": key, "seconds": seconds, "result": result}
+        if rebuilt_from is not None:
+            record["rebuilt_from"] = rebuilt_from
+        write_json(self._path(name), record)
 
-    def run(self, name: str, key: str, fn: Callable[[], Any], on_stale: Callable[[], None] | None = None) -> Any:
-        """The cached result of stage `name`, or `fn()` (recorded) when it has not run with this key."""
+    def run(self, name: str, key: str, fn: Callable[[], Any], on_stale: Callable[[], None] | None = None,
+            outputs_present: Callable[[], bool] | None = None) -> Any:
+        """The cached result of stage `name`, or `fn()` (recorded) when it has not run with this key, or when
+        `outputs_present()` is False (the files later stages read from it are gone)."""
         done = self.get(name, key)
-        if done is not None:
+        if done is not None and (outputs_present is None or outputs_present()):
             return done
-        if on_stale is not None and self.stale(name, key):
+        if done is not None:
+            print(f"[bench] {name}: recorded as done but its outputs are gone (records are kept, outputs are not); "
+                  "rebuilding it under the same key")
+        elif on_stale is not None and self.stale(name, key):
             on_stale()
         start = time.time()
         result = fn()
-        self.put(name, key, result, time.time() - start)
+        self.put(name, key, result, time.time() - start, rebuilt_from=done)
         return result
 
     def results(self) -> dict[str, Any]:

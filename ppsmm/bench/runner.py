@@ -25,11 +25,13 @@ from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.measure import alignment, frame_sample, steered_path, time_policies
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
+from ppsmm.dataset_files import SIDECAR
 from ppsmm.methods import RunContext, load_method_policy, train_run
 from ppsmm.methods.common import snapshot_option, stage_budgets
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
 from ppsmm.precision import precision_name
+from ppsmm.provenance import weights_fingerprint
 from ppsmm.registry import METHODS
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
@@ -73,13 +75,20 @@ class Bench:
     def data(self, task: str) -> dict:
         path = self.out / "data" / task
 
+        name, key = f"data/{task}", self.data_key(task)
+        recorded = self.ledger.get(name, key)
+
         def work() -> dict:
             data = self._collected(path, task, self.cfg.demos, seed=0)
-            return {"episodes": data.num_episodes, "frames": data.num_frames,
-                    "expert_success_rate": data.meta.get("expert_success_rate"),
-                    "attempted_seeds": len(data.meta.get("attempted_seeds", []))}
+            result = {"episodes": data.num_episodes, "frames": data.num_frames,
+                      "expert_success_rate": data.meta.get("expert_success_rate"),
+                      "attempted_seeds": len(data.meta.get("attempted_seeds", []))}
+            if recorded is not None and result != recorded:  # a rebuild: the recorded stages ran on other data
+                raise RuntimeError(f"{name}: the dataset collected again differs from the recorded one (recorded "
+                                   f"{recorded}, collected {result}); the stages recorded on it cannot be resumed")
+            return result
 
-        return self.ledger.run(f"data/{task}", self.data_key(task), work)
+        return self.ledger.run(name, key, work, outputs_present=lambda: (path / SIDECAR).is_file())
 
     def _collected(self, path: Path, task: str, episodes: int, seed: int) -> DemoData:
         """The dataset at `path` if it holds `episodes` successful expert episodes of `task` on its defaults from
@@ -115,18 +124,26 @@ class Bench:
         method = run_owner(method)
         run_dir, key = self.run_dir(task, method), self.train_key(task, method)
 
+        recorded = self.ledger.get(f"train/{task}/{method}", key)
+
         def work() -> dict:
             self._train_into(task, method, run_dir, self.cfg.run_train(method))
             info = read_json(run_dir / "run.json")
             parameters = METHODS.get(method)().trainable_parameters(run_dir)
+            weights = weights_fingerprint(run_dir)
+            if (recorded or {}).get("weights") not in (None, weights):
+                print(f"[bench] train/{task}/{method}: the rebuilt weights differ from the recorded run's "
+                      f"({weights[:12]} vs {recorded['weights'][:12]}): the stages recorded before ran the earlier "
+                      "weights")
             return {"train_seconds": info["train_seconds"], "parameters": parameters,
-                    "commit": info.get("commit"), "stages": stage_budgets(run_dir),
+                    "commit": info.get("commit"), "stages": stage_budgets(run_dir), "weights": weights,
                     "adopted_stages": {s: Path(d).name for s, d in info.get("adopted_stages", {}).items()}}
 
         # Two bench processes may share a directory (one training, one evaluating): one trains a run at a time.
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         with FileLock(str(run_dir.parent / f".{method}.lock")):
-            return self.ledger.run(f"train/{task}/{method}", key, work, on_stale=lambda: self._set_aside(run_dir))
+            return self.ledger.run(f"train/{task}/{method}", key, work, on_stale=lambda: self._set_aside(run_dir),
+                                   outputs_present=lambda: run_record.is_done(run_dir))
 
     @staticmethod
     def _set_aside(run_dir: Path) -> None:
@@ -143,8 +160,12 @@ class Bench:
                          device=base_device(self.base))
         self._adopt_or_set_aside(ctx, method)
         # A stage another of the bench's runs trains identically (PPS's reference for pps-no-tune) is copied from
-        # it when that run has finished it under the same key (`run_record.adoptable`), not trained twice.
+        # it when that run has finished it under the same key (`run_record.adoptable`), not trained twice; a donor
+        # the bench trains anyway is trained (or rebuilt) first.
         donors = {owner: self.run_dir(task, owner) for owner in METHODS.get(method).adopts_stages.values()}
+        for owner in donors:
+            if owner != method and owner in self.cfg.methods_to_train():
+                self.train(task, owner)
         train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
                                 "base": self.base.source, "command": self.command, "commit": commit_at_start()},
                   donors=donors)
