@@ -73,9 +73,7 @@ class Bench:
 
     # ----- stages
     def data(self, task: str) -> dict:
-        path = self.out / "data" / task
-
-        name, key = f"data/{task}", self.data_key(task)
+        path, name, key = self.out / "data" / task, f"data/{task}", self.data_key(task)
         recorded = self.ledger.get(name, key)
 
         def work() -> dict:
@@ -123,7 +121,6 @@ class Bench:
     def train(self, task: str, method: str) -> dict:
         method = run_owner(method)
         run_dir, key = self.run_dir(task, method), self.train_key(task, method)
-
         recorded = self.ledger.get(f"train/{task}/{method}", key)
 
         def work() -> dict:
