@@ -245,7 +245,9 @@ def render(bench, summary: dict, figs: list[str]) -> str:
               "evaluations) are reused while their configuration is unchanged (`stages/*.json` hold the keys). "
               "On 2 cores, two processes share the work: the same command with `--only train/` in one and "
               "`--only data/,eval/,alignment/,upper-bound/,first-chunk/,cost/` in the other, each with `OMP_NUM_THREADS=1` (latency stages: "
-              "`--only latency/` while nothing else runs).", ""]
+              "`--only latency/` while nothing else runs). A folder holding only the committed records (`stages/`, "
+              "`evals/`, `figures/`, `bench.json`) continues too: a recorded stage whose dataset or run is missing "
+              "is rebuilt under the same key first.", ""]
     return "\n".join(lines)
 
 
