@@ -231,5 +231,5 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     assert "train/phone/pps: recorded as done but its outputs are gone" in printed
     assert rebuilt["weights"] == recorded["result"]["weights"] and "weights differ" not in printed  # tensor for tensor
     record = json.loads((tmp_path / "stages/train__phone__pps.json").read_text())
-    assert record["rebuilt_from"] == recorded["result"] and record["key"] == recorded["key"]
+    assert record["rebuilt_from"] == recorded and record["key"] == recorded["key"]  # the earlier record, time and all
     assert bench.train("phone", "pps") == rebuilt  # present now: not rebuilt again

@@ -1,7 +1,7 @@
 """The bench's record of finished stages: `stages/<name>.json` = {key, result}. A stage whose key matches is
 not rerun; one whose key changed is rerun (and its stale outputs are removed by the caller). The records are
 committed but a stage's outputs (datasets, trained runs) are not: a record whose outputs are gone (a new machine)
-is rebuilt under the same key, the earlier result kept in the record as `rebuilt_from`."""
+is rebuilt under the same key, the earlier record (its result and time) kept in the new one as `rebuilt_from`."""
 from __future__ import annotations
 
 import time
@@ -31,7 +31,7 @@ class Ledger:
         path = self._path(name)
         return path.exists() and read_json(path).get("key") != key
 
-    def put(self, name: str, key: str, result: Any, seconds: float, rebuilt_from: Any | None = None) -> None:
+    def put(self, name: str, key: str, result: Any, seconds: float, rebuilt_from: dict | None = None) -> None:
         record = {"key": key, "seconds": seconds, "result": result}
         if rebuilt_from is not None:
             record["rebuilt_from"] = rebuilt_from
@@ -44,6 +44,7 @@ class Ledger:
         done = self.get(name, key)
         if done is not None and (outputs_present is None or outputs_present()):
             return done
+        earlier = read_json(self._path(name)) if done is not None else None
         if done is not None:
             print(f"[bench] {name}: recorded as done but its outputs are gone (records are kept, outputs are not); "
                   "rebuilding it under the same key")
@@ -51,7 +52,7 @@ class Ledger:
             on_stale()
         start = time.time()
         result = fn()
-        self.put(name, key, result, time.time() - start, rebuilt_from=done)
+        self.put(name, key, result, time.time() - start, rebuilt_from=earlier)
         return result
 
     def results(self) -> dict[str, Any]:
