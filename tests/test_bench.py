@@ -217,7 +217,11 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     from ppsmm.commands.bench import build_config
 
     out, base = tiny_bench
-    shutil.copytree(out / "stages", tmp_path / "stages")
+    for part in ("stages", "evals"):  # what results/bench commits
+        shutil.copytree(out / part, tmp_path / part)
+    recorded = json.loads((out / "stages/train__phone__pps.json").read_text())
+    old = dict(recorded, result={k: v for k, v in recorded["result"].items() if k != "weights"})
+    (tmp_path / "stages/train__phone__pps.json").write_text(json.dumps(old))  # a record from before the fingerprint
     data_record = json.loads((tmp_path / "stages/data__phone.json").read_text())
     tampered = dict(data_record, result=dict(data_record["result"], frames=data_record["result"]["frames"] + 1))
     (tmp_path / "stages/data__phone.json").write_text(json.dumps(tampered))
@@ -225,11 +229,19 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     with pytest.raises(RuntimeError, match="data/phone: the dataset collected again differs from the recorded one"):
         bench.data("phone")
     (tmp_path / "stages/data__phone.json").write_text(json.dumps(data_record))
-    recorded = json.loads((out / "stages/train__phone__pps.json").read_text())
     rebuilt = bench.train("phone", "pps")
     printed = capsys.readouterr().out
     assert "train/phone/pps: recorded as done but its outputs are gone" in printed
-    assert rebuilt["weights"] == recorded["result"]["weights"] and "weights differ" not in printed  # tensor for tensor
+    assert rebuilt["weights"] == recorded["result"]["weights"]  # tensor for tensor
+    # The old record has no fingerprint: the rebuilt run replays the recorded evaluation's episodes instead.
+    assert rebuilt["replayed"] == {"evaluation": "eval/phone/pps", "episodes": 2, "identical": 2}
+    assert "replays 2 of 2 recorded episodes of eval/phone/pps exactly" in printed
+    log = tmp_path / "evals/phone/pps.jsonl"
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    first = next(r for r in rows if r.get("seed") == 1000)
+    first["steps"] += 1  # an episode the recorded weights ended one step later
+    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench._replay("phone", "pps")["identical"] == 1
     record = json.loads((tmp_path / "stages/train__phone__pps.json").read_text())
-    assert record["rebuilt_from"] == recorded and record["key"] == recorded["key"]  # the earlier record, time and all
+    assert record["rebuilt_from"] == old and record["key"] == recorded["key"]  # the earlier record, time and all
     assert bench.train("phone", "pps") == rebuilt  # present now: not rebuilt again

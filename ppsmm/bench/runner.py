@@ -6,6 +6,7 @@ killed one continues (training and evaluation also resume inside a stage). The r
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 import time
 import traceback
@@ -19,8 +20,9 @@ from filelock import FileLock
 from ppsmm import run_record
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
-from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, UPPER_BOUND_ROWS, BenchConfig, budget_label,
-                                diagnostic_owner, needs_training, run_owner, stage_key, velocity_field_owner)
+from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, REPLAY_EPISODES, UPPER_BOUND_ROWS, BenchConfig,
+                                budget_label, diagnostic_owner, needs_training, run_owner, stage_key,
+                                velocity_field_owner)
 from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.measure import alignment, frame_sample, steered_path, time_policies
 from ppsmm.checkpoint import read_json, write_json
@@ -132,15 +134,44 @@ class Bench:
                 print(f"[bench] train/{task}/{method}: the rebuilt weights differ from the recorded run's "
                       f"({weights[:12]} vs {recorded['weights'][:12]}): the stages recorded before ran the earlier "
                       "weights")
-            return {"train_seconds": info["train_seconds"], "parameters": parameters,
-                    "commit": info.get("commit"), "stages": stage_budgets(run_dir), "weights": weights,
-                    "adopted_stages": {s: Path(d).name for s, d in info.get("adopted_stages", {}).items()}}
+            result = {"train_seconds": info["train_seconds"], "parameters": parameters,
+                      "commit": info.get("commit"), "stages": stage_budgets(run_dir), "weights": weights,
+                      "adopted_stages": {s: Path(d).name for s, d in info.get("adopted_stages", {}).items()}}
+            if recorded is not None and "weights" not in recorded:  # a rebuild with nothing to compare it to
+                result["replayed"] = self._replay(task, method)
+            return result
 
         # Two bench processes may share a directory (one training, one evaluating): one trains a run at a time.
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         with FileLock(str(run_dir.parent / f".{method}.lock")):
             return self.ledger.run(f"train/{task}/{method}", key, work, on_stale=lambda: self._set_aside(run_dir),
                                    outputs_present=lambda: run_record.is_done(run_dir))
+
+    def _replay(self, task: str, method: str) -> dict | None:
+        """The first `REPLAY_EPISODES` episodes of `method`'s recorded main evaluation run again with its rebuilt
+        run: identical success, step count and outcome on every one says the recorded evaluations came from the
+        same weights (a different network rarely ends every episode on the same step). None if none is recorded."""
+        import tempfile
+
+        from ppsmm.evaluation import evaluate
+
+        log = self.out / "evals" / task / f"{method}.jsonl"
+        if method not in self.cfg.methods or not log.is_file():
+            return None
+        rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        recorded = {r["seed"]: r for r in rows if "seed" in r}
+        episodes = min(REPLAY_EPISODES, self.cfg.episodes)
+        policy = load_method_policy(METHODS.get(method)(), self.run_dir(task, method), self.base,
+                                    self.dataset(task).instruction, self.cfg.gamma)
+        with tempfile.TemporaryDirectory() as tmp:
+            replay = evaluate(task, policy, method, episodes, self.cfg.seed_start, Path(tmp) / "replay.json",
+                              self.cfg.gamma, self.cfg.num_envs, dict(self.cfg.task_overrides))
+        fields = ("success", "steps", "outcome")
+        same = [r["seed"] for r in replay["per_episode"]
+                if all(recorded.get(r["seed"], {}).get(f) == r.get(f) for f in fields)]
+        print(f"[bench] train/{task}/{method}: the rebuilt run replays {len(same)} of {episodes} recorded episodes "
+              f"of eval/{task}/{method} exactly (success, steps, outcome)")
+        return {"evaluation": f"eval/{task}/{method}", "episodes": episodes, "identical": len(same)}
 
     @staticmethod
     def _set_aside(run_dir: Path) -> None:
