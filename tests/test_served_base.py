@@ -277,7 +277,9 @@ def test_serve_base_command_prints_address_and_stops_on_sigterm(base_path, local
 def test_reconnect_to_a_different_base_is_refused(local):
     """(A1) proxies were built against the first base's specs; a changed base behind the address must not pass."""
     first = ServerThread(local)
-    remote = RemoteBase(first.url, timeout=2.0)
+    # A generous handshake deadline: the test is about the identity check, and on a loaded 2-core machine (the
+    # bench beside the tests) the reconnect handshake once took over 2 s. Passing never waits for it.
+    remote = RemoteBase(first.url, timeout=10.0)
     first.stop()
     changed = wire.metadata_of(local, vars(ServerLimits.for_base(local)))
     changed["action_mean"] = changed["action_mean"] + 1.0
