@@ -236,11 +236,10 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     # The old record has no fingerprint: the rebuilt run replays the recorded evaluation's episodes instead.
     assert rebuilt["replayed"] == {"evaluation": "eval/phone/pps", "episodes": 2, "identical": 2}
     assert "replays 2 of 2 recorded episodes of eval/phone/pps exactly" in printed
-    log = tmp_path / "evals/phone/pps.jsonl"
-    rows = [json.loads(line) for line in log.read_text().splitlines()]
-    first = next(r for r in rows if r.get("seed") == 1000)
-    first["steps"] += 1  # an episode the recorded weights ended one step later
-    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    evaluation = tmp_path / "evals/phone/pps.json"
+    result = json.loads(evaluation.read_text())
+    next(r for r in result["per_episode"] if r["seed"] == 1000)["steps"] += 1  # the recorded weights ended it later
+    evaluation.write_text(json.dumps(result))
     assert bench._replay("phone", "pps")["identical"] == 1
     record = json.loads((tmp_path / "stages/train__phone__pps.json").read_text())
     assert record["rebuilt_from"] == old and record["key"] == recorded["key"]  # the earlier record, time and all

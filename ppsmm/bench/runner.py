@@ -6,7 +6,6 @@ killed one continues (training and evaluation also resume inside a stage). The r
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import time
 import traceback
@@ -155,11 +154,10 @@ class Bench:
 
         from ppsmm.evaluation import evaluate
 
-        log = self.out / "evals" / task / f"{method}.jsonl"
-        if method not in self.cfg.methods or not log.is_file():
+        evaluation = self.out / "evals" / task / f"{method}.json"
+        if method not in self.cfg.methods or not evaluation.is_file():
             return None
-        rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-        recorded = {r["seed"]: r for r in rows if "seed" in r}
+        recorded = {r["seed"]: r for r in read_json(evaluation)["per_episode"]}
         episodes = min(REPLAY_EPISODES, self.cfg.episodes)
         policy = load_method_policy(METHODS.get(method)(), self.run_dir(task, method), self.base,
                                     self.dataset(task).instruction, self.cfg.gamma)

@@ -10,6 +10,7 @@ import argparse
 import time
 from pathlib import Path
 
+from ppsmm import run_record
 from ppsmm.bases import make_base
 from ppsmm.collection import collect
 from ppsmm.evaluation import evaluate
@@ -41,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     if not data_dir.exists():
         print(collect(args.task, args.demos, data_dir, seed=0, command="ppsmm demo").line())
     data = load_dataset(data_dir)
-    if not (run_dir / "run.json").exists() or "done" not in (run_dir / "run.json").read_text():
+    if not run_record.is_done(run_dir):
         ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, train=TrainConfig(steps=args.steps))
         train_run("pps", ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
                                "command": "ppsmm demo", "commit": commit_at_start()})
