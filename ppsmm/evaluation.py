@@ -45,6 +45,28 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def paired_comparison(a: list[dict], b: list[dict]) -> dict[str, float | int]:
+    """Two methods evaluated on the same seeds, episode by episode (`per_episode` rows with `seed`, `success`).
+
+    Returns `{episodes, both, only_a, only_b, neither, p_value}`, where `p_value` is the exact two-sided McNemar
+    test: under "neither method is better" each discordant seed is a fair coin. Paired on seeds it separates two
+    methods that independent Wilson intervals cannot (both rates share each seed's layout luck).
+    """
+    wins_a = {r["seed"]: bool(r["success"]) for r in a}
+    wins_b = {r["seed"]: bool(r["success"]) for r in b}
+    if wins_a.keys() != wins_b.keys():
+        only = sorted(wins_a.keys() ^ wins_b.keys())
+        raise ValueError(f"paired comparison: the two evaluations must cover the same seeds; "
+                         f"{len(only)} differ (first {only[:5]})")
+    only_a = sum(wins_a[s] and not wins_b[s] for s in wins_a)
+    only_b = sum(wins_b[s] and not wins_a[s] for s in wins_a)
+    both = sum(wins_a[s] and wins_b[s] for s in wins_a)
+    discordant, fewer = only_a + only_b, min(only_a, only_b)
+    tail = sum(math.comb(discordant, i) for i in range(fewer + 1)) / 2 ** discordant
+    return {"episodes": len(wins_a), "both": both, "only_a": only_a, "only_b": only_b,
+            "neither": len(wins_a) - both - only_a - only_b, "p_value": min(1.0, 2 * tail)}
+
+
 def chunk_noise(seed: int, chunk: int, horizon: int, dim: int) -> torch.Tensor:
     """The initial noise of chunk `chunk` of the episode with `seed`: the same for every method."""
     g = torch.Generator().manual_seed(seed * 10_007 + chunk)

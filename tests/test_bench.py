@@ -47,6 +47,11 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert set(phone["gamma"]) == {"0", "0.4", "1"} and phone["gamma"]["0"] == {
         k: phone["methods"]["base"][k] for k in ("success_rate", "ci95", "episodes")}
     assert set(phone["robustness"]) == {"base", "pps", "task-proxy"}
+    assert set(phone["paired"]) == {"base", "task-proxy"}  # PPS seed by seed against every other evaluation
+    for other, pair in phone["paired"].items():
+        assert pair["episodes"] == 2 and pair["both"] + pair["only_a"] == phone["methods"]["pps"]["successes"]
+        assert pair["both"] + pair["only_b"] == phone["methods"][other]["successes"] and 0 < pair["p_value"] <= 1
+    assert "Paired on the same 2 seeds (exact two-sided McNemar test): against " in report
     assert set(phone["alignment"]) == {"ref-base", "task-ref", "task-base", "tuned-base"}
     assert all(-1 <= v <= 1 for v in phone["alignment"].values())
     aligned = json.loads((out / "stages" / "alignment__phone.json").read_text())["result"]
@@ -151,6 +156,13 @@ def test_verdict_says_whether_pps_wins_and_whether_the_intervals_separate():
     close = verdict("phone", {"pps": row(0.5, 0.4, 0.6), "specialist": row(0.45, 0.35, 0.55)})
     assert "overlaps the next best, specialist 45%" in close[0]
     assert verdict("phone", {"base": row(0.2, 0.1, 0.3), "pps": row(0.3, 0.2, 0.4)}) == []
+    pairs = {"lora-mm": {"episodes": 100, "only_a": 10, "only_b": 25, "p_value": 0.0167},
+             "base": {"episodes": 100, "only_a": 21, "only_b": 6, "p_value": 0.00592}}
+    assert verdict("phone", {"base": row(0.2, 0.1, 0.3), "pps": row(0.33, 0.25, 0.43),
+                             "lora-mm": row(0.53, 0.43, 0.62)}, pairs)[2] == (
+        "Paired on the same 100 seeds (exact two-sided McNemar test): against lora-mm, PPS alone succeeds on 10 "
+        "seeds and lora-mm alone on 25 (p = 0.0167); against base, PPS alone succeeds on 21 seeds and base alone "
+        "on 6 (p = 0.00592).")
 
 
 def test_an_unfinished_run_is_resumed_when_its_key_matches_and_set_aside_never_deleted_when_not(tiny_bench, tmp_path):

@@ -82,6 +82,24 @@ def test_wilson_interval_and_summary():
     assert out["success_rate"] == 0.5 and out["episodes"] == 2 and out["seeds"] == [1, 2]
 
 
+def test_the_paired_comparison_counts_discordant_seeds_and_gives_the_exact_mcnemar_p_value():
+    from ppsmm.evaluation import paired_comparison
+
+    def rows(wins):
+        return [{"seed": 1000 + i, "success": w} for i, w in enumerate(wins)]
+
+    # seeds 0-2 both, 3 only a, 4-7 only b, 8-9 neither: 5 discordant, the rarer side 1
+    a = rows([1, 1, 1, 1, 0, 0, 0, 0, 0, 0])
+    b = rows([1, 1, 1, 0, 1, 1, 1, 1, 0, 0])
+    out = paired_comparison(a, b)
+    assert (out["episodes"], out["both"], out["only_a"], out["only_b"], out["neither"]) == (10, 3, 1, 4, 2)
+    assert abs(out["p_value"] - 2 * (1 + 5) / 32) < 1e-12  # 2 * P(X <= 1), X ~ Binomial(5, 1/2)
+    assert paired_comparison(b, a)["p_value"] == out["p_value"]
+    assert paired_comparison(a, a)["p_value"] == 1.0  # no discordant seed: nothing to tell them apart
+    with pytest.raises(ValueError, match="same seeds; 1 differ"):
+        paired_comparison(a, b[:-1])
+
+
 def test_subprocess_environments_give_the_same_episodes_as_inline_ones(policy_and_env):
     from ppsmm.evaluation import EpisodeHooks
     from tasks.vector import VectorTask

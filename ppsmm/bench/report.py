@@ -7,6 +7,7 @@ from typing import Any
 
 from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diagnostic_owner, run_owner
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
+from ppsmm.evaluation import paired_comparison
 from ppsmm.flops import gflops
 from ppsmm.plots.budget import budget_curves
 from ppsmm.plots.figures import curve, success_bars
@@ -45,13 +46,18 @@ def _ci(r: dict) -> str:
     return f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]"
 
 
-def verdict(task: str, methods: dict[str, dict]) -> list[str]:
+def verdict(task: str, methods: dict[str, dict], paired: dict[str, dict] | None = None) -> list[str]:
     """One computed sentence per task: does PPS beat every other trained method, and do the Wilson intervals
-    separate it from the best of them? (The issue's target; the report must say so when it is missed.)"""
+    separate it from the best of them? (The issue's target; the report must say so when it is missed.) With
+    `paired` ({method: `paired_comparison(pps, method)`}), a second sentence: the same-seed test against the best
+    rival and the base."""
     pps = methods.get("pps")
     rivals = {m: r for m, r in methods.items() if m not in ("pps", "base") and not _is_diagnostic(m)}
-    if pps is None or not rivals:
+    if pps is None:
         return []
+    if not rivals:  # nothing to rank PPS against; the same-seed test against the base still says something
+        paired_base = _paired_sentence(paired or {}, ["base"])
+        return [*paired_base[1:], ""] if paired_base else []
     best = max(rivals, key=lambda m: rivals[m]["success_rate"])
     b = rivals[best]
     if pps["success_rate"] > b["success_rate"]:
@@ -64,7 +70,26 @@ def verdict(task: str, methods: dict[str, dict]) -> list[str]:
         others = ", ".join(f"{m} {_pct(rivals[m]['success_rate'])} {_ci(rivals[m])}" for m in ahead)
         text = (f"**PPS does not win on {task}**: {_pct(pps['success_rate'])} {_ci(pps)}, "
                 + (f"behind {others}." if ahead else f"tied with {best}."))
-    return [text, ""]
+    return [text, *_paired_sentence(paired or {}, [best, "base"]), ""]
+
+
+def _paired_sentence(paired: dict[str, dict], against: list[str]) -> list[str]:
+    parts = [f"against {m}, PPS alone succeeds on {c['only_a']} seeds and {m} alone on {c['only_b']} "
+             f"(p = {c['p_value']:.3g})" for m in against if (c := paired.get(m))]
+    if not parts:
+        return []
+    n = paired[next(m for m in against if m in paired)]["episodes"]
+    return ["", f"Paired on the same {n} seeds (exact two-sided McNemar test): " + "; ".join(parts) + "."]
+
+
+def _paired(bench, task: str, labels: list[str]) -> dict[str, dict]:
+    """PPS against every other evaluated label, seed by seed, from the evaluations' `per_episode` rows."""
+    evals = bench.out / "evals" / task
+    if not (evals / "pps.json").is_file():
+        return {}
+    pps = read_json(evals / "pps.json")["per_episode"]
+    return {m: paired_comparison(pps, read_json(evals / f"{m}.json")["per_episode"])
+            for m in labels if m != "pps" and (evals / f"{m}.json").is_file()}
 
 
 def summarize(bench) -> dict[str, Any]:
@@ -111,6 +136,7 @@ def summarize(bench) -> dict[str, Any]:
         if cosine:
             entry["alignment"] = {pair: v["mean"] for pair, v in cosine.items()}
             entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in cosine.items()}
+        entry["paired"] = _paired(bench, task, list(entry["methods"]))
         entry["budget"] = _budget(bench, results, task)
         entry["flops_per_step"] = results.get(f"cost/{task}")  # {method: {stage: FLOPs of one training step}}
         entry["upper_bound"] = {row: {k: r[k] for k in ("success_rate", "ci95", "episodes")}
@@ -231,7 +257,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
               "not a method: PPS's task proxy sampled on its own, which tells a proxy that cannot do the task from "
               "steering that does not transfer what it can do.", ""]
     for task, entry in summary["tasks"].items():
-        lines += _main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"])
+        lines += _main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"], entry.get("paired"))
         if f"success-{task}" in figs:
             lines += [f"![{task} success](figures/success-{task}.png)", ""]
         lines += _outcome_table(task, entry)
