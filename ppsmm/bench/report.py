@@ -230,7 +230,9 @@ def _outcome_table(task: str, entry: dict) -> list[str]:
 def render(bench, summary: dict, figs: list[str]) -> str:
     cfg = bench.cfg
     info = read_json(bench.out / "bench.json")
-    done = len(bench.plan()) - len(summary["pending"])
+    pending = summary["pending"]
+    done = len(bench.plan()) - len(pending)
+    more = f" and {len(pending) - 12} more" if len(pending) > 12 else ""
     lines = ["# ppsmm benchmark report", "",
              f"Cross-modality comparison on {', '.join(cfg.tasks)}: the frozen RGB-only base, PPS and its ablations, "
              "and the baselines, each trained on the same demos with the same budget and evaluated on the same seeds.",
@@ -245,8 +247,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
              f"{cfg.proxy.expert.depth} layers; gamma {cfg.gamma}; training in {'bf16' if cfg.train.bf16 else 'fp32'}, "
              f"inference in {bench.precision} (bf16 only where the CPU computes it natively).",
              f"- Stages finished: {done} of {len(bench.plan())}."
-             + (f" Pending: {', '.join(summary['pending'][:12])}{' ...' if len(summary['pending']) > 12 else ''}."
-                if summary["pending"] else ""), ""]
+             + (f" Pending: {', '.join(pending[:12])}{more}." if pending else ""), ""]
     if summary["errors"]:
         lines += ["**Failed stages (retried on the next run):**", ""]
         lines += [f"- `{name}`: {msg}" for name, msg in summary["errors"].items()] + [""]
