@@ -52,6 +52,12 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
         assert pair["episodes"] == 2 and pair["both"] + pair["only_a"] == phone["methods"]["pps"]["successes"]
         assert pair["both"] + pair["only_b"] == phone["methods"][other]["successes"] and 0 < pair["p_value"] <= 1
     assert "Paired on the same 2 seeds (exact two-sided McNemar test): against " in report
+    base_wins = phone["methods"]["base"]["successes"]
+    assert set(phone["against_base"]) == {"pps", "task-proxy"}  # each method against the base: kept, turned
+    for m, c in phone["against_base"].items():
+        assert c["both"] + c["only_b"] == base_wins and c["both"] + c["only_a"] == phone["methods"][m]["successes"]
+    pps = phone["against_base"]["pps"]
+    assert f"| pps | {pps['both']} | {pps['only_a']} | {pps['p_value']:.3g} |" in report
     assert set(phone["alignment"]) == {"ref-base", "task-ref", "task-base", "tuned-base"}
     assert all(-1 <= v <= 1 for v in phone["alignment"].values())
     aligned = json.loads((out / "stages" / "alignment__phone.json").read_text())["result"]

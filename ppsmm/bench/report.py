@@ -82,14 +82,19 @@ def _paired_sentence(paired: dict[str, dict], against: list[str]) -> list[str]:
     return ["", f"Paired on the same {n} seeds (exact two-sided McNemar test): " + "; ".join(parts) + "."]
 
 
-def _paired(bench, task: str, labels: list[str]) -> dict[str, dict]:
-    """PPS against every other evaluated label, seed by seed, from the evaluations' `per_episode` rows."""
+def _paired(bench, task: str, labels: list[str], against: str, reverse: bool = False) -> dict[str, dict]:
+    """`against` and every other evaluated label, seed by seed, from the evaluations' `per_episode` rows:
+    `paired_comparison(against, label)`, or `(label, against)` when `reverse`."""
     evals = bench.out / "evals" / task
-    if not (evals / "pps.json").is_file():
+    if not (evals / f"{against}.json").is_file():
         return {}
-    pps = read_json(evals / "pps.json")["per_episode"]
-    return {m: paired_comparison(pps, read_json(evals / f"{m}.json")["per_episode"])
-            for m in labels if m != "pps" and (evals / f"{m}.json").is_file()}
+    ref = read_json(evals / f"{against}.json")["per_episode"]
+    out = {}
+    for m in labels:
+        if m != against and (evals / f"{m}.json").is_file():
+            rows = read_json(evals / f"{m}.json")["per_episode"]
+            out[m] = paired_comparison(rows, ref) if reverse else paired_comparison(ref, rows)
+    return out
 
 
 def summarize(bench) -> dict[str, Any]:
@@ -136,7 +141,8 @@ def summarize(bench) -> dict[str, Any]:
         if cosine:
             entry["alignment"] = {pair: v["mean"] for pair, v in cosine.items()}
             entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in cosine.items()}
-        entry["paired"] = _paired(bench, task, list(entry["methods"]))
+        entry["paired"] = _paired(bench, task, list(entry["methods"]), "pps")
+        entry["against_base"] = _paired(bench, task, list(entry["methods"]), "base", reverse=True)
         entry["budget"] = _budget(bench, results, task)
         entry["flops_per_step"] = results.get(f"cost/{task}")  # {method: {stage: FLOPs of one training step}}
         entry["upper_bound"] = {row: {k: r[k] for k in ("success_rate", "ci95", "episodes")}
@@ -227,6 +233,22 @@ def _outcome_table(task: str, entry: dict) -> list[str]:
     return lines + [""]
 
 
+def _against_base_table(task: str, entry: dict) -> list[str]:
+    """Seed by seed against the blind base: which of its successes a method keeps and which of its failures it
+    turns. Steering adds to the base's field, so it tends to keep; a method that replaces the base tends to turn."""
+    rows = entry.get("against_base") or {}
+    if not rows:
+        return []
+    first = next(iter(rows.values()))
+    wins, losses = first["both"] + first["only_b"], first["only_a"] + first["neither"]
+    lines = [f"Against the base on {task}, seed by seed (the base succeeds on {wins} of {first['episodes']} "
+             "seeds; p: exact two-sided McNemar test):", "",
+             f"| method | base's {wins} successes kept | base's {losses} failures turned to success | p |",
+             "|---|---|---|---|"]
+    lines += [f"| {m} | {c['both']} | {c['only_a']} | {c['p_value']:.3g} |" for m, c in rows.items()]
+    return lines + [""]
+
+
 def render(bench, summary: dict, figs: list[str]) -> str:
     cfg = bench.cfg
     info = read_json(bench.out / "bench.json")
@@ -261,7 +283,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += _main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"], entry.get("paired"))
         if f"success-{task}" in figs:
             lines += [f"![{task} success](figures/success-{task}.png)", ""]
-        lines += _outcome_table(task, entry)
+        lines += _outcome_table(task, entry) + _against_base_table(task, entry)
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
     lines += _gamma_section(summary, figs) + _ablation_section(summary) + _budget_section(bench, summary, figs)
     lines += _robustness_section(summary, figs)
