@@ -117,6 +117,9 @@ def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(t
     assert after["eval__phone__pps.json"] != before["eval__phone__pps.json"]  # evaluations redone with 3 episodes
     result = json.loads((out / "evals" / "phone" / "pps.json").read_text())
     assert result["episodes"] == 3 and [r["seed"] for r in result["per_episode"]] == [1000, 1001, 1002]
+    # the report written after each stage pairs only evaluations on the same seeds (mid-rerun some had 2, some 3)
+    summary = json.loads((out / "summary.json").read_text())
+    assert {c["episodes"] for c in summary["tasks"]["phone"]["paired"].values()} == {3}
 
 
 def test_bench_rejects_bad_arguments(tiny_base, tmp_path, capsys):

@@ -84,16 +84,19 @@ def _paired_sentence(paired: dict[str, dict], against: list[str]) -> list[str]:
 
 def _paired(bench, task: str, labels: list[str], against: str, reverse: bool = False) -> dict[str, dict]:
     """`against` and every other evaluated label, seed by seed, from the evaluations' `per_episode` rows:
-    `paired_comparison(against, label)`, or `(label, against)` when `reverse`."""
+    `paired_comparison(against, label)`, or `(label, against)` when `reverse`. A label whose evaluation covers
+    other seeds (a rerun with another episode count, half redone) is left out until both cover the same."""
     evals = bench.out / "evals" / task
     if not (evals / f"{against}.json").is_file():
         return {}
     ref = read_json(evals / f"{against}.json")["per_episode"]
+    seeds = sorted(r["seed"] for r in ref)
     out = {}
     for m in labels:
         if m != against and (evals / f"{m}.json").is_file():
             rows = read_json(evals / f"{m}.json")["per_episode"]
-            out[m] = paired_comparison(rows, ref) if reverse else paired_comparison(ref, rows)
+            if sorted(r["seed"] for r in rows) == seeds:
+                out[m] = paired_comparison(rows, ref) if reverse else paired_comparison(ref, rows)
     return out
 
 
