@@ -82,21 +82,26 @@ def _paired_sentence(paired: dict[str, dict], against: list[str]) -> list[str]:
     return ["", f"Paired on the same {n} seeds (exact two-sided McNemar test): " + "; ".join(parts) + "."]
 
 
-def _paired(bench, task: str, labels: list[str], against: str, reverse: bool = False) -> dict[str, dict]:
-    """`against` and every other evaluated label, seed by seed, from the evaluations' `per_episode` rows:
-    `paired_comparison(against, label)`, or `(label, against)` when `reverse`. A label whose evaluation covers
-    other seeds (a rerun with another episode count, half redone) is left out until both cover the same."""
+def _episode_rows(bench, task: str, labels: list[str]) -> dict[str, list[dict]]:
+    """Each evaluated label's `per_episode` rows, read once per task for every pairing."""
     evals = bench.out / "evals" / task
-    if not (evals / f"{against}.json").is_file():
+    return {m: read_json(evals / f"{m}.json")["per_episode"] for m in labels if (evals / f"{m}.json").is_file()}
+
+
+def _paired(rows: dict[str, list[dict]], against: str, reverse: bool = False) -> dict[str, dict]:
+    """`against` and every other label in `rows`, seed by seed: `paired_comparison(against, label)`, or
+    `(label, against)` when `reverse`. A label whose evaluation covers other seeds (a rerun with another episode
+    count, half redone) is left out until both cover the same."""
+    if against not in rows:
         return {}
-    ref = read_json(evals / f"{against}.json")["per_episode"]
-    seeds = sorted(r["seed"] for r in ref)
     out = {}
-    for m in labels:
-        if m != against and (evals / f"{m}.json").is_file():
-            rows = read_json(evals / f"{m}.json")["per_episode"]
-            if sorted(r["seed"] for r in rows) == seeds:
-                out[m] = paired_comparison(rows, ref) if reverse else paired_comparison(ref, rows)
+    for m, r in rows.items():
+        if m == against:
+            continue
+        try:
+            out[m] = paired_comparison(r, rows[against]) if reverse else paired_comparison(rows[against], r)
+        except ValueError:  # different seeds: not yet comparable
+            continue
     return out
 
 
@@ -144,8 +149,9 @@ def summarize(bench) -> dict[str, Any]:
         if cosine:
             entry["alignment"] = {pair: v["mean"] for pair, v in cosine.items()}
             entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in cosine.items()}
-        entry["paired"] = _paired(bench, task, list(entry["methods"]), "pps")
-        entry["against_base"] = _paired(bench, task, list(entry["methods"]), "base", reverse=True)
+        rows = _episode_rows(bench, task, list(entry["methods"]))
+        entry["paired"] = _paired(rows, "pps")
+        entry["against_base"] = _paired(rows, "base", reverse=True)
         entry["budget"] = _budget(bench, results, task)
         entry["flops_per_step"] = results.get(f"cost/{task}")  # {method: {stage: FLOPs of one training step}}
         entry["upper_bound"] = {row: {k: r[k] for k in ("success_rate", "ci95", "episodes")}
