@@ -24,12 +24,20 @@ from ppsmm.provenance import (base_fingerprint, config_key, data_fingerprint, di
 from ppsmm.specs import SpecError
 
 if TYPE_CHECKING:
-    from ppsmm.methods.common import RunContext
+    from ppsmm.methods.context import RunContext
 
 RUN_JSON = "run.json"
 HOW = "use a new --out, or --restart to discard the old run"
 # How often a run saves and logs does not change what it learns, so these may differ on resume.
 UNKEYED_TRAIN = ("checkpoint_every", "log_every")
+
+
+STAGE_CONFIG = "config.json"
+
+
+def stage_done(model_dir: Path) -> bool:
+    """A stage is finished once its `config.json` exists (it is always written last)."""
+    return (Path(model_dir) / STAGE_CONFIG).exists()
 
 
 def train_key(method_name: str, ctx: "RunContext") -> dict[str, Any]:
@@ -80,8 +88,6 @@ ADOPTION_FREE = ("method", "train.snapshot_steps")
 def adoptable(donor_run: Path, stage: str, key: Mapping[str, Any]) -> bool:
     """Whether `donor_run` holds a finished `stage` trained under `key` (up to `ADOPTION_FREE`): the stage a run
     of `key` would train is then this one, byte for byte in expectation (same code, inputs and seeds)."""
-    from ppsmm.methods.shared import stage_done
-
     donor_run = Path(donor_run)
     if not stage_done(donor_run / stage / "model") or not (donor_run / RUN_JSON).is_file():
         return False
@@ -105,8 +111,6 @@ def adopt_stage(donor_run: Path, stage: str, run_dir: Path) -> None:
     """Copy `donor_run`'s finished `stage/model` into `run_dir` (unless that stage is finished there already):
     copied beside and renamed into place, so a kill mid-copy leaves no half stage that looks finished. Rank 0
     copies; every rank returns once it is there."""
-    from ppsmm.methods.shared import stage_done
-
     target = Path(run_dir) / stage / "model"
     if distributed.is_writer() and not stage_done(target):
         partial = target.with_name("model.adopting")

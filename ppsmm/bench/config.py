@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from ppsmm.augment import DEFAULT_AUGMENTATION, AugmentConfig
-from ppsmm.methods.shared import DEFAULT_PROXY
+from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.provenance import config_key
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.registry import METHODS, RegistryError

@@ -84,7 +84,8 @@ def main(argv: list[str] | None = None) -> None:
     from ppsmm.bases import make_base
     from ppsmm.fusion import DEFAULT_ENCODERS
     from ppsmm.methods.lora_mm.method import _Builder, base_path
-    from ppsmm.methods.shared import DEFAULT_PROXY, build_proxy
+    from ppsmm.methods.context import DEFAULT_PROXY
+    from ppsmm.methods.shared import build_proxy
 
     cls = tasks.TASKS.get(args.task)
     specs, base = dict(cls.specs_for(cls.Config())), make_base(args.base)

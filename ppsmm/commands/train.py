@@ -16,7 +16,7 @@ from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, train_run
-from ppsmm.methods.shared import DEFAULT_PROXY
+from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.commands.options import add_device_argument
 from ppsmm.precision import resolve_device
 from ppsmm.registry import METHODS, TASKS

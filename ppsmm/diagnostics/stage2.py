@@ -29,7 +29,8 @@ from ppsmm.episode_log import EpisodeLog
 from ppsmm.evaluation import chunk_noise, count_outcomes, run_episodes
 from ppsmm.methods.pps.policy import Steered
 from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
-from ppsmm.methods.shared import DEFAULT_PROXY, ProxyAlone, build_proxy, copy_proxy, flow_matching_loss
+from ppsmm.methods.context import DEFAULT_PROXY
+from ppsmm.methods.shared import ProxyAlone, build_proxy, copy_proxy, flow_matching_loss
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy, save_policy

@@ -1,9 +1,8 @@
-"""The method contract (`Method`), the run context every method trains from, and the run directory's record of
-its method. The bench and the CLI reach methods only through `METHODS` and this contract."""
+"""The method contract (`Method`, trained from a `RunContext` of `ppsmm.methods.context`), and the run directory's
+record of its method. The bench and the CLI reach methods only through `METHODS` and this contract."""
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -11,49 +10,15 @@ import numpy as np
 import torch
 
 from ppsmm import run_record
-from ppsmm.augment import DEFAULT_AUGMENTATION, AugmentConfig
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import read_json, read_timings
-from ppsmm.data import DemoData
-from ppsmm.methods.shared import DEFAULT_PROXY
-from ppsmm.models.flow_policy import ActionNormalizer, PolicyConfig
+from ppsmm.methods.context import RunContext
 from ppsmm.policies import ChunkPolicy
 from ppsmm.registry import METHODS
 from ppsmm.specs import SpecError
-from ppsmm.training import DistillConfig, TrainConfig, seed_everything
+from ppsmm.training import seed_everything
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-@dataclass
-class RunContext:
-    """Everything a method's training needs. Every method gets the same data, steps and batch size."""
-
-    task: str
-    data: DemoData
-    base: BasePolicy
-    run_dir: Path
-    train: TrainConfig = TrainConfig()
-    proxy: PolicyConfig = DEFAULT_PROXY
-    extra_keys: tuple[str, ...] = ()
-    augment: AugmentConfig = DEFAULT_AUGMENTATION
-    distill: DistillConfig = DistillConfig()
-    """how stage 1 of PPS uses the base's trajectories."""
-    """student augmentation of the proxy-architecture methods' observations (never the base's)."""
-    stage_seconds: dict[str, float] = field(default_factory=dict)
-    device: torch.device = torch.device("cpu")
-    """where the trainable networks are trained (`--device`; under torchrun the rank's device). Not part of the
-    run's key: the same run trained on another device is the same run (`ppsmm.run_record.train_key`)."""
-
-    @property
-    def normalizer(self) -> ActionNormalizer:
-        """The base's action normaliser: every method trains and acts in the base's normalised action space, and
-        saves this normaliser with what it trains."""
-        return self.base.normalizer
-
-    def proxy_specs(self) -> dict:
-        """The task's sensors the proxy reads: everything the dataset has (RGB, state and the extra sensor)."""
-        return dict(self.data.sensor_specs)
 
 
 class Method(abc.ABC):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import copy
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Mapping, Sequence, TypeVar
+from typing import Callable, Mapping, Sequence, TypeVar
 
 import numpy as np
 import torch
@@ -16,39 +16,24 @@ from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm import distributed, flow
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import write_json
+from ppsmm.methods.context import DEFAULT_PROXY, RunContext
 from ppsmm.data import DemoData
 from ppsmm.distributed import shard
 from ppsmm.feature_cache import frozen_features, with_features
-from ppsmm.fusion import DEFAULT_ENCODERS, to_tensors
-from ppsmm.models.action_expert import ExpertConfig
+from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
 from ppsmm.policies import ChunkPolicy, Obs
 from ppsmm.policy_io import load_policy, policy_config_json, save_policy_weights
 from ppsmm.precision import autocast
+from ppsmm.run_record import STAGE_CONFIG, stage_done
 from ppsmm.specs import SensorSpec, SpecError, check_compatible
 from ppsmm.training import LossFn, TrainConfig, seed_everything, train
 
-if TYPE_CHECKING:  # the contract module imports DEFAULT_PROXY from here
-    from ppsmm.methods.common import RunContext
 
 M = TypeVar("M", bound=nn.Module)
-STAGE_CONFIG = "config.json"
 
-# ----- the proxy architecture (paper App. "Network Details": the same for reference and task proxy)
-
-# The RGB encoders start from the shipped suite-pretrained backbones (the role DINOv3 plays for the authors) and keep
-# them frozen, their features cached per dataset frame (`ppsmm.feature_cache`): on Phone at 1,000 steps per stage
-# frozen, fine-tuned and from-scratch proxies are within one training's spread of each other (task proxy alone
-# 41 / 49 / 49%, PPS at gamma 1.0 47 / 58 / 53%; results/proxy-recipe), and the frozen step is about 3x cheaper,
-# which is what makes the 20,000-step comparison affordable on two cores. Fine-tune with
-# `--set proxy.encoder_kwargs.rgb.freeze_backbone=false`; train from scratch with `...rgb/front.backbone=null`.
-PRETRAINED_RGB = {"rgb": {"freeze_backbone": True}, "rgb/front": {"backbone": "suite/front"},
-                  "rgb/wrist": {"backbone": "suite/wrist"}}
-
-# Default proxy: ~1/5 of our 4M-parameter base, as the authors' proxies are a small fraction of pi0.5.
-DEFAULT_PROXY = PolicyConfig(encoders=dict(DEFAULT_ENCODERS), token_dim=128, expert=ExpertConfig(width=128, depth=3),
-                             encoder_kwargs=PRETRAINED_RGB)
-
+# ----- the proxy architecture (paper App. "Network Details": the same for reference and task proxy;
+# its default config, `DEFAULT_PROXY`, is part of the run context)
 
 def build_proxy(task_specs: Mapping[str, SensorSpec], base: BasePolicy, config: PolicyConfig = DEFAULT_PROXY,
                 name: str = "proxy") -> FlowPolicy:
@@ -139,12 +124,7 @@ def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalize
 
 # ----- the resumable stage trainer
 
-def stage_done(model_dir: Path) -> bool:
-    """A stage is finished once its `config.json` exists (it is always written last)."""
-    return (Path(model_dir) / STAGE_CONFIG).exists()
-
-
-def train_stage(ctx: "RunContext", name: str, build: Callable[[], M], loss: Callable[[M], LossFn],
+def train_stage(ctx: RunContext, name: str, build: Callable[[], M], loss: Callable[[M], LossFn],
                 save: Callable[[Path, M], dict], load: Callable[[Path], M | None] = lambda d: None,
                 train_cfg: TrainConfig | None = None) -> M | None:
     """Train `build()`, moved to `ctx.device`, with `ppsmm.training.train` into `run_dir/name/` (resumable after a
@@ -172,7 +152,7 @@ def train_stage(ctx: "RunContext", name: str, build: Callable[[], M], loss: Call
     return module
 
 
-def train_policy_stage(ctx: "RunContext", name: str, build: Callable[[], FlowPolicy],
+def train_policy_stage(ctx: RunContext, name: str, build: Callable[[], FlowPolicy],
                        loss: Callable[[FlowPolicy], LossFn], train_cfg: TrainConfig | None = None) -> FlowPolicy:
     """`train_stage` for a plain FlowPolicy, saved with the run's action normaliser (`ppsmm.policy_io`)."""
     def save(model_dir: Path, policy: FlowPolicy) -> dict:
