@@ -103,7 +103,7 @@ def test_a_method_without_snapshots_refuses_a_checkpoint(tiny, tmp_path):
 def test_the_run_key_holds_stage_lr(tiny, tmp_path):
     """A run trained with one stage lr is never resumed with another."""
     from ppsmm.provenance import KeyMismatch
-    from ppsmm.run_record import check_run_dir, start_run, train_key
+    from ppsmm.methods.run_record import check_run_dir, start_run, train_key
 
     base, data = tiny
 
@@ -124,7 +124,7 @@ def test_pps_no_tune_adopts_the_pps_reference_only_under_the_same_key(tiny, tmp_
 
     from ppsmm.checkpoint import read_json
     from ppsmm.methods.common import stage_seconds
-    from ppsmm.run_record import adoptable, train_key
+    from ppsmm.methods.run_record import adoptable, train_key
 
     base, data = tiny
     record = {"instruction": data.instruction}

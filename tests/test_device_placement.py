@@ -17,7 +17,7 @@ from ppsmm.methods import RunContext, load_method_policy, train_run
 from ppsmm.methods import shared
 from ppsmm.methods.dsrl import method as dsrl_method
 from ppsmm.registry import METHODS
-from ppsmm.run_record import train_key
+from ppsmm.methods.run_record import train_key
 from ppsmm.training import TrainConfig
 
 CUDA = torch.cuda.is_available()

@@ -16,14 +16,14 @@ import numpy as np
 import torch
 from filelock import FileLock
 
-from ppsmm import run_record
+from ppsmm.methods import run_record
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
 from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, REPLAY_EPISODES, UPPER_BOUND_ROWS, BenchConfig,
                                 budget_label, diagnostic_owner, needs_training, run_owner, stage_key,
                                 velocity_field_owner)
 from ppsmm.bench.ledger import Ledger
-from ppsmm.bench.measure import alignment, frame_sample, steered_path, time_policies
+from ppsmm.measure import alignment, frame_sample, steered_path, time_policies
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.dataset_files import SIDECAR
@@ -203,7 +203,7 @@ class Bench:
 
     def _adopt_or_set_aside(self, ctx: RunContext, method: str) -> None:
         """An unfinished run in the bench's place (a killed stage, or `ppsmm train` into the same layout) is
-        resumed when its recorded key is this bench's (`ppsmm.run_record.key_differences`: a config field added at
+        resumed when its recorded key is this bench's (`ppsmm.methods.run_record.key_differences`: a config field added at
         its unkeyed default is no difference); another configuration's run is moved aside, never deleted."""
         diff = run_record.key_differences(ctx.run_dir, run_record.train_key(method, ctx))
         if diff:

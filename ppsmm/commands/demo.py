@@ -10,7 +10,7 @@ import argparse
 import time
 from pathlib import Path
 
-from ppsmm import run_record
+from ppsmm.methods import run_record
 from ppsmm.bases import make_base
 from ppsmm.collection import collect
 from ppsmm.evaluation import evaluate

@@ -17,7 +17,7 @@ import torch
 
 from ppsmm.bases import make_base
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.bench.measure import alignment, frame_sample, steered_path
+from ppsmm.measure import alignment, frame_sample, steered_path
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import load_dataset
 from ppsmm.registry import METHODS

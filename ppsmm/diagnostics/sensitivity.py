@@ -20,7 +20,7 @@ from typing import Any
 from ppsmm.checkpoint import read_json
 from ppsmm.methods.pps.method import TASK_STAGE
 from ppsmm.methods.specialist.method import STAGE as SPECIALIST_STAGE
-from ppsmm.run_record import RUN_JSON
+from ppsmm.methods.run_record import RUN_JSON
 
 # method -> {network: the stage folder holding its snapshots, or None when it has none to measure}
 NETWORKS = {"pps": {"reference": None, "task_proxy": TASK_STAGE}, "specialist": {"specialist": SPECIALIST_STAGE}}

@@ -9,7 +9,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-from ppsmm import run_record
+from ppsmm.methods import run_record
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import read_json, read_timings
 from ppsmm.methods.context import RunContext

@@ -49,7 +49,7 @@ class RunContext:
     stage_seconds: dict[str, float] = field(default_factory=dict)
     device: torch.device = torch.device("cpu")
     """where the trainable networks are trained (`--device`; under torchrun the rank's device). Not part of the
-    run's key: the same run trained on another device is the same run (`ppsmm.run_record.train_key`)."""
+    run's key: the same run trained on another device is the same run (`ppsmm.methods.run_record.train_key`)."""
 
     @property
     def normalizer(self) -> ActionNormalizer:

@@ -25,7 +25,7 @@ from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
 from ppsmm.policies import ChunkPolicy, Obs
 from ppsmm.policy_io import load_policy, policy_config_json, save_policy_weights
 from ppsmm.precision import autocast
-from ppsmm.run_record import STAGE_CONFIG, stage_done
+from ppsmm.methods.run_record import STAGE_CONFIG, stage_done
 from ppsmm.specs import SensorSpec, SpecError, check_compatible
 from ppsmm.training import LossFn, TrainConfig, seed_everything, train
 

@@ -26,7 +26,7 @@ def _plan_xy(chunk: np.ndarray) -> np.ndarray:
 
 
 def steering_figure(path: dict[str, torch.Tensor], shown: np.ndarray, base, title: str, out: Path) -> None:
-    """`path` as recorded by `ppsmm.bench.measure.steered_path`; one row of two panels per shown observation."""
+    """`path` as recorded by `ppsmm.measure.steered_path`; one row of two panels per shown observation."""
     out.parent.mkdir(parents=True, exist_ok=True)
     std = np.asarray(base.action_std, dtype=np.float32)
     steps = path["x"].shape[0]

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from ppsmm.bases import make_base
-from ppsmm.bench.measure import time_policies
+from ppsmm.measure import time_policies
 from ppsmm.data import load_dataset
 from ppsmm.methods.common import load_run
 from ppsmm.methods.pps.policy import Steered

@@ -12,7 +12,7 @@ from ppsmm.methods.common import Method, RunContext
 from ppsmm.methods.residual.base_chunks import base_chunks
 from ppsmm.methods.residual.policy import ResidualOnBase, ResidualPolicy, residual_loss
 from ppsmm.methods.shared import build_proxy, load_proxy, train_stage
-from ppsmm.run_record import stage_done
+from ppsmm.methods.run_record import stage_done
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy, policy_config_json, save_policy_weights
 from ppsmm.registry import METHODS
