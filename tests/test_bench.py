@@ -265,3 +265,9 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     record = json.loads((tmp_path / "stages/train__phone__pps.json").read_text())
     assert record["rebuilt_from"] == old and record["key"] == recorded["key"]  # the earlier record, time and all
     assert bench.train("phone", "pps") == rebuilt  # present now: not rebuilt again
+    from ppsmm.bench.report import write_report
+
+    (tmp_path / "bench.json").write_text((out / "bench.json").read_text())
+    assert write_report(bench)["tasks"]["phone"]["rebuilt"] == {"pps": rebuilt["replayed"]}
+    assert ("Rebuilt run `pps` (trained again under its recorded key): it replays 2 of 2 recorded episodes of "
+            "`eval/phone/pps` exactly" in (tmp_path / "REPORT.md").read_text())

@@ -160,6 +160,8 @@ def summarize(bench) -> dict[str, Any]:
         entry["first_chunk"] = None if picks is None else {
             "candidates": picks["candidates"],
             "rows": {n: {k: v for k, v in r.items() if k != "per_seed"} for n, r in picks["rows"].items()}}
+        entry["rebuilt"] = {k.rsplit("/", 1)[1]: r["replayed"] for k, r in results.items()
+                            if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
                            and "stages" in r for m in [k.rsplit("/", 1)[1]]}
         summary["tasks"][task] = entry
@@ -229,6 +231,19 @@ def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
     return lines + [""]
 
 
+def _rebuilt_lines(entry: dict) -> list[str]:
+    """One line per run trained again under its recorded key (its weights were not kept): how many of its recorded
+    evaluation's first episodes the rebuilt weights replay exactly, i.e. whether the recorded rows are theirs."""
+    lines = []
+    for m, r in entry.get("rebuilt", {}).items():
+        same = r["identical"] == r["episodes"]
+        lines.append(f"- Rebuilt run `{m}` (trained again under its recorded key): it replays {r['identical']} of "
+                     f"{r['episodes']} recorded episodes of `{r['evaluation']}` exactly (success, steps, outcome)"
+                     + ("; the recorded evaluations came from the same weights." if same else
+                        "; the recorded evaluations came from other weights."))
+    return lines + [""] if lines else []
+
+
 def _outcome_table(task: str, entry: dict) -> list[str]:
     """How episodes ended (the task's own labels), e.g. Phone's silent-phone lifts: perception, not grasping."""
     rows = {m: r["outcomes"] for m, r in entry["methods"].items() if r.get("outcomes")}
@@ -292,7 +307,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += _main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"], entry.get("paired"))
         if f"success-{task}" in figs:
             lines += [f"![{task} success](figures/success-{task}.png)", ""]
-        lines += _outcome_table(task, entry) + _against_base_table(task, entry)
+        lines += _rebuilt_lines(entry) + _outcome_table(task, entry) + _against_base_table(task, entry)
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
     lines += _gamma_section(summary, figs) + _ablation_section(summary) + _budget_section(bench, summary, figs)
     lines += _robustness_section(summary, figs)
