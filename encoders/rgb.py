@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from encoders._common import conv_out, require, seeded_generator
-from encoders.backbones import load_backbone
+from ppsmm.backbones import load_backbone
 from ppsmm.encoder import SensorEncoder
 from ppsmm.registry import ENCODERS
 
@@ -59,7 +59,7 @@ class RGBEncoder(SensorEncoder):
         keypoints: number of spatial-softmax keypoints (pooled mode).
         token_grid: side of the token grid (tokens mode); adaptive average pooling makes T independent of H, W.
         backbone: start the conv backbone from pretrained weights: a shipped backbone `NAME/CAMERA` (e.g.
-            `suite/front`, see `encoders.backbones`) or a `.safetensors` file; None: random initialisation.
+            `suite/front`, see `ppsmm.backbones`) or a `.safetensors` file; None: random initialisation.
         freeze_backbone: keep the backbone fixed (no gradients). A frozen encoder also accepts its backbone's
             feature map `(B, C, h, w)` float in place of the image, so training can reuse features computed once
             per dataset frame (`ppsmm.feature_cache`); the pooling and projection stay trainable.

@@ -18,6 +18,7 @@ import numpy as np
 
 from ppsmm.data import Episode, check_replaceable, clean_staging, write_dataset
 from ppsmm.overrides import apply
+from ppsmm.registry import TASKS
 
 EXPERT_STREAM = 0xE1
 """salt of the expert's random stream, so it is seeded by the episode seed but independent of the layout."""
@@ -139,9 +140,6 @@ def collect(task_name: str, episodes: int, out: Path, seed: int = 0, overrides: 
     Raises (before any simulation or file): ValueError for a bad count, seed or task override; RegistryError for
     an unknown task; FileExistsError when `out` exists and may not be replaced (see `data.check_replaceable`).
     """
-    import tasks  # noqa: F401  (registers the built-in tasks; mujoco: only collection needs the simulator)
-    from ppsmm.registry import TASKS
-
     check_counts(episodes, seed, max_attempts)
     max_attempts = (3 * episodes if only_success else episodes) if max_attempts is None else max_attempts
     cls, overrides = TASKS.get(task_name), dict(overrides or {})

@@ -15,10 +15,12 @@ from tqdm import tqdm
 
 from ppsmm import provenance
 from ppsmm.checkpoint import read_json, write_json
+from ppsmm.envs import make_task
 from ppsmm.episode_log import HOW, EpisodeLog
 from ppsmm.policies import ChunkPolicy
 from ppsmm.precision import precision_name
 from ppsmm.steering import check_strength
+from ppsmm.vector_env import VectorTask
 from ppsmm.versioning import commit_at_start
 
 EVAL_FORMAT = 1  # the episode protocol (seeding, chunk noise, execution); bump it and older logs are refused
@@ -82,7 +84,7 @@ class EpisodeHooks:
 
 
 class InlinePool:
-    """E environments in this process, driven like `tasks.vector.VectorTask` (`submit(i, command, arg)`, then
+    """E environments in this process, driven like `ppsmm.vector_env.VectorTask` (`submit(i, command, arg)`, then
     `result(i)`), for tests and for callers that already hold an env factory."""
 
     def __init__(self, make_env: Callable[[], Any], num_envs: int):
@@ -116,7 +118,7 @@ def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequ
     running episodes, then every environment steps its chunk (subprocess environments step in parallel).
 
     `envs` is an env factory (environments built here, in this process) or a pool with `submit/result/close` and
-    `num_envs` (`tasks.vector.VectorTask`). Returns rows `{seed, success, steps, outcome}` in seed order (outcome: the task's label of how the episode
+    `num_envs` (`ppsmm.vector_env.VectorTask`). Returns rows `{seed, success, steps, outcome}` in seed order (outcome: the task's label of how the episode
     ended); rows already in
     `log` (validated against its key) are not rerun. Each episode depends only on its seed and the policy, not on the pool or its width.
     """
@@ -293,14 +295,11 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
 
 def _run(task: str, policy: ChunkPolicy, seeds: list[int], num_envs: int, log: EpisodeLog, hooks: EpisodeHooks,
          task_overrides: dict) -> list[dict]:
-    import tasks
-    from tasks.vector import VectorTask
-
     desc = f"{task}/{log.key['method']}"
     if num_envs > 1:  # subprocess environments: physics and rendering of E envs run in parallel
         with VectorTask(task, task_overrides, min(num_envs, len(seeds))) as pool:
             return run_episodes(pool, policy, seeds, pool.num_envs, log, hooks, desc=desc)
-    make_env = functools.partial(tasks.make, task, **task_overrides)
+    make_env = functools.partial(make_task, task, **task_overrides)
     return run_episodes(make_env, policy, seeds, 1, log, hooks, desc=desc)
 
 

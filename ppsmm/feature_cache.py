@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
+from ppsmm.backbones import backbone_fingerprint
 from ppsmm.precision import module_device
 from ppsmm.provenance import config_key, data_fingerprint
 
@@ -54,10 +55,8 @@ def frozen_encoders(policy: nn.Module) -> dict[str, nn.Module]:
 
 
 def weights_fingerprint(backbone: nn.Module) -> str:
-    """`encoders.backbones.backbone_fingerprint` of a backbone wherever it lives (it reads the weights as numpy,
+    """`ppsmm.backbones.backbone_fingerprint` of a backbone wherever it lives (it reads the weights as numpy,
     so a GPU backbone is hashed through a CPU copy; the float32 bytes, hence the hash, are the same)."""
-    from encoders.backbones import backbone_fingerprint
-
     if module_device(backbone).type != "cpu":
         backbone = copy.deepcopy(backbone).cpu()
     return backbone_fingerprint(backbone)

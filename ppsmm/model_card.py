@@ -6,9 +6,10 @@ from typing import Sequence
 
 import numpy as np
 
-from ppsmm.bases.latency import chunk_times_ms
 from ppsmm.bases.factory import make_base
+from ppsmm.bases.latency import chunk_times_ms
 from ppsmm.checkpoint import read_json, write_json
+from ppsmm.envs import make_task
 from ppsmm.evaluation import count_outcomes
 from ppsmm.policies import BaseAlone
 
@@ -17,7 +18,6 @@ EVAL_SEED_START = 1000  # the same seeds every method is evaluated on
 
 def evaluate_base(model_dir: Path, task_names: Sequence[str], episodes: int, num_envs: int = 8) -> dict[str, dict]:
     """Success of the base alone on each task (resumable per task through its JSONL)."""
-    import tasks
     from ppsmm.evaluation import evaluate
 
     base = make_base(model_dir)
@@ -27,7 +27,7 @@ def evaluate_base(model_dir: Path, task_names: Sequence[str], episodes: int, num
         if out.exists() and read_json(out)["episodes"] == episodes:
             results[name] = read_json(out)
             continue
-        policy = BaseAlone(base, tasks.make(name).instruction)
+        policy = BaseAlone(base, make_task(name).instruction)
         results[name] = evaluate(name, policy, "base", episodes, EVAL_SEED_START, out, 0.0, num_envs)
     return results
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from ppsmm.backbones import BACKBONE_DIR
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.versioning import commit_at_start
 
@@ -96,8 +97,6 @@ def export(run: Path, out_dir: Path, name: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from encoders.backbones import BACKBONE_DIR
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", type=Path, required=True, help="a finished `ppsmm pretrain-base --out RUN` folder")
     p.add_argument("--name", default="suite", help="backbone name (default: suite)")

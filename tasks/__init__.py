@@ -1,30 +1,21 @@
 """MuJoCo test bed: one table-top scene family, one gripper, the Marble and Phone tasks and a pretraining suite.
 
-`import tasks` registers every task in `ppsmm.registry.TASKS`; `tasks.make(name, **overrides)` builds one.
+`import tasks` registers every task in `ppsmm.registry.TASKS`; `tasks.make(name, **overrides)` builds one (it is
+`ppsmm.envs.make_task`, which the core calls: the registry imports this package on its first lookup).
 """
 from __future__ import annotations
 
 import os
-from typing import Any
 
-# Headless rendering unless the user chose a backend: MuJoCo reads MUJOCO_GL when it is first imported, and every
-# entry point (the CLI, `python -m` diagnostics, spawned env workers) imports this package before it.
+# Headless rendering unless the user chose a backend: MuJoCo reads MUJOCO_GL when it is first imported, and only
+# this package imports it, so every entry point (the CLI, `python -m` diagnostics, spawned env workers) gets here
+# first, through the task registry.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from ppsmm.registry import TASKS  # noqa: E402
-from tasks.tabletop import TableTopTask, TaskConfig, config_with  # noqa: E402
+from ppsmm.envs import make_task as make  # noqa: E402
+from tasks.tabletop import TableTopTask, TaskConfig  # noqa: E402
 from tasks import marble, phone, suite  # noqa: F401,E402  (registrations)
 from tasks.suite import PRETRAIN_TASKS  # noqa: E402
-
-
-def make(name: str, **overrides: Any) -> TableTopTask:
-    """Build the registered task `name` with config overrides; an unknown key raises naming it and the valid keys.
-
-    >>> task = make("marble", image_size=32)
-    >>> obs, info = task.reset(seed=0)
-    """
-    cls = TASKS.get(name)
-    return cls(config_with(cls, overrides))
-
 
 __all__ = ["PRETRAIN_TASKS", "TASKS", "TableTopTask", "TaskConfig", "make"]

@@ -8,7 +8,6 @@ perturbations `default_rng([seed, 2])`, so an extra stream (the Phone's ringing 
 from __future__ import annotations
 
 import copy
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -311,11 +310,3 @@ def _space(spec: SensorSpec) -> gym.spaces.Box:
         return gym.spaces.Box(0, 255, spec.shape, np.uint8)
     return gym.spaces.Box(-np.inf, np.inf, spec.shape, np.dtype(spec.dtype))
 
-
-def config_with(cls: type, overrides: dict[str, Any]) -> TaskConfig:
-    """`cls.Config` with `overrides`; an unknown key raises naming it and the valid keys."""
-    valid = [f.name for f in dataclasses.fields(cls.Config)]
-    unknown = sorted(set(overrides) - set(valid))
-    if unknown:
-        raise SpecError(f"unknown config key(s) {unknown} for task {cls.__name__}; valid keys: {valid}")
-    return cls.Config(**overrides)

@@ -102,7 +102,7 @@ def test_the_paired_comparison_counts_discordant_seeds_and_gives_the_exact_mcnem
 
 def test_subprocess_environments_give_the_same_episodes_as_inline_ones(policy_and_env):
     from ppsmm.evaluation import EpisodeHooks
-    from tasks.vector import VectorTask
+    from ppsmm.vector_env import VectorTask
 
     policy, make = policy_and_env
     for hooks in (EpisodeHooks(), EpisodeHooks(perturb_at=3)):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import encoders  # noqa: F401  (registers the built-in encoders)
-from encoders.backbones import backbone_fingerprint, load_backbone, shipped_backbones
+from ppsmm.backbones import backbone_fingerprint, load_backbone, shipped_backbones
 from encoders.rgb import RGBEncoder
 from ppsmm.data import DemoData
 from ppsmm.feature_cache import CACHE_DIR, frozen_features, with_features

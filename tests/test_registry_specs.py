@@ -1,6 +1,8 @@
 """Registries and the (A1) spec check."""
+import ast
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -48,6 +50,34 @@ def test_builtins_are_listed_on_first_access_in_a_fresh_interpreter(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split("\n")[-2] == "['audio', 'pointcloud', 'rgb', 'state', 'text'] ['phone'] True True"
+
+
+def test_make_task_builds_a_registered_task_in_a_fresh_interpreter_without_importing_the_test_bed(tmp_path):
+    code = ("import os, sys; os.environ.pop('MUJOCO_GL', None); from ppsmm.envs import make_task; "
+            "assert 'tasks' not in sys.modules; task = make_task('phone', image_size=16); "
+            "print(type(task).__name__, os.environ['MUJOCO_GL'], task.action_spec.dim)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split("\n")[-2] == "PhoneTask egl 4"  # the package set the headless backend before mujoco
+
+
+# The core reaches the test bed and the built-in encoders through the registries (`TASKS.get`, `make_task`,
+# `ENCODERS.get`), never by importing them; two commands are about the shipped test bed itself.
+TEST_BED_IMPORTERS = {"ppsmm/commands/pretrain_base.py": {"tasks"},  # the suite's task list (PRETRAIN_TASKS)
+                      "ppsmm/benchmarks/train_step.py": {"encoders"}}  # toggles of the built-in encoders' speed-ups
+
+
+def test_the_core_imports_neither_the_test_bed_nor_the_builtin_encoders():
+    root = Path(__file__).resolve().parent.parent
+    found = {}
+    for path in sorted((root / "ppsmm").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
+            roots = {n.split(".")[0] for n in names} & {"tasks", "encoders"}
+            if roots:
+                found.setdefault(str(path.relative_to(root)), set()).update(roots)
+    assert found == TEST_BED_IMPORTERS
 
 
 def test_a_missing_builtin_package_is_a_warning_not_a_crash():

@@ -13,7 +13,7 @@ from ppsmm.diagnostics.privileged import TARGET_KEY, PrivilegedAlone, Privileged
 from ppsmm.evaluation import PRIVILEGED, run_episodes
 from ppsmm.policies import BaseAlone, ChunkPolicy
 from ppsmm.specs import SpecError
-from tasks.vector import _handle
+from ppsmm.vector_env import _handle
 
 SEEDS = [1000, 1001, 1002]
 

@@ -185,7 +185,7 @@ def test_make_rejects_unknown_names_and_bad_input() -> None:
 
 @pytest.mark.slow  # ~9 s: each spawned worker imports ppsmm, whose __init__ imports torch
 def test_vector_task_matches_single_process_and_runs_experts() -> None:
-    from tasks.vector import VectorTask
+    from ppsmm.vector_env import VectorTask
 
     single = tasks.make("phone", image_size=16)
     try:

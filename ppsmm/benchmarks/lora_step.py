@@ -23,6 +23,7 @@ from torch import nn
 from ppsmm import flow
 from ppsmm.benchmarks.train_step import step_arguments
 from ppsmm.methods.lora_mm import lora
+from ppsmm.registry import TASKS
 
 
 @contextlib.contextmanager
@@ -79,15 +80,13 @@ def main(argv: list[str] | None = None) -> None:
     if args.batch < 1 or args.repeats < 1:
         p.error(f"--batch and --repeats: expected >= 1, got {args.batch} and {args.repeats}")
     torch.set_num_threads(args.threads)
-    import encoders  # noqa: F401  (registers the built-in encoders)
-    import tasks
     from ppsmm.bases import make_base
     from ppsmm.fusion import DEFAULT_ENCODERS
     from ppsmm.methods.lora_mm.method import _Builder, base_path
     from ppsmm.methods.context import DEFAULT_PROXY
     from ppsmm.methods.shared import build_proxy
 
-    cls = tasks.TASKS.get(args.task)
+    cls = TASKS.get(args.task)
     specs, base = dict(cls.specs_for(cls.Config())), make_base(args.base)
     new = {k: s for k, s in specs.items() if k not in base.sensor_specs} if args.method == "lora-mm" else {}
     build = _Builder(base_path(base), new, dict(DEFAULT_ENCODERS), DEFAULT_PROXY.token_dim)

@@ -27,6 +27,7 @@ from ppsmm import flow
 from ppsmm.models import action_expert
 from ppsmm.models.action_expert import ExpertConfig
 from ppsmm.models.flow_policy import FlowPolicy, PolicyConfig
+from ppsmm.registry import TASKS
 from ppsmm.specs import ActionSpec, SensorSpec
 
 # The default proxy's shape (token width 128, a 3-layer expert), written out so the benchmark does not depend on
@@ -39,9 +40,7 @@ FROZEN = PolicyConfig(token_dim=128, expert=ExpertConfig(width=128, depth=3),
 
 def task_specs(task: str) -> dict[str, SensorSpec]:
     """The sensor specs a task declares (needs the `tasks` package)."""
-    import tasks
-
-    cls = tasks.TASKS.get(task)
+    cls = TASKS.get(task)
     return dict(cls.specs_for(cls.Config()))
 
 
@@ -162,7 +161,6 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--dtypes: expected a comma list of fp32, bf16, got {args.dtypes!r}")
     dtypes = tuple(dict.fromkeys(d == "bf16" for d in names))
     torch.set_num_threads(args.threads)
-    import encoders  # noqa: F401  (registers the built-in encoders)
 
     specs = task_specs(args.task)
     action = ActionSpec()

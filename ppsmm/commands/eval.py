@@ -8,15 +8,16 @@ from pathlib import Path
 from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
 from ppsmm.commands.options import add_device_argument
+from ppsmm.envs import make_task
 from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
 from ppsmm.methods.common import run_label
 from ppsmm.overrides import parse_sets
+from ppsmm.plots.frames import EpisodeVideos
 from ppsmm.policies import BaseAlone, base_device
 from ppsmm.precision import resolve_device
 from ppsmm.provenance import base_fingerprint
 from ppsmm.registry import METHODS, TASKS
-from ppsmm.plots.frames import EpisodeVideos
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
 
 
@@ -82,8 +83,7 @@ def run(args: argparse.Namespace) -> int:
                                 device=explicit, checkpoint=args.checkpoint, diagnostic=args.diagnostic)
         method, run_fingerprint = info["method"], info["fingerprint"]
     else:
-        import tasks
-        policy, method = BaseAlone(base, tasks.make(args.task, **overrides).instruction), "base"
+        policy, method = BaseAlone(base, make_task(args.task, **overrides).instruction), "base"
     videos = EpisodeVideos(range(args.seed_start, args.seed_start + min(args.videos, args.episodes)))
     label = run_label(method, args.checkpoint, args.diagnostic)  # in the key: a snapshot's episodes never mix
     result = evaluate(args.task, policy, label, args.episodes, args.seed_start, args.out, gamma, args.num_envs,

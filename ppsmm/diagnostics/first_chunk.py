@@ -21,9 +21,11 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from ppsmm.envs import make_task
 from ppsmm.evaluation import PRIVILEGED, chunk_noise, reads_privileged
 from ppsmm.models.flow_policy import ActionNormalizer
 from ppsmm.policies import ChunkPolicy
+from ppsmm.registry import TASKS
 
 DEFAULT_GAMMAS = "0,0.2,0.4,0.6,0.8,1.0"
 
@@ -67,9 +69,7 @@ def candidate_chunks(env: Any) -> tuple[list[str], np.ndarray]:
 def first_chunk_set(task: str, seeds: Sequence[int], normalizer: ActionNormalizer) -> FirstChunkSet:
     """Reset `task` at each seed and gather its observation, privileged state and candidate chunks; the right
     candidate is the one `classify` assigns the expert's own chunk to (in `normalizer`'s space)."""
-    import tasks
-
-    env = tasks.make(task)
+    env = make_task(task)
     obs, privileged, candidates, names = [], [], [], []
     try:
         for seed in seeds:
@@ -151,7 +151,6 @@ def main(argv: list[str] | None = None) -> None:
     import json
     import time
 
-    import tasks
     from ppsmm.bases import make_base
     from ppsmm.checkpoint import write_json
 
@@ -159,7 +158,7 @@ def main(argv: list[str] | None = None) -> None:
     data = first_chunk_set(args.task, range(args.seed_start, args.seed_start + args.episodes), base.normalizer)
     results: dict[str, Any] = {"task": args.task, "seeds": data.seeds, "candidates": data.names,
                                "right": data.right.tolist(), "rows": {}}
-    for name, policy in policies(args, base, tasks.TASKS.get(args.task).instruction).items():
+    for name, policy in policies(args, base, TASKS.get(args.task).instruction).items():
         start = time.perf_counter()
         results["rows"][name] = {**pick_share(policy, data, base.normalizer),
                                  "seconds": round(time.perf_counter() - start, 2)}

@@ -30,8 +30,10 @@ from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
 from ppsmm.policies import ChunkPolicy, Obs
 from ppsmm.precision import autocast
+from ppsmm.registry import TASKS
 from ppsmm.specs import ActionSpec, SpecError, check_compatible
 from ppsmm.steering import check_strength, steered_velocity
+from ppsmm.vector_env import VectorTask
 
 TARGET_KEY = PRIVILEGED + "expert_chunk"
 """`(B, H, A)` physical actions of the scripted expert from the chunk's start state (`TableTopTask.privileged`)."""
@@ -159,8 +161,6 @@ def closed_loop(task: str, policy: ChunkPolicy, seeds: list[int], out: Path, key
     """Episodes of `task` on `seeds` in subprocess envs (resumable in the JSONL `out`, keyed by `key`): successes and
     the task's outcome labels."""
     from ppsmm.episode_log import EpisodeLog
-    from tasks.vector import VectorTask
-
     with VectorTask(task, {}, min(num_envs, len(seeds))) as pool:
         rows = run_episodes(pool, policy, seeds, pool.num_envs, EpisodeLog(out, dict(key)), desc=out.stem)
     return {"episodes": len(rows), "success": sum(bool(r["success"]) for r in rows),
@@ -195,13 +195,12 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     import fnmatch
 
-    import tasks
     from ppsmm.bases import make_base
     from ppsmm.checkpoint import write_json
 
     base = make_base(args.base)
     reference = load_proxies(base, args.run, args.task_proxy, args.reference)[1]
-    instruction = tasks.TASKS.get(args.task).instruction
+    instruction = TASKS.get(args.task).instruction
     seeds = list(range(args.seed_start, args.seed_start + args.episodes))
     results = json.loads(args.out.read_text()) if args.out.is_file() else {}
     for name, policy in privileged_policies(base, instruction, parse_gammas(args.gammas), reference).items():

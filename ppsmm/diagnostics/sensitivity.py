@@ -77,7 +77,6 @@ def main(argv: list[str] | None = None) -> None:
         run_method(args.run)
     except ValueError as exc:
         p.error(str(exc))
-    import encoders  # noqa: F401  (registers the built-in encoders)
     from ppsmm.bases import make_base
 
     print(json.dumps(measure(args.run, steps, make_base(args.base)), indent=1))

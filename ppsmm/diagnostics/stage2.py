@@ -25,17 +25,19 @@ import torch
 from ppsmm import flow
 from ppsmm.augment import DEFAULT_AUGMENTATION, NO_AUGMENTATION, AugmentConfig
 from ppsmm.checkpoint import read_json, write_json
+from ppsmm.envs import make_task
 from ppsmm.episode_log import EpisodeLog
 from ppsmm.evaluation import chunk_noise, count_outcomes, run_episodes
+from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.methods.pps.policy import Steered
 from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
-from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.methods.shared import ProxyAlone, build_proxy, copy_proxy, flow_matching_loss
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
+from ppsmm.overrides import apply_all, parse_sets
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy, save_policy
-from ppsmm.overrides import apply_all, parse_sets
 from ppsmm.training import TrainConfig, train
+from ppsmm.vector_env import VectorTask
 
 EVAL_SEEDS = range(1000, 1100)
 SENSITIVITY_SEEDS = range(2000, 2012)
@@ -71,13 +73,11 @@ def audio_sensitivity_parts(policy: FlowPolicy, seeds=SENSITIVITY_SEEDS, noises:
     """`ratio` (as `audio_sensitivity`) and its parts averaged over seeds: `between_phones` (variance of the
     per-phone mean chunk) and `between_noises` (mean variance over noises). The parts tell a proxy whose chunk
     follows the ringing phone more from one whose chunks merely stopped depending on the noise."""
-    import tasks
-
     ratios, between, within = [], [], []
     for seed in seeds:
         chunks = []
         for ring in range(phones):
-            env = tasks.make("phone", ringing_index=ring)
+            env = make_task("phone", ringing_index=ring)
             obs, _ = env.reset(seed=seed)
             env.close()
             batch = {k: torch.as_tensor(np.repeat(v[None], noises, 0)) for k, v in obs.items()
@@ -100,8 +100,6 @@ def closed_loop(policy: ChunkPolicy, out: Path, key: dict, seeds=EVAL_SEEDS, num
                 task: str = "phone") -> dict:
     """Episodes of `task` on `seeds` (resumable in `out`, keyed by `key`): successes and outcomes; on Phone the
     lifts and the share of lifts that were the ringing phone, on Marble the episodes with a marble in the cup."""
-    from tasks.vector import VectorTask
-
     with VectorTask(task, {}, num_envs) as pool:
         rows = run_episodes(pool, policy, list(seeds), pool.num_envs, EpisodeLog(out, key), desc=out.stem)
     outcomes = count_outcomes(rows)

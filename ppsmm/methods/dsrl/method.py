@@ -33,6 +33,7 @@ from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.policies import BaseAlone, ChunkPolicy, Obs, policy_device
 from ppsmm.registry import METHODS
 from ppsmm.specs import ActionSpec, SensorSpec, SpecError, spec_from_dict
+from ppsmm.envs import make_task
 
 STAGE, ROLLOUTS = "dsrl", "rollouts.npz"
 NOISE_MODES = ("sample", "mean", "identity")
@@ -62,11 +63,9 @@ def offline_data(ctx: RunContext, config: DSRLConfig) -> Transitions:
 def _collect_rollouts(ctx: RunContext, config: DSRLConfig, path: Path, keys: list[str]) -> None:
     """The base's labelled rollouts into `path`, unless it exists."""
     if not path.exists():
-        import tasks  # the task package, only where rollouts are collected (as `ppsmm eval` does)
-
         count = config.rollouts if config.rollouts is not None else ctx.data.num_episodes
         seeds = range(ROLLOUT_SEED_START, ROLLOUT_SEED_START + count)
-        make_env = functools.partial(tasks.make, ctx.task, **config.task_overrides)
+        make_env = functools.partial(make_task, ctx.task, **config.task_overrides)
         policy = BaseAlone(ctx.base, ctx.data.instruction)
         start = time.time()
         save_transitions(path, rollout_transitions(make_env, policy, seeds, keys, ctx.normalizer))

@@ -19,6 +19,7 @@ from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_tensors, save_tensors
 from ppsmm.data import DemoData
 from ppsmm.policies import BaseAlone, ChunkPolicy, Obs
+from ppsmm.vector_env import VectorTask
 
 CLOSED_LOOP_SEED = 500_000
 
@@ -47,8 +48,6 @@ def base_observations(base: BasePolicy, task: str, instruction: str, keys: Seque
     if cache.exists():
         return {k: v.numpy() for k, v in load_tensors(cache).items()}
     from ppsmm.evaluation import run_episodes
-    from tasks.vector import VectorTask
-
     recorder = RecordingBase(base, instruction, keys)
     seeds = range(CLOSED_LOOP_SEED, CLOSED_LOOP_SEED + episodes)
     with VectorTask(task, dict(task_overrides or {}), min(num_envs, episodes)) as pool:

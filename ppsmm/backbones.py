@@ -1,6 +1,6 @@
 """Pretrained RGB backbones for the proxies (the role DINOv3 plays for the PPS authors, who fine-tune it jointly).
 
-A shipped backbone is a folder `ppsmm/assets/backbones/NAME/` holding `model.safetensors` (one conv backbone per
+A shipped backbone is a folder `ppsmm/assets/backbones/NAME/` (made by `ppsmm.pretrained_backbone`) holding `model.safetensors` (one conv backbone per
 camera, tensors prefixed `CAMERA.`), `config.json` (how it was made) and `MODEL_CARD.md`. An encoder names one as
 `NAME/CAMERA` (`suite/front`), or gives a `.safetensors` file of a single backbone. Weights only, never code.
 """
@@ -14,7 +14,7 @@ import torch
 
 from ppsmm.specs import SpecError
 
-BACKBONE_DIR = Path(__file__).resolve().parent.parent / "ppsmm" / "assets" / "backbones"
+BACKBONE_DIR = Path(__file__).resolve().parent / "assets" / "backbones"
 WEIGHTS = "model.safetensors"
 
 

@@ -1,4 +1,4 @@
-"""`VectorTask`: E copies of one task, each in its own process (for parallel demo collection and evaluation).
+"""`VectorTask`: E copies of one registered task, each in its own process (for parallel demo collection and evaluation).
 
 Workers are started with the 'spawn' method: a MuJoCo EGL/OSMesa context cannot cross a fork, so every worker
 builds its task (and, on first render, its GL context) itself. There is no auto-reset: the caller resets the
@@ -13,10 +13,10 @@ import numpy as np
 
 
 def _worker(conn: Any, name: str, overrides: dict[str, Any]) -> None:
-    import tasks
+    from ppsmm.envs import make_task  # in the spawned process: the registry imports the task's package here
 
     try:
-        task = tasks.make(name, **overrides)
+        task = make_task(name, **overrides)
     except Exception as error:  # noqa: BLE001 (sent to the parent, which raises it)
         conn.send(error)
         return
@@ -85,11 +85,11 @@ class VectorTask:
         return [obs for obs, _ in self._call("reset", [int(s) for s in seeds])]
 
     def step(self, actions: np.ndarray) -> tuple[list[dict], np.ndarray, np.ndarray, np.ndarray, list[dict]]:
-        """Step every environment. actions (E, 4) -> (obs list, rewards (E,), terminated (E,), truncated (E,),
+        """Step every environment. actions (E, action dim) -> (obs list, rewards (E,), terminated (E,), truncated (E,),
         infos)."""
         actions = np.asarray(actions, dtype=np.float32)
-        if actions.shape != (self.num_envs, 4):
-            raise ValueError(f"actions must have shape ({self.num_envs}, 4), got {actions.shape}")
+        if actions.shape != (self.num_envs, self.action_spec.dim):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {self.action_spec.dim}), got {actions.shape}")
         results = self._call("step", list(actions))
         obs, rew, term, trunc, infos = zip(*results)
         return list(obs), np.array(rew, np.float32), np.array(term), np.array(trunc), list(infos)
@@ -109,7 +109,7 @@ class VectorTask:
         self._call("expert", [int(s) for s in seeds])
 
     def expert_actions(self) -> np.ndarray:
-        """(E, 4) actions of the workers' experts for their current states."""
+        """(E, action dim) actions of the workers' experts for their current states."""
         return np.stack(self._call("expert_act", [None] * self.num_envs))
 
     def close(self) -> None:

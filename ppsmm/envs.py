@@ -1,0 +1,28 @@
+"""Building a registered task by name: the one way the core reaches a simulator.
+
+The core never imports the test bed's package: `TASKS.get` imports the built-in tasks on first use (and a
+plugin's tasks come with its module), so the same call builds Marble, Phone or a user's task.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from ppsmm.registry import TASKS
+from ppsmm.specs import SpecError
+
+
+def make_task(name: str, **overrides: Any) -> Any:
+    """The registered task `name`, built from its `Config` with `overrides`; an unknown key raises SpecError naming
+    it and the valid keys, an unknown task a RegistryError with the close matches.
+
+    >>> task = make_task("marble", image_size=32)
+    >>> obs, info = task.reset(seed=0)
+    """
+    cls = TASKS.get(name)
+    valid = [f.name for f in dataclasses.fields(cls.Config)]
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise SpecError(f"unknown config key(s) {unknown} for task {cls.__name__}; valid keys: {valid}")
+    return cls(cls.Config(**overrides))
+
