@@ -1,7 +1,7 @@
 """Observation validation and fusion: one conditioning-token sequence `(B, T, D)` from a dict of sensor streams.
 
 Core module (torch / numpy only). Encoders are looked up by name in `ppsmm.registry.ENCODERS`; the built-in ones
-register when the `encoders` package is imported (`ppsmm.plugins.load_builtins`), user ones through `--plugin`.
+register when the registry's first lookup imports the `encoders` package, user ones through `--plugin`.
 """
 from __future__ import annotations
 

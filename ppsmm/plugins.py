@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import importlib
 import sys
-import warnings
 from importlib import metadata
 
-BUILTIN_PACKAGES = ("encoders", "tasks", "ppsmm.methods")
+from ppsmm.registry import BASES, ENCODERS, METHODS, TASKS
+
 ENTRY_POINT_GROUP = "ppsmm.plugins"
 
 _loaded: list[str] = []  # plugin modules imported in this process, in order
@@ -22,16 +22,14 @@ class PluginError(ImportError):
 
 
 def load_builtins() -> None:
-    """Import the shipped encoder and task packages so their `register` calls run.
+    """Import every registry's shipped packages now (encoders, tasks, methods, bases), so a plugin loaded after them
+    that takes a built-in name fails at once; the registries would otherwise import them on first lookup.
 
     A package whose optional dependency is missing (e.g. mujoco on a torch-only GPU box) is skipped with a warning:
     the training/inference core must still work there.
     """
-    for name in BUILTIN_PACKAGES:
-        try:
-            importlib.import_module(name)
-        except ImportError as err:
-            warnings.warn(f"built-in package {name!r} not loaded: {err}", stacklevel=2)
+    for registry in (ENCODERS, TASKS, METHODS, BASES):
+        registry.load_builtins()
 
 
 def load_builtin_encoders() -> None:
