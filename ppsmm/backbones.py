@@ -1,8 +1,9 @@
 """Pretrained RGB backbones for the proxies (the role DINOv3 plays for the PPS authors, who fine-tune it jointly).
 
-A shipped backbone is a folder `ppsmm/assets/backbones/NAME/` (made by `ppsmm.pretrained_backbone`) holding `model.safetensors` (one conv backbone per
-camera, tensors prefixed `CAMERA.`), `config.json` (how it was made) and `MODEL_CARD.md`. An encoder names one as
-`NAME/CAMERA` (`suite/front`), or gives a `.safetensors` file of a single backbone. Weights only, never code.
+A shipped backbone is a folder `ppsmm/assets/backbones/NAME/` (written by `ppsmm.pretrained_backbone`) holding
+`model.safetensors` (one conv backbone per camera, tensors prefixed `CAMERA.`), `config.json` (how it was made) and
+`MODEL_CARD.md`. An encoder names one as `NAME/CAMERA` (`suite/front`), or gives a `.safetensors` file of a single
+backbone. Weights only, never code.
 """
 from __future__ import annotations
 

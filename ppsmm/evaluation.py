@@ -118,9 +118,9 @@ def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequ
     running episodes, then every environment steps its chunk (subprocess environments step in parallel).
 
     `envs` is an env factory (environments built here, in this process) or a pool with `submit/result/close` and
-    `num_envs` (`ppsmm.vector_env.VectorTask`). Returns rows `{seed, success, steps, outcome}` in seed order (outcome: the task's label of how the episode
-    ended); rows already in
-    `log` (validated against its key) are not rerun. Each episode depends only on its seed and the policy, not on the pool or its width.
+    `num_envs` (`ppsmm.vector_env.VectorTask`). Returns rows `{seed, success, steps, outcome}` in seed order
+    (outcome: the task's label of how the episode ended); rows already in `log` (validated against its key) are not
+    rerun. Each episode depends only on its seed and the policy, not on the pool or its width.
     """
     done = log.read() if log is not None else {}
     todo = [s for s in seeds if s not in done]
