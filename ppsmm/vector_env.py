@@ -1,4 +1,4 @@
-"""`VectorTask`: E copies of one registered task, each in its own process (for parallel demo collection and evaluation).
+"""`VectorTask`: E copies of one registered task, each in its own process (parallel demo collection and evaluation).
 
 Workers are started with the 'spawn' method: a MuJoCo EGL/OSMesa context cannot cross a fork, so every worker
 builds its task (and, on first render, its GL context) itself. There is no auto-reset: the caller resets the
@@ -11,11 +11,13 @@ from typing import Any
 
 import numpy as np
 
+from ppsmm.envs import make_task
+from ppsmm.plugins import load_plugins, loaded_plugins
 
-def _worker(conn: Any, name: str, overrides: dict[str, Any]) -> None:
-    from ppsmm.envs import make_task  # in the spawned process: the registry imports the task's package here
 
-    try:
+def _worker(conn: Any, name: str, overrides: dict[str, Any], plugins: list[str]) -> None:
+    try:  # a spawned process starts bare: the parent's plugins first, then the registry finds a built-in task
+        load_plugins(plugins, needed_by="an environment worker")
         task = make_task(name, **overrides)
     except Exception as error:  # noqa: BLE001 (sent to the parent, which raises it)
         conn.send(error)
@@ -57,18 +59,20 @@ def _handle(task: Any, state: dict[str, Any], command: str, arg: Any) -> Any:
 
 
 class VectorTask:
-    """E subprocess copies of the registered task `name` built with `overrides`."""
+    """E subprocess copies of the registered task `name` built with `overrides`; a task registered by a plugin
+    module (`--plugin`, an entry point, `ppsmm.plugins.load_plugins`) is registered in every worker as well."""
 
     def __init__(self, name: str, overrides: dict[str, Any] | None = None, num_envs: int = 2,
                  start_method: str = "spawn"):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         ctx = mp.get_context(start_method)
+        plugins = loaded_plugins()  # a spawned worker starts bare: it imports the parent's plugins again
         self.num_envs = num_envs
         self._conns, self._procs = [], []
         for _ in range(num_envs):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, name, dict(overrides or {})), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, name, dict(overrides or {}), plugins), daemon=True)
             proc.start()
             child.close()
             self._conns.append(parent)

@@ -138,3 +138,22 @@ def test_the_bench_runs_a_plugin_method(tiny_base, tmp_path):
     assert ran.returncode == 0, ran.stderr[-2000:]
     row = json.loads((out / "summary.json").read_text())["tasks"]["phone"]["methods"]["state-mlp"]
     assert row["episodes"] == 1 and row["trainable_parameters"] > 0
+
+
+def test_a_plugin_task_is_listed_collected_and_evaluated_in_subprocess_environments(tiny_base, tmp_path):
+    listed = _cli("tasks", "beac*", "--plugin", "beacon_task", cwd=tmp_path)
+    assert listed.returncode == 0 and listed.stdout.startswith("beacon "), listed.stderr[-2000:]
+    data = tmp_path / "beacon"
+    collected = _cli("collect", "--task", "beacon", "--episodes", "2", "--out", str(data), "--plugin", "beacon_task",
+                     cwd=tmp_path)
+    assert collected.returncode == 0, collected.stderr[-2000:]
+    info = json.loads((data / "meta" / "info.json").read_text())
+    assert "observation.state.beacon" in json.dumps(info["features"])  # the sensor the base cannot see, stored
+    out = tmp_path / "eval.json"  # two spawned workers: each must import the plugin to build the task
+    evaluated = _cli("eval", "--task", "beacon", "--method", "base", "--base", str(tiny_base), "--episodes", "2",
+                     "--num-envs", "2",
+                     "--set", "max_steps=8", "--out", str(out), "--plugin", "beacon_task", cwd=tmp_path)
+    assert evaluated.returncode == 0, evaluated.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert result["episodes"] == 2 and {r["outcome"] for r in result["per_episode"]} <= {"short of the pad",
+                                                                                       "wrong pad", "success"}
