@@ -13,12 +13,12 @@ import numpy as np
 
 from ppsmm.envs import make_task
 from ppsmm.plugins import load_plugins, loaded_plugins
+from ppsmm.registry import RegistryError
 
 
 def _worker(conn: Any, name: str, overrides: dict[str, Any], plugins: list[str]) -> None:
-    try:  # a spawned process starts bare: the parent's plugins first, then the registry finds a built-in task
-        load_plugins(plugins, needed_by="an environment worker")
-        task = make_task(name, **overrides)
+    try:
+        task = _build(name, overrides, plugins)
     except Exception as error:  # noqa: BLE001 (sent to the parent, which raises it)
         conn.send(error)
         return
@@ -37,6 +37,19 @@ def _worker(conn: Any, name: str, overrides: dict[str, Any], plugins: list[str])
     finally:
         task.close()
         conn.close()
+
+
+def _build(name: str, overrides: dict[str, Any], plugins: list[str]) -> Any:
+    """The task in a spawned worker, which starts bare: the registry imports a built-in task's package; a task it
+    does not know is looked for again after importing the parent's plugins (only then, so a built-in task never
+    depends on them)."""
+    try:
+        return make_task(name, **overrides)
+    except RegistryError:
+        if not plugins:
+            raise
+    load_plugins(plugins, needed_by=f"task {name!r} in an environment worker")
+    return make_task(name, **overrides)
 
 
 def _handle(task: Any, state: dict[str, Any], command: str, arg: Any) -> Any:

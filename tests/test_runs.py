@@ -117,11 +117,13 @@ def test_run_is_refused_against_another_base_unless_allowed(trained, tiny_base, 
 def test_run_records_its_plugins_and_loading_needs_them(trained, tiny_base, tmp_path, monkeypatch):
     from ppsmm.bases import LocalBase
     from ppsmm.methods import load_run
+    from ppsmm import plugins
     from ppsmm.plugins import PluginError
 
     plugin = tmp_path / "ppsmm_test_recorded_plugin.py"
     plugin.write_text("LOADED = True\n")
     monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(plugins, "_loaded", [])  # later tests' runs (and env workers) must not inherit it
     run = tmp_path / "run"
     assert main(["train", "--task", "phone", "--method", "specialist", "--data", str(read_json(
         trained / "run.json")["data"]), "--out", str(run), "--base", str(tiny_base), "--steps", "1", *TINY,
