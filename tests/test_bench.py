@@ -70,7 +70,8 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert picks["privileged"]["right_share"] == 1.0  # the oracle's first chunk is the expert's own
     assert picks["pps@0"]["picks"] == picks["base"]["picks"]  # gamma 0 is the base
     assert "## Upper bound and first-chunk picks" in report and "| phone | pps-privileged@0.4 | " in report
-    for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone"):
+    for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone",
+                "budget-outcomes-phone"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
 
 
@@ -94,8 +95,9 @@ def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(
     assert set(phone["budget"]) == {"pps", "task-proxy"}  # the budget methods whose run this bench trains
     for label, points in phone["budget"].items():
         assert set(points) == {"1", "2"}
-        final = {k: phone["methods"][label][k] for k in ("success_rate", "ci95", "episodes")}
+        final = {k: phone["methods"][label][k] for k in ("success_rate", "ci95", "episodes", "outcomes")}
         assert points["2"] == final  # the last step is the main evaluation, not a second one
+        assert sum(points["1"]["outcomes"].values()) == points["1"]["episodes"]  # every episode has an ending
         early = json.loads((out / "stages" / f"eval__phone__{label}@1.json").read_text())["result"]
         assert early["checkpoint"] == 1 and early["episodes"] == 2 and points["1"]["success_rate"] == early["success_rate"]
     report = (out / "REPORT.md").read_text()
@@ -103,6 +105,10 @@ def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(
     assert " GFLOP" in report.split("## Cost")[1]
     assert "*final* reference" in report and "| task | method | step 1 | step 2 |" in report
     assert "![phone budget](figures/budget-phone.png)" in report
+    ended = report.split("How phone's budget-axis episodes ended:")[1].split("![phone budget]")[0]
+    for label in ("pps @ 1", "pps @ 2", "task-proxy @ 1", "task-proxy @ 2"):
+        counts = phone["budget"][label.split(" @ ")[0]][label.split(" @ ")[1]]["outcomes"]
+        assert f"| {label} | " in ended and sum(counts.values()) == 2, label
 
 
 def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(tiny_bench):

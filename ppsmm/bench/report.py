@@ -9,7 +9,7 @@ from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diag
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.evaluation import paired_comparison
 from ppsmm.flops import gflops
-from ppsmm.plots.budget import budget_curves
+from ppsmm.plots.budget import budget_curves, outcome_bars
 from ppsmm.plots.figures import curve, success_bars
 
 # Authors' reference values (DESIGN.md section 1, from the paper's project page and analysis section).
@@ -176,7 +176,8 @@ def _budget(bench, results: dict, task: str) -> dict[str, dict[str, dict]]:
             final = step >= bench.cfg.train.steps
             ev = results.get(f"eval/{task}/{m}" if final else f"eval/{task}/{budget_label(m, step)}")
             if ev is not None:
-                out.setdefault(m, {})[str(step)] = {k: ev[k] for k in ("success_rate", "ci95", "episodes")}
+                point = {k: ev[k] for k in ("success_rate", "ci95", "episodes")}
+                out.setdefault(m, {})[str(step)] = {**point, "outcomes": ev.get("outcomes")}
     return out
 
 
@@ -199,6 +200,11 @@ def _figures(bench, summary: dict) -> list[str]:
             budget_curves(series, f"{task}: success over training steps, {bench.cfg.episodes} episodes, "
                           f"seeds {bench.cfg.seed_start}+", out / f"budget-{task}.png")
             figs.append(f"budget-{task}")
+        ended = {f"{m} @ {int(s):,}": r["outcomes"] for m, points in entry["budget"].items()
+                 for s, r in points.items() if r.get("outcomes")}
+        if len({label.split(" @ ")[1] for label in ended}) >= 2:
+            outcome_bars(ended, f"{task}: how the budget axis's episodes ended", out / f"budget-outcomes-{task}.png")
+            figs.append(f"budget-outcomes-{task}")
         if entry["robustness"]:
             rows = [{"method": f"{m} (perturbed)", "success_rate": r["perturbed"], "ci95": r["perturbed_ci95"],
                      "episodes": bench.cfg.episodes} for m, r in entry["robustness"].items()]
@@ -244,17 +250,30 @@ def _rebuilt_lines(entry: dict) -> list[str]:
     return lines + [""] if lines else []
 
 
-def _outcome_table(task: str, entry: dict) -> list[str]:
-    """How episodes ended (the task's own labels), e.g. Phone's silent-phone lifts: perception, not grasping."""
-    rows = {m: r["outcomes"] for m, r in entry["methods"].items() if r.get("outcomes")}
+def _outcome_table(title: str, rows: dict[str, dict[str, int] | None]) -> list[str]:
+    """How episodes ended (the task's own labels), one row per `{label: outcome counts}`, e.g. Phone's silent-phone
+    lifts (perception) beside its failed lifts (grasping); rows without recorded outcomes are left out."""
+    rows = {m: counts for m, counts in rows.items() if counts}
     if not rows:
         return []
     labels = sorted({label for counts in rows.values() for label in counts}, key=lambda s: (s != "success", s))
-    lines = [f"How {task} episodes ended:", "", "| method | " + " | ".join(labels) + " |",
-             "|---|" + "---|" * len(labels)]
+    lines = [title, "", "| method | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
     for m, counts in rows.items():
         lines.append(f"| {m} | " + " | ".join(str(counts.get(label, 0)) for label in labels) + " |")
     return lines + [""]
+
+
+def _budget_outcome_tables(summary: dict, points: tuple[int, ...], figs: list[str]) -> list[str]:
+    """The budget axis's episodes by how they ended: whether more steps change what a method gets wrong (e.g. the
+    right object chosen but grasped less often), which its success column alone does not tell."""
+    lines = []
+    for task, entry in summary["tasks"].items():
+        rows = {f"{m} @ {s:,}": entry["budget"][m][str(s)].get("outcomes") for m in entry["budget"]
+                for s in points if str(s) in entry["budget"][m]}
+        lines += _outcome_table(f"How {task}'s budget-axis episodes ended:", rows)
+        if f"budget-outcomes-{task}" in figs:
+            lines += [f"![{task} budget outcomes](figures/budget-outcomes-{task}.png)", ""]
+    return lines
 
 
 def _against_base_table(task: str, entry: dict) -> list[str]:
@@ -307,7 +326,9 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += _main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"], entry.get("paired"))
         if f"success-{task}" in figs:
             lines += [f"![{task} success](figures/success-{task}.png)", ""]
-        lines += _rebuilt_lines(entry) + _outcome_table(task, entry) + _against_base_table(task, entry)
+        outcomes = {m: r.get("outcomes") for m, r in entry["methods"].items()}
+        lines += (_rebuilt_lines(entry) + _outcome_table(f"How {task} episodes ended:", outcomes)
+                  + _against_base_table(task, entry))
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
     lines += _gamma_section(summary, figs) + _ablation_section(summary) + _budget_section(bench, summary, figs)
     lines += _robustness_section(summary, figs)
@@ -377,7 +398,7 @@ def _budget_section(bench, summary: dict, figs: list[str]) -> list[str]:
             cells = [f"{_pct(got[str(s)]['success_rate'])} {_ci(got[str(s)])}" if str(s) in got else "pending"
                      for s in points]
             lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
-    lines.append("")
+    lines += ["", *_budget_outcome_tables(summary, points, figs)]
     for task in summary["tasks"]:
         if f"budget-{task}" in figs:
             lines += [f"![{task} budget](figures/budget-{task}.png)", ""]

@@ -9,6 +9,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+FAILURE_COLORS = ("tab:red", "tab:orange", "tab:purple", "tab:blue", "tab:brown", "tab:gray", "tab:pink")
+
 
 def budget_curves(series: Mapping[str, Sequence[tuple[int, dict]]], title: str, out: Path) -> None:
     """`series`: method -> `[(step, result), ...]` (result: `success_rate`, `ci95 [lo, hi]`), drawn against the
@@ -32,4 +34,29 @@ def budget_curves(series: Mapping[str, Sequence[tuple[int, dict]]], title: str, 
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def outcome_bars(rows: Mapping[str, Mapping[str, int]], title: str, out: Path) -> None:
+    """`rows`: label (e.g. `task-proxy @ 5,000`) -> `{outcome: episodes}`, drawn top to bottom as horizontal bars
+    stacked by how the episodes ended, success first (green), so a shift from one failure to another shows."""
+    outcomes = sorted({o for counts in rows.values() for o in counts}, key=lambda o: (o != "success", o))
+    failures = iter(FAILURE_COLORS * (1 + len(outcomes) // len(FAILURE_COLORS)))
+    labels = list(rows)
+    fig, ax = plt.subplots(figsize=(6.4, 1.4 + 0.28 * len(labels)))
+    left = [0.0] * len(labels)
+    for outcome in outcomes:
+        shares = [100 * rows[m].get(outcome, 0) / max(1, sum(rows[m].values())) for m in labels]
+        ax.barh(labels, shares, left=left, color="tab:green" if outcome == "success" else next(failures),
+                label=outcome, height=0.7)
+        left = [a + b for a, b in zip(left, shares)]
+    ax.invert_yaxis()
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("episodes (%)")
+    ax.tick_params(axis="y", labelsize=7)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12 - 1.6 / len(labels) / 4),
+              ncol=min(3, len(outcomes)), frameon=False)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, bbox_inches="tight")
     plt.close(fig)
