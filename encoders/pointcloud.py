@@ -12,9 +12,6 @@ from ppsmm.registry import ENCODERS
 
 # Per-point MLP widths of DP3's encoder (Ze et al., "3D Diffusion Policy", 2024): 3 -> 64 -> 128 -> 256.
 POINT_MLP_WIDTHS = (64, 128, 256)
-# Apply the last ReLU after the max over points (exact, see `forward`); a flag so the step benchmark
-# (`python -m ppsmm.benchmarks.train_step --task marble`) can time the textbook order beside it.
-POOL_BEFORE_LAST_RELU = True
 
 
 def _point_mlp(in_channels: int) -> nn.Sequential:
@@ -37,6 +34,10 @@ class PointCloudEncoder(SensorEncoder):
     """
 
     input_dtypes: ClassVar[tuple[torch.dtype, ...]] = (torch.float32,)
+    # Apply the last ReLU after the max over points (exact, see `forward`); off, the step benchmark
+    # (`python -m ppsmm.benchmarks.train_step --task marble`) times the textbook order beside it.
+    pool_before_last_relu: ClassVar[bool] = True
+    cpu_speedups: ClassVar[tuple[str, ...]] = ("pool_before_last_relu",)
 
     def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128):
         super().__init__(input_shape, out_dim)
@@ -54,7 +55,7 @@ class PointCloudEncoder(SensorEncoder):
         # The last ReLU runs after the max over points: ReLU is monotone, so max_n relu(z_n) = relu(max_n z_n)
         # exactly (and the gradient reaches the same arg-max point), but on (B, 256) instead of (B, N, 256) --
         # PointNet's forward+backward 12-20% faster at 64 x 512 points on one thread.
-        if not POOL_BEFORE_LAST_RELU:
+        if not self.pool_before_last_relu:
             return self.proj(self.point_mlp(x).max(dim=1).values)
         per_point = self.point_mlp[:-1](x)  # (B, N, 256), before the last ReLU
         return self.proj(self.point_mlp[-1](per_point.max(dim=1).values))

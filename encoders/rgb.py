@@ -18,11 +18,6 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 # (out_channels, kernel, stride, padding) per conv layer: 64x64 -> 32 -> 16 -> 8 -> 8 feature map.
 CONV_LAYERS = ((32, 5, 2, 2), (64, 3, 2, 1), (128, 3, 2, 1), (128, 3, 1, 1))
-# A permuted NHWC frame is a channels-last view; copying it to plain NCHW first makes the conv + GroupNorm stack
-# faster to train on CPU (`python -m ppsmm.benchmarks.train_step`). The kernels then differ in rounding (up to 1e-3
-# under bf16), so it applies only in training mode: inference (eval mode), and so every evaluation of the shipped
-# base, stays bit-identical. A flag so the benchmark can compare.
-CONTIGUOUS_NCHW = True
 
 
 def _conv_block(c_in: int, c_out: int, kernel: int, stride: int, padding: int, groups: int) -> nn.Sequential:
@@ -66,6 +61,12 @@ class RGBEncoder(SensorEncoder):
     """
 
     input_dtypes: ClassVar[tuple[torch.dtype, ...]] = (torch.uint8,)
+    # A permuted NHWC frame is a channels-last view; copying it to plain NCHW first makes the conv + GroupNorm
+    # stack faster to train on CPU (`python -m ppsmm.benchmarks.train_step`). The kernels then differ in rounding
+    # (up to 1e-3 under bf16), so it applies only in training mode: inference (eval mode), and so every evaluation
+    # of the shipped base, stays bit-identical.
+    contiguous_nchw: ClassVar[bool] = True
+    cpu_speedups: ClassVar[tuple[str, ...]] = ("contiguous_nchw",)
 
     def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128, tokens: bool = False,
                  keypoints: int = 32, token_grid: int = 4, backbone: str | None = None,
@@ -120,7 +121,7 @@ class RGBEncoder(SensorEncoder):
         """`(B, H, W, 3)` uint8 -> the backbone's feature map `(B, C, h, w)` (no gradient if frozen)."""
         self.check_input(x, "rgb")
         image = x.permute(0, 3, 1, 2).float().div(255.0)
-        if CONTIGUOUS_NCHW and self.training:
+        if self.contiguous_nchw and self.training:
             image = image.contiguous()
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
             return self.backbone((image - self.mean) / self.std)

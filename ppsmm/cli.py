@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tasks": ("listing", "list registered tasks with their sensors"),
     "encoders": ("listing", "list registered sensor encoders"),
     "methods": ("listing", "list registered methods"),
+    "suites": ("listing", "list registered pretraining suites (ordered task lists)"),
     "collect": ("collect", "run a task's scripted expert and write a LeRobotDataset"),
     "convert": ("convert", "rewrite a dataset of the previous layout with lerobot's feature names"),
     "train": ("train", "train a method (PPS, ablations, baselines) on demos; resumable"),

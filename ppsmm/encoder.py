@@ -17,6 +17,10 @@ class SensorEncoder(nn.Module):
     """
 
     input_dtypes: ClassVar[tuple[torch.dtype, ...] | None] = None
+    # Names of boolean class attributes that each switch on a CPU training speed-up of this encoder (a kernel
+    # change, not a maths change); `ppsmm.benchmarks.train_step` turns every registered encoder's off to time the
+    # step without them.
+    cpu_speedups: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128):
         super().__init__()

@@ -10,7 +10,7 @@ import importlib
 import sys
 from importlib import metadata
 
-from ppsmm.registry import BASES, ENCODERS, METHODS, TASKS
+from ppsmm.registry import BASES, ENCODERS, METHODS, SUITES, TASKS
 
 ENTRY_POINT_GROUP = "ppsmm.plugins"
 
@@ -28,13 +28,13 @@ def load_builtins() -> None:
     A package whose optional dependency is missing (e.g. mujoco on a torch-only GPU box) is skipped with a warning:
     the training/inference core must still work there.
     """
-    for registry in (ENCODERS, TASKS, METHODS, BASES):
+    for registry in (ENCODERS, TASKS, SUITES, METHODS, BASES):
         registry.load_builtins()
 
 
 def load_builtin_encoders() -> None:
     """Register the shipped encoders (a checkpoint names them); cheap after the first call."""
-    importlib.import_module("encoders")
+    ENCODERS.load_builtins()
 
 
 def loaded_plugins() -> list[str]:

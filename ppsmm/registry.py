@@ -101,3 +101,6 @@ ENCODERS = Registry("encoder", builtins=("encoders",))
 TASKS = Registry("task", builtins=("tasks",))
 METHODS = Registry("method", builtins=("ppsmm.methods",))
 BASES = Registry("base", builtins=("ppsmm.bases",))
+# Named, ordered task lists a base is pretrained on (`ppsmm pretrain-base --suite`): the order matters, a task's
+# place in it sets its collection seeds.
+SUITES = Registry("suite", builtins=("tasks",))

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ppsmm.registry import TASKS
+from ppsmm.registry import SUITES, TASKS
 from ppsmm.specs import SpecError
 from tasks import scene
 from tasks.tabletop import ObjectHandle, TaskConfig
@@ -217,3 +217,4 @@ for _name, _base, _color, _defaults in PRETRAIN_VARIANTS:
     _variant(_name, _base, _color, **_defaults)
 
 PRETRAIN_TASKS: list[str] = [v[0] for v in PRETRAIN_VARIANTS]
+SUITES.register("pretrain")(tuple(PRETRAIN_TASKS))  # the shipped base's suite, in its collection order

@@ -19,6 +19,23 @@ def test_listing_runs(capsys):
     assert capsys.readouterr().out.strip() != ""
 
 
+def test_suites_list_the_pretraining_suite_in_its_collection_order(capsys):
+    import tasks
+
+    assert main(["suites"]) == 0
+    assert capsys.readouterr().out.split()[:3] == ["pretrain", f"{len(tasks.PRETRAIN_TASKS)}", "tasks:"]
+    from ppsmm import SUITES
+
+    assert SUITES.get("pretrain") == tuple(tasks.PRETRAIN_TASKS)
+
+
+def test_pretrain_base_unknown_suite_is_one_line_before_collection(tmp_path, capsys):
+    assert main(["pretrain-base", "--out", str(tmp_path / "w"), "--suite", "pretrian"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown suite 'pretrian'" in err and "did you mean 'pretrain'" in err and "Traceback" not in err
+    assert not (tmp_path / "w").exists()
+
+
 def test_unknown_command_is_one_line_with_suggestion():
     proc = subprocess.run([sys.executable, "-m", "ppsmm.cli", "taks"], capture_output=True, text=True)
     assert proc.returncode == 2

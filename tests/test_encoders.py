@@ -160,11 +160,11 @@ def test_pointcloud_pools_before_its_last_relu_exactly(monkeypatch):
         return enc.proj(h.max(dim=1).values)
 
     def flagged_off(points: torch.Tensor) -> torch.Tensor:
-        monkeypatch.setattr(pointcloud, "POOL_BEFORE_LAST_RELU", False)
+        monkeypatch.setattr(pointcloud.PointCloudEncoder, "pool_before_last_relu", False)
         try:
             return enc(points)
         finally:
-            monkeypatch.setattr(pointcloud, "POOL_BEFORE_LAST_RELU", True)
+            monkeypatch.setattr(pointcloud.PointCloudEncoder, "pool_before_last_relu", True)
 
     grads = []
     for forward in (enc, textbook, flagged_off):

@@ -62,9 +62,8 @@ def test_make_task_builds_a_registered_task_in_a_fresh_interpreter_without_impor
 
 
 # The core reaches the test bed and the built-in encoders through the registries (`TASKS.get`, `make_task`,
-# `ENCODERS.get`), never by importing them; two commands are about the shipped test bed itself.
-TEST_BED_IMPORTERS = {"ppsmm/commands/pretrain_base.py": {"tasks"},  # the suite's task list (PRETRAIN_TASKS)
-                      "ppsmm/benchmarks/train_step.py": {"encoders"}}  # toggles of the built-in encoders' speed-ups
+# `SUITES.get`, `ENCODERS.get` and the encoders' declared `cpu_speedups`), never by importing them.
+TEST_BED_IMPORTERS: dict[str, set[str]] = {}
 
 
 def test_the_core_imports_neither_the_test_bed_nor_the_builtin_encoders():

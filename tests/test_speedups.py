@@ -42,8 +42,8 @@ def test_inference_is_bit_identical_with_and_without_the_speedups(expert_inputs)
         off = _run(lambda: _expert_out(expert, x, k, cond), action_expert, "CPU_BF16_MATH_ATTENTION", False)
         assert torch.equal(on, off)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            on = _run(lambda: image_encoder(image), rgb, "CONTIGUOUS_NCHW", True)
-            off = _run(lambda: image_encoder(image), rgb, "CONTIGUOUS_NCHW", False)
+            on = _run(lambda: image_encoder(image), rgb.RGBEncoder, "contiguous_nchw", True)
+            off = _run(lambda: image_encoder(image), rgb.RGBEncoder, "contiguous_nchw", False)
         assert torch.equal(on, off)
     finally:
         expert.train()
@@ -58,3 +58,22 @@ def test_training_forward_stays_close_and_uses_the_math_kernel(expert_inputs):
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert kernel(True) != "nullcontext" and kernel(False) == "nullcontext"  # eval mode: the default kernel
     assert kernel(True) == "nullcontext"  # fp32: the default kernel
+
+
+def test_the_legacy_step_turns_off_every_declared_speedup_of_every_registered_encoder_and_restores_them():
+    from encoders import pointcloud
+    from ppsmm.benchmarks.train_step import encoder_speedups, legacy_step
+
+    class Plugin(rgb.RGBEncoder):  # a user encoder with a speed-up of its own, beside the one it inherits
+        fused: bool = True
+        cpu_speedups = (*rgb.RGBEncoder.cpu_speedups, "fused")
+
+    with ENCODERS.temporary("test-fused-rgb", Plugin):
+        flags = encoder_speedups()
+        assert (rgb.RGBEncoder, "contiguous_nchw") in flags and (Plugin, "fused") in flags
+        assert (pointcloud.PointCloudEncoder, "pool_before_last_relu") in flags
+        assert (Plugin, "contiguous_nchw") not in flags  # the flag lives on the class that defines it
+        with legacy_step():
+            assert not any(getattr(owner, attr) for owner, attr in flags)
+            assert not action_expert.CPU_BF16_MATH_ATTENTION and not Plugin.contiguous_nchw
+        assert all(getattr(owner, attr) for owner, attr in flags) and action_expert.CPU_BF16_MATH_ATTENTION

@@ -27,7 +27,7 @@ from ppsmm import flow
 from ppsmm.models import action_expert
 from ppsmm.models.action_expert import ExpertConfig
 from ppsmm.models.flow_policy import FlowPolicy, PolicyConfig
-from ppsmm.registry import TASKS
+from ppsmm.registry import ENCODERS, TASKS
 from ppsmm.specs import ActionSpec, SensorSpec
 
 # The default proxy's shape (token width 128, a 3-layer expert), written out so the benchmark does not depend on
@@ -57,18 +57,32 @@ def fake_bank(policy: FlowPolicy, frames: int, seed: int = 0) -> dict[str, torch
     return {key: enc.fake_input(frames, seed) for key, enc in policy.obs_encoder.encoders.items()}
 
 
+def encoder_speedups() -> list[tuple[type, str]]:
+    """`(class, attribute)` of every CPU speed-up a registered encoder declares (`SensorEncoder.cpu_speedups`), each
+    named on the class that defines it, so a subclass sharing its parent's flag is listed once."""
+    flags = []
+    for name in ENCODERS.names():
+        cls = ENCODERS.get(name)
+        for attr in getattr(cls, "cpu_speedups", ()):
+            owner = next(k for k in cls.__mro__ if attr in vars(k))
+            if (owner, attr) not in flags:
+                flags.append((owner, attr))
+    return flags
+
+
 @contextlib.contextmanager
 def legacy_step() -> Iterator[None]:
-    """The step as it was before the CPU speed-ups: default attention kernel, non-contiguous NCHW views, PointNet's
-    last ReLU per point before the max."""
-    from encoders import pointcloud, rgb
-
-    old = action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW, pointcloud.POOL_BEFORE_LAST_RELU
-    action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW, pointcloud.POOL_BEFORE_LAST_RELU = False, False, False
+    """The step as it was before the CPU speed-ups: the default attention kernel, and every registered encoder's
+    declared speed-ups off (the built-ins: non-contiguous NCHW views, PointNet's last ReLU per point before the max)."""
+    flags = [(action_expert, "CPU_BF16_MATH_ATTENTION"), *encoder_speedups()]
+    old = [getattr(owner, attr) for owner, attr in flags]
+    for owner, attr in flags:
+        setattr(owner, attr, False)
     try:
         yield
     finally:
-        action_expert.CPU_BF16_MATH_ATTENTION, rgb.CONTIGUOUS_NCHW, pointcloud.POOL_BEFORE_LAST_RELU = old
+        for (owner, attr), value in zip(flags, old):
+            setattr(owner, attr, value)
 
 
 def _timed(fn: Callable[[], object]) -> float:

@@ -1,11 +1,11 @@
-"""`ppsmm tasks | encoders | methods`: list what is registered."""
+"""`ppsmm tasks | encoders | methods | suites`: list what is registered."""
 from __future__ import annotations
 
 import argparse
 
-from ppsmm.registry import ENCODERS, METHODS, TASKS
+from ppsmm.registry import ENCODERS, METHODS, SUITES, TASKS
 
-REGISTRIES = {"tasks": TASKS, "encoders": ENCODERS, "methods": METHODS}
+REGISTRIES = {"tasks": TASKS, "encoders": ENCODERS, "methods": METHODS, "suites": SUITES}
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -15,6 +15,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 def describe(kind: str, name: str) -> str:
     """One line per entry: the name and, where the entry offers one, a short description."""
     entry = REGISTRIES[kind].get(name)
+    if isinstance(entry, (tuple, list)):  # a suite: its tasks, in order
+        return f"{name:<18} {len(entry)} tasks: {', '.join(entry)}"
     describe_fn = getattr(entry, "describe", None)
     text = describe_fn() if callable(describe_fn) else (entry.__doc__ or "").strip().splitlines()[:1]
     text = text if isinstance(text, str) else (text[0] if text else "")

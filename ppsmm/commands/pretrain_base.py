@@ -16,6 +16,7 @@ import torch
 from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.policy_io import save_policy
+from ppsmm.registry import SUITES, TASKS
 from ppsmm.base_pretraining import BASE_POLICY, base_config, load_suite, train_base
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
@@ -30,7 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--batch-size", type=int, default=64, help="batch size")
     parser.add_argument("--lr", type=float, default=3e-4, help="peak AdamW learning rate (warm-up, cosine decay)")
     parser.add_argument("--workers", type=int, default=2, help="parallel collection processes")
-    parser.add_argument("--tasks", default=None, help="comma-separated suite tasks (default: all pre-* tasks)")
+    parser.add_argument("--suite", default="pretrain", help="registered suite of tasks to pretrain on")
+    parser.add_argument("--tasks", default=None, help="comma-separated tasks instead of the suite's")
     parser.add_argument("--width", type=int, default=BASE_POLICY.token_dim,
                         help="token and action-expert width (a multiple of the 8 heads)")
     parser.add_argument("--depth", type=int, default=BASE_POLICY.expert.depth, help="action-expert layers")
@@ -63,14 +65,12 @@ def collect_suite(data_dir: Path, names: list[str], episodes: int, workers: int)
 
 
 def run(args: argparse.Namespace) -> int:
-    import tasks
-
     if args.threads < 1:
         raise ValueError(f"--threads: expected at least 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    names = args.tasks.split(",") if args.tasks else list(tasks.PRETRAIN_TASKS)
+    names = args.tasks.split(",") if args.tasks else list(SUITES.get(args.suite))
     for n in names:
-        tasks.TASKS.get(n)
+        TASKS.get(n)
     config = base_config(args.width, args.depth)  # checked before any collection starts
     card = args.out / "model" / "pretrain.json"
     if card.exists() and read_json(card)["steps"] == args.steps and _same_architecture(args.out, config):
