@@ -69,6 +69,14 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
                           "pps-privileged-ref-base@0.4", "pps-privileged@0.4"}
     assert picks["privileged"]["right_share"] == 1.0  # the oracle's first chunk is the expert's own
     assert picks["pps@0"]["picks"] == picks["base"]["picks"]  # gamma 0 is the base
+    split = phone["first_chunk"]["outcomes"]  # each closed-loop episode under where its first chunk headed
+    assert set(split) == set(picks) - {"privileged"}  # the oracle alone has no closed-loop evaluation
+    for row, sides in split.items():
+        assert sum(sum(c.values()) for c in sides.values()) == 2, row
+        assert sum(sides["right"].values()) == round(2 * picks[row]["right_share"]), row
+    assert split["pps@0.4"]["right"].get("success", 0) + split["pps@0.4"]["other"].get("success", 0) == \
+        phone["methods"]["pps"]["successes"]
+    assert "episodes ended, by where the first chunk headed" in report
     assert "## Upper bound and first-chunk picks" in report and "| phone | pps-privileged@0.4 | " in report
     for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone",
                 "budget-outcomes-phone"):

@@ -159,13 +159,48 @@ def summarize(bench) -> dict[str, Any]:
         picks = results.get(f"first-chunk/{task}")
         entry["first_chunk"] = None if picks is None else {
             "candidates": picks["candidates"],
-            "rows": {n: {k: v for k, v in r.items() if k != "per_seed"} for n, r in picks["rows"].items()}}
+            "rows": {n: {k: v for k, v in r.items() if k != "per_seed"} for n, r in picks["rows"].items()},
+            "outcomes": _first_chunk_outcomes(bench, task, picks)}
         entry["rebuilt"] = {k.rsplit("/", 1)[1]: r["replayed"] for k, r in results.items()
                             if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
                            and "stages" in r for m in [k.rsplit("/", 1)[1]]}
         summary["tasks"][task] = entry
     return summary
+
+
+def _evaluation_of(row: str, gamma: float) -> str:
+    """The evaluation label behind a first-chunk row: `pps@<g>` is `pps` at the bench's gamma, `base` at 0 and
+    `pps-g<g>` otherwise; a privileged row at the bench's gamma is its upper-bound evaluation; others are their own."""
+    name, _, at = row.partition("@")
+    if not at:
+        return row
+    g = float(at)
+    if name == "pps":
+        return "pps" if g == gamma else "base" if g == 0 else f"pps-g{g:g}"
+    return name if g == gamma else row
+
+
+def _first_chunk_outcomes(bench, task: str, picks: dict) -> dict[str, dict[str, dict[str, int]]]:
+    """`{row: {"right" | "other": {outcome: episodes}}}`: how each closed-loop episode ended, split by whether the
+    policy's first chunk on that seed headed for the right object, e.g. whether a failure to lift follows a turn
+    away from a wrong first choice or a miss of the right one. Rows without a per-episode evaluation are left out."""
+    right = [picks["candidates"][i] for i in picks["right"]]
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for row, r in picks["rows"].items():
+        path = bench.out / "evals" / task / f"{_evaluation_of(row, bench.cfg.gamma)}.json"
+        if "per_seed" not in r or not path.is_file():
+            continue
+        ended = {e["seed"]: e.get("outcome") or ("success" if e["success"] else "failure")
+                 for e in read_json(path)["per_episode"]}
+        split: dict[str, dict[str, int]] = {"right": {}, "other": {}}
+        for i, pick in enumerate(r["per_seed"]):
+            outcome = ended.get(bench.cfg.seed_start + i)
+            if outcome is not None:
+                side = split["right" if pick == right[i] else "other"]
+                side[outcome] = side.get(outcome, 0) + 1
+        out[row] = split
+    return out
 
 
 def _budget(bench, results: dict, task: str) -> dict[str, dict[str, dict]]:
@@ -250,14 +285,14 @@ def _rebuilt_lines(entry: dict) -> list[str]:
     return lines + [""] if lines else []
 
 
-def _outcome_table(title: str, rows: dict[str, dict[str, int] | None]) -> list[str]:
+def _outcome_table(title: str, rows: dict[str, dict[str, int] | None], head: str = "method") -> list[str]:
     """How episodes ended (the task's own labels), one row per `{label: outcome counts}`, e.g. Phone's silent-phone
     lifts (perception) beside its failed lifts (grasping); rows without recorded outcomes are left out."""
     rows = {m: counts for m, counts in rows.items() if counts}
     if not rows:
         return []
     labels = sorted({label for counts in rows.values() for label in counts}, key=lambda s: (s != "success", s))
-    lines = [title, "", "| method | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    lines = [title, "", f"| {head} | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
     for m, counts in rows.items():
         lines.append(f"| {m} | " + " | ".join(str(counts.get(label, 0)) for label in labels) + " |")
     return lines + [""]
@@ -447,7 +482,14 @@ def _upper_bound_section(bench, summary: dict) -> list[str]:
             loop = _closed_loop_of(entry, row, bench.cfg.gamma)
             lines.append(f"| {task} | {row} | {share} | "
                          + (f"{_pct(loop['success_rate'])} {_ci(loop)}" if loop else "n/a") + " |")
-    return lines + [""]
+    lines.append("")
+    for task, entry in summary["tasks"].items():
+        split = (entry.get("first_chunk") or {}).get("outcomes") or {}
+        rows = {f"{row}, first chunk {'right' if side == 'right' else 'elsewhere'} ({sum(c.values())})": c
+                for row, sides in split.items() for side, c in sides.items() if c}
+        lines += _outcome_table(f"How {task}'s episodes ended, by where the first chunk headed (seeds in brackets):",
+                                rows, head="policy")
+    return lines
 
 
 def _alignment_section(bench, summary: dict) -> list[str]:
