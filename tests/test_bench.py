@@ -113,7 +113,7 @@ def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(
     assert " GFLOP" in report.split("## Cost")[1]
     assert "*final* reference" in report and "| task | method | step 1 | step 2 |" in report
     assert "![phone budget](figures/budget-phone.png)" in report
-    ended = report.split("How phone's budget-axis episodes ended:")[1].split("![phone budget]")[0]
+    ended = report.split("How phone's budget-axis episodes ended:")[1].split("![phone budget outcomes]")[0]
     for label in ("pps @ 1", "pps @ 2", "task-proxy @ 1", "task-proxy @ 2"):
         counts = phone["budget"][label.split(" @ ")[0]][label.split(" @ ")[1]]["outcomes"]
         assert f"| {label} | " in ended and sum(counts.values()) == 2, label

@@ -204,7 +204,8 @@ def _first_chunk_outcomes(bench, task: str, picks: dict) -> dict[str, dict[str, 
 
 
 def _budget(bench, results: dict, task: str) -> dict[str, dict[str, dict]]:
-    """`{label: {step: {success_rate, ci95, episodes}}}` of the budget axis (the last step is the final model)."""
+    """`{label: {step: {success_rate, ci95, episodes, outcomes}}}` of the budget axis (the last step is the final
+    model)."""
     out: dict[str, dict[str, dict]] = {}
     for m in bench.cfg.budget_labels():
         for step in bench.cfg.budget_points():
@@ -433,10 +434,11 @@ def _budget_section(bench, summary: dict, figs: list[str]) -> list[str]:
             cells = [f"{_pct(got[str(s)]['success_rate'])} {_ci(got[str(s)])}" if str(s) in got else "pending"
                      for s in points]
             lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
-    lines += ["", *_budget_outcome_tables(summary, points, figs)]
+    lines.append("")
     for task in summary["tasks"]:
         if f"budget-{task}" in figs:
             lines += [f"![{task} budget](figures/budget-{task}.png)", ""]
+    lines += _budget_outcome_tables(summary, points, figs)
     return lines
 
 
