@@ -30,9 +30,9 @@ BUDGET_STEPS = (1000, 5000, 20000)
 HELD_OUT_SEED = 200_000
 # Methods whose training step the cost study counts in FLOPs (the paper compares PPS's training cost with LoRA-MM's).
 FLOP_METHODS = ("pps", "lora-mm")
-# Episodes a rebuilt run replays of its recorded evaluation: 10 identical step counts stand in for a fingerprint of
-# the weights in records that predate the weights' own (`Bench._replay`).
-REPLAY_EPISODES = 10
+# A rebuilt run whose weights cannot be shown to be the recorded ones is evaluated again under this suffix on the
+# recorded evaluation's seeds (`Bench._replay`): the spread of one retraining under the same key.
+REBUILT_SUFFIX = "-rebuilt"
 # Closed-loop rows of the steering upper bound (`Bench.upper_bound`): the privileged task proxy with PPS's trained
 # reference, and with the base as a perfect reference.
 UPPER_BOUND_ROWS = ("pps-privileged", "pps-privileged-ref-base")

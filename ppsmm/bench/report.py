@@ -275,14 +275,22 @@ def _main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
 
 def _rebuilt_lines(entry: dict) -> list[str]:
     """One line per run trained again under its recorded key (its weights were not kept): how many of its recorded
-    evaluation's first episodes the rebuilt weights replay exactly, i.e. whether the recorded rows are theirs."""
+    evaluation's episodes the rebuilt weights replay exactly, i.e. whether the recorded rows are theirs, and, where
+    they are not, the rebuilt run's own result on the same seeds, paired with the recorded one."""
     lines = []
     for m, r in entry.get("rebuilt", {}).items():
         same = r["identical"] == r["episodes"]
-        lines.append(f"- Rebuilt run `{m}` (trained again under its recorded key): it replays {r['identical']} of "
-                     f"{r['episodes']} recorded episodes of `{r['evaluation']}` exactly (success, steps, outcome)"
-                     + ("; the recorded evaluations came from the same weights." if same else
-                        "; the recorded evaluations came from other weights."))
+        line = (f"- Rebuilt run `{m}` (trained again under its recorded key): it replays {r['identical']} of "
+                f"{r['episodes']} recorded episodes of `{r['evaluation']}` exactly (success, steps, outcome)"
+                + ("; the recorded evaluations came from the same weights." if same else
+                   "; the recorded evaluations came from other weights."))
+        again, paired = r.get("rebuilt"), r.get("paired")
+        if again and paired and not same:
+            line += (f" Evaluated on the same seeds the rebuilt weights succeed in {_pct(again['success_rate'])} "
+                     f"{_ci(again)} against the recorded {_pct((paired['both'] + paired['only_a']) / r['episodes'])}"
+                     f" (recorded alone {paired['only_a']}, rebuilt alone {paired['only_b']}, exact McNemar p = "
+                     f"{paired['p_value']:.3g}): the spread of one retraining under the same configuration.")
+        lines.append(line)
     return lines + [""] if lines else []
 
 

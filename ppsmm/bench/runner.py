@@ -19,7 +19,7 @@ from filelock import FileLock
 from ppsmm.methods import run_record
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
-from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, REPLAY_EPISODES, UPPER_BOUND_ROWS, BenchConfig,
+from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, REBUILT_SUFFIX, UPPER_BOUND_ROWS, BenchConfig,
                                 budget_label, diagnostic_owner, needs_training, run_owner, stage_key,
                                 velocity_field_owner)
 from ppsmm.bench.ledger import Ledger
@@ -129,14 +129,15 @@ class Bench:
             info = read_json(run_dir / "run.json")
             parameters = METHODS.get(method)().trainable_parameters(run_dir)
             weights = weights_fingerprint(run_dir)
-            if (recorded or {}).get("weights") not in (None, weights):
+            differ = (recorded or {}).get("weights") not in (None, weights)
+            if differ:
                 print(f"[bench] train/{task}/{method}: the rebuilt weights differ from the recorded run's "
                       f"({weights[:12]} vs {recorded['weights'][:12]}): the stages recorded before ran the earlier "
                       "weights")
             result = {"train_seconds": info["train_seconds"], "parameters": parameters,
                       "commit": info.get("commit"), "stages": stage_budgets(run_dir), "weights": weights,
                       "adopted_stages": {s: Path(d).name for s, d in info.get("adopted_stages", {}).items()}}
-            if recorded is not None and "weights" not in recorded:  # a rebuild with nothing to compare it to
+            if recorded is not None and (differ or "weights" not in recorded):  # not shown to be the same weights
                 result["replayed"] = self._replay(task, method)
             return result
 
@@ -147,29 +148,32 @@ class Bench:
                                    outputs_present=lambda: run_record.is_done(run_dir))
 
     def _replay(self, task: str, method: str) -> dict | None:
-        """The first `REPLAY_EPISODES` episodes of `method`'s recorded main evaluation run again with its rebuilt
-        run: identical success, step count and outcome on every one says the recorded evaluations came from the
-        same weights (a different network rarely ends every episode on the same step). None if none is recorded."""
-        import tempfile
-
-        from ppsmm.evaluation import evaluate
+        """`method`'s recorded main evaluation run again, on its seeds, with the rebuilt run (kept in
+        `evals/<task>/<method>-rebuilt.json`): identical success, step count and outcome on every episode says the
+        recorded evaluations came from the same weights (a different network rarely ends every episode on the same
+        step); otherwise the two results, paired seed by seed, are the spread of one retraining under the same key.
+        None if no evaluation is recorded."""
+        from ppsmm.evaluation import evaluate, paired_comparison
 
         evaluation = self.out / "evals" / task / f"{method}.json"
         if method not in self.cfg.methods or not evaluation.is_file():
             return None
-        recorded = {r["seed"]: r for r in read_json(evaluation)["per_episode"]}
-        episodes = min(REPLAY_EPISODES, self.cfg.episodes)
+        rows = read_json(evaluation)["per_episode"]
+        recorded, episodes = {r["seed"]: r for r in rows}, len(rows)
         policy = load_method_policy(METHODS.get(method)(), self.run_dir(task, method), self.base,
                                     self.dataset(task).instruction, self.cfg.gamma)
-        with tempfile.TemporaryDirectory() as tmp:
-            replay = evaluate(task, policy, method, episodes, self.cfg.seed_start, Path(tmp) / "replay.json",
-                              self.cfg.gamma, self.cfg.num_envs, dict(self.cfg.task_overrides))
+        replay = evaluate(task, policy, method, episodes, min(recorded),
+                          self.out / "evals" / task / f"{method}{REBUILT_SUFFIX}.json", self.cfg.gamma,
+                          self.cfg.num_envs, dict(self.cfg.task_overrides), restart=True)
         fields = ("success", "steps", "outcome")
         same = [r["seed"] for r in replay["per_episode"]
                 if all(recorded.get(r["seed"], {}).get(f) == r.get(f) for f in fields)]
         print(f"[bench] train/{task}/{method}: the rebuilt run replays {len(same)} of {episodes} recorded episodes "
-              f"of eval/{task}/{method} exactly (success, steps, outcome)")
-        return {"evaluation": f"eval/{task}/{method}", "episodes": episodes, "identical": len(same)}
+              f"of eval/{task}/{method} exactly (success, steps, outcome); {replay['successes']} successes against "
+              f"the recorded {sum(bool(r['success']) for r in rows)}")
+        return {"evaluation": f"eval/{task}/{method}", "episodes": episodes, "identical": len(same),
+                "rebuilt": {k: replay[k] for k in ("success_rate", "ci95", "successes", "outcomes")},
+                "paired": paired_comparison(rows, replay["per_episode"])}
 
     @staticmethod
     def _set_aside(run_dir: Path) -> None:
