@@ -270,13 +270,14 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     assert rebuilt["weights"] == recorded["result"]["weights"]  # tensor for tensor
     # The old record has no fingerprint: the rebuilt run replays the recorded evaluation's episodes instead.
     replayed = rebuilt["replayed"]
-    assert {k: replayed[k] for k in ("evaluation", "episodes", "identical")} == {
-        "evaluation": "eval/phone/pps", "episodes": 2, "identical": 2}
     recorded_eval = json.loads((tmp_path / "evals/phone/pps.json").read_text())
+    n = recorded_eval["episodes"]  # every recorded episode (an earlier test may have added one)
+    assert {k: replayed[k] for k in ("evaluation", "episodes", "identical")} == {
+        "evaluation": "eval/phone/pps", "episodes": n, "identical": n}
     assert replayed["rebuilt"]["successes"] == recorded_eval["successes"]  # the same weights: the same result
     assert replayed["paired"]["only_a"] == replayed["paired"]["only_b"] == 0
-    assert json.loads((tmp_path / "evals/phone/pps-rebuilt.json").read_text())["episodes"] == 2  # kept beside it
-    assert "replays 2 of 2 recorded episodes of eval/phone/pps exactly" in printed
+    assert json.loads((tmp_path / "evals/phone/pps-rebuilt.json").read_text())["episodes"] == n  # kept beside it
+    assert f"replays {n} of {n} recorded episodes of eval/phone/pps exactly" in printed
     evaluation = tmp_path / "evals/phone/pps.json"
     result = json.loads(evaluation.read_text())
     first = next(r for r in result["per_episode"] if r["seed"] == 1000)
@@ -284,7 +285,7 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     first["success"] = not first["success"]  # ... and the other way
     evaluation.write_text(json.dumps(result))
     again = bench._replay("phone", "pps")
-    assert again["identical"] == 1 and again["paired"]["only_a"] + again["paired"]["only_b"] == 1
+    assert again["identical"] == n - 1 and again["paired"]["only_a"] + again["paired"]["only_b"] == 1
     record = json.loads((tmp_path / "stages/train__phone__pps.json").read_text())
     assert record["rebuilt_from"] == old and record["key"] == recorded["key"]  # the earlier record, time and all
     assert bench.train("phone", "pps") == rebuilt  # present now: not rebuilt again
@@ -292,7 +293,7 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
 
     (tmp_path / "bench.json").write_text((out / "bench.json").read_text())
     assert write_report(bench)["tasks"]["phone"]["rebuilt"] == {"pps": rebuilt["replayed"]}
-    assert ("Rebuilt run `pps` (trained again under its recorded key): it replays 2 of 2 recorded episodes of "
+    assert (f"Rebuilt run `pps` (trained again under its recorded key): it replays {n} of {n} recorded episodes of "
             "`eval/phone/pps` exactly" in (tmp_path / "REPORT.md").read_text())
     from ppsmm.bench.report import _rebuilt_lines
 
