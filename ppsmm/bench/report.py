@@ -160,7 +160,7 @@ def summarize(bench) -> dict[str, Any]:
         entry["first_chunk"] = None if picks is None else {
             "candidates": picks["candidates"],
             "rows": {n: {k: v for k, v in r.items() if k != "per_seed"} for n, r in picks["rows"].items()},
-            "outcomes": _first_chunk_outcomes(bench, task, picks)}
+            "outcomes": _first_chunk_outcomes(bench, task, picks, rows)}
         entry["rebuilt"] = {k.rsplit("/", 1)[1]: r["replayed"] for k, r in results.items()
                             if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
@@ -181,18 +181,21 @@ def _evaluation_of(row: str, gamma: float) -> str:
     return name if g == gamma else row
 
 
-def _first_chunk_outcomes(bench, task: str, picks: dict) -> dict[str, dict[str, dict[str, int]]]:
+def _first_chunk_outcomes(bench, task: str, picks: dict,
+                          episodes: dict[str, list[dict]]) -> dict[str, dict[str, dict[str, int]]]:
     """`{row: {"right" | "other": {outcome: episodes}}}`: how each closed-loop episode ended, split by whether the
     policy's first chunk on that seed headed for the right object, e.g. whether a failure to lift follows a turn
-    away from a wrong first choice or a miss of the right one. Rows without a per-episode evaluation are left out."""
+    away from a wrong first choice or a miss of the right one. `episodes`: the per-episode rows already read
+    (`_episode_rows`); the other evaluations are read here. Rows without a per-episode evaluation are left out."""
     right = [picks["candidates"][i] for i in picks["right"]]
+    wanted = {row: _evaluation_of(row, bench.cfg.gamma) for row, r in picks["rows"].items() if "per_seed" in r}
+    episodes = {**_episode_rows(bench, task, [e for e in set(wanted.values()) if e not in episodes]), **episodes}
     out: dict[str, dict[str, dict[str, int]]] = {}
     for row, r in picks["rows"].items():
-        path = bench.out / "evals" / task / f"{_evaluation_of(row, bench.cfg.gamma)}.json"
-        if "per_seed" not in r or not path.is_file():
+        if row not in wanted or wanted[row] not in episodes:
             continue
         ended = {e["seed"]: e.get("outcome") or ("success" if e["success"] else "failure")
-                 for e in read_json(path)["per_episode"]}
+                 for e in episodes[wanted[row]]}
         split: dict[str, dict[str, int]] = {"right": {}, "other": {}}
         for i, pick in enumerate(r["per_seed"]):
             outcome = ended.get(bench.cfg.seed_start + i)
@@ -236,8 +239,7 @@ def _figures(bench, summary: dict) -> list[str]:
             budget_curves(series, f"{task}: success over training steps, {bench.cfg.episodes} episodes, "
                           f"seeds {bench.cfg.seed_start}+", out / f"budget-{task}.png")
             figs.append(f"budget-{task}")
-        ended = {f"{m} @ {int(s):,}": r["outcomes"] for m, points in entry["budget"].items()
-                 for s, r in points.items() if r.get("outcomes")}
+        ended = _budget_outcomes(entry)
         if len({label.split(" @ ")[1] for label in ended}) >= 2:
             outcome_bars(ended, f"{task}: how the budget axis's episodes ended", out / f"budget-outcomes-{task}.png")
             figs.append(f"budget-outcomes-{task}")
@@ -307,14 +309,18 @@ def _outcome_table(title: str, rows: dict[str, dict[str, int] | None], head: str
     return lines + [""]
 
 
-def _budget_outcome_tables(summary: dict, points: tuple[int, ...], figs: list[str]) -> list[str]:
+def _budget_outcomes(entry: dict) -> dict[str, dict[str, int]]:
+    """`{"<method> @ <step>": outcome counts}` of a task's budget axis, method by method, steps in order."""
+    return {f"{m} @ {int(s):,}": r["outcomes"] for m, points in entry["budget"].items()
+            for s, r in points.items() if r.get("outcomes")}
+
+
+def _budget_outcome_tables(summary: dict, figs: list[str]) -> list[str]:
     """The budget axis's episodes by how they ended: whether more steps change what a method gets wrong (e.g. the
     right object chosen but grasped less often), which its success column alone does not tell."""
     lines = []
     for task, entry in summary["tasks"].items():
-        rows = {f"{m} @ {s:,}": entry["budget"][m][str(s)].get("outcomes") for m in entry["budget"]
-                for s in points if str(s) in entry["budget"][m]}
-        lines += _outcome_table(f"How {task}'s budget-axis episodes ended:", rows)
+        lines += _outcome_table(f"How {task}'s budget-axis episodes ended:", _budget_outcomes(entry))
         if f"budget-outcomes-{task}" in figs:
             lines += [f"![{task} budget outcomes](figures/budget-outcomes-{task}.png)", ""]
     return lines
@@ -446,7 +452,7 @@ def _budget_section(bench, summary: dict, figs: list[str]) -> list[str]:
     for task in summary["tasks"]:
         if f"budget-{task}" in figs:
             lines += [f"![{task} budget](figures/budget-{task}.png)", ""]
-    lines += _budget_outcome_tables(summary, points, figs)
+    lines += _budget_outcome_tables(summary, figs)
     return lines
 
 
