@@ -15,13 +15,24 @@ from ppsmm.checkpoint import atomic_write_bytes
 from ppsmm.provenance import KeyMismatch, canonical, key_id, require_same_key
 
 ROW_FIELDS = ("seed", "success", "steps", "outcome")
+DETAIL = "detail"
+"""optional row field: the task's JSON facts about the episode (`TableTopTask.episode_detail`); checked when
+present, so rows written before it existed keep their checksums."""
 HOW = "use a new --out, or --restart to discard the old episodes"
 
 
 def row_check(tag: str, row: Mapping[str, Any]) -> str:
     """Checksum of a row's fields under key id `tag`: an edited field no longer matches."""
-    core = {k: row.get(k) for k in ROW_FIELDS}
+    core = _core(row)
     return hashlib.sha256((tag + canonical(core)).encode()).hexdigest()[:16]
+
+
+def _core(row: Mapping[str, Any]) -> dict[str, Any]:
+    """The fields a row stands for: ROW_FIELDS, plus `detail` when the task gave one."""
+    core = {k: row.get(k) for k in ROW_FIELDS}
+    if row.get(DETAIL) is not None:
+        core[DETAIL] = row[DETAIL]
+    return core
 
 
 def _valid(row: Mapping[str, Any], tag: str) -> bool:
@@ -59,7 +70,7 @@ class EpisodeLog:
                 raise KeyMismatch(f"{self.path} line {number} was written by another evaluation (key "
                                   f"{entry['key_id']}, this one {self.id}); {HOW}")
             elif _valid(entry, self.id):
-                rows.setdefault(entry["seed"], {k: entry[k] for k in ROW_FIELDS})
+                rows.setdefault(entry["seed"], _core(entry))
             else:
                 self.ignored += 1
         return rows
@@ -68,7 +79,7 @@ class EpisodeLog:
         """Write one finished episode (opening the log, with its header, on the first row)."""
         if self._sink is None:
             self._open()
-        core = {k: row[k] for k in ROW_FIELDS}
+        core = _core(row)
         self._sink.write(json.dumps({**core, "key_id": self.id, "check": row_check(self.id, core)}) + "\n")
         self._sink.flush()
 

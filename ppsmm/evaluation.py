@@ -77,7 +77,8 @@ def chunk_noise(seed: int, chunk: int, horizon: int, dim: int) -> torch.Tensor:
 
 @dataclass
 class EpisodeHooks:
-    """Optional per-step hooks: `perturb_at` step index (robustness runs), `on_frame(env_index, obs)` (videos)."""
+    """Optional per-step hooks: `perturb_at` step index (robustness runs), `on_frame(env_index, seed, obs)`
+    (videos)."""
 
     perturb_at: int | None = None
     on_frame: Callable[[int, int, dict], None] | None = None
@@ -118,9 +119,10 @@ def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequ
     running episodes, then every environment steps its chunk (subprocess environments step in parallel).
 
     `envs` is an env factory (environments built here, in this process) or a pool with `submit/result/close` and
-    `num_envs` (`ppsmm.vector_env.VectorTask`). Returns rows `{seed, success, steps, outcome}` in seed order
-    (outcome: the task's label of how the episode ended); rows already in `log` (validated against its key) are not
-    rerun. Each episode depends only on its seed and the policy, not on the pool or its width.
+    `num_envs` (`ppsmm.vector_env.VectorTask`). Returns rows `{seed, success, steps, outcome[, detail]}` in seed
+    order (outcome: the task's label of how the episode ended; detail: its JSON facts, when it gives any); rows
+    already in `log` (validated against its key) are not rerun. Each episode depends only on its seed and the
+    policy, not on the pool or its width.
     """
     done = log.read() if log is not None else {}
     todo = [s for s in seeds if s not in done]
@@ -140,6 +142,8 @@ def run_episodes(envs: Callable[[], Any] | Any, policy: ChunkPolicy, seeds: Sequ
             finished = _execute(pool, slots, dict(zip(active, chunks)), policy.action_spec.execute_steps, hooks)
             for i in finished:
                 result = {k: slots[i][k] for k in ("seed", "success", "steps", "outcome")}
+                if slots[i].get("detail") is not None:
+                    result["detail"] = slots[i]["detail"]
                 done[result["seed"]] = result
                 if log is not None:
                     log.append(result)
@@ -208,6 +212,7 @@ def _execute(pool, slots: list[dict | None], chunks: dict[int, np.ndarray], exec
                 slot["success"] = True
             if terminated or truncated:
                 slot["outcome"] = info.get("outcome", "success" if slot["success"] else "failure")
+                slot["detail"] = info.get("detail") or None
                 live.remove(i)
                 ended.append(i)
         if not live:
@@ -284,7 +289,7 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     _check_result_file(out, key)
     log.forget(rerun_seeds)
     seeds = list(range(seed_start, seed_start + episodes))
-    rows = _run(task, policy, seeds, num_envs, log, EpisodeHooks(perturb_at, on_frame), task_overrides or {})
+    rows = episodes_of(task, policy, seeds, num_envs, task_overrides or {}, log, EpisodeHooks(perturb_at, on_frame))
     result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
                        task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=commit_at_start(), key=key,
                        key_id=log.id, rows_ignored=log.ignored,
@@ -293,10 +298,12 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     return result
 
 
-def _run(task: str, policy: ChunkPolicy, seeds: list[int], num_envs: int, log: EpisodeLog, hooks: EpisodeHooks,
-         task_overrides: dict) -> list[dict]:
-    desc = f"{task}/{log.key['method']}"
-    if num_envs > 1:  # subprocess environments: physics and rendering of E envs run in parallel
+def episodes_of(task: str, policy: ChunkPolicy, seeds: Sequence[int], num_envs: int, task_overrides: dict,
+                log: EpisodeLog | None = None, hooks: EpisodeHooks = EpisodeHooks()) -> list[dict]:
+    """`run_episodes` of registered `task` (with `task_overrides`) on `num_envs` environments: subprocess
+    environments when there are several (physics and rendering of E envs run in parallel), else one in-process."""
+    desc = f"{task}/{log.key['method']}" if log is not None else task
+    if num_envs > 1:
         with VectorTask(task, task_overrides, min(num_envs, len(seeds))) as pool:
             return run_episodes(pool, policy, seeds, pool.num_envs, log, hooks, desc=desc)
     make_env = functools.partial(make_task, task, **task_overrides)

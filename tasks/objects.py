@@ -13,6 +13,7 @@ import numpy as np
 from tasks import scene
 from tasks.tabletop import ObjectHandle, TableTopTask
 from tasks.expert import PickSkill, ScriptedExpert
+from tasks.grasps import GraspTracker
 from tasks.layout import random_quat, sample_xy, yaw_quat
 
 MARBLE_RADIUS = 0.015
@@ -66,6 +67,21 @@ class ObjectTask(TableTopTask):
         if self.has_cup:
             bodies += scene.cup_body()
         return bodies, self.material_list()
+
+    # ---- how the episode goes (tasks.grasps) ----------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self.grasps = GraspTracker()
+        return super().reset(seed=seed, options=options)
+
+    def track(self) -> None:
+        self.grasps.update(self, float(self.last_action[3]))
+
+    def episode_detail(self) -> dict:
+        return self.grasps.detail(self)
+
+    def role(self, obj: ObjectHandle) -> str:
+        """How failure analysis names `obj` (e.g. "a marble"); tasks whose objects differ in role refine it."""
+        return f"a {self.kinds[obj.name]}"
 
     # ---- layout ---------------------------------------------------------------------------------------------
     def place(self, rng: np.random.Generator, names: list[str], max_yaw: float = 0.2) -> None:

@@ -75,6 +75,7 @@ class PhoneTask(ObjectTask):
         return self.lifted(self.ringing_phone())
 
     def track(self) -> None:
+        super().track()
         ringing = self.ringing_phone()
         if any(self.lifted(p) for p in self.objects.values() if p is not ringing):
             self.silent_lifted = True
@@ -85,6 +86,9 @@ class PhoneTask(ObjectTask):
         if self.is_success():
             return "success after lifting a silent phone" if self.silent_lifted else "success"
         return "lifted a silent phone" if self.silent_lifted else "no phone lifted"
+
+    def role(self, obj: ObjectHandle) -> str:
+        return "the ringing phone" if obj is self.ringing_phone() else "a silent phone"
 
     def perturb_target(self) -> ObjectHandle:
         return self.ringing_phone()

@@ -61,6 +61,7 @@ class ColoredObjectTask(ObjectTask):
         self.target_lifted = self.wrong_lifted = self.target_held = self.wrong_held = False
 
     def track(self) -> None:
+        super().track()
         target = self.objects["target"]
         self.target_held |= self.is_held(target)
         self.target_lifted |= self.lifted(target)
@@ -158,6 +159,7 @@ class PuckPushTask(ColoredObjectTask):
         return bool(np.linalg.norm(self.objects[name].pos(self.data)[:2] - self.start_xy[name]) > self.moved_radius)
 
     def track(self) -> None:
+        super().track()
         if self._moved("target"):
             self.target_moved = True
         if any(self._moved(n) for n in self.objects if n != "target"):

@@ -121,7 +121,12 @@ class TableTopTask(gym.Env):
         return "success" if self.is_success() else "failure"
 
     def track(self) -> None:
-        """Called after every step, before success is checked: tasks record what their `outcome` needs."""
+        """Called after every step, before success is checked: tasks record what their `outcome` needs (the
+        step's action, after any perturbation override, is `self.last_action`)."""
+
+    def episode_detail(self) -> dict[str, Any]:
+        """JSON-ready facts about how the episode went, beyond `outcome` (`info["detail"]` at its end)."""
+        return {}
 
     def perturb_target(self) -> ObjectHandle:
         """The object a perturbation displaces or knocks out of the gripper."""
@@ -172,12 +177,14 @@ class TableTopTask(gym.Env):
             self._privileged_expert.plan(self)
         self.gripper.step(self.model, self.data, action)
         self.steps += 1
+        self.last_action = action
         self.track()
         success = self.is_success()
         truncated = not success and self.steps >= self.max_steps
         info = {"success": success}
         if success or truncated:  # the episode ends: say how (evaluation tallies these)
             info["outcome"] = self.outcome()
+            info["detail"] = self.episode_detail()
         return self.observe(), float(success), success, truncated, info
 
     def observe(self) -> dict[str, np.ndarray]:

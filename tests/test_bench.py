@@ -7,7 +7,8 @@ import pytest
 from ppsmm.cli import main
 
 SECTIONS = ("## Main comparison", "## Steering strength", "## Ablations", "## Training budget", "## Robustness",
-            "## Upper bound and first-chunk picks", "## Velocity alignment", "## Cost", "## Reproduce")
+            "## How the grasps went", "## Upper bound and first-chunk picks", "## Velocity alignment", "## Cost",
+            "## Reproduce")
 
 
 def bench_args(out, base, episodes="2"):
@@ -81,6 +82,23 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone",
                 "budget-outcomes-phone"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
+
+
+def test_bench_counts_failures_by_grasp_stage_on_the_evaluations_own_episodes(tiny_bench):
+    from ppsmm.diagnostics.grasps import NO_DETAIL
+
+    out, _ = tiny_bench
+    summary = json.loads((out / "summary.json").read_text())
+    grasps = summary["tasks"]["phone"]["grasps"]
+    assert set(grasps) == {"base", "pps@1", "pps", "task-proxy@1", "task-proxy"}  # the base and the budget axis
+    for row, g in grasps.items():
+        evaluation = json.loads((out / "evals" / "phone" / f"{row}.json").read_text())
+        assert g["evaluation"] == f"eval/phone/{row}" and g["successes"] == evaluation["successes"], row
+        assert g["identical"] == g["episodes"] == 2, row  # the replay is the evaluation, episode for episode
+        assert g["successes"] + sum(g["failures"].values()) == 2 and NO_DETAIL not in g["failures"], row
+    report = (out / "REPORT.md").read_text().split("## How the grasps went")[1].split("## Robustness")[0]
+    assert "Replayed identically (phone): base 2/2" in report and "| task-proxy@1 | " in report
+    assert (out / "figures" / "grasps-phone.png").stat().st_size > 1000
 
 
 def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(tiny_bench):

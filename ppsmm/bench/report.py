@@ -161,6 +161,9 @@ def summarize(bench) -> dict[str, Any]:
             "candidates": picks["candidates"],
             "rows": {n: {k: v for k, v in r.items() if k != "per_seed"} for n, r in picks["rows"].items()},
             "outcomes": _first_chunk_outcomes(bench, task, picks, rows)}
+        entry["grasps"] = {k.split("/", 2)[2]: {f: r.get(f) for f in ("episodes", "successes", "failures",
+                                                                      "identical", "evaluation")}
+                           for k, r in results.items() if k.startswith(f"grasps/{task}/")}
         entry["rebuilt"] = {k.rsplit("/", 1)[1]: r["replayed"] for k, r in results.items()
                             if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
@@ -243,6 +246,9 @@ def _figures(bench, summary: dict) -> list[str]:
         if len({label.split(" @ ")[1] for label in ended}) >= 2:
             outcome_bars(ended, f"{task}: how the budget axis's episodes ended", out / f"budget-outcomes-{task}.png")
             figs.append(f"budget-outcomes-{task}")
+        if entry["grasps"]:
+            outcome_bars(_grasp_rows(entry), f"{task}: episodes by how far their grasps got", out / f"grasps-{task}.png")
+            figs.append(f"grasps-{task}")
         if entry["robustness"]:
             rows = [{"method": f"{m} (perturbed)", "success_rate": r["perturbed"], "ci95": r["perturbed_ci95"],
                      "episodes": bench.cfg.episodes} for m, r in entry["robustness"].items()]
@@ -326,6 +332,38 @@ def _budget_outcome_tables(summary: dict, figs: list[str]) -> list[str]:
     return lines
 
 
+def _grasp_rows(entry: dict) -> dict[str, dict[str, int]]:
+    """`{row: {"success": n, <grasp stage of a failure>: n, ...}}` of a task's grasp study, in plan order."""
+    return {row: {"success": g["successes"], **g["failures"]} for row, g in entry["grasps"].items()}
+
+
+def _grasp_section(summary: dict, figs: list[str]) -> list[str]:
+    """Failed episodes by the furthest stage their grasps reached (`ppsmm.diagnostics.grasps`): a right choice not
+    completed (closed at the target, missed it) reads apart from a wrong one (held a decoy) and from a policy that
+    never commits (never closed), which the task's outcome lumps together as "no phone lifted"."""
+    if not any(entry.get("grasps") for entry in summary["tasks"].values()):
+        return []
+    lines = ["## How the grasps went", "", "Each row's evaluation run again with the task's per-episode grasp "
+             "record: a failed episode is counted under the furthest stage any of its grasps reached (closed at an "
+             "object: the grasp point within its footprint + 1 cm and 3 cm of its centre height; held: both fingers "
+             "on it; lifted: raised 8 cm) and the object that reached it. `identical`: episodes of the recorded "
+             "evaluation replayed exactly (success, steps, outcome): all of them, and the counts describe that "
+             "evaluation's episodes; fewer, and the run was trained again since it was evaluated (*Rebuilt run* "
+             "above), so the counts describe the retrained run's episodes (its success column is the first one).",
+             ""]
+    for task, entry in summary["tasks"].items():
+        if not entry.get("grasps"):
+            continue
+        lines += _outcome_table(f"How {task}'s episodes went, grasp by grasp:", _grasp_rows(entry), head="row")
+        replayed = [f"{row} {g['identical']}/{g['episodes']}" for row, g in entry["grasps"].items()
+                    if g.get("identical") is not None]
+        if replayed:
+            lines += [f"Replayed identically ({task}): " + ", ".join(replayed) + ".", ""]
+        if f"grasps-{task}" in figs:
+            lines += [f"![{task} grasps](figures/grasps-{task}.png)", ""]
+    return lines
+
+
 def _against_base_table(task: str, entry: dict) -> list[str]:
     """Seed by seed against the blind base: which of its successes a method keeps and which of its failures it
     turns. Steering adds to the base's field, so it tends to keep; a method that replaces the base tends to turn."""
@@ -381,7 +419,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
                   + _against_base_table(task, entry))
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
     lines += _gamma_section(summary, figs) + _ablation_section(summary) + _budget_section(bench, summary, figs)
-    lines += _robustness_section(summary, figs)
+    lines += _grasp_section(summary, figs) + _robustness_section(summary, figs)
     lines += _upper_bound_section(bench, summary)
     lines += _alignment_section(bench, summary) + _cost_section(summary, cfg.latency_batches)
     lines += ["## Reproduce", "", "```", info.get("command", "ppsmm bench"), "```",

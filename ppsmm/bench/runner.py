@@ -308,6 +308,28 @@ class Bench:
             return self.evaluate(task, label)
         return self.evaluate(task, label, label=budget_label(label, step), checkpoint=step)
 
+    def grasps(self, task: str, label: str, step: int | None = None) -> dict:
+        """How `label`'s failed episodes went, grasp by grasp (`ppsmm.diagnostics.grasps`): its evaluation's
+        episodes run again with the task's per-episode detail (at training step `step` for a budget point, whose
+        row is `label@step`); `identical` counts the recorded evaluation's episodes the replay matched."""
+        from ppsmm.diagnostics.grasps import grasp_study
+
+        final = step is None or step >= self.cfg.train.steps
+        row, checkpoint = (label, None) if final else (budget_label(label, step), step)
+        key = stage_key(train=self.train_key(task, label), checkpoint=checkpoint, gamma=self.cfg.gamma,
+                        episodes=self.cfg.episodes, seed_start=self.cfg.seed_start,
+                        overrides=dict(self.cfg.task_overrides), precision=self.precision, version=1)
+
+        def work() -> dict:
+            evaluation = self.out / "evals" / task / f"{row}.json"
+            recorded = read_json(evaluation)["per_episode"] if evaluation.is_file() else None
+            seeds = range(self.cfg.seed_start, self.cfg.seed_start + self.cfg.episodes)
+            policy = self.policy(task, label, self.cfg.gamma, checkpoint)
+            return {"evaluation": f"eval/{task}/{row}" if recorded is not None else None,
+                    **grasp_study(task, policy, seeds, self.cfg.num_envs, self.cfg.task_overrides, recorded)}
+
+        return self.ledger.run(f"grasps/{task}/{row}", key, work)
+
     def latency(self, task: str, method: str) -> dict:
         key = stage_key(train=self.train_key(task, method), batches=self.cfg.latency_batches,
                         chunks=self.cfg.latency_chunks, precision=self.precision)
@@ -443,7 +465,18 @@ class Bench:
             for t in tasks:
                 add(f"cost/{t}", lambda t=t: self.cost(t))
         self._budget_stages(stages)
+        self._grasp_stages(stages)
         return stages
+
+    def _grasp_stages(self, stages: list[tuple[str, Callable[[], Any]]]) -> None:
+        """After everything else: the grasp study of the base and of every budget-axis row (the same episodes as
+        their evaluations), so how failures change with training steps is told apart by grasp stage."""
+        for t in self.cfg.tasks:
+            stages.append((f"grasps/{t}/base", lambda t=t: self.grasps(t, "base")))
+            for m in self.cfg.budget_labels():
+                for s in self.cfg.budget_points():
+                    row = m if s >= self.cfg.train.steps else budget_label(m, s)
+                    stages.append((f"grasps/{t}/{row}", lambda t=t, m=m, s=s: self.grasps(t, m, s)))
 
     def _budget_stages(self, stages: list[tuple[str, Callable[[], Any]]]) -> None:
         """The budget axis last: each label at each budget step (the final step's stage is the main evaluation,

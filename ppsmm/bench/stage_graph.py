@@ -59,11 +59,12 @@ def _needs(name: str) -> list[str] | None:
     if kind == "alignment":
         owners = ["pps"] + ([velocity_field_owner("tuned")] if label == "tuned" else [])
         return data + [f"train/{task}/{run_owner(o)}" for o in owners]
-    if kind in ("eval", "latency"):
+    if kind in ("eval", "latency", "grasps"):  # a grasp study compares with its row's evaluation
         owner = label_owner(label)
         if owner is None:
             return None
-        return data + ([f"train/{task}/{owner}"] if needs_training(owner) else [])
+        return (data + ([f"train/{task}/{owner}"] if needs_training(owner) else [])
+                + ([f"eval/{task}/{label}"] if kind == "grasps" else []))
     return None
 
 
