@@ -111,3 +111,20 @@ def test_failures_are_counted_by_grasp_stage_and_replays_compared():
     recorded = [dict(r) for r in rows]
     recorded[1]["steps"] = 8
     assert identical_to(rows, recorded) == 4 and identical_to(rows, []) == 0
+
+
+def test_the_grasp_study_command_writes_failures_by_stage_matching_the_evaluation(tiny_base, tmp_path):
+    from ppsmm.cli import main as ppsmm_main
+    from ppsmm.diagnostics.grasps import main
+
+    evaluation = tmp_path / "base.json"
+    assert ppsmm_main(["eval", "--task", "phone", "--method", "base", "--base", str(tiny_base), "--episodes", "2",
+                       "--num-envs", "1", "--set", "max_steps=12", "--out", str(evaluation)]) == 0
+    out = tmp_path / "grasps.json"
+    main(["--task", "phone", "--method", "base", "--base", str(tiny_base), "--episodes", "2", "--num-envs", "1",
+          "--set", "max_steps=12", "--against", str(evaluation), "--out", str(out)])
+    result = json.loads(out.read_text())
+    recorded = json.loads(evaluation.read_text())["per_episode"]
+    assert result["identical"] == 2 and result["successes"] + sum(result["failures"].values()) == 2
+    assert [r["detail"] for r in result["per_episode"]] == [r["detail"] for r in recorded]  # eval rows carry it
+    assert all(r["detail"]["grasp"] for r in recorded)

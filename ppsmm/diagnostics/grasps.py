@@ -8,7 +8,7 @@ policy, the episodes are that evaluation's own (each depends only on its seed an
 counts the recorded episodes replayed exactly (success, steps, outcome): the details belong to those episodes.
 
     python -m ppsmm.diagnostics.grasps --task phone --run RUN [--diagnostic task-proxy] [--checkpoint STEP]
-        --episodes 100 --seed-start 1000 --against EVAL.json --out grasps.json
+        --episodes 100 --seed-start 1000 --against EVAL.json --out grasps.json [--set KEY=VALUE]
 """
 from __future__ import annotations
 
@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> None:
     from ppsmm.bases import make_base
     from ppsmm.checkpoint import read_json, write_json
     from ppsmm.methods import load_run
+    from ppsmm.overrides import parse_sets
     from ppsmm.policies import BaseAlone
     from ppsmm.registry import TASKS
 
@@ -78,6 +79,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed-start", type=int, default=1000)
     p.add_argument("--num-envs", type=int, default=4)
     p.add_argument("--against", type=Path, default=None, help="the evaluation JSON of the same policy and seeds")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
+                   help="task option, as for `ppsmm eval` (the evaluation's own, for --against)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -90,8 +93,10 @@ def main(argv: list[str] | None = None) -> None:
         policy = BaseAlone(base, task.instruction)
     recorded = read_json(args.against)["per_episode"] if args.against is not None else None
     seeds = range(args.seed_start, args.seed_start + args.episodes)
-    result = grasp_study(args.task, policy, seeds, args.num_envs, recorded=recorded)
+    overrides = parse_sets(args.sets)
+    result = grasp_study(args.task, policy, seeds, args.num_envs, overrides, recorded)
     write_json(args.out, {"task": args.task, "run": None if args.run is None else str(args.run),
+                          "task_overrides": overrides,
                           "checkpoint": args.checkpoint, "diagnostic": args.diagnostic, "gamma": args.gamma, **result})
     print(f"{args.task}: {result['successes']}/{result['episodes']} successes; failures by grasp stage "
           f"{result['failures']}" + ("" if recorded is None else f"; {result['identical']} identical to "
