@@ -107,8 +107,9 @@ def _paired(rows: dict[str, list[dict]], against: str, reverse: bool = False) ->
 
 def summarize(bench) -> dict[str, Any]:
     results, cfg = bench.ledger.results(), bench.cfg
+    plan = [n for n, _ in bench.plan()]
     summary: dict[str, Any] = {"config": cfg.to_dict(), "base_sha256": bench.base_sha, "tasks": {},
-                               "pending": [n for n, _ in bench.plan() if n not in results],
+                               "pending": [n for n in plan if n not in results],
                                "errors": dict(bench.errors)}
     summary.update({k: v for k, v in read_json(bench.out / "bench.json").items() if k in ("commit", "command")})
     summary.update(steps_per_stage=cfg.train.steps, batch_size=cfg.train.batch_size, lr=cfg.train.lr,
@@ -161,9 +162,9 @@ def summarize(bench) -> dict[str, Any]:
             "candidates": picks["candidates"],
             "rows": {n: {k: v for k, v in r.items() if k != "per_seed"} for n, r in picks["rows"].items()},
             "outcomes": _first_chunk_outcomes(bench, task, picks, rows)}
-        entry["grasps"] = {k.split("/", 2)[2]: {f: r.get(f) for f in ("episodes", "successes", "failures",
-                                                                      "identical", "evaluation")}
-                           for k, r in results.items() if k.startswith(f"grasps/{task}/")}
+        entry["grasps"] = {k.split("/", 2)[2]: {f: results[k].get(f) for f in ("episodes", "successes", "failures",
+                                                                              "identical", "evaluation")}
+                           for k in plan if k.startswith(f"grasps/{task}/") and k in results}  # plan order
         entry["rebuilt"] = {k.rsplit("/", 1)[1]: r["replayed"] for k, r in results.items()
                             if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")

@@ -55,7 +55,7 @@ def outcome_bars(rows: Mapping[str, Mapping[str, int]], title: str, out: Path) -
     ax.set_xlabel("episodes (%)")
     ax.tick_params(axis="y", labelsize=7)
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12 - 1.6 / len(labels) / 4),
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.6 / (0.5 + 0.28 * len(labels))),  # ~0.6 in below the axes, under the x label
               ncol=min(3, len(outcomes)), frameon=False)
     fig.tight_layout()
     fig.savefig(out, dpi=120, bbox_inches="tight")
