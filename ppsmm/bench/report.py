@@ -349,8 +349,9 @@ def _grasp_section(summary: dict, figs: list[str]) -> list[str]:
              "object: the grasp point within its footprint + 1 cm and 3 cm of its centre height; held: both fingers "
              "on it; lifted: raised 8 cm) and the object that reached it. `identical`: episodes of the recorded "
              "evaluation replayed exactly (success, steps, outcome): all of them, and the counts describe that "
-             "evaluation's episodes; fewer, and the run was trained again since it was evaluated (*Rebuilt run* "
-             "above), so the counts describe the retrained run's episodes (its success column is the first one).",
+             "evaluation's episodes; fewer, and the weights differ (a run trained again, *Rebuilt run* above) or "
+             "the evaluation ran on another machine, whose floating-point path can end a closed-loop episode "
+             "differently; the counts then describe the replayed episodes (their successes in the first column).",
              ""]
     for task, entry in summary["tasks"].items():
         if not entry.get("grasps"):

@@ -325,7 +325,7 @@ class Bench:
             recorded = read_json(evaluation)["per_episode"] if evaluation.is_file() else None
             seeds = range(self.cfg.seed_start, self.cfg.seed_start + self.cfg.episodes)
             policy = self.policy(task, label, self.cfg.gamma, checkpoint)
-            return {"evaluation": f"eval/{task}/{row}" if recorded is not None else None,
+            return {"evaluation": f"eval/{task}/{row}" if recorded is not None else None, "commit": commit_at_start(),
                     **grasp_study(task, policy, seeds, self.cfg.num_envs, self.cfg.task_overrides, recorded)}
 
         return self.ledger.run(f"grasps/{task}/{row}", key, work)
