@@ -134,6 +134,11 @@ def test_every_eval_stage_waits_for_the_training_of_the_run_it_loads():
     assert needs["train/phone/pps-no-tune"] == ["data/phone", "train/phone/pps"]
     assert needs["train/phone/pps-no-vel"] == ["data/phone"]
     assert dependencies(ablations[::3] + ablations[2:3])["train/phone/pps-no-tune"] == ["data/phone"]  # unplanned
+    grasps = ["data/phone", "train/phone/pps", "eval/phone/task-proxy@1", "grasps/phone/task-proxy@1",
+              "grasps/phone/base"]
+    needs = dependencies(grasps)  # a grasp replay compares with its row's evaluation, so it waits for it
+    assert needs["grasps/phone/task-proxy@1"] == ["data/phone", "train/phone/pps", "eval/phone/task-proxy@1"]
+    assert needs["grasps/phone/base"] == ["data/phone"]  # its evaluation not planned: nothing more to wait on
     late = ["eval/phone/specialist-perturbed", "data/phone", "train/phone/specialist"]
     assert dependency_order(late, dependencies(late)) == ["data/phone", "train/phone/specialist",
                                                           "eval/phone/specialist-perturbed"]
