@@ -17,6 +17,7 @@ from ppsmm import provenance
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.envs import make_task
 from ppsmm.episode_log import HOW, EpisodeLog
+from ppsmm.machine import float_path
 from ppsmm.policies import ChunkPolicy
 from ppsmm.precision import precision_name
 from ppsmm.steering import check_strength
@@ -259,11 +260,12 @@ def check_request(episodes: int, seed_start: int, out: Path, num_envs: int = 1, 
 
 
 def eval_key(task: str, method: str, gamma: float, task_overrides: dict | None = None, perturb_at: int | None = None,
-             run: str | None = None, base: str | None = None) -> dict[str, Any]:
+             run: str | None = None, base: str | None = None, machine: dict | None = None) -> dict[str, Any]:
     """Everything an episode's outcome depends on besides its seed. The seeds themselves are not part of it: a
-    row stands for its seed, so a longer evaluation into the same file reuses the episodes already run."""
+    row stands for its seed, so a longer evaluation into the same file reuses the episodes already run.
+    `machine` (`ppsmm.machine.float_path`): episodes resumed on another CPU, torch or precision are not mixed in."""
     return {"format": EVAL_FORMAT, "task": task, "method": method, "gamma": float(gamma), "run": run, "base": base,
-            "task_overrides": dict(task_overrides or {}), "perturb_at": perturb_at}
+            "task_overrides": dict(task_overrides or {}), "perturb_at": perturb_at, "machine": machine}
 
 
 def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_start: int, out: Path, gamma: float,
@@ -281,7 +283,9 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     gamma = check_strength(gamma)
     if base_fingerprint is None:
         base_fingerprint = provenance.base_fingerprint(getattr(policy, "base", None))
-    key = eval_key(task, method, gamma, task_overrides, perturb_at, run_fingerprint, base_fingerprint)
+    device = getattr(policy, "device", "cpu")
+    key = eval_key(task, method, gamma, task_overrides, perturb_at, run_fingerprint, base_fingerprint,
+                   float_path(device))
     log = EpisodeLog(out.with_suffix(".jsonl"), key)
     if restart:
         discard(out)
@@ -292,8 +296,8 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     rows = episodes_of(task, policy, seeds, num_envs, task_overrides or {}, log, EpisodeHooks(perturb_at, on_frame))
     result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
                        task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=commit_at_start(), key=key,
-                       key_id=log.id, rows_ignored=log.ignored,
-                       precision=precision_name(getattr(policy, "device", "cpu")))
+                       key_id=log.id, rows_ignored=log.ignored, precision=precision_name(device),
+                       machine=key["machine"])
     write_result(out, result)
     return result
 

@@ -8,7 +8,7 @@ from ppsmm.cli import main
 
 SECTIONS = ("## Main comparison", "## Steering strength", "## Ablations", "## Training budget", "## Robustness",
             "## How the grasps went", "## Upper bound and first-chunk picks", "## Velocity alignment", "## Cost",
-            "## Reproduce")
+            "## Machines", "## Reproduce")
 
 
 def bench_args(out, base, episodes="2"):
@@ -39,6 +39,10 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     summary = json.loads((out / "summary.json").read_text())
     phone = summary["tasks"]["phone"]
     assert set(phone["methods"]) == {"base", "pps", "task-proxy"} and summary["pending"] == [] and summary["errors"] == {}
+    from ppsmm.machine import describe, host
+
+    assert list(summary["machines"]) == [describe(host())]  # every stage ran here, and says so
+    assert summary["machines"][describe(host())]["stages"] == len(list((out / "stages").glob("*.json")))
     for method, row in phone["methods"].items():
         if method == "task-proxy":  # a diagnostic evaluation: no latency stage of its own
             continue
@@ -96,8 +100,9 @@ def test_bench_counts_failures_by_grasp_stage_on_the_evaluations_own_episodes(ti
         assert g["evaluation"] == f"eval/phone/{row}" and g["successes"] == evaluation["successes"], row
         assert g["identical"] == g["episodes"] == 2, row  # the replay is the evaluation, episode for episode
         assert g["successes"] + sum(g["failures"].values()) == 2 and NO_DETAIL not in g["failures"], row
+        assert g["machine"] == "same machine", row  # replayed where it was recorded
     report = (out / "REPORT.md").read_text().split("## How the grasps went")[1].split("## Robustness")[0]
-    assert "Replayed identically (phone): base 2/2" in report and "| task-proxy@1 | " in report
+    assert "Replayed identically (phone; same machine): base 2/2" in report and "| task-proxy@1 | " in report
     assert (out / "figures" / "grasps-phone.png").stat().st_size > 1000
 
 
@@ -257,6 +262,29 @@ def test_an_evaluation_of_another_key_is_set_aside_not_deleted(tiny_bench, tmp_p
     assert kept == ["base.json", "base.jsonl"]
     assert next((tmp_path / "evals/phone").glob("base.jsonl.superseded-*")).read_text() == old
     assert json.loads((tmp_path / "stages/eval__phone__base.json").read_text())["key"] != "another-key"
+
+
+def test_an_unfinished_evaluation_begun_on_another_machine_is_set_aside_and_run_again_here(tiny_bench, tmp_path):
+    import shutil
+
+    from ppsmm.bench.runner import Bench
+    from ppsmm.cli import build_parser
+    from ppsmm.commands.bench import build_config
+    from ppsmm.machine import float_path, host
+
+    out, base = tiny_bench
+    shutil.copytree(out / "data/phone", tmp_path / "data/phone")
+    (tmp_path / "evals/phone").mkdir(parents=True)
+    header, *rows = (out / "evals/phone/base.jsonl").read_text().splitlines()
+    first = json.loads(header)
+    first["key"]["machine"] = {**first["key"]["machine"], "cpu": "Another CPU", "cpu_flags": "0" * 12}
+    begun = "\n".join([json.dumps(first), rows[0]]) + "\n"  # one episode, then cut off: no stage record
+    (tmp_path / "evals/phone/base.jsonl").write_text(begun)
+    bench = Bench(build_config(build_parser().parse_args(bench_args(tmp_path, base))), tmp_path, base)
+    result = bench.evaluate("phone", "base")
+    assert result["episodes"] == 2 and result["machine"] == float_path("cpu")
+    assert next((tmp_path / "evals/phone").glob("base.jsonl.superseded-*")).read_text() == begun
+    assert json.loads((tmp_path / "stages/eval__phone__base.json").read_text())["machine"] == host()
 
 
 def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_under_the_same_key(tiny_bench,

@@ -1,7 +1,9 @@
-"""The bench's record of finished stages: `stages/<name>.json` = {key, result}. A stage whose key matches is
+"""The bench's record of finished stages: `stages/<name>.json` = {key, seconds, machine, result}. A stage whose key matches is
 not rerun; one whose key changed is rerun (and its stale outputs are removed by the caller). The records are
 committed but a stage's outputs (datasets, trained runs) are not: a record whose outputs are gone (a new machine)
-is rebuilt under the same key, the earlier record (its result and time) kept in the new one as `rebuilt_from`."""
+is rebuilt under the same key, the earlier record (its result and time) kept in the new one as `rebuilt_from`.
+`machine` (`ppsmm.machine.host`; absent in records from before it) says where the stage ran: its wall time, and an
+evaluation's episodes, belong to that machine."""
 from __future__ import annotations
 
 import time
@@ -9,6 +11,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ppsmm.checkpoint import read_json, write_json
+from ppsmm.machine import host
 
 
 class Ledger:
@@ -32,7 +35,7 @@ class Ledger:
         return path.exists() and read_json(path).get("key") != key
 
     def put(self, name: str, key: str, result: Any, seconds: float, rebuilt_from: dict | None = None) -> None:
-        record = {"key": key, "seconds": seconds, "result": result}
+        record = {"key": key, "seconds": seconds, "machine": host(), "result": result}
         if rebuilt_from is not None:
             record["rebuilt_from"] = rebuilt_from
         write_json(self._path(name), record)
@@ -55,9 +58,11 @@ class Ledger:
         self.put(name, key, result, time.time() - start, rebuilt_from=earlier)
         return result
 
+    def records(self) -> dict[str, dict]:
+        """Every stage record by name: `{key, seconds, machine?, result, rebuilt_from?}`."""
+        paths = sorted(self.dir.glob("*.json")) if self.dir.exists() else []
+        return {path.stem.replace("__", "/"): read_json(path) for path in paths}
+
     def results(self) -> dict[str, Any]:
         """Every recorded stage result by name (for the report)."""
-        out = {}
-        for path in sorted(self.dir.glob("*.json")) if self.dir.exists() else []:
-            out[path.stem.replace("__", "/")] = read_json(path)["result"]
-        return out
+        return {name: record["result"] for name, record in self.records().items()}

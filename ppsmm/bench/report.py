@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+from ppsmm.bench.machines import machines_section, replay_machine_note, stage_machines
 from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diagnostic_owner, run_owner
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.evaluation import paired_comparison
@@ -162,15 +163,24 @@ def summarize(bench) -> dict[str, Any]:
             "candidates": picks["candidates"],
             "rows": {n: {k: v for k, v in r.items() if k != "per_seed"} for n, r in picks["rows"].items()},
             "outcomes": _first_chunk_outcomes(bench, task, picks, rows)}
-        entry["grasps"] = {k.split("/", 2)[2]: {f: results[k].get(f) for f in ("episodes", "successes", "failures",
-                                                                              "identical", "evaluation")}
+        entry["grasps"] = {k.split("/", 2)[2]: _grasp_entry(results, k)
                            for k in plan if k.startswith(f"grasps/{task}/") and k in results}  # plan order
         entry["rebuilt"] = {k.rsplit("/", 1)[1]: r["replayed"] for k, r in results.items()
                             if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
                            and "stages" in r for m in [k.rsplit("/", 1)[1]]}
         summary["tasks"][task] = entry
+    summary["machines"] = stage_machines(bench.ledger.records())
     return summary
+
+
+def _grasp_entry(results: dict, name: str) -> dict:
+    """A grasp stage's counts, and whether its replay ran on its evaluation's machine (`same_machine`)."""
+    grasp = results[name]
+    entry = {f: grasp.get(f) for f in ("episodes", "successes", "failures", "identical", "evaluation")}
+    recorded = results.get(grasp.get("evaluation") or "") or {}
+    entry["machine"] = replay_machine_note(recorded.get("machine"), grasp.get("machine"))
+    return entry
 
 
 def _evaluation_of(row: str, gamma: float) -> str:
@@ -292,7 +302,7 @@ def _rebuilt_lines(entry: dict) -> list[str]:
         line = (f"- Rebuilt run `{m}` (trained again under its recorded key): it replays {r['identical']} of "
                 f"{r['episodes']} recorded episodes of `{r['evaluation']}` exactly (success, steps, outcome)"
                 + ("; the recorded evaluations came from the same weights." if same else
-                   "; the recorded evaluations came from other weights."))
+                   "; the recorded evaluations came from other weights" + _machine_clause(r.get("machine")) + "."))
         again, paired = r.get("rebuilt"), r.get("paired")
         if again and paired and not same:
             line += (f" Evaluated on the same seeds the rebuilt weights succeed in {_pct(again['success_rate'])} "
@@ -301,6 +311,13 @@ def _rebuilt_lines(entry: dict) -> list[str]:
                      f"{paired['p_value']:.3g}): the spread of one retraining under the same configuration.")
         lines.append(line)
     return lines + [""] if lines else []
+
+
+def _machine_clause(note: str | None) -> str:
+    """What else a replay's mismatches can mean: nothing on the same machine, the float path on another."""
+    return {"another machine": ", or another machine's floating-point path (the replay ran elsewhere)",
+            "recording's machine not recorded": " (or another machine: the recording's machine was not recorded)"
+            }.get(note or "", "")
 
 
 def _outcome_table(title: str, rows: dict[str, dict[str, int] | None], head: str = "method") -> list[str]:
@@ -357,10 +374,14 @@ def _grasp_section(summary: dict, figs: list[str]) -> list[str]:
         if not entry.get("grasps"):
             continue
         lines += _outcome_table(f"How {task}'s episodes went, grasp by grasp:", _grasp_rows(entry), head="row")
-        replayed = [f"{row} {g['identical']}/{g['episodes']}" for row, g in entry["grasps"].items()
-                    if g.get("identical") is not None]
+        replays = {row: g for row, g in entry["grasps"].items() if g.get("identical") is not None}
+        notes = {g.get("machine") for g in replays.values()}
+        one = len(notes) == 1  # one machine note for every row: said once
+        replayed = [f"{row} {g['identical']}/{g['episodes']}" + ("" if one else f" ({g.get('machine')})")
+                    for row, g in replays.items()]
         if replayed:
-            lines += [f"Replayed identically ({task}): " + ", ".join(replayed) + ".", ""]
+            where = f"; {next(iter(notes))}" if one and None not in notes else ""
+            lines += [f"Replayed identically ({task}{where}): " + ", ".join(replayed) + ".", ""]
         if f"grasps-{task}" in figs:
             lines += [f"![{task} grasps](figures/grasps-{task}.png)", ""]
     return lines
@@ -424,6 +445,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     lines += _grasp_section(summary, figs) + _robustness_section(summary, figs)
     lines += _upper_bound_section(bench, summary)
     lines += _alignment_section(bench, summary) + _cost_section(summary, cfg.latency_batches)
+    lines += machines_section(summary.get("machines", {}))
     lines += ["## Reproduce", "", "```", info.get("command", "ppsmm bench"), "```",
               "Rerunning the same command continues where it stopped; finished stages (datasets, trained runs, "
               "evaluations) are reused while their configuration is unchanged (`stages/*.json` hold the keys). "

@@ -23,6 +23,7 @@ from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, REBUILT_SUFFIX, UPP
                                 budget_label, diagnostic_owner, needs_training, run_owner, stage_key,
                                 velocity_field_owner)
 from ppsmm.bench.ledger import Ledger
+from ppsmm.bench.machines import replay_machine_note
 from ppsmm.measure import alignment, frame_sample, steered_path, time_policies
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
@@ -32,7 +33,7 @@ from ppsmm.methods.common import snapshot_option, stage_budgets
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
 from ppsmm.precision import precision_name
-from ppsmm.provenance import weights_fingerprint
+from ppsmm.provenance import KeyMismatch, weights_fingerprint
 from ppsmm.registry import METHODS
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
@@ -158,7 +159,8 @@ class Bench:
         evaluation = self.out / "evals" / task / f"{method}.json"
         if method not in self.cfg.methods or not evaluation.is_file():
             return None
-        rows = read_json(evaluation)["per_episode"]
+        recording = read_json(evaluation)
+        rows = recording["per_episode"]
         recorded, episodes = {r["seed"]: r for r in rows}, len(rows)
         policy = load_method_policy(METHODS.get(method)(), self.run_dir(task, method), self.base,
                                     self.dataset(task).instruction, self.cfg.gamma)
@@ -172,6 +174,7 @@ class Bench:
               f"of eval/{task}/{method} exactly (success, steps, outcome); {replay['successes']} successes against "
               f"the recorded {sum(bool(r['success']) for r in rows)}")
         return {"evaluation": f"eval/{task}/{method}", "episodes": episodes, "identical": len(same),
+                "machine": replay_machine_note(recording.get("machine"), replay["machine"]),
                 "rebuilt": {k: replay[k] for k in ("success_rate", "ci95", "successes", "outcomes")},
                 "paired": paired_comparison(rows, replay["per_episode"])}
 
@@ -251,10 +254,17 @@ class Bench:
                     run_record.set_aside(done)
 
         def work() -> dict:
-            result = evaluate(task, make_policy(), method, self.cfg.episodes, self.cfg.seed_start, path, gamma,
-                              self.cfg.num_envs, dict(self.cfg.task_overrides), perturb_at)
+            policy = make_policy()
+            run = lambda: evaluate(task, policy, method, self.cfg.episodes, self.cfg.seed_start, path, gamma,
+                                   self.cfg.num_envs, dict(self.cfg.task_overrides), perturb_at)
+            try:
+                result = run()
+            except KeyMismatch as err:  # this stage never finished: its partial episodes are another key's
+                print(f"[bench] {stage}: set aside its unfinished evaluation and starting over ({err})")
+                clear()
+                result = run()
             return {k: result[k] for k in ("task", "method", "gamma", "episodes", "successes", "success_rate",
-                                           "ci95", "perturb_at", "seed_start", "commit", "outcomes")} | {
+                                           "ci95", "perturb_at", "seed_start", "commit", "outcomes", "machine")} | {
                 "file": path.name, "checkpoint": checkpoint}
 
         return self.ledger.run(stage, key, work, on_stale=clear)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ppsmm.evaluation import episodes_of
+from ppsmm.machine import float_path
 from ppsmm.policies import ChunkPolicy
 
 GRASP = "grasp"
@@ -45,13 +46,15 @@ def grasp_study(task: str, policy: ChunkPolicy, seeds: Sequence[int], num_envs: 
                 task_overrides: dict | None = None, recorded: Sequence[dict] | None = None) -> dict[str, Any]:
     """Run `policy` on `seeds` and count its failures by grasp stage.
 
-    Returns `{episodes, successes, failures: {label: n}, identical: n | None, per_episode: [{seed, success,
-    outcome, detail}]}`; `identical` compares with `recorded` (an evaluation's `per_episode`) when given.
+    Returns `{episodes, successes, failures: {label: n}, identical: n | None, machine, per_episode: [{seed,
+    success, outcome, detail}]}`; `identical` compares with `recorded` (an evaluation's `per_episode`) when given;
+    `machine` is the float path the replay ran on (`ppsmm.machine.float_path`), to hold against the recording's.
     """
     rows = episodes_of(task, policy, list(seeds), num_envs, dict(task_overrides or {}))
     return {"episodes": len(rows), "successes": sum(bool(r["success"]) for r in rows),
             "failures": failure_stages(rows),
             "identical": None if recorded is None else identical_to(rows, recorded),
+            "machine": float_path(getattr(policy, "device", "cpu")),
             "per_episode": [{"seed": r["seed"], "success": r["success"], "outcome": r.get("outcome"),
                              "detail": r.get("detail")} for r in rows]}
 

@@ -1,0 +1,41 @@
+"""Where a bench's stages ran, for its report: the machine each stage record names (`ppsmm.machine.host`), counted
+by machine and stage kind. Rates replayed on another machine can differ by a few episodes (`ppsmm.machine`), and
+wall times and latencies compare only within one machine, so a reader needs to see when a report mixes them."""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from ppsmm.machine import describe, same_float_path
+
+UNRECORDED = "not recorded"
+
+
+def stage_machines(records: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """`{machine line: {"stages": n, "kinds": {"eval": n, "train": n, ...}}}`, most stages first; records from
+    before machines were kept count under "not recorded"."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, record in records.items():
+        entry = out.setdefault(describe(record.get("machine")), {"stages": 0, "kinds": {}})
+        kind = name.split("/", 1)[0]
+        entry["stages"] += 1
+        entry["kinds"][kind] = entry["kinds"].get(kind, 0) + 1
+    return dict(sorted(out.items(), key=lambda kv: (kv[0] == UNRECORDED, -kv[1]["stages"], kv[0])))
+
+
+def machines_section(machines: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    if not machines:
+        return []
+    lines = ["## Machines", "", "Where each stage ran (`machine` in `stages/*.json`). The same weights evaluated on "
+             "another machine can end a few closed-loop episodes differently (the shipped base's Phone evaluation "
+             "replayed 93 of 100 episodes exactly on a second machine of the same kind), and wall times and latencies "
+             "compare only within one machine.", "", "| machine | stages | by kind |", "|---|---|---|"]
+    for machine, entry in machines.items():
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(entry["kinds"].items()))
+        lines.append(f"| {machine} | {entry['stages']} | {kinds} |")
+    return lines + [""]
+
+
+def replay_machine_note(recorded: Mapping[str, Any] | None, replayed: Mapping[str, Any] | None) -> str:
+    """"same machine" / "another machine" / "recording's machine not recorded": what a replay's mismatches can mean."""
+    same = same_float_path(recorded, replayed)
+    return {True: "same machine", False: "another machine", None: "recording's machine not recorded"}[same]
