@@ -268,6 +268,17 @@ def eval_key(task: str, method: str, gamma: float, task_overrides: dict | None =
             "task_overrides": dict(task_overrides or {}), "perturb_at": perturb_at, "machine": machine}
 
 
+def machine_of(policy: ChunkPolicy, device: torch.device | str) -> dict[str, Any]:
+    """This process's float path on `device`, plus the base's own (`"base"`) where it computes elsewhere or
+    otherwise (a served base: the server's; "not reported" from a server that sends none)."""
+    here = float_path(device)
+    base = getattr(policy, "base", None)
+    if base is None:
+        return here
+    theirs = base.machine()
+    return here if theirs == here else {**here, "base": theirs or "not reported"}
+
+
 def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_start: int, out: Path, gamma: float,
              num_envs: int = 4, task_overrides: dict | None = None, perturb_at: int | None = None,
              on_frame: Callable[[int, int, dict], None] | None = None, *, run_fingerprint: str | None = None,
@@ -285,7 +296,7 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
         base_fingerprint = provenance.base_fingerprint(getattr(policy, "base", None))
     device = getattr(policy, "device", "cpu")
     key = eval_key(task, method, gamma, task_overrides, perturb_at, run_fingerprint, base_fingerprint,
-                   float_path(device))
+                   machine_of(policy, device))
     log = EpisodeLog(out.with_suffix(".jsonl"), key)
     if restart:
         discard(out)

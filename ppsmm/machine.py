@@ -71,10 +71,11 @@ def _software() -> dict[str, Any]:
             "numpy": np.__version__, "mujoco": _version("mujoco")}
 
 
-def float_path(device: torch.device | str = "cpu") -> dict[str, Any]:
+def float_path(device: torch.device | str = "cpu", bf16: bool = True) -> dict[str, Any]:
     """`{cpu, cpu_flags, cpu_capability, torch, numpy, mujoco, device, precision}`: what an evaluation's floats depend on
-    beyond code, weights and seed (the simulator runs on the CPU whatever `device` the networks use)."""
-    return {**_software(), "device": _device_name(device), "precision": precision_name(device)}
+    beyond code, weights and seed (the simulator runs on the CPU whatever `device` the networks use). `bf16`: whether
+    inference asks for bf16 (it runs in it only where `device` computes it natively)."""
+    return {**_software(), "device": _device_name(device), "precision": precision_name(device, bf16)}
 
 
 def host() -> dict[str, Any]:

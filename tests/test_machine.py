@@ -56,10 +56,27 @@ def test_an_evaluation_begun_on_another_machine_is_not_resumed_on_this_one(base_
                             out=tmp_path / "eval.json", gamma=0.0, num_envs=1, task_overrides={"max_steps": 8})
     elsewhere = {**machine.float_path("cpu"), "cpu": "Another CPU", "cpu_flags": "0" * 12}
     with monkeypatch.context() as m:
-        m.setattr(evaluation, "float_path", lambda device="cpu": elsewhere)
+        m.setattr(evaluation, "machine_of", lambda policy, device: elsewhere)
         assert run(episodes=1)["machine"] == elsewhere
     (tmp_path / "eval.json").unlink()  # as if cut off after its log's first episode
     with pytest.raises(KeyMismatch, match=r"machine\.cpu: \"Another CPU\" -> .*--restart"):
         run(episodes=2)
     result = run(episodes=2, restart=True)
     assert result["machine"] == machine.float_path("cpu") and result["episodes"] == 2
+
+
+class _ServedElsewhere:
+    """A policy whose base reports another machine's float path, as a served base does."""
+
+    device = "cpu"
+
+    def __init__(self, theirs):
+        self.base = type("Base", (), {"machine": lambda _self: theirs})()
+
+
+def test_an_evaluation_of_a_base_computed_elsewhere_is_keyed_on_that_machine_too(base_policy):
+    here = machine.float_path("cpu")
+    assert evaluation.machine_of(base_policy, "cpu") == here  # a base in this process adds nothing
+    server = {**here, "cpu": "Server CPU", "device": "cuda:NVIDIA H100", "precision": "bf16"}
+    assert evaluation.machine_of(_ServedElsewhere(server), "cpu") == {**here, "base": server}
+    assert evaluation.machine_of(_ServedElsewhere(None), "cpu") == {**here, "base": "not reported"}

@@ -54,6 +54,7 @@ def test_metadata_matches_local(server, local):
         np.testing.assert_array_equal(remote.action_mean, local.action_mean)
         np.testing.assert_array_equal(remote.action_std, local.action_std)
         assert remote.limits["max_batch"] == 256
+        assert remote.machine() == local.machine() and remote.machine()["device"] == "cpu"  # the server's float path
 
 
 def test_served_velocities_equal_local_bit_for_bit(server, local):

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from ppsmm import flow
+from ppsmm.machine import float_path
 from ppsmm.flow import VelocityFn
 from ppsmm.models.flow_policy import ActionNormalizer
 from ppsmm.specs import ActionSpec, FlowSchedule, SensorSpec
@@ -44,6 +45,11 @@ class BasePolicy(abc.ABC):
     @abc.abstractmethod
     def fingerprint(self) -> str:
         """A stable identity of the weights (hex sha256); equal for equal weights, cheap after the first call."""
+
+    def machine(self) -> dict[str, Any] | None:
+        """Where the base's networks compute (`ppsmm.machine.float_path`): its `device` in this process, in the
+        precision its `bf16` asks for; a served base reports its server's (None from a server that does not)."""
+        return float_path(getattr(self, "device", "cpu"), bool(getattr(self, "bf16", True)))
 
     @abc.abstractmethod
     def encode(self, obs: Mapping[str, np.ndarray | torch.Tensor], instruction: Sequence[str]) -> Context:

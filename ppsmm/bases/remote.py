@@ -115,6 +115,10 @@ class RemoteBase(BasePolicy):
         """The fingerprint the server reports for the base it serves (fixed for this client's lifetime)."""
         return self._fingerprint
 
+    def machine(self) -> dict[str, Any] | None:
+        """The float path the server computes on (its metadata's `machine`); None from a server that sends none."""
+        return self._machine
+
     # ---- connection -------------------------------------------------------------------------------------------
 
     def _open(self, deadline: float) -> tuple[ClientConnection, dict[str, Any]]:
@@ -148,16 +152,17 @@ class RemoteBase(BasePolicy):
     def _connect(self, deadline: float) -> None:
         connection, meta = self._open(deadline)
         # Everything but the limits must match across reconnects: a different base behind the same address would
-        # silently break assumption A1 for proxies trained against the first one.
+        # silently break assumption A1 for proxies trained against the first one, and one served from another
+        # machine would mix two float paths in one evaluation.
         identity = wire.pack({key: value for key, value in meta.items() if key != "limits"})
         if self._identity is not None and identity != self._identity:
             connection.close()
             raise ConnectionError(f"base server {self.url} now serves a different base than when this client "
-                                  "connected (weights, specs or action normaliser changed)")
+                                  "connected (weights, specs, action normaliser or the machine it runs on changed)")
         if self._identity is None:
             self.action_spec, self.schedule, self.sensor_specs = wire.specs_from_metadata(meta)
             self.action_mean, self.action_std = meta["action_mean"], meta["action_std"]
-            self._fingerprint = meta["fingerprint"]
+            self._fingerprint, self._machine = meta["fingerprint"], meta.get("machine")
         self._identity, self.limits = identity, dict(meta["limits"])
         self._connection, self._generation = connection, self._generation + 1
 

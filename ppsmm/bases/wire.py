@@ -83,10 +83,12 @@ def unpack(data: bytes) -> Any:
 
 
 def metadata_of(base: BasePolicy, limits: Mapping[str, int]) -> dict[str, Any]:
-    """What the server sends on connect: the base's specs, action normaliser, fingerprint and the server's limits."""
+    """What the server sends on connect: the base's specs, action normaliser, fingerprint, the float path it
+    computes on (`machine`, for the client's evaluation keys) and the server's limits."""
     return {
         "protocol": PROTOCOL,
         "fingerprint": base.fingerprint(),
+        "machine": base.machine(),
         "action_spec": dict(vars(base.action_spec)),
         "schedule": dict(vars(base.schedule)),
         "sensor_specs": {key: spec.to_dict() for key, spec in base.sensor_specs.items()},

@@ -16,8 +16,7 @@ import argparse
 from pathlib import Path
 from typing import Any, Sequence
 
-from ppsmm.evaluation import episodes_of
-from ppsmm.machine import float_path
+from ppsmm.evaluation import episodes_of, machine_of
 from ppsmm.policies import ChunkPolicy
 
 GRASP = "grasp"
@@ -48,13 +47,13 @@ def grasp_study(task: str, policy: ChunkPolicy, seeds: Sequence[int], num_envs: 
 
     Returns `{episodes, successes, failures: {label: n}, identical: n | None, machine, per_episode: [{seed,
     success, outcome, detail}]}`; `identical` compares with `recorded` (an evaluation's `per_episode`) when given;
-    `machine` is the float path the replay ran on (`ppsmm.machine.float_path`), to hold against the recording's.
+    `machine` is the float path the replay ran on (`ppsmm.evaluation.machine_of`), to hold against the recording's.
     """
     rows = episodes_of(task, policy, list(seeds), num_envs, dict(task_overrides or {}))
     return {"episodes": len(rows), "successes": sum(bool(r["success"]) for r in rows),
             "failures": failure_stages(rows),
             "identical": None if recorded is None else identical_to(rows, recorded),
-            "machine": float_path(getattr(policy, "device", "cpu")),
+            "machine": machine_of(policy, getattr(policy, "device", "cpu")),
             "per_episode": [{"seed": r["seed"], "success": r["success"], "outcome": r.get("outcome"),
                              "detail": r.get("detail")} for r in rows]}
 
