@@ -32,6 +32,7 @@ from ppsmm.checkpoint import (CheckpointError, atomic_write_bytes, load_state, l
                               save_tensors, tensor_metadata, write_json)
 from ppsmm import distributed
 from ppsmm.flops import StepFlops
+from ppsmm.machine import describe, host
 from ppsmm.precision import autocast, module_device, native_bf16
 from ppsmm.provenance import KEYED_WHEN_SET, file_sha256
 
@@ -216,7 +217,8 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
 
     Writes `out_dir/{weights,optimizer}-<step>.safetensors`, `progress.json`, the snapshots of
     `cfg.snapshot_steps` under `out_dir/snapshots/`, and appends to `losses.jsonl`. Returns
-    `{"steps", "seconds", "final_loss"}`; a run that already finished returns at once.
+    `{"steps", "seconds", "final_loss", "machines"}` (`machines`: `{machine line: {"steps", "seconds"}}`, where the
+    steps ran: a run resumed elsewhere has wall time from two machines); a run that already finished returns at once.
 
     Inside a process group (`ppsmm.distributed`, e.g. under torchrun) every rank calls this with the same
     arguments: gradients are averaged over the ranks each step and only rank 0 writes; alone, nothing changes.
@@ -241,6 +243,7 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
     bar = tqdm(range(progress["step"], cfg.steps), desc=desc, initial=progress["step"], total=cfg.steps,
                dynamic_ncols=True, leave=False, disable=not writer)
     start, running = time.time() - progress["seconds"], []
+    here = _MachineShare(progress)
     log = (out_dir / "losses.jsonl").open("a") if writer else None
     device, counter = module_device(model), StepFlops()
     for step in bar:
@@ -276,7 +279,7 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
         if step + 1 in snapshots and writer:  # before the checkpoint of the same step: a kill redoes both
             _snapshot(model, step + 1, out_dir)
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps or step + 1 in snapshots:
-            progress.update(step=step + 1, seconds=time.time() - start)
+            progress.update(step=step + 1, seconds=time.time() - start, machines=here.count(step + 1))
             if writer:
                 _checkpoint(model, opt, params, progress, out_dir)
     if log is not None:
@@ -284,6 +287,19 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
     distributed.barrier()  # the final checkpoint exists before any rank moves on
     model.eval()
     return progress
+
+
+class _MachineShare:
+    """The steps and seconds of a training loop per machine: what the checkpoint resumed from, plus this process's."""
+
+    def __init__(self, progress: Mapping[str, Any]):
+        self.name, self.step, self.time = describe(host()), progress["step"], time.time()
+        self.before = dict(progress.get("machines") or {})
+        self.mine = dict(self.before.get(self.name, {"steps": 0, "seconds": 0.0}))
+
+    def count(self, step: int) -> dict[str, dict[str, float]]:
+        return {**self.before, self.name: {"steps": self.mine["steps"] + step - self.step,
+                                           "seconds": round(self.mine["seconds"] + time.time() - self.time, 1)}}
 
 
 def _checkpoint(model, opt, params, progress: dict, out_dir: Path) -> None:

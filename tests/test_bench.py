@@ -43,6 +43,8 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
 
     assert list(summary["machines"]) == [describe(host())]  # every stage ran here, and says so
     assert summary["machines"][describe(host())]["stages"] == len(list((out / "stages").glob("*.json")))
+    assert phone["train_machines"]["pps"] == [describe(host())]  # both stages' steps ran here
+    assert f"Trained on: phone: PPS on {describe(host())}." in report
     for method, row in phone["methods"].items():
         if method == "task-proxy":  # a diagnostic evaluation: no latency stage of its own
             continue

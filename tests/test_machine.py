@@ -5,7 +5,7 @@ import pytest
 
 from ppsmm import evaluation, machine
 from ppsmm.bases import LocalBase
-from ppsmm.bench.machines import machines_section, replay_machine_note, stage_machines
+from ppsmm.bench.machines import machines_section, replay_machine_note, stage_machines, train_machines
 from ppsmm.policies import BaseAlone
 from ppsmm.provenance import KeyMismatch
 
@@ -42,6 +42,14 @@ def test_stage_machines_count_stages_by_machine_and_kind_with_unrecorded_ones_la
     lines = machines_section(got)
     assert lines[0] == "## Machines" and f"| {machine.describe(a)} | 3 | data 1, eval 1, train 1 |" in lines
     assert machines_section({}) == []
+
+
+def test_a_runs_machines_come_from_its_stages_counts_else_from_its_stage_record():
+    a = {"cpu": "A", "cpu_capability": "AVX2", "cpu_flags": "1", "cores": 2, "torch": "2"}
+    stages = {"reference": {"machines": {"m1": {"steps": 5}}}, "task": {"machines": {"m2": {}, "m1": {}}}}
+    assert train_machines(stages, {"machine": a}) == ["m1", "m2"]
+    assert train_machines({"reference": {"machines": None}}, {"machine": a}) == [machine.describe(a)]
+    assert train_machines(None, {}) == ["not recorded"]
 
 
 @pytest.fixture(scope="module")

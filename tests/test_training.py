@@ -280,3 +280,19 @@ def test_first_step_is_counted_in_flops_and_kept_across_a_resume(tmp_path):
         train(model2, _killed_at(loss_fn2, 15), counted, tmp_path / "resumed")
     model3, loss_fn3 = _problem()
     assert train(model3, loss_fn3, counted, tmp_path / "resumed")["flops_per_step"] == progress["flops_per_step"]
+
+
+def test_a_run_resumed_on_another_machine_counts_its_steps_per_machine(tmp_path, monkeypatch):
+    from ppsmm import training
+    from ppsmm.machine import describe, host
+
+    model, loss_fn = _problem()
+    with monkeypatch.context() as m:
+        m.setattr(training, "describe", lambda machine: "the first machine")
+        with pytest.raises(KeyboardInterrupt):  # killed at step 15: the checkpoint of step 10 stands
+            train(model, _killed_at(loss_fn, 15), CFG, tmp_path)
+    model2, loss_fn2 = _problem()
+    machines = train(model2, loss_fn2, CFG, tmp_path)["machines"]
+    assert list(machines) == ["the first machine", describe(host())]
+    assert machines["the first machine"]["steps"] == 10 and machines[describe(host())]["steps"] == 20
+    assert all(entry["seconds"] >= 0 for entry in machines.values())

@@ -39,3 +39,10 @@ def replay_machine_note(recorded: Mapping[str, Any] | None, replayed: Mapping[st
     """"same machine" / "another machine" / "recording's machine not recorded": what a replay's mismatches can mean."""
     same = same_float_path(recorded, replayed)
     return {True: "same machine", False: "another machine", None: "recording's machine not recorded"}[same]
+
+
+def train_machines(stages: Mapping[str, Mapping[str, Any]] | None, record: Mapping[str, Any] | None) -> list[str]:
+    """The machines a run's training steps ran on: its stages' own counts (`ppsmm.training.train`), else the
+    machine its stage record names, else ["not recorded"]."""
+    named = sorted({m for budget in (stages or {}).values() for m in (budget.get("machines") or {})})
+    return named or [describe((record or {}).get("machine"))]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from ppsmm.bench.machines import machines_section, replay_machine_note, stage_machines
+from ppsmm.bench.machines import UNRECORDED, machines_section, replay_machine_note, stage_machines, train_machines
 from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diagnostic_owner, run_owner
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.evaluation import paired_comparison
@@ -107,7 +107,8 @@ def _paired(rows: dict[str, list[dict]], against: str, reverse: bool = False) ->
 
 
 def summarize(bench) -> dict[str, Any]:
-    results, cfg = bench.ledger.results(), bench.cfg
+    records, cfg = bench.ledger.records(), bench.cfg
+    results = {name: record["result"] for name, record in records.items()}
     plan = [n for n, _ in bench.plan()]
     summary: dict[str, Any] = {"config": cfg.to_dict(), "base_sha256": bench.base_sha, "tasks": {},
                                "pending": [n for n in plan if n not in results],
@@ -169,8 +170,10 @@ def summarize(bench) -> dict[str, Any]:
                             if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
                            and "stages" in r for m in [k.rsplit("/", 1)[1]]}
+        entry["train_machines"] = {m: train_machines(entry["stages"].get(m), records.get(f"train/{task}/{m}"))
+                                   for m in entry["stages"]}
         summary["tasks"][task] = entry
-    summary["machines"] = stage_machines(bench.ledger.records())
+    summary["machines"] = stage_machines(records)
     return summary
 
 
@@ -590,7 +593,8 @@ def _alignment_section(bench, summary: dict) -> list[str]:
 
 
 def _cost_section(summary: dict, batches: tuple[int, ...]) -> list[str]:
-    lines = ["## Cost", "", "Training wall time of all stages (same machine, same bench run), FLOPs of one training "
+    lines = ["## Cost", "", "Training wall time of all stages (on the machines named under the table: wall times "
+             "compare only within one machine, FLOPs everywhere), FLOPs of one training "
              "step of each stage (forward and backward, matrix products, convolutions and attention, counted by "
              "PyTorch's `FlopCounterMode`; the same batch for every method), and PPS's chunk latency over the "
              "base's, measured side by side.", "",
@@ -612,7 +616,16 @@ def _cost_section(summary: dict, batches: tuple[int, ...]) -> list[str]:
             key = f"batch_{b}"
             cells.append(f"{mine[key] / base[key]:.2f}x" if key in mine and key in base else "pending")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    return lines + [""]
+    return lines + [""] + _trained_on(summary)
+
+
+def _trained_on(summary: dict) -> list[str]:
+    """Where PPS's and LoRA-MM's training steps ran, per task: the table's wall times belong to those machines."""
+    where = [f"{task}: {label} " + ("(machine not recorded)" if names == [UNRECORDED] else f"on {' + '.join(names)}")
+             for task, entry in summary["tasks"].items()
+             for m, label in (("pps", "PPS"), ("lora-mm", "LoRA-MM"))
+             if (names := entry.get("train_machines", {}).get(m))]
+    return ["Trained on: " + "; ".join(where) + ".", ""] if where else []
 
 
 def write_report(bench) -> dict:

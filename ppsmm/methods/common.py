@@ -109,12 +109,14 @@ def snapshot_option(method: Method, checkpoint: int | None) -> dict[str, Any]:
 
 def stage_budgets(run_dir: Path) -> dict[str, dict[str, Any]]:
     """What each finished stage of a run was trained with, from its saved config: `{stage: {"steps", "lr",
-    "flops_per_step"}}` (None for what a stage saved before stages recorded it)."""
+    "flops_per_step", "machines"}}` (None for what a stage saved before stages recorded it; `machines`: where its
+    steps ran, `ppsmm.training.train`)."""
     out = {}
     for cfg in sorted(Path(run_dir).glob("*/model/config.json")):
         meta = read_json(cfg).get("meta", {})
         out[meta.get("stage", cfg.parent.parent.name)] = {"steps": meta.get("steps"), "lr": meta.get("lr"),
-                                                           "flops_per_step": meta.get("flops_per_step")}
+                                                           "flops_per_step": meta.get("flops_per_step"),
+                                                           "machines": meta.get("machines")}
     return out
 
 
