@@ -75,10 +75,17 @@ def base_fingerprint(base: Any) -> str | None:
     return None if base is None else base.fingerprint()
 
 
-def data_fingerprint(data: "DemoData") -> str:
+MADE_BY = ("collect_command",)
+"""metadata that says how a dataset was made, not what it holds (the command names its --out folder)."""
+
+
+def data_fingerprint(data: "DemoData", made_by: bool = True) -> str:
     """sha256 over a dataset's content: its metadata, actions, episode layout and every observation array.
-    Independent of where the dataset lives, so a moved copy is the same data."""
-    digest = hashlib.sha256(canonical(data.meta).encode())
+    Independent of where the dataset lives, so a moved copy is the same data. `made_by=False` leaves out `MADE_BY`,
+    so the same episodes collected by another command (another --out) match; run keys keep it (`True`), as they
+    always have."""
+    meta = data.meta if made_by else {k: v for k, v in data.meta.items() if k not in MADE_BY}
+    digest = hashlib.sha256(canonical(meta).encode())
     arrays = {"actions": data.actions, "episode_index": data.episode_index, "frame_index": data.frame_index,
               **{f"obs/{k}": v for k, v in data.obs.items()}}
     for name in sorted(arrays):

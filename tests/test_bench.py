@@ -312,6 +312,10 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     with pytest.raises(RuntimeError, match="data/phone: the dataset collected again differs from the recorded one"):
         bench.data("phone")
     (tmp_path / "stages/data__phone.json").write_text(json.dumps(data_record))
+    shutil.rmtree(tmp_path / "data/phone")  # gone again: collected once more, now against the true record
+    again = bench.data("phone")
+    assert again["fingerprint"] == data_record["result"]["fingerprint"] and again["same_as_recorded"] is True
+    assert "data/phone: collected again; its content is identical to the recorded one" in capsys.readouterr().out
     rebuilt = bench.train("phone", "pps")
     printed = capsys.readouterr().out
     assert "train/phone/pps: recorded as done but its outputs are gone" in printed

@@ -33,7 +33,7 @@ from ppsmm.methods.common import snapshot_option, stage_budgets
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
 from ppsmm.precision import precision_name
-from ppsmm.provenance import KeyMismatch, weights_fingerprint
+from ppsmm.provenance import KeyMismatch, data_fingerprint, weights_fingerprint
 from ppsmm.registry import METHODS
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
@@ -80,12 +80,19 @@ class Bench:
 
         def work() -> dict:
             data = self._collected(path, task, self.cfg.demos, seed=0)
-            result = {"episodes": data.num_episodes, "frames": data.num_frames,
+            counts = {"episodes": data.num_episodes, "frames": data.num_frames,
                       "expert_success_rate": data.meta.get("expert_success_rate"),
                       "attempted_seeds": len(data.meta.get("attempted_seeds", []))}
-            if recorded is not None and result != recorded:  # a rebuild: the recorded stages ran on other data
+            result = {**counts, "fingerprint": data_fingerprint(data, made_by=False)}  # what the episodes hold
+            if recorded is not None and counts != {k: recorded.get(k) for k in counts}:  # other episodes
                 raise RuntimeError(f"{name}: the dataset collected again differs from the recorded one (recorded "
-                                   f"{recorded}, collected {result}); the stages recorded on it cannot be resumed")
+                                   f"{recorded}, collected {counts}); the stages recorded on it cannot be resumed")
+            if recorded is not None and recorded.get("fingerprint") is not None:
+                # The same episodes, but another machine may render or simulate them a few ulps apart: runs
+                # trained on either are keyed on their own data (`run.json`), so they never resume on the other.
+                result["same_as_recorded"] = recorded["fingerprint"] == result["fingerprint"]
+                print(f"[bench] {name}: collected again; its content is "
+                      f"{'identical to' if result['same_as_recorded'] else 'not bit-identical to'} the recorded one")
             return result
 
         return self.ledger.run(name, key, work, outputs_present=lambda: (path / SIDECAR).is_file())
