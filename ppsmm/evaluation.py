@@ -259,6 +259,16 @@ def check_request(episodes: int, seed_start: int, out: Path, num_envs: int = 1, 
             raise ValueError(f"--out {out}: expected a result file, got an existing directory {path}")
 
 
+REPLAYED = ("success", "steps", "outcome")
+"""the fields an episode replayed with the same weights on the same machine reproduces exactly."""
+
+
+def identical_to(rows: Sequence[dict], recorded: Sequence[dict]) -> int:
+    """How many of `rows` match the recorded episode of their seed in success, steps and outcome."""
+    by_seed = {r["seed"]: r for r in recorded}
+    return sum(all(by_seed.get(r["seed"], {}).get(f) == r.get(f) for f in REPLAYED) for r in rows)
+
+
 def eval_key(task: str, method: str, gamma: float, task_overrides: dict | None = None, perturb_at: int | None = None,
              run: str | None = None, base: str | None = None, machine: dict | None = None) -> dict[str, Any]:
     """Everything an episode's outcome depends on besides its seed. The seeds themselves are not part of it: a

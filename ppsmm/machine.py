@@ -26,6 +26,8 @@ import torch
 from ppsmm.precision import precision_name
 
 CPUINFO = Path("/proc/cpuinfo")
+UNRECORDED = "not recorded"
+"""`describe` of a record from before machines were kept."""
 
 
 def _cpuinfo(field: str) -> str | None:
@@ -66,9 +68,9 @@ def _device_name(device: torch.device | str) -> str:
 
 @functools.lru_cache(maxsize=None)
 def _software() -> dict[str, Any]:
-    return {"cpu": cpu_model(), "cpu_flags": cpu_flags_digest(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "torch": torch.__version__,
-            "numpy": np.__version__, "mujoco": _version("mujoco")}
+    return {"cpu": cpu_model(), "cpu_flags": cpu_flags_digest(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__, "numpy": np.__version__, "mujoco": _version("mujoco")}
 
 
 def float_path(device: torch.device | str = "cpu", bf16: bool = True) -> dict[str, Any]:
@@ -87,7 +89,7 @@ def describe(machine: dict[str, Any] | None) -> str:
     """One line for a report: `"AMD EPYC (AVX2, flags e9d920466de2), 2 cores, torch 2.10.0"`; "not recorded" for
     None."""
     if not machine:
-        return "not recorded"
+        return UNRECORDED
     cores = f", {machine['cores']} cores" if machine.get("cores") else ""
     device = f", {machine['device']}" if machine.get("device", "cpu") != "cpu" else ""
     return (f"{machine.get('cpu', '?')} ({machine.get('cpu_capability', '?')}, flags {machine.get('cpu_flags', '?')})"

@@ -1,5 +1,5 @@
-"""The bench's record of finished stages: `stages/<name>.json` = {key, seconds, machine, result}. A stage whose key matches is
-not rerun; one whose key changed is rerun (and its stale outputs are removed by the caller). The records are
+"""The bench's record of finished stages: `stages/<name>.json` = {key, seconds, machine, result}. A stage whose
+key matches is not rerun; one whose key changed is rerun (and its stale outputs are removed by the caller). The records are
 committed but a stage's outputs (datasets, trained runs) are not: a record whose outputs are gone (a new machine)
 is rebuilt under the same key, the earlier record (its result and time) kept in the new one as `rebuilt_from`.
 `machine` (`ppsmm.machine.host`; absent in records from before it) says where the stage ran: its wall time, and an

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from ppsmm.machine import describe, same_float_path
+from ppsmm.machine import UNRECORDED, describe, same_float_path
 
-UNRECORDED = "not recorded"
+SAME, ELSEWHERE, UNKNOWN = "same machine", "another machine", "recording's machine not recorded"
+"""`replay_machine_note`'s answers."""
 
 
 def stage_machines(records: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -36,9 +37,8 @@ def machines_section(machines: Mapping[str, Mapping[str, Any]]) -> list[str]:
 
 
 def replay_machine_note(recorded: Mapping[str, Any] | None, replayed: Mapping[str, Any] | None) -> str:
-    """"same machine" / "another machine" / "recording's machine not recorded": what a replay's mismatches can mean."""
-    same = same_float_path(recorded, replayed)
-    return {True: "same machine", False: "another machine", None: "recording's machine not recorded"}[same]
+    """SAME / ELSEWHERE / UNKNOWN: what a replay's mismatches with its recording can mean."""
+    return {True: SAME, False: ELSEWHERE, None: UNKNOWN}[same_float_path(recorded, replayed)]
 
 
 def train_machines(stages: Mapping[str, Mapping[str, Any]] | None, record: Mapping[str, Any] | None) -> list[str]:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from ppsmm.bench.machines import UNRECORDED, machines_section, replay_machine_note, stage_machines, train_machines
+from ppsmm.bench.machines import (ELSEWHERE, UNKNOWN, UNRECORDED, machines_section, replay_machine_note,
+                                  stage_machines, train_machines)
 from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diagnostic_owner, run_owner
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.evaluation import paired_comparison
@@ -178,7 +179,7 @@ def summarize(bench) -> dict[str, Any]:
 
 
 def _grasp_entry(results: dict, name: str) -> dict:
-    """A grasp stage's counts, and whether its replay ran on its evaluation's machine (`same_machine`)."""
+    """A grasp stage's counts, and whether its replay ran on its evaluation's machine (`machine`)."""
     grasp = results[name]
     entry = {f: grasp.get(f) for f in ("episodes", "successes", "failures", "identical", "evaluation")}
     recorded = results.get(grasp.get("evaluation") or "") or {}
@@ -318,9 +319,8 @@ def _rebuilt_lines(entry: dict) -> list[str]:
 
 def _machine_clause(note: str | None) -> str:
     """What else a replay's mismatches can mean: nothing on the same machine, the float path on another."""
-    return {"another machine": ", or another machine's floating-point path (the replay ran elsewhere)",
-            "recording's machine not recorded": " (or another machine: the recording's machine was not recorded)"
-            }.get(note or "", "")
+    return {ELSEWHERE: ", or another machine's floating-point path (the replay ran elsewhere)",
+            UNKNOWN: " (or another machine: the recording's machine was not recorded)"}.get(note or "", "")
 
 
 def _outcome_table(title: str, rows: dict[str, dict[str, int] | None], head: str = "method") -> list[str]:

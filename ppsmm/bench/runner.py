@@ -161,26 +161,24 @@ class Bench:
         recorded evaluations came from the same weights (a different network rarely ends every episode on the same
         step); otherwise the two results, paired seed by seed, are the spread of one retraining under the same key.
         None if no evaluation is recorded."""
-        from ppsmm.evaluation import evaluate, paired_comparison
+        from ppsmm.evaluation import evaluate, identical_to, paired_comparison
 
         evaluation = self.out / "evals" / task / f"{method}.json"
         if method not in self.cfg.methods or not evaluation.is_file():
             return None
         recording = read_json(evaluation)
         rows = recording["per_episode"]
-        recorded, episodes = {r["seed"]: r for r in rows}, len(rows)
+        episodes = len(rows)
         policy = load_method_policy(METHODS.get(method)(), self.run_dir(task, method), self.base,
                                     self.dataset(task).instruction, self.cfg.gamma)
-        replay = evaluate(task, policy, method, episodes, min(recorded),
+        replay = evaluate(task, policy, method, episodes, min(r["seed"] for r in rows),
                           self.out / "evals" / task / f"{method}{REBUILT_SUFFIX}.json", self.cfg.gamma,
                           self.cfg.num_envs, dict(self.cfg.task_overrides), restart=True)
-        fields = ("success", "steps", "outcome")
-        same = [r["seed"] for r in replay["per_episode"]
-                if all(recorded.get(r["seed"], {}).get(f) == r.get(f) for f in fields)]
-        print(f"[bench] train/{task}/{method}: the rebuilt run replays {len(same)} of {episodes} recorded episodes "
+        same = identical_to(replay["per_episode"], rows)
+        print(f"[bench] train/{task}/{method}: the rebuilt run replays {same} of {episodes} recorded episodes "
               f"of eval/{task}/{method} exactly (success, steps, outcome); {replay['successes']} successes against "
               f"the recorded {sum(bool(r['success']) for r in rows)}")
-        return {"evaluation": f"eval/{task}/{method}", "episodes": episodes, "identical": len(same),
+        return {"evaluation": f"eval/{task}/{method}", "episodes": episodes, "identical": same,
                 "machine": replay_machine_note(recording.get("machine"), replay["machine"]),
                 "rebuilt": {k: replay[k] for k in ("success_rate", "ci95", "successes", "outcomes")},
                 "paired": paired_comparison(rows, replay["per_episode"])}

@@ -16,13 +16,12 @@ import argparse
 from pathlib import Path
 from typing import Any, Sequence
 
-from ppsmm.evaluation import episodes_of, machine_of
+from ppsmm.evaluation import episodes_of, identical_to, machine_of
 from ppsmm.policies import ChunkPolicy
 
 GRASP = "grasp"
 NO_DETAIL = "no grasp detail"
 """the label of a failed episode whose task gives no `detail["grasp"]` (a task without grasp tracking)."""
-MATCHED = ("success", "steps", "outcome")
 
 
 def failure_stages(rows: Sequence[dict]) -> dict[str, int]:
@@ -33,12 +32,6 @@ def failure_stages(rows: Sequence[dict]) -> dict[str, int]:
             label = (r.get("detail") or {}).get(GRASP, NO_DETAIL)
             counts[label] = counts.get(label, 0) + 1
     return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
-
-
-def identical_to(rows: Sequence[dict], recorded: Sequence[dict]) -> int:
-    """How many of `rows` match the recorded episode of their seed in success, steps and outcome."""
-    by_seed = {r["seed"]: r for r in recorded}
-    return sum(all(by_seed.get(r["seed"], {}).get(f) == r.get(f) for f in MATCHED) for r in rows)
 
 
 def grasp_study(task: str, policy: ChunkPolicy, seeds: Sequence[int], num_envs: int = 4,

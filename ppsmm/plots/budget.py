@@ -55,7 +55,8 @@ def outcome_bars(rows: Mapping[str, Mapping[str, int]], title: str, out: Path) -
     ax.set_xlabel("episodes (%)")
     ax.tick_params(axis="y", labelsize=7)
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.6 / (0.5 + 0.28 * len(labels))),  # ~0.6 in below the axes, under the x label
+    # ~0.6 in below the axes (whose height grows 0.28 in a row), under the x label
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.6 / (0.5 + 0.28 * len(labels))),
               ncol=min(3, len(outcomes)), frameon=False)
     fig.tight_layout()
     fig.savefig(out, dpi=120, bbox_inches="tight")
