@@ -13,13 +13,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ppsmm.grasp_stages import CLOSED_AWAY, NEVER_CLOSED, STAGE_LABELS
+
 if TYPE_CHECKING:
     from tasks.objects import ObjectTask
 
-NEVER_CLOSED = "never closed the gripper"
-CLOSED_AWAY = "closed away from every object"
-STAGE_LABELS = ("closed at {role}, missed it", "held {role}, never lifted it", "lifted {role}")
-"""labels of the stages reached on an object (1: closed at it, 2: held it, 3: lifted it)."""
 REACH_XY = 0.01
 """a close counts as "at" an object when the grasp point is within the object's footprint radius plus this (m) of
 its centre in xy (the phone's footprint is 4.2 cm: a grasp anywhere over its body)..."""

@@ -8,6 +8,7 @@ import pytest
 import tasks
 from ppsmm.diagnostics.grasps import NO_DETAIL, failure_stages, identical_to
 from ppsmm.episode_log import EpisodeLog
+from ppsmm.grasp_stages import outcome_order, stage_of
 from tasks.objects import PickExpert, GRASP_DZ
 
 OPEN, CLOSED = -1.0, 1.0
@@ -128,3 +129,14 @@ def test_the_grasp_study_command_writes_failures_by_stage_matching_the_evaluatio
     assert result["identical"] == 2 and result["successes"] + sum(result["failures"].values()) == 2
     assert [r["detail"] for r in result["per_episode"]] == [r["detail"] for r in recorded]  # eval rows carry it
     assert all(r["detail"]["grasp"] for r in recorded)
+
+
+def test_outcome_columns_run_from_success_through_the_grasp_stages_furthest_first():
+    labels = ["never closed the gripper", "closed at the ringing phone, missed it", "success", "no phone lifted",
+              "lifted a silent phone", "closed away from every object", "held a silent phone, never lifted it"]
+    assert [stage_of(label) for label in labels] == [0, 2, None, None, 4, 1, 3]
+    assert sorted(labels, key=outcome_order) == [
+        "success", "lifted a silent phone", "held a silent phone, never lifted it",
+        "closed at the ringing phone, missed it", "closed away from every object", "never closed the gripper",
+        "no phone lifted"]
+    assert stage_of("lifted ") is None  # a template with no role filled in is not a stage

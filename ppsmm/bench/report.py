@@ -11,6 +11,7 @@ from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diag
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.evaluation import paired_comparison
 from ppsmm.flops import gflops
+from ppsmm.grasp_stages import outcome_order
 from ppsmm.plots.budget import budget_curves, outcome_bars
 from ppsmm.plots.figures import curve, success_bars
 
@@ -329,7 +330,7 @@ def _outcome_table(title: str, rows: dict[str, dict[str, int] | None], head: str
     rows = {m: counts for m, counts in rows.items() if counts}
     if not rows:
         return []
-    labels = sorted({label for counts in rows.values() for label in counts}, key=lambda s: (s != "success", s))
+    labels = sorted({label for counts in rows.values() for label in counts}, key=outcome_order)
     lines = [title, "", f"| {head} | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
     for m, counts in rows.items():
         lines.append(f"| {m} | " + " | ".join(str(counts.get(label, 0)) for label in labels) + " |")

@@ -9,6 +9,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from ppsmm.grasp_stages import outcome_order  # noqa: E402
+
 FAILURE_COLORS = ("tab:red", "tab:orange", "tab:purple", "tab:blue", "tab:brown", "tab:gray", "tab:pink")
 
 
@@ -39,8 +41,9 @@ def budget_curves(series: Mapping[str, Sequence[tuple[int, dict]]], title: str, 
 
 def outcome_bars(rows: Mapping[str, Mapping[str, int]], title: str, out: Path) -> None:
     """`rows`: label (e.g. `task-proxy @ 5,000`) -> `{outcome: episodes}`, drawn top to bottom as horizontal bars
-    stacked by how the episodes ended, success first (green), so a shift from one failure to another shows."""
-    outcomes = sorted({o for counts in rows.values() for o in counts}, key=lambda o: (o != "success", o))
+    stacked by how the episodes ended, success first (green), then the grasp stages from the furthest down
+    (`outcome_order`), so a shift from one failure to another shows."""
+    outcomes = sorted({o for counts in rows.values() for o in counts}, key=outcome_order)
     failures = iter(FAILURE_COLORS * (1 + len(outcomes) // len(FAILURE_COLORS)))
     labels = list(rows)
     fig, ax = plt.subplots(figsize=(6.4, 1.4 + 0.28 * len(labels)))
