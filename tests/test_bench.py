@@ -91,7 +91,7 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
 
 
 def test_bench_counts_failures_by_grasp_stage_on_the_evaluations_own_episodes(tiny_bench):
-    from ppsmm.diagnostics.grasps import NO_DETAIL
+    from ppsmm.diagnostics.grasps import NO_DETAIL, failure_stages
 
     out, _ = tiny_bench
     summary = json.loads((out / "summary.json").read_text())
@@ -100,12 +100,37 @@ def test_bench_counts_failures_by_grasp_stage_on_the_evaluations_own_episodes(ti
     for row, g in grasps.items():
         evaluation = json.loads((out / "evals" / "phone" / f"{row}.json").read_text())
         assert g["evaluation"] == f"eval/phone/{row}" and g["successes"] == evaluation["successes"], row
-        assert g["identical"] == g["episodes"] == 2, row  # the replay is the evaluation, episode for episode
+        # these evaluations logged the grasp detail as they ran: counted from their episodes, not replayed
+        assert g["replayed"] is False and g["identical"] is None, row
+        assert g["failures"] == failure_stages(evaluation["per_episode"]), row
         assert g["successes"] + sum(g["failures"].values()) == 2 and NO_DETAIL not in g["failures"], row
-        assert g["machine"] == "same machine", row  # replayed where it was recorded
+        assert g["machine"] == "same machine", row
     report = (out / "REPORT.md").read_text().split("## How the grasps went")[1].split("## Robustness")[0]
-    assert "Replayed identically (phone; same machine): base 2/2" in report and "| task-proxy@1 | " in report
+    assert "Counted from the evaluation's own episodes (phone): base, pps@1, pps" in report
+    assert "Replayed identically" not in report and "| task-proxy@1 | " in report
     assert (out / "figures" / "grasps-phone.png").stat().st_size > 1000
+
+
+def test_an_evaluation_recorded_without_grasp_detail_is_replayed_and_compared(tiny_bench, tmp_path):
+    # Evaluations from before the grasp tracker carry no detail: the study runs their episodes again.
+    import shutil
+
+    from ppsmm.bench.runner import Bench
+    from ppsmm.cli import build_parser
+    from ppsmm.commands.bench import build_config
+
+    out, base = tiny_bench
+    shutil.copytree(out / "data/phone", tmp_path / "data/phone")
+    (tmp_path / "evals/phone").mkdir(parents=True)
+    evaluation = json.loads((out / "evals/phone/base.json").read_text())
+    old = dict(evaluation, per_episode=[{k: v for k, v in r.items() if k != "detail"}
+                                        for r in evaluation["per_episode"]])
+    (tmp_path / "evals/phone/base.json").write_text(json.dumps(old))
+    bench = Bench(build_config(build_parser().parse_args(bench_args(tmp_path, base))), tmp_path, base)
+    study = bench.grasps("phone", "base")
+    assert study["replayed"] is True and study["identical"] == study["episodes"] == 2
+    counted = json.loads((out / "stages/grasps__phone__base.json").read_text())["result"]
+    assert study["failures"] == counted["failures"] and study["per_episode"] == counted["per_episode"]
 
 
 def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(tiny_bench):

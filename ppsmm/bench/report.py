@@ -183,6 +183,7 @@ def _grasp_entry(results: dict, name: str) -> dict:
     """A grasp stage's counts, and whether its replay ran on its evaluation's machine (`machine`)."""
     grasp = results[name]
     entry = {f: grasp.get(f) for f in ("episodes", "successes", "failures", "identical", "evaluation")}
+    entry["replayed"] = grasp.get("replayed", True)  # studies from before the field all replayed
     recorded = results.get(grasp.get("evaluation") or "") or {}
     entry["machine"] = replay_machine_note(recorded.get("machine"), grasp.get("machine"))
     return entry
@@ -366,7 +367,8 @@ def _grasp_section(summary: dict, figs: list[str]) -> list[str]:
     if not any(entry.get("grasps") for entry in summary["tasks"].values()):
         return []
     lines = ["## How the grasps went", "", "Each row's evaluation run again with the task's per-episode grasp "
-             "record: a failed episode is counted under the furthest stage any of its grasps reached (closed at an "
+             "record (or, where the evaluation logged that record as it ran, counted from its own episodes: no "
+             "replay needed): a failed episode is counted under the furthest stage any of its grasps reached (closed at an "
              "object: the grasp point within its footprint + 1 cm and 3 cm of its centre height; held: both fingers "
              "on it; lifted: raised 8 cm) and the object that reached it. `identical`: episodes of the recorded "
              "evaluation replayed exactly (success, steps, outcome): all of them, and the counts describe that "
@@ -386,6 +388,9 @@ def _grasp_section(summary: dict, figs: list[str]) -> list[str]:
         if replayed:
             where = f"; {next(iter(notes))}" if one and None not in notes else ""
             lines += [f"Replayed identically ({task}{where}): " + ", ".join(replayed) + ".", ""]
+        read = [row for row, g in entry["grasps"].items() if not g["replayed"]]
+        if read:
+            lines += [f"Counted from the evaluation's own episodes ({task}): " + ", ".join(read) + ".", ""]
         if f"grasps-{task}" in figs:
             lines += [f"![{task} grasps](figures/grasps-{task}.png)", ""]
     return lines

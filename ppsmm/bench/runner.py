@@ -326,8 +326,10 @@ class Bench:
     def grasps(self, task: str, label: str, step: int | None = None) -> dict:
         """How `label`'s failed episodes went, grasp by grasp (`ppsmm.diagnostics.grasps`): its evaluation's
         episodes run again with the task's per-episode detail (at training step `step` for a budget point, whose
-        row is `label@step`); `identical` counts the recorded evaluation's episodes the replay matched."""
-        from ppsmm.diagnostics.grasps import grasp_study
+        row is `label@step`); `identical` counts the recorded evaluation's episodes the replay matched. An
+        evaluation that logged the grasp detail as it ran is counted from its own episodes instead (`replayed`
+        False): the same counts, without running 100 episodes again."""
+        from ppsmm.diagnostics.grasps import from_evaluation, grasp_study
 
         final = step is None or step >= self.cfg.train.steps
         row, checkpoint = (label, None) if final else (budget_label(label, step), step)
@@ -337,11 +339,16 @@ class Bench:
 
         def work() -> dict:
             evaluation = self.out / "evals" / task / f"{row}.json"
-            recorded = read_json(evaluation)["per_episode"] if evaluation.is_file() else None
+            recorded = read_json(evaluation) if evaluation.is_file() else None
             seeds = range(self.cfg.seed_start, self.cfg.seed_start + self.cfg.episodes)
+            own = recorded is not None and recorded.get("seeds") == list(seeds)  # this bench's episodes
+            counted = from_evaluation(recorded) if own else None
+            if counted is not None:
+                return {"evaluation": f"eval/{task}/{row}", "commit": commit_at_start(), **counted}
             policy = self.policy(task, label, self.cfg.gamma, checkpoint)
             return {"evaluation": f"eval/{task}/{row}" if recorded is not None else None, "commit": commit_at_start(),
-                    **grasp_study(task, policy, seeds, self.cfg.num_envs, self.cfg.task_overrides, recorded)}
+                    **grasp_study(task, policy, seeds, self.cfg.num_envs, self.cfg.task_overrides,
+                                 None if recorded is None else recorded["per_episode"])}
 
         return self.ledger.run(f"grasps/{task}/{row}", key, work)
 

@@ -38,15 +38,29 @@ def grasp_study(task: str, policy: ChunkPolicy, seeds: Sequence[int], num_envs: 
                 task_overrides: dict | None = None, recorded: Sequence[dict] | None = None) -> dict[str, Any]:
     """Run `policy` on `seeds` and count its failures by grasp stage.
 
-    Returns `{episodes, successes, failures: {label: n}, identical: n | None, machine, per_episode: [{seed,
-    success, outcome, detail}]}`; `identical` compares with `recorded` (an evaluation's `per_episode`) when given;
-    `machine` is the float path the replay ran on (`ppsmm.evaluation.machine_of`), to hold against the recording's.
+    Returns `{episodes, successes, failures: {label: n}, identical: n | None, replayed: True, machine, per_episode:
+    [{seed, success, outcome, detail}]}`; `identical` compares with `recorded` (an evaluation's `per_episode`) when
+    given; `machine` is the float path the replay ran on (`ppsmm.evaluation.machine_of`), to hold against the
+    recording's.
     """
     rows = episodes_of(task, policy, list(seeds), num_envs, dict(task_overrides or {}))
+    return _study(rows, identical=None if recorded is None else identical_to(rows, recorded), replayed=True,
+                  machine=machine_of(policy, getattr(policy, "device", "cpu")))
+
+
+def from_evaluation(evaluation: dict) -> dict[str, Any] | None:
+    """The grasp study of an evaluation whose every episode already carries the task's grasp detail (evaluations
+    run since the tracker landed log it as they go): counted from its own rows, no replay (`replayed: False`,
+    `identical: None`, the evaluation's `machine`). None when a row lacks it (an older evaluation: replay it)."""
+    rows = evaluation.get("per_episode") or []
+    if not rows or any(GRASP not in (r.get("detail") or {}) for r in rows):
+        return None
+    return _study(rows, identical=None, replayed=False, machine=evaluation.get("machine"))
+
+
+def _study(rows: Sequence[dict], **fields: Any) -> dict[str, Any]:
     return {"episodes": len(rows), "successes": sum(bool(r["success"]) for r in rows),
-            "failures": failure_stages(rows),
-            "identical": None if recorded is None else identical_to(rows, recorded),
-            "machine": machine_of(policy, getattr(policy, "device", "cpu")),
+            "failures": failure_stages(rows), **fields,
             "per_episode": [{"seed": r["seed"], "success": r["success"], "outcome": r.get("outcome"),
                              "detail": r.get("detail")} for r in rows]}
 
