@@ -9,14 +9,26 @@ phone, never lifted it" (a wrong choice). The tracker only reads the simulator; 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any, Mapping, Protocol
 
 import numpy as np
 
 from ppsmm.grasp_stages import CLOSED_AWAY, NEVER_CLOSED, STAGE_LABELS
 
-if TYPE_CHECKING:
-    from tasks.objects import ObjectTask
+
+class GraspedTask(Protocol):
+    """What the tracker reads of a task (`tasks.objects.ObjectTask` has it all): its objects by name, the MuJoCo
+    data, the gripper, the step count, and its judgements of an object."""
+
+    objects: Mapping[str, Any]
+    data: Any
+    gripper: Any
+    steps: int
+
+    def is_held(self, obj: Any) -> bool: ...
+    def lifted(self, obj: Any) -> bool: ...
+    def footprint(self, obj: Any) -> float: ...
+    def role(self, obj: Any) -> str: ...
 
 REACH_XY = 0.01
 """a close counts as "at" an object when the grasp point is within the object's footprint radius plus this (m) of
@@ -41,7 +53,7 @@ class GraspTracker:
     _last: tuple[int, str] | None = None  # (stage, object) of the furthest stage, the latest reaching it
     _closed: bool = False
 
-    def update(self, task: "ObjectTask", grip: float) -> None:
+    def update(self, task: GraspedTask, grip: float) -> None:
         """One control step done under gripper command `grip` (> 0: closing)."""
         closing = grip > 0.0
         if closing and not self._closed:
@@ -51,7 +63,7 @@ class GraspTracker:
             if task.is_held(obj):
                 self._reach(name, 3 if task.lifted(obj) else 2)
 
-    def _on_close(self, task: "ObjectTask") -> None:
+    def _on_close(self, task: GraspedTask) -> None:
         self.closes += 1
         ee = task.gripper.ee_pos(task.data)
         name, xy, dz = min(((n, *_offsets(ee, o.pos(task.data))) for n, o in task.objects.items()),
@@ -70,7 +82,7 @@ class GraspTracker:
         if self._last is None or stage >= self._last[0]:
             self._last = (stage, name)
 
-    def label(self, task: "ObjectTask") -> str:
+    def label(self, task: GraspedTask) -> str:
         """The furthest stage reached, on the object that reached it last (e.g. "held a silent phone, never
         lifted it")."""
         if self._last is None:
@@ -78,7 +90,7 @@ class GraspTracker:
         stage, name = self._last
         return STAGE_LABELS[stage - 1].format(role=task.role(task.objects[name]))
 
-    def detail(self, task: "ObjectTask") -> dict:
+    def detail(self, task: GraspedTask) -> dict:
         """`{grasp: label, closes, first_close, closest_close}` (JSON-ready) for `info["detail"]` at the end."""
         return {"grasp": self.label(task), "closes": self.closes, "first_close": self.first_close,
                 "closest_close": self.closest_close}
