@@ -2,7 +2,6 @@
 observation up to the task's noise, and a decoder that knows the phones' positions reads the ringing one."""
 import json
 
-
 from ppsmm.diagnostics.audio_ceiling import RULES, audio_ceiling, candidate_windows, main
 from ppsmm.envs import make_task
 
