@@ -17,7 +17,8 @@ observed window under three feature sets:
 Each rule's share of seeds on the ringing phone says whether the limit is the sensor (all rules near chance), the
 front end (waveform high, log-mel low) or the learning (both high, the proxies far below).
 
-    python -m ppsmm.diagnostics.audio_ceiling --episodes 100 --seed-start 1000 [--position-noise-cm 2] --out F.json
+    python -m ppsmm.diagnostics.audio_ceiling --episodes 100 --seed-start 1000 [--position-noise-cm 2]
+        [--first-chunk results/bench/stages/first-chunk__phone.json] --out F.json
 """
 from __future__ import annotations
 
@@ -114,6 +115,31 @@ def audio_ceiling(seeds: range | list[int], task: str = "phone", position_noise:
             "per_seed": per_seed}
 
 
+def against_first_chunk(ceiling: dict[str, Any], first_chunk: dict[str, Any], rule: str = "levels"
+                        ) -> dict[str, dict[str, Any]]:
+    """Per first-chunk row (`ppsmm.diagnostics.first_chunk` result: `candidates`, `right`, `rows.<row>.per_seed`
+    on the same seeds): its share of right first chunks on the seeds `rule` reads right and on those it misses.
+    Equal shares say a policy's misses do not follow where the audio is hard to read with that position error."""
+    names = first_chunk["candidates"]
+    right = [names[i] for i in first_chunk["right"]]
+    if [r["ringing"] for r in ceiling["per_seed"]] != right:
+        raise ValueError("first_chunk: its seeds' ringing phones differ from the ceiling's; run both on the same "
+                         f"seeds (ceiling: {ceiling['seeds'][:3]}..., {len(ceiling['seeds'])} seeds)")
+    readable = [r["picks"][rule] == r["ringing"] for r in ceiling["per_seed"]]
+    out = {}
+    for row, entry in first_chunk["rows"].items():
+        ok = [p == r for p, r in zip(entry["per_seed"], right)]
+        split = {flag: [o for o, f in zip(ok, readable) if f is flag] for flag in (True, False)}
+        out[row] = {"right": sum(ok), "readable_seeds": len(split[True]),
+                    "right_share_where_readable": _share(split[True]),
+                    "right_share_where_not": _share(split[False])}
+    return out
+
+
+def _share(flags: list[bool]) -> float | None:
+    return sum(flags) / len(flags) if flags else None
+
+
 def main(argv: list[str] | None = None) -> None:
     from ppsmm.checkpoint import write_json
     from ppsmm.overrides import parse_sets
@@ -125,15 +151,31 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--position-noise-cm", type=float, default=0.0,
                    help="std of an error on each phone's x and y the decoder assumes (cm; default 0: exact)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets", help="task option")
+    p.add_argument("--first-chunk", type=Path, default=None, metavar="JSON",
+                   help="a first-chunk result or bench stage record on the same seeds: split its rows' right "
+                        "first chunks by whether the `levels` rule reads the seed")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     result = audio_ceiling(range(args.seed_start, args.seed_start + args.episodes), args.task,
                            args.position_noise_cm / 100.0, **parse_sets(args.sets))
+    if args.first_chunk is not None:
+        from ppsmm.checkpoint import read_json
+
+        recorded = read_json(args.first_chunk)
+        result["against_first_chunk"] = against_first_chunk(result, recorded.get("result", recorded))
     write_json(args.out, result)
     for rule, r in result["rules"].items():
         print(f"{rule:9s} {r['right']}/{len(result['seeds'])} seeds on the ringing phone "
               f"(median margin {r['margin_median']:.3g})")
+    for row, r in result.get("against_first_chunk", {}).items():
+        print(f"  first chunk of {row}: {r['right']} right; where `levels` reads the seed "
+              f"{_pct(r['right_share_where_readable'])} of {r['readable_seeds']}, elsewhere "
+              f"{_pct(r['right_share_where_not'])}")
+
+
+def _pct(share: float | None) -> str:
+    return "-" if share is None else f"{100 * share:.0f}%"
 
 
 if __name__ == "__main__":
