@@ -159,6 +159,9 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     result = audio_ceiling(range(args.seed_start, args.seed_start + args.episodes), args.task,
                            args.position_noise_cm / 100.0, **parse_sets(args.sets))
+    from ppsmm.versioning import commit_at_start
+
+    result["commit"] = commit_at_start()
     if args.first_chunk is not None:
         from ppsmm.checkpoint import read_json
 
