@@ -1,10 +1,10 @@
-"""The audio ceiling on Phone (ppsmm.diagnostics.audio_ceiling): the candidates' expected windows reproduce the
+"""The audio ceiling on Phone (tasks.audio_ceiling): the candidates' expected windows reproduce the
 observation up to the task's noise, and a decoder that knows the phones' positions reads the ringing one."""
 import json
 
 import pytest
 
-from ppsmm.diagnostics.audio_ceiling import RULES, against_first_chunk, audio_ceiling, candidate_windows, main
+from tasks.audio_ceiling import RULES, against_first_chunk, audio_ceiling, candidate_windows, main
 from ppsmm.envs import make_task
 
 

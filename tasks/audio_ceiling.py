@@ -1,10 +1,11 @@
 """How well could anything tell which phone rings from the first observation? The audio's own ceiling on Phone.
 
-A learned proxy's first chunk heads for the ringing phone on 60-70% of new seeds (`first_chunk`), a privileged one
-on all of them. This diagnostic asks whether the first observation even holds the answer, with no learning: for each
+Part of the test bed (it reads the Phone task's microphone model), not of the core. A learned proxy's first chunk
+heads for the ringing phone on 60-70% of new seeds (`ppsmm.diagnostics.first_chunk`), a privileged one on all of
+them. This diagnostic asks whether the first observation even holds the answer, with no learning: for each
 seed it renders, noise-free, what the microphones would hear if each phone in turn were the ringing one (the same
 physical model, the phones' true positions, the gripper's true microphones) and picks the candidate nearest the
-observed window under three feature sets:
+observed window under four feature sets:
 
 - `waveform`: squared error of the raw samples, which is the maximum-likelihood choice under the task's white
   Gaussian microphone noise (level, time of flight and phase all count): the ceiling of any decoder;
@@ -17,7 +18,7 @@ observed window under three feature sets:
 Each rule's share of seeds on the ringing phone says whether the limit is the sensor (all rules near chance), the
 front end (waveform high, log-mel low) or the learning (both high, the proxies far below).
 
-    python -m ppsmm.diagnostics.audio_ceiling --episodes 100 --seed-start 1000 [--position-noise-cm 2]
+    python -m tasks.audio_ceiling --episodes 100 --seed-start 1000 [--position-noise-cm 2]
         [--first-chunk results/bench/stages/first-chunk__phone.json] --out F.json
 """
 from __future__ import annotations
@@ -29,6 +30,9 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+
+from tasks import scene
+from tasks.audio import AudioSimulator
 
 RULES = ("waveform", "log_mel", "mel_levels", "levels")
 
@@ -59,9 +63,6 @@ def candidate_windows(env: Any, noise: bool, position_noise: float = 0.0,
     an observation; without it the windows are the exact expected signal. `position_noise`: std (m) of an error
     added to each phone's x and y (`rng`), a decoder that knows where the phones are only as well as vision might.
     """
-    from tasks import scene
-    from tasks.audio import AudioSimulator
-
     config = env.config.audio if noise else dataclasses.replace(env.config.audio, noise_std=0.0)
     sim = AudioSimulator(config, np.random.default_rng([env.seed, 99]))
     mic_pos, mic_axis = env.gripper.mics(env.data)
