@@ -96,10 +96,12 @@ def audio_ceiling(seeds: range | list[int], task: str = "phone", position_noise:
             obs, _ = env.reset(seed=int(seed))
             observed = obs["audio/mics"]
             ringing = f"phone{env.ringing}"
+            # the same position errors for every rule; only the waveform rule compares noise-free windows
+            rendered = {noisy: candidate_windows(env, noisy, position_noise, np.random.default_rng([int(seed), 7]))
+                        for noisy in (False, True)}
             picks = {}
             for rule, feat in feats.items():
-                rng = np.random.default_rng([int(seed), 7])  # the same position errors for every rule
-                names, windows = candidate_windows(env, rule != "waveform", position_noise, rng)
+                names, windows = rendered[rule != "waveform"]
                 target = feat(observed)
                 dist = np.array([float(np.sum((feat(w) - target) ** 2)) for w in windows])
                 order = np.argsort(dist)

@@ -368,8 +368,8 @@ def _grasp_section(summary: dict, figs: list[str]) -> list[str]:
         return []
     lines = ["## How the grasps went", "", "Each row's evaluation run again with the task's per-episode grasp "
              "record (or, where the evaluation logged that record as it ran, counted from its own episodes: no "
-             "replay needed): a failed episode is counted under the furthest stage any of its grasps reached (closed at an "
-             "object: the grasp point within its footprint + 1 cm and 3 cm of its centre height; held: both fingers "
+             "replay needed): a failed episode is counted under the furthest stage any of its grasps reached "
+             "(closed at an object: the grasp point within its footprint + 1 cm and 3 cm of its centre height; held: both fingers "
              "on it; lifted: raised 8 cm) and the object that reached it. `identical`: episodes of the recorded "
              "evaluation replayed exactly (success, steps, outcome): all of them, and the counts describe that "
              "evaluation's episodes; fewer, and the weights differ (a run trained again, *Rebuilt run* above) or "
