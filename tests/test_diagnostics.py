@@ -1,6 +1,7 @@
 """The stage-2 diagnostic's audio sensitivity: zero for a policy blind to audio, positive for one that hears it."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -135,3 +136,60 @@ def test_eval_runs_a_snapshot_and_a_diagnostic_and_records_which(tiny_runs, tiny
     assert cli(["eval", "--task", "phone", "--method", "base", "--checkpoint", "1", "--episodes", "1",
                 "--out", str(tmp_path / "b.json")]) == 2
     assert "--checkpoint: needs --run" in capsys.readouterr().err
+
+
+def _probe_rows(rng, seeds: int, informative: bool):
+    """`encode_variants`-shaped rows for 3 phones: tokens that hold the ringing phone's position (plus noise) or
+    only noise."""
+    phones = rng.uniform(-0.2, 0.2, (seeds, 3, 2))
+    rows = {"phones": np.repeat(phones, 3, 0), "ringing": np.tile(np.arange(3), seeds),
+            "seed": np.repeat(np.arange(seeds), 3)}
+    rows["target"] = rows["phones"][np.arange(3 * seeds), rows["ringing"]]
+    noise = rng.normal(0, 1, (3 * seeds, 4, 8))
+    signal = np.zeros_like(noise)
+    signal[:, 1, :2] = 100 * rows["target"]  # one token carries (x, y), ~10x the noise
+    rows["tokens"] = {"net": noise + signal if informative else noise}
+    return rows
+
+
+@pytest.mark.parametrize("informative", [True, False])
+def test_the_probe_reads_a_position_the_tokens_hold_and_not_one_they_lack(informative):
+    from ppsmm.diagnostics.probe import probe
+
+    rng = np.random.default_rng(0)
+    train, test = _probe_rows(rng, 60, informative), _probe_rows(rng, 30, informative)
+    held, lacking = probe(train, test, "net", [1]), probe(train, test, "net", [0, 2, 3])
+    assert lacking["accuracy"] < 0.6  # noise tokens: about a third of the rows, as the prior
+    if informative:
+        assert held["accuracy"] >= 0.95 and held["rmse_cm"] < lacking["rmse_cm"] / 3
+    else:
+        assert held["accuracy"] < 0.6
+
+
+def test_ridge_recovers_a_linear_map_and_the_nearest_phone_is_counted_by_hand():
+    from ppsmm.diagnostics.probe import nearest_right, ridge_fit
+
+    rng = np.random.default_rng(1)
+    x, w_true = rng.normal(size=(200, 5)), rng.normal(size=(5, 2))
+    w, b = ridge_fit(x, x @ w_true + [0.5, -1.0], 1e-8)
+    assert np.allclose(w, w_true, atol=0.05) and np.allclose(b, [0.5, -1.0], atol=0.05)
+    phones = np.array([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]] * 2)
+    assert nearest_right(np.array([[0.9, 0.1], [0.9, 0.1]]), phones, np.array([1, 2])).tolist() == [True, False]
+
+
+def test_probe_command_fits_on_a_run_and_refuses_overlapping_seeds(tiny_runs, tiny_base, tmp_path, capsys):
+    import json
+
+    from ppsmm.diagnostics import probe
+
+    out = tmp_path / "probe.json"
+    args = ["--run", str(tiny_runs / "pps"), "--base", str(tiny_base), "--out", str(out)]
+    probe.main(args + ["--train-seeds", "2000:2002", "--test-seeds", "1000:1001"])
+    result = json.loads(out.read_text())
+    assert set(result["networks"]) == {"reference", "task_proxy"} and result["test_seeds"] == [1000]
+    for groups in result["networks"].values():
+        assert set(groups) == {"all", "audio", "no-audio"} and all(g["rows"] == 3 for g in groups.values())
+    assert result["prior"]["rows"] == 3 and result["commit"]
+    with pytest.raises(SystemExit) as exc:
+        probe.main(args + ["--train-seeds", "1000:1010", "--test-seeds", "1005:1100"])
+    assert exc.value.code == 2 and "overlap" in capsys.readouterr().err

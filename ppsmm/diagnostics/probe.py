@@ -1,0 +1,194 @@
+"""Does a proxy's conditioning carry where the ringing phone is? A linear probe on its frozen tokens (Phone).
+
+The audio ceiling (`tasks.audio_ceiling`) shows the first audio window names the ringing phone on every seed when
+the phones' positions are known, yet the task proxy's first chunk heads there on only ~60% of new seeds
+(`ppsmm.diagnostics.first_chunk`). This splits the gap between the proxy's encoders and its action expert: for each
+seed, each phone in turn is made the ringing one (`ringing_index`), the first observation is encoded by the frozen
+network (`FlowPolicy.condition`, tokens `(T, D)`), and a ridge regression from a group of tokens to the ringing
+phone's table position `(x, y)` is fitted on training seeds and read on held-out ones. A prediction is right when
+the nearest phone to it is the ringing one. High accuracy with a weak first chunk: the features hold the answer
+and the expert does not use it; chance-level accuracy: the encoders lose it.
+
+Groups: `all` tokens, `audio` (the `audio/*` keys' tokens) and `no-audio` (the rest: what vision and state alone
+say, the control for the layout's prior). The ridge strength is picked by 5-fold cross-validation over training
+seeds (folds never split one seed's variants).
+
+    python -m ppsmm.diagnostics.probe --run RUN --train-seeds 2000:2200 --test-seeds 1000:1100 --out probe.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ppsmm.checkpoint import write_json
+from ppsmm.envs import make_task
+from ppsmm.models.flow_policy import FlowPolicy
+from ppsmm.versioning import commit_at_start
+
+RIDGE_GRID = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
+"""Ridge strengths tried, relative to the feature count (features are standardised, so the scale is shared)."""
+FOLDS = 5
+
+
+def encode_variants(policies: Mapping[str, FlowPolicy], seeds: Sequence[int], task: str = "phone"
+                    ) -> dict[str, Any]:
+    """Each seed's first observation with each phone ringing in turn, encoded by every policy.
+
+    Returns `{"tokens": {name: (S * P, T, D)}, "target": (S * P, 2), "phones": (S * P, P, 2), "ringing": (S * P,),
+    "seed": (S * P,)}`: row `s * P + r` is seed `s` with phone `r` ringing; `phones` the table positions of the
+    seed's phones in the task's order, `ringing` the row's index into them.
+    """
+    phones_n = make_task(task).config.num_phones
+    tokens: dict[str, list[np.ndarray]] = {n: [] for n in policies}
+    target, phones, ringing, seed_of = [], [], [], []
+    for seed in seeds:
+        for ring in range(phones_n):
+            env = make_task(task, ringing_index=ring)
+            try:
+                obs, _ = env.reset(seed=int(seed))
+                names = [f"phone{i}" for i in range(phones_n)]
+                where = np.array([env.objects[n].pos(env.data)[:2] for n in names], np.float64)
+            finally:
+                env.close()
+            with torch.no_grad():
+                for name, policy in policies.items():
+                    batch = {k: torch.as_tensor(v[None]) for k, v in obs.items() if k in policy.obs_encoder.keys}
+                    tokens[name].append(policy.condition(batch)[0].float().cpu().numpy())
+            target.append(where[ring]), phones.append(where), ringing.append(ring), seed_of.append(int(seed))
+    return {"tokens": {n: np.stack(t) for n, t in tokens.items()}, "target": np.stack(target),
+            "phones": np.stack(phones), "ringing": np.array(ringing), "seed": np.array(seed_of)}
+
+
+def token_groups(policy: FlowPolicy) -> dict[str, list[int]]:
+    """`{"all", "audio", "no-audio"}` -> token indices, from the encoder's `token_layout` (key -> first, count)."""
+    layout = policy.obs_encoder.token_layout
+    audio = [i for k, (first, n) in layout.items() if k.startswith("audio/") for i in range(first, first + n)]
+    every = list(range(policy.obs_encoder.token_count))
+    if not audio:
+        raise ValueError(f"probe: the policy has no audio/* tokens (keys {sorted(layout)})")
+    return {"all": every, "audio": audio, "no-audio": [i for i in every if i not in set(audio)]}
+
+
+def _standardise(train: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
+    mean, std = train.mean(0), train.std(0) + 1e-6
+    return [(x - mean) / std for x in (train, *others)]
+
+
+def ridge_fit(x: np.ndarray, y: np.ndarray, strength: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weights `(F, K)` and bias `(K,)` minimising `|x w + b - y|^2 + strength * F * |w|^2`, solved in the dual
+    (`N << F` here: 600 rows of up to ~5k features)."""
+    x_mean, y_mean = x.mean(0), y.mean(0)
+    xc = x - x_mean
+    gram = xc @ xc.T + strength * x.shape[1] * np.eye(len(x))
+    w = xc.T @ np.linalg.solve(gram, y - y_mean)
+    return w, y_mean - x_mean @ w
+
+
+def nearest_right(pred: np.ndarray, phones: np.ndarray, ringing: np.ndarray) -> np.ndarray:
+    """Per row: is the phone nearest the predicted position the ringing one? `(N, 2)`, `(N, P, 2)`, `(N,)`."""
+    dist = np.linalg.norm(phones - pred[:, None], axis=-1)
+    return dist.argmin(1) == ringing
+
+
+def _cv_strength(x: np.ndarray, y: np.ndarray, seeds: np.ndarray) -> float:
+    unique = np.unique(seeds)
+    if len(unique) < 2:
+        raise ValueError(f"probe: expected at least 2 training seeds to cross-validate, got {len(unique)}")
+    count = min(FOLDS, len(unique))
+    fold_of = {s: i % count for i, s in enumerate(unique)}
+    folds = np.array([fold_of[s] for s in seeds])
+    errors = []
+    for strength in RIDGE_GRID:
+        err = 0.0
+        for f in range(count):
+            tr, va = folds != f, folds == f
+            xtr, xva = _standardise(x[tr], x[va])
+            w, b = ridge_fit(xtr, y[tr], strength)
+            err += float(((xva @ w + b - y[va]) ** 2).sum())
+        errors.append(err)
+    return RIDGE_GRID[int(np.argmin(errors))]
+
+
+def probe(train: Mapping[str, Any], test: Mapping[str, Any], name: str, indices: Sequence[int]) -> dict[str, Any]:
+    """Fit the probe on `train`'s tokens `indices` of network `name` and read it on `test` (both `encode_variants`).
+
+    Returns `{"strength", "right", "rows", "accuracy", "rmse_cm"}` (`rmse_cm`: the predicted position's error).
+    """
+    x_tr = train["tokens"][name][:, indices].reshape(len(train["target"]), -1)
+    x_te = test["tokens"][name][:, indices].reshape(len(test["target"]), -1)
+    strength = _cv_strength(x_tr, train["target"], train["seed"])
+    xs_tr, xs_te = _standardise(x_tr, x_te)
+    w, b = ridge_fit(xs_tr, train["target"], strength)
+    pred = xs_te @ w + b
+    right = nearest_right(pred, test["phones"], test["ringing"])
+    rmse = float(np.sqrt(((pred - test["target"]) ** 2).sum(1).mean()) * 100)
+    return {"strength": strength, "right": int(right.sum()), "rows": int(len(right)),
+            "accuracy": float(right.mean()), "rmse_cm": rmse}
+
+
+def prior_accuracy(train: Mapping[str, Any], test: Mapping[str, Any]) -> dict[str, Any]:
+    """The probe with no features: predict the training mean position (the layout's prior alone)."""
+    pred = np.repeat(train["target"].mean(0, keepdims=True), len(test["target"]), 0)
+    right = nearest_right(pred, test["phones"], test["ringing"])
+    return {"right": int(right.sum()), "rows": int(len(right)), "accuracy": float(right.mean())}
+
+
+def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], test_seeds: Sequence[int],
+              task: str = "phone") -> dict[str, Any]:
+    """`{"networks": {name: {group: probe result}}, "prior": ..., "train_seeds", "test_seeds"}`."""
+    train = encode_variants(policies, train_seeds, task)
+    test = encode_variants(policies, test_seeds, task)
+    result: dict[str, Any] = {"task": task, "train_seeds": [int(s) for s in train_seeds],
+                              "test_seeds": [int(s) for s in test_seeds], "prior": prior_accuracy(train, test),
+                              "networks": {}}
+    for name, policy in policies.items():
+        result["networks"][name] = {group: probe(train, test, name, idx)
+                                    for group, idx in token_groups(policy).items()}
+    return result
+
+
+def _seed_range(text: str, flag: str) -> range:
+    try:
+        start, stop = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise SystemExit(f"{flag}: expected START:STOP (integers), got {text!r}") from None
+    if stop <= start:
+        raise SystemExit(f"{flag}: expected STOP > START, got {text!r}")
+    return range(start, stop)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, required=True, help="a finished Phone PPS or Specialist run directory")
+    p.add_argument("--train-seeds", default="2000:2200", help="START:STOP, seeds the probe is fitted on")
+    p.add_argument("--test-seeds", default="1000:1100", help="START:STOP, seeds it is read on (the bench's)")
+    p.add_argument("--base", default=None, help="base checkpoint or ws:// address (default: the shipped base)")
+    p.add_argument("--out", type=Path, required=True, help="result JSON")
+    args = p.parse_args(argv)
+    commit = commit_at_start()
+    train, test = _seed_range(args.train_seeds, "--train-seeds"), _seed_range(args.test_seeds, "--test-seeds")
+    if set(train) & set(test):
+        p.error(f"--train-seeds and --test-seeds overlap ({args.train_seeds} vs {args.test_seeds})")
+    from ppsmm.bases import make_base
+    from ppsmm.diagnostics.sensitivity import networks, run_method
+
+    torch.set_num_threads(1)
+    try:
+        method = run_method(args.run)
+    except ValueError as exc:
+        p.error(str(exc))
+    result = run_probe(networks(args.run, method, make_base(args.base)), train, test)
+    result.update(run=str(args.run), commit=commit)
+    write_json(args.out, result)
+    for name, groups in result["networks"].items():
+        print(name, " ".join(f"{g}: {r['right']}/{r['rows']} ({r['rmse_cm']:.1f} cm)" for g, r in groups.items()))
+    print(f"prior (mean position): {result['prior']['right']}/{result['prior']['rows']}")
+
+
+if __name__ == "__main__":
+    main()
