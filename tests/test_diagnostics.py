@@ -186,9 +186,10 @@ def test_probe_command_fits_on_a_run_and_refuses_overlapping_seeds(tiny_runs, ti
     args = ["--run", str(tiny_runs / "pps"), "--base", str(tiny_base), "--out", str(out)]
     probe.main(args + ["--train-seeds", "2000:2002", "--test-seeds", "1000:1001"])
     result = json.loads(out.read_text())
-    assert set(result["networks"]) == {"reference", "task_proxy"} and result["test_seeds"] == [1000]
-    for groups in result["networks"].values():
-        assert set(groups) == {"all", "audio", "no-audio"} and all(g["rows"] == 3 for g in groups.values())
+    assert set(result["networks"]) == {"reference", "task_proxy", "spectrogram"} and result["test_seeds"] == [1000]
+    for name, groups in result["networks"].items():
+        assert set(groups) == ({"audio"} if name == "spectrogram" else {"all", "audio", "no-audio"})
+        assert all(g["rows"] == 3 for g in groups.values())  # 1 test seed x 3 ringing phones
     assert result["prior"]["rows"] == 3 and result["commit"]
     with pytest.raises(SystemExit) as exc:
         probe.main(args + ["--train-seeds", "1000:1010", "--test-seeds", "1005:1100"])

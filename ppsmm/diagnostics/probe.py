@@ -10,7 +10,9 @@ the nearest phone to it is the ringing one. High accuracy with a weak first chun
 and the expert does not use it; chance-level accuracy: the encoders lose it.
 
 Groups: `all` tokens, `audio` (the `audio/*` keys' tokens) and `no-audio` (the rest: what vision and state alone
-say, the control for the layout's prior). The ridge strength is picked by 5-fold cross-validation over training
+say, the control for the layout's prior), and `spectrogram`: the same probe on the audio encoder's input (each
+microphone's log-mel level averaged over the window, and the level differences), which tells what the learned
+features keep of what they are given. The ridge strength is picked by 5-fold cross-validation over training
 seeds (folds never split one seed's variants).
 
     python -m ppsmm.diagnostics.probe --run RUN --train-seeds 2000:2200 --test-seeds 1000:1100 --out probe.json
@@ -33,6 +35,9 @@ from ppsmm.versioning import commit_at_start
 RIDGE_GRID = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
 """Ridge strengths tried, relative to the feature count (features are standardised, so the scale is shared)."""
 FOLDS = 5
+AUDIO_KEY = "audio/mics"
+SPECTROGRAM = "spectrogram"
+"""The pseudo-network whose 'tokens' are the audio encoder's input channels (`_spectrogram_levels`)."""
 
 
 def encode_variants(policies: Mapping[str, FlowPolicy], seeds: Sequence[int], task: str = "phone"
@@ -44,7 +49,9 @@ def encode_variants(policies: Mapping[str, FlowPolicy], seeds: Sequence[int], ta
     seed's phones in the task's order, `ringing` the row's index into them.
     """
     phones_n = make_task(task).config.num_phones
-    tokens: dict[str, list[np.ndarray]] = {n: [] for n in policies}
+    spectrogram = next((p.obs_encoder.encoders[AUDIO_KEY] for p in policies.values()
+                        if AUDIO_KEY in p.obs_encoder.encoders), None)
+    tokens: dict[str, list[np.ndarray]] = {n: [] for n in [*policies, *([SPECTROGRAM] if spectrogram else [])]}
     target, phones, ringing, seed_of = [], [], [], []
     for seed in seeds:
         for ring in range(phones_n):
@@ -59,9 +66,17 @@ def encode_variants(policies: Mapping[str, FlowPolicy], seeds: Sequence[int], ta
                 for name, policy in policies.items():
                     batch = {k: torch.as_tensor(v[None]) for k, v in obs.items() if k in policy.obs_encoder.keys}
                     tokens[name].append(policy.condition(batch)[0].float().cpu().numpy())
+                if spectrogram is not None:
+                    tokens[SPECTROGRAM].append(_spectrogram_levels(spectrogram, obs[AUDIO_KEY]))
             target.append(where[ring]), phones.append(where), ringing.append(ring), seed_of.append(int(seed))
     return {"tokens": {n: np.stack(t) for n, t in tokens.items()}, "target": np.stack(target),
             "phones": np.stack(phones), "ringing": np.array(ringing), "seed": np.array(seed_of)}
+
+
+def _spectrogram_levels(encoder: Any, audio: np.ndarray) -> np.ndarray:
+    """The audio encoder's own input, averaged over its frames: `(C, n_mels)` (each microphone's log-mel level and
+    the level differences), the control for what the learned audio features keep of it."""
+    return encoder.spectrogram_channels(torch.as_tensor(audio[None]))[0].mean(-1).float().numpy()
 
 
 def token_groups(policy: FlowPolicy) -> dict[str, list[int]]:
@@ -140,7 +155,8 @@ def prior_accuracy(train: Mapping[str, Any], test: Mapping[str, Any]) -> dict[st
 
 def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], test_seeds: Sequence[int],
               task: str = "phone") -> dict[str, Any]:
-    """`{"networks": {name: {group: probe result}}, "prior": ..., "train_seeds", "test_seeds"}`."""
+    """`{"networks": {name: {group: probe result}, "spectrogram": {"audio": ...}}, "prior": ..., "train_seeds",
+    "test_seeds"}`."""
     train = encode_variants(policies, train_seeds, task)
     test = encode_variants(policies, test_seeds, task)
     result: dict[str, Any] = {"task": task, "train_seeds": [int(s) for s in train_seeds],
@@ -149,6 +165,9 @@ def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], te
     for name, policy in policies.items():
         result["networks"][name] = {group: probe(train, test, name, idx)
                                     for group, idx in token_groups(policy).items()}
+    if SPECTROGRAM in train["tokens"]:
+        channels = list(range(train["tokens"][SPECTROGRAM].shape[1]))
+        result["networks"][SPECTROGRAM] = {"audio": probe(train, test, SPECTROGRAM, channels)}
     return result
 
 
