@@ -194,3 +194,65 @@ def test_probe_command_fits_on_a_run_and_refuses_overlapping_seeds(tiny_runs, ti
     with pytest.raises(SystemExit) as exc:
         probe.main(args + ["--train-seeds", "1000:1010", "--test-seeds", "1005:1100"])
     assert exc.value.code == 2 and "overlap" in capsys.readouterr().err
+
+
+def test_an_auxiliary_term_is_added_to_the_flow_matching_loss_of_the_same_batch(phone_demos, tiny_base):
+    from ppsmm.bases import make_base
+    from ppsmm.data import load_dataset
+    from ppsmm.methods.shared import build_proxy, flow_matching_loss
+
+    data, base = load_dataset(phone_demos), make_base(str(tiny_base))
+    torch.manual_seed(0)
+    proxy = build_proxy(dict(data.sensor_specs), base)
+    seen = []
+
+    def extra(idx, cond):
+        seen.append((idx.copy(), tuple(cond.shape)))
+        return torch.tensor(2.5)
+
+    plain = flow_matching_loss(proxy, data, 4, base.normalizer)
+    with_aux = flow_matching_loss(proxy, data, 4, base.normalizer, auxiliary=extra)
+    loss, logs = plain(0, torch.Generator().manual_seed(3))
+    loss_aux, logs_aux = with_aux(0, torch.Generator().manual_seed(3))
+    assert logs == {} and logs_aux == {"aux": 2.5}
+    assert float((loss_aux - loss).detach()) == pytest.approx(2.5, abs=1e-5)
+    (idx, shape), = seen
+    assert len(idx) == 4 and shape[0] == 4 and shape[2] == proxy.config.token_dim  # the batch's own frames
+
+
+def test_the_position_target_is_each_demos_ringing_phone_and_a_demo_without_its_seed_is_refused(phone_demos):
+    from ppsmm.data import load_dataset
+    from ppsmm.diagnostics.auxiliary import episode_targets
+    from ppsmm.envs import make_task
+
+    data = load_dataset(phone_demos)
+    targets = episode_targets(data)
+    assert targets.shape == (data.num_episodes, 2)
+    for number, episode in enumerate(data.meta["episodes"]):
+        env = make_task("phone")
+        env.reset(seed=episode["seed"])
+        assert np.allclose(targets[number], env.ringing_phone().pos(env.data)[:2])
+        env.close()
+    bad = load_dataset(phone_demos)
+    bad.meta = {**bad.meta, "episodes": [{**e, "seed": None} for e in bad.meta["episodes"]]}
+    with pytest.raises(ValueError, match="episode 0: expected the seed"):
+        episode_targets(bad)
+
+
+def test_auxiliary_command_retrains_stage_two_and_measures_it(tiny_runs, tiny_base, phone_demos, tmp_path, capsys):
+    import json
+
+    from ppsmm.diagnostics import auxiliary
+
+    out = tmp_path / "aux"
+    args = ["--run", str(tiny_runs / "pps"), "--data", str(phone_demos), "--steps", "2", "--episodes", "1",
+            "--gammas", "0.4", "--probe-seeds", "2000:2002", "--base", str(tiny_base), "--out", str(out)]
+    auxiliary.main(args)
+    result = json.loads((out / "results.json").read_text())
+    assert result["alone"]["episodes"] == 1 and result["pps@0.4"]["episodes"] == 1
+    assert set(result["probe"]["networks"]) == {"task_proxy", "spectrogram"}
+    losses = [json.loads(line) for line in (out / "task" / "losses.jsonl").read_text().splitlines()]
+    assert all("aux" in row for row in losses if "loss" in row)  # the position loss was trained
+    with pytest.raises(SystemExit) as exc:
+        auxiliary.main(args[:-2] + ["--weight", "0", "--out", str(out)])
+    assert exc.value.code == 2 and "holds another setup" in capsys.readouterr().err

@@ -171,7 +171,7 @@ def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], te
     return result
 
 
-def _seed_range(text: str, flag: str) -> range:
+def seed_range(text: str, flag: str) -> range:
     try:
         start, stop = (int(v) for v in text.split(":"))
     except ValueError:
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     args = p.parse_args(argv)
     commit = commit_at_start()
-    train, test = _seed_range(args.train_seeds, "--train-seeds"), _seed_range(args.test_seeds, "--test-seeds")
+    train, test = seed_range(args.train_seeds, "--train-seeds"), seed_range(args.test_seeds, "--test-seeds")
     if set(train) & set(test):
         p.error(f"--train-seeds and --test-seeds overlap ({args.train_seeds} vs {args.test_seeds})")
     from ppsmm.bases import make_base

@@ -95,12 +95,19 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | N
     return (err * w).sum() / mean_count.clamp_min(1.0 / distributed.world_size())
 
 
+AuxiliaryLoss = Callable[[np.ndarray, torch.Tensor], torch.Tensor]
+"""`(frame rows (B,), conditioning tokens (B, T, D)) -> scalar` added to a flow-matching loss."""
+
+
 def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalizer: ActionNormalizer,
                        targets: torch.Tensor | None = None,
-                       augmentation: AugmentConfig = NO_AUGMENTATION) -> LossFn:
+                       augmentation: AugmentConfig = NO_AUGMENTATION,
+                       auxiliary: AuxiliaryLoss | None = None) -> LossFn:
     """Eq. 6: `||v(x_k, k, o) - (eps - a)||^2`, k ~ Beta(1.5, 1) (pi0), on demo chunks in the base's normalised
     action space. With `targets (N, H, A)` the chunks are those instead of the demos (the `pps-no-vel` ablation
-    fits the base's clean predictions). `augmentation` transforms the policy's observations (never the base's)."""
+    fits the base's clean predictions). `augmentation` transforms the policy's observations (never the base's).
+    `auxiliary` adds a term computed from the same batch's conditioning (logged as `aux`; no method uses one, the
+    auxiliary-target diagnostic does)."""
     horizon = policy.action_spec.horizon
     features = frozen_features(policy, data, augmentation)
 
@@ -117,7 +124,11 @@ def flow_matching_loss(policy: FlowPolicy, data: DemoData, batch: int, normalize
         valid = None if valid is None else shard(valid)
         cond = policy.condition(student_observations(data, idx, policy, features, augmentation, g))
         pred = policy.velocity(flow.noise_actions(a, eps, k), k, cond)
-        return masked_mse(pred, flow.velocity_target(a, eps), valid), {}
+        loss = masked_mse(pred, flow.velocity_target(a, eps), valid)
+        if auxiliary is None:
+            return loss, {}
+        extra = auxiliary(idx, cond)
+        return loss + extra, {"aux": float(extra.detach())}
 
     return loss_fn
 
