@@ -4,8 +4,8 @@ The audio ceiling (`tasks.audio_ceiling`) and the probe (`ppsmm.diagnostics.prob
 names the ringing phone and the proxy's tokens carry much of it, yet the task proxy's first chunk heads there on
 ~60% of seeds. This retrains stage 2 from a finished PPS run's reference with the bench's recipe (a copy of the
 reference, flow matching on the demos with the proxies' augmentation, the task stage's peak lr, batch 64, seed 0)
-plus `weight * |head(tokens) - target|^2`: a linear head on the flattened conditioning tokens `(T * D)` predicts
-the ringing phone's table position `(x, y)` at the start of the frame's episode (standardised over episodes). The
+plus `weight * |head(tokens) - target|^2`: a linear head on the flattened audio tokens predicts the ringing phone's
+table position `(x, y)` at the start of the frame's episode (standardised over episodes). The
 datasets do not store that privileged state; the seeds they record regenerate it (`privileged_state()["target"]`
 after `reset(seed)`). The head is dropped after training: the task proxy acts as any other. `--weight 0` is the
 same code with no auxiliary term, the control.
@@ -29,6 +29,7 @@ from torch import nn
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData
+from ppsmm.diagnostics.probe import token_groups
 from ppsmm.envs import make_task
 from ppsmm.methods.shared import AuxiliaryLoss, copy_proxy, flow_matching_loss
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
@@ -60,12 +61,21 @@ def episode_targets(data: DemoData) -> np.ndarray:
 
 
 class HeadedProxy(nn.Module):
-    """The task proxy being trained plus a linear head `(T * D) -> 2` on its conditioning (trained with it)."""
+    """The task proxy being trained plus a linear head on its audio tokens `(T_audio * D) -> 2` (trained with it).
+
+    Audio tokens only: the 50 demo layouts are told apart by their pictures, so a head on every token may fit the
+    50 targets without the audio (tried first: the position loss on all tokens fell from 1.9 to 0.03 within 400
+    steps), teaching the audio encoder nothing."""
 
     def __init__(self, policy: FlowPolicy):
         super().__init__()
-        tokens, width = policy.obs_encoder.output_shape
-        self.policy, self.head = policy, nn.Linear(tokens * width, 2)
+        self.audio = token_groups(policy)["audio"]
+        self.policy = policy
+        self.head = nn.Linear(len(self.audio) * policy.obs_encoder.token_dim, 2)
+
+    def predict(self, cond: torch.Tensor) -> torch.Tensor:
+        """Conditioning `(B, T, D)` -> standardised position `(B, 2)`."""
+        return self.head(cond[:, self.audio].float().flatten(1))
 
 
 def position_loss(model: HeadedProxy, data: DemoData, weight: float) -> AuxiliaryLoss:
@@ -76,7 +86,7 @@ def position_loss(model: HeadedProxy, data: DemoData, weight: float) -> Auxiliar
     z_frames = torch.as_tensor(z[episode_of], dtype=torch.float32)
 
     def loss(idx: np.ndarray, cond: torch.Tensor) -> torch.Tensor:
-        pred = model.head(cond.float().flatten(1))
+        pred = model.predict(cond)
         return weight * ((pred - z_frames[torch.from_numpy(idx)].to(pred.device)) ** 2).sum(1).mean()
 
     return loss
