@@ -222,7 +222,7 @@ def test_an_auxiliary_term_is_added_to_the_flow_matching_loss_of_the_same_batch(
 
 def test_the_position_target_is_each_demos_ringing_phone_and_a_demo_without_its_seed_is_refused(phone_demos):
     from ppsmm.data import load_dataset
-    from ppsmm.diagnostics.auxiliary import episode_targets
+    from ppsmm.diagnostics.auxiliary import episode_targets, frame_targets
     from ppsmm.envs import make_task
 
     data = load_dataset(phone_demos)
@@ -233,6 +233,9 @@ def test_the_position_target_is_each_demos_ringing_phone_and_a_demo_without_its_
         env.reset(seed=episode["seed"])
         assert np.allclose(targets[number], env.ringing_phone().pos(env.data)[:2])
         env.close()
+    start, stop = data.episode_bounds[1]
+    relative = frame_targets(data)[start:stop]  # from the gripper, frame by frame
+    assert np.allclose(relative, targets[1] - data.obs["state/ee"][start:stop, :2])
     bad = load_dataset(phone_demos)
     bad.meta = {**bad.meta, "episodes": [{**e, "seed": None} for e in bad.meta["episodes"]]}
     with pytest.raises(ValueError, match="episode 0: expected the seed"):

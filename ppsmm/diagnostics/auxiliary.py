@@ -4,11 +4,11 @@ The audio ceiling (`tasks.audio_ceiling`) and the probe (`ppsmm.diagnostics.prob
 names the ringing phone and the proxy's tokens carry much of it, yet the task proxy's first chunk heads there on
 ~60% of seeds. This retrains stage 2 from a finished PPS run's reference with the bench's recipe (a copy of the
 reference, flow matching on the demos with the proxies' augmentation, the task stage's peak lr, batch 64, seed 0)
-plus `weight * |head(tokens) - target|^2`: a linear head on the flattened audio tokens predicts the ringing phone's
-table position `(x, y)` at the start of the frame's episode (standardised over episodes). The
-datasets do not store that privileged state; the seeds they record regenerate it (`privileged_state()["target"]`
-after `reset(seed)`). The head is dropped after training: the task proxy acts as any other. `--weight 0` is the
-same code with no auxiliary term, the control.
+plus `weight * |head(tokens) - target|^2`: a linear head on the flattened audio tokens predicts where the ringing
+phone is from the gripper, `(x, y)` in the table's axes (its start position less the frame's gripper position,
+standardised over the frames). The datasets do not store the phone's position; the seeds they record regenerate
+it (`privileged_state()["target"]` after `reset(seed)`). The head is dropped after training: the task proxy acts
+as any other. `--weight 0` is the same code with no auxiliary term, the control.
 
 Measured on the bench's seeds (1000..): the task proxy alone, PPS with the run's reference at each `--gammas`, and
 the probe of the new task proxy's tokens.
@@ -37,6 +37,7 @@ from ppsmm.policy_io import load_policy, save_policy
 from ppsmm.training import TrainConfig, train
 from ppsmm.versioning import commit_at_start
 
+EE_KEY = "state/ee"
 STAGE = "task"  # the stage whose peak lr the retrained task proxy uses (TrainConfig.stage_lr)
 
 
@@ -78,12 +79,22 @@ class HeadedProxy(nn.Module):
         return self.head(cond[:, self.audio].float().flatten(1))
 
 
-def position_loss(model: HeadedProxy, data: DemoData, weight: float) -> AuxiliaryLoss:
-    """`weight * mean |head(cond) - z|^2`, z the frame's episode target standardised over episodes."""
-    targets = episode_targets(data)
-    z = (targets - targets.mean(0)) / (targets.std(0) + 1e-9)
+def frame_targets(data: DemoData) -> np.ndarray:
+    """`(N, 2)` per frame: the ringing phone's start position less the gripper's `(x, y)` (`state/ee[:2]`).
+
+    Relative to the gripper because the microphones ride on it: what they hear is where the source is from them,
+    and the same absolute position sounds different from each gripper pose. The phone's start position stands for
+    its position until it is grasped; after that the phone moves with the gripper and the target is only rough."""
+    if EE_KEY not in data.obs:
+        raise ValueError(f"data: expected a {EE_KEY!r} observation (the gripper's position), got {sorted(data.obs)}")
     episode_of = np.repeat(np.arange(data.num_episodes), np.diff(data.episode_bounds, axis=1)[:, 0])
-    z_frames = torch.as_tensor(z[episode_of], dtype=torch.float32)
+    return episode_targets(data)[episode_of] - data.obs[EE_KEY][:, :2].astype(np.float64)
+
+
+def position_loss(model: HeadedProxy, data: DemoData, weight: float) -> AuxiliaryLoss:
+    """`weight * mean |head(cond) - z|^2`, z the frame's `frame_targets` standardised over the frames."""
+    targets = frame_targets(data)
+    z_frames = torch.as_tensor((targets - targets.mean(0)) / (targets.std(0) + 1e-9), dtype=torch.float32)
 
     def loss(idx: np.ndarray, cond: torch.Tensor) -> torch.Tensor:
         pred = model.predict(cond)
