@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ppsmm.checkpoint import write_json
-from ppsmm.envs import make_task
+from ppsmm.envs import ringing_variants
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.versioning import commit_at_start
 
@@ -48,20 +48,12 @@ def encode_variants(policies: Mapping[str, FlowPolicy], seeds: Sequence[int], ta
     "seed": (S * P,)}`: row `s * P + r` is seed `s` with phone `r` ringing; `phones` the table positions of the
     seed's phones in the task's order, `ringing` the row's index into them.
     """
-    phones_n = make_task(task).config.num_phones
     spectrogram = next((p.obs_encoder.encoders[AUDIO_KEY] for p in policies.values()
                         if AUDIO_KEY in p.obs_encoder.encoders), None)
     tokens: dict[str, list[np.ndarray]] = {n: [] for n in [*policies, *([SPECTROGRAM] if spectrogram else [])]}
     target, phones, ringing, seed_of = [], [], [], []
     for seed in seeds:
-        for ring in range(phones_n):
-            env = make_task(task, ringing_index=ring)
-            try:
-                obs, _ = env.reset(seed=int(seed))
-                names = [f"phone{i}" for i in range(phones_n)]
-                where = np.array([env.objects[n].pos(env.data)[:2] for n in names], np.float64)
-            finally:
-                env.close()
+        for ring, (obs, where) in enumerate(ringing_variants(seed, task)):
             with torch.no_grad():
                 for name, policy in policies.items():
                     batch = {k: torch.as_tensor(v[None]) for k, v in obs.items() if k in policy.obs_encoder.keys}
