@@ -166,6 +166,31 @@ def test_the_probe_reads_a_position_the_tokens_hold_and_not_one_they_lack(inform
         assert held["accuracy"] < 0.6
 
 
+def _folded_rows(rng, seeds: int):
+    """Rows whose second token holds the ringing phone's position only through `cos` / `sin` of ~0.9 of a turn
+    across the table: readable by a nonlinear map, folded for a linear one."""
+    rows = _probe_rows(rng, seeds, informative=False)
+    turn, (x, y) = 2 * np.pi / 0.4 * 0.9, rows["target"].T
+    folded = np.stack([np.cos(turn * x), np.sin(turn * x), np.cos(turn * y), np.sin(turn * y)], 1)
+    tokens = rng.normal(0, 0.05, (3 * seeds, 2, 8))
+    tokens[:, 1] += np.concatenate([folded, folded], 1)
+    rows["tokens"] = {"net": tokens}
+    return rows
+
+
+def test_the_kernel_readout_reads_a_position_a_linear_probe_cannot_unfold():
+    from ppsmm.diagnostics.probe import probe
+
+    rng = np.random.default_rng(0)
+    train, test = _folded_rows(rng, 60), _folded_rows(rng, 30)
+    linear, rbf = probe(train, test, "net", [1]), probe(train, test, "net", [1], "rbf")
+    assert rbf["accuracy"] >= 0.95 and rbf["rmse_cm"] < linear["rmse_cm"] / 2  # measured: 98% / 2.9 cm vs 9.2
+    assert linear["accuracy"] < 0.9 and len(rbf["strength"]) == 2
+    assert probe(train, test, "net", [0], "rbf")["accuracy"] < 0.6  # noise stays noise under the kernel
+    with pytest.raises(ValueError, match="readout expected one of \\['linear', 'rbf'\\], got 'mlp'"):
+        probe(train, test, "net", [1], "mlp")
+
+
 def test_ridge_recovers_a_linear_map_and_the_nearest_phone_is_counted_by_hand():
     from ppsmm.diagnostics.probe import nearest_right, ridge_fit
 
@@ -184,9 +209,9 @@ def test_probe_command_fits_on_a_run_and_refuses_overlapping_seeds(tiny_runs, ti
 
     out = tmp_path / "probe.json"
     args = ["--run", str(tiny_runs / "pps"), "--base", str(tiny_base), "--out", str(out)]
-    probe.main(args + ["--train-seeds", "2000:2002", "--test-seeds", "1000:1001"])
+    probe.main(args + ["--train-seeds", "2000:2002", "--test-seeds", "1000:1001", "--readout", "rbf"])
     result = json.loads(out.read_text())
-    assert set(result["networks"]) == {"reference", "task_proxy", "spectrogram"} and result["test_seeds"] == [1000]
+    assert result["readout"] == "rbf" and set(result["networks"]) == {"reference", "task_proxy", "spectrogram"} and result["test_seeds"] == [1000]
     for name, groups in result["networks"].items():
         assert set(groups) == ({"audio"} if name == "spectrogram" else {"all", "audio", "no-audio"})
         assert all(g["rows"] == 3 for g in groups.values())  # 1 test seed x 3 ringing phones

@@ -15,6 +15,10 @@ microphone's log-mel level averaged over the window, and the level differences),
 features keep of what they are given. The ridge strength is picked by 5-fold cross-validation over training
 seeds (folds never split one seed's variants).
 
+`--readout rbf` swaps the linear map for kernel ridge regression with a Gaussian kernel (strength and bandwidth
+picked by the same cross-validation): a nonlinear readout of the same tokens, which tells an answer the tokens
+hold only nonlinearly (an expert could still use it) from one they do not hold at all.
+
     python -m ppsmm.diagnostics.probe --run RUN --train-seeds 2000:2200 --test-seeds 1000:1100 --out probe.json
 """
 from __future__ import annotations
@@ -22,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -34,6 +38,11 @@ from ppsmm.versioning import commit_at_start
 
 RIDGE_GRID = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
 """Ridge strengths tried, relative to the feature count (features are standardised, so the scale is shared)."""
+RBF_SCALES = (0.25, 0.5, 1.0, 2.0, 4.0)
+"""Gaussian-kernel widths tried, as multiples of the median squared distance between training rows."""
+RBF_STRENGTHS = (1e-3, 1e-2, 1e-1, 1.0)
+"""Kernel ridge strengths tried (the kernel's diagonal is 1, so the scale is shared)."""
+READOUTS = ("linear", "rbf")
 FOLDS = 5
 AUDIO_KEY = "audio/mics"
 SPECTROGRAM = "spectrogram"
@@ -102,7 +111,44 @@ def nearest_right(pred: np.ndarray, phones: np.ndarray, ringing: np.ndarray) -> 
     return dist.argmin(1) == ringing
 
 
-def _cv_strength(x: np.ndarray, y: np.ndarray, seeds: np.ndarray) -> float:
+Predict = Callable[[np.ndarray, np.ndarray, np.ndarray, Any], np.ndarray]
+"""`(x_train, y_train, x_new, params) -> y_new`: one readout fitted and applied, on standardised features."""
+
+
+def _ridge_predict(x: np.ndarray, y: np.ndarray, x_new: np.ndarray, strength: float) -> np.ndarray:
+    w, b = ridge_fit(x, y, strength)
+    return x_new @ w + b
+
+
+def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2 * a @ b.T, 0.0)
+
+
+def rbf_fit(x: np.ndarray, y: np.ndarray, strength: float, scale: float) -> Callable[[np.ndarray], np.ndarray]:
+    """Kernel ridge regression with `k(a, b) = exp(-|a - b|^2 / (scale * median |x_i - x_j|^2))`: returns the
+    predictor `(M, F) -> (M, K)` minimising `|K alpha + mean - y|^2 + strength * alpha' K alpha`."""
+    d_train = _squared_distances(x, x)
+    width = scale * float(np.median(d_train[np.triu_indices(len(x), 1)])) + 1e-12
+    y_mean = y.mean(0)
+    alpha = np.linalg.solve(np.exp(-d_train / width) + strength * np.eye(len(x)), y - y_mean)
+    return lambda x_new: np.exp(-_squared_distances(x_new, x) / width) @ alpha + y_mean
+
+
+def _rbf_predict(x: np.ndarray, y: np.ndarray, x_new: np.ndarray, params: tuple[float, float]) -> np.ndarray:
+    return rbf_fit(x, y, *params)(x_new)
+
+
+def _readout(name: str) -> tuple[Predict, list[Any]]:
+    """The fit-and-predict function of a readout and the parameter grid its cross-validation searches."""
+    if name == "linear":
+        return _ridge_predict, list(RIDGE_GRID)
+    if name == "rbf":
+        return _rbf_predict, [(lam, sc) for lam in RBF_STRENGTHS for sc in RBF_SCALES]
+    raise ValueError(f"probe: readout expected one of {list(READOUTS)}, got {name!r}")
+
+
+def _cv_pick(x: np.ndarray, y: np.ndarray, seeds: np.ndarray, predict: Predict, grid: Sequence[Any]) -> Any:
+    """The grid point with the least held-out squared error over `FOLDS` folds of whole seeds."""
     unique = np.unique(seeds)
     if len(unique) < 2:
         raise ValueError(f"probe: expected at least 2 training seeds to cross-validate, got {len(unique)}")
@@ -110,31 +156,32 @@ def _cv_strength(x: np.ndarray, y: np.ndarray, seeds: np.ndarray) -> float:
     fold_of = {s: i % count for i, s in enumerate(unique)}
     folds = np.array([fold_of[s] for s in seeds])
     errors = []
-    for strength in RIDGE_GRID:
+    for params in grid:
         err = 0.0
         for f in range(count):
             tr, va = folds != f, folds == f
             xtr, xva = _standardise(x[tr], x[va])
-            w, b = ridge_fit(xtr, y[tr], strength)
-            err += float(((xva @ w + b - y[va]) ** 2).sum())
+            err += float(((predict(xtr, y[tr], xva, params) - y[va]) ** 2).sum())
         errors.append(err)
-    return RIDGE_GRID[int(np.argmin(errors))]
+    return grid[int(np.argmin(errors))]
 
 
-def probe(train: Mapping[str, Any], test: Mapping[str, Any], name: str, indices: Sequence[int]) -> dict[str, Any]:
+def probe(train: Mapping[str, Any], test: Mapping[str, Any], name: str, indices: Sequence[int],
+          readout: str = "linear") -> dict[str, Any]:
     """Fit the probe on `train`'s tokens `indices` of network `name` and read it on `test` (both `encode_variants`).
 
-    Returns `{"strength", "right", "rows", "accuracy", "rmse_cm"}` (`rmse_cm`: the predicted position's error).
+    Returns `{"strength", "right", "rows", "accuracy", "rmse_cm"}` (`rmse_cm`: the predicted position's error;
+    `strength`: the cross-validated parameters, `[strength, scale]` for `rbf`).
     """
+    predict, grid = _readout(readout)
     x_tr = train["tokens"][name][:, indices].reshape(len(train["target"]), -1)
     x_te = test["tokens"][name][:, indices].reshape(len(test["target"]), -1)
-    strength = _cv_strength(x_tr, train["target"], train["seed"])
+    params = _cv_pick(x_tr, train["target"], train["seed"], predict, grid)
     xs_tr, xs_te = _standardise(x_tr, x_te)
-    w, b = ridge_fit(xs_tr, train["target"], strength)
-    pred = xs_te @ w + b
+    pred = predict(xs_tr, train["target"], xs_te, params)
     right = nearest_right(pred, test["phones"], test["ringing"])
     rmse = float(np.sqrt(((pred - test["target"]) ** 2).sum(1).mean()) * 100)
-    return {"strength": strength, "right": int(right.sum()), "rows": int(len(right)),
+    return {"strength": list(params) if isinstance(params, tuple) else params, "right": int(right.sum()), "rows": int(len(right)),
             "accuracy": float(right.mean()), "rmse_cm": rmse}
 
 
@@ -146,20 +193,21 @@ def prior_accuracy(train: Mapping[str, Any], test: Mapping[str, Any]) -> dict[st
 
 
 def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], test_seeds: Sequence[int],
-              task: str = "phone") -> dict[str, Any]:
-    """`{"networks": {name: {group: probe result}, "spectrogram": {"audio": ...}}, "prior": ..., "train_seeds",
-    "test_seeds"}`."""
+              task: str = "phone", readout: str = "linear") -> dict[str, Any]:
+    """`{"networks": {name: {group: probe result}, "spectrogram": {"audio": ...}}, "prior": ..., "readout",
+    "train_seeds", "test_seeds"}`."""
+    _readout(readout)  # an unknown readout fails before any encoding
     train = encode_variants(policies, train_seeds, task)
     test = encode_variants(policies, test_seeds, task)
-    result: dict[str, Any] = {"task": task, "train_seeds": [int(s) for s in train_seeds],
+    result: dict[str, Any] = {"task": task, "readout": readout, "train_seeds": [int(s) for s in train_seeds],
                               "test_seeds": [int(s) for s in test_seeds], "prior": prior_accuracy(train, test),
                               "networks": {}}
     for name, policy in policies.items():
-        result["networks"][name] = {group: probe(train, test, name, idx)
+        result["networks"][name] = {group: probe(train, test, name, idx, readout)
                                     for group, idx in token_groups(policy).items()}
     if SPECTROGRAM in train["tokens"]:
         channels = list(range(train["tokens"][SPECTROGRAM].shape[1]))
-        result["networks"][SPECTROGRAM] = {"audio": probe(train, test, SPECTROGRAM, channels)}
+        result["networks"][SPECTROGRAM] = {"audio": probe(train, test, SPECTROGRAM, channels, readout)}
     return result
 
 
@@ -178,6 +226,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--run", type=Path, required=True, help="a finished Phone PPS or Specialist run directory")
     p.add_argument("--train-seeds", default="2000:2200", help="START:STOP, seeds the probe is fitted on")
     p.add_argument("--test-seeds", default="1000:1100", help="START:STOP, seeds it is read on (the bench's)")
+    p.add_argument("--readout", choices=READOUTS, default="linear",
+                   help="linear: ridge regression; rbf: Gaussian-kernel ridge (a nonlinear readout)")
     p.add_argument("--base", default=None, help="base checkpoint or ws:// address (default: the shipped base)")
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     args = p.parse_args(argv)
@@ -193,7 +243,7 @@ def main(argv: list[str] | None = None) -> None:
         method = run_method(args.run)
     except ValueError as exc:
         p.error(str(exc))
-    result = run_probe(networks(args.run, method, make_base(args.base)), train, test)
+    result = run_probe(networks(args.run, method, make_base(args.base)), train, test, readout=args.readout)
     result.update(run=str(args.run), commit=commit)
     write_json(args.out, result)
     for name, groups in result["networks"].items():
