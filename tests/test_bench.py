@@ -212,7 +212,7 @@ def test_only_selects_exact_stages_or_whole_groups():
 
 
 def test_verdict_says_whether_pps_wins_and_whether_the_intervals_separate():
-    from ppsmm.bench.report import verdict
+    from ppsmm.bench.report_tables import verdict
 
     def row(rate, lo, hi):
         return {"success_rate": rate, "ci95": [lo, hi]}
@@ -372,8 +372,8 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     assert write_report(bench)["tasks"]["phone"]["rebuilt"] == {"pps": rebuilt["replayed"]}
     assert (f"Rebuilt run `pps` (trained again under its recorded key): it replays {n} of {n} recorded episodes of "
             "`eval/phone/pps` exactly" in (tmp_path / "REPORT.md").read_text())
-    from ppsmm.bench.report import _rebuilt_lines
+    from ppsmm.bench.report_tables import rebuilt_lines
 
-    line = _rebuilt_lines({"rebuilt": {"pps": again}})[0]  # weights that are not the recorded ones
+    line = rebuilt_lines({"rebuilt": {"pps": again}})[0]  # weights that are not the recorded ones
     assert "came from other weights. Evaluated on the same seeds the rebuilt weights succeed in " in line
     assert f"exact McNemar p = {again['paired']['p_value']:.3g}" in line
