@@ -191,6 +191,19 @@ def test_the_kernel_readout_reads_a_position_a_linear_probe_cannot_unfold():
         probe(train, test, "net", [1], "mlp")
 
 
+def test_a_curve_point_keeps_whole_seeds_and_fewer_layouts_read_less():
+    from ppsmm.diagnostics.probe import first_seeds, probe
+
+    rng = np.random.default_rng(0)
+    train, test = _folded_rows(rng, 60), _folded_rows(rng, 30)
+    few = first_seeds(train, 4)
+    assert few["seed"].tolist() == np.repeat(np.arange(4), 3).tolist() and few["tokens"]["net"].shape == (12, 2, 8)
+    assert probe(first_seeds(train, 60), test, "net", [1], "rbf") == probe(train, test, "net", [1], "rbf")
+    assert probe(few, test, "net", [1], "rbf")["rmse_cm"] > probe(train, test, "net", [1], "rbf")["rmse_cm"]
+    with pytest.raises(ValueError, match="a curve point expected 2 to 60 training seeds, got 61"):
+        first_seeds(train, 61)
+
+
 def test_ridge_recovers_a_linear_map_and_the_nearest_phone_is_counted_by_hand():
     from ppsmm.diagnostics.probe import nearest_right, ridge_fit
 
@@ -209,8 +222,10 @@ def test_probe_command_fits_on_a_run_and_refuses_overlapping_seeds(tiny_runs, ti
 
     out = tmp_path / "probe.json"
     args = ["--run", str(tiny_runs / "pps"), "--base", str(tiny_base), "--out", str(out)]
-    probe.main(args + ["--train-seeds", "2000:2002", "--test-seeds", "1000:1001", "--readout", "rbf"])
+    probe.main(args + ["--train-seeds", "2000:2002", "--test-seeds", "1000:1001", "--readout", "rbf", "--curve", "2"])
     result = json.loads(out.read_text())
+    assert set(result["curve"]["2"]["task_proxy"]) == {"audio", "all"}
+    assert result["curve"]["2"]["task_proxy"] == {g: result["networks"]["task_proxy"][g] for g in ("audio", "all")}
     assert result["readout"] == "rbf" and set(result["networks"]) == {"reference", "task_proxy", "spectrogram"} and result["test_seeds"] == [1000]
     for name, groups in result["networks"].items():
         assert set(groups) == ({"audio"} if name == "spectrogram" else {"all", "audio", "no-audio"})
@@ -219,6 +234,10 @@ def test_probe_command_fits_on_a_run_and_refuses_overlapping_seeds(tiny_runs, ti
     with pytest.raises(SystemExit) as exc:
         probe.main(args + ["--train-seeds", "1000:1010", "--test-seeds", "1005:1100"])
     assert exc.value.code == 2 and "overlap" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        probe.main(args + ["--train-seeds", "2000:2002", "--curve", "2,3"])
+    assert exc.value.code == 2 and "--curve: expected seed counts from 2 to 2 (the --train-seeds), got '2,3'" in \
+        capsys.readouterr().err
 
 
 def test_an_auxiliary_term_is_added_to_the_flow_matching_loss_of_the_same_batch(phone_demos, tiny_base):

@@ -17,7 +17,9 @@ seeds (folds never split one seed's variants).
 
 `--readout rbf` swaps the linear map for kernel ridge regression with a Gaussian kernel (strength and bandwidth
 picked by the same cross-validation): a nonlinear readout of the same tokens, which tells an answer the tokens
-hold only nonlinearly (an expert could still use it) from one they do not hold at all.
+hold only nonlinearly (an expert could still use it) from one they do not hold at all. `--curve 25,50,100,200`
+refits the probe on the first N training seeds of each count: how many layouts a readout needs to find what it
+finds, against the 50 the demos give the task proxy.
 
     python -m ppsmm.diagnostics.probe --run RUN --train-seeds 2000:2200 --test-seeds 1000:1100 --out probe.json
 """
@@ -26,7 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -111,43 +113,46 @@ def nearest_right(pred: np.ndarray, phones: np.ndarray, ringing: np.ndarray) -> 
     return dist.argmin(1) == ringing
 
 
-Predict = Callable[[np.ndarray, np.ndarray, np.ndarray, Any], np.ndarray]
-"""`(x_train, y_train, x_new, params) -> y_new`: one readout fitted and applied, on standardised features."""
+class Readout(NamedTuple):
+    """A readout as cross-validation uses it: `prepare(x_train, x_new)` computes what every grid point shares
+    (the kernel's distances), `predict(prepared, y_train, params)` fits one grid point and predicts `x_new`."""
+    prepare: Callable[[np.ndarray, np.ndarray], Any]
+    predict: Callable[[Any, np.ndarray, Any], np.ndarray]
+    grid: list[Any]
 
 
-def _ridge_predict(x: np.ndarray, y: np.ndarray, x_new: np.ndarray, strength: float) -> np.ndarray:
-    w, b = ridge_fit(x, y, strength)
-    return x_new @ w + b
+def _ridge_predict(xs: tuple[np.ndarray, np.ndarray], y: np.ndarray, strength: float) -> np.ndarray:
+    w, b = ridge_fit(xs[0], y, strength)
+    return xs[1] @ w + b
 
 
-def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`|a_i - b_j|^2`, `(N, F)`, `(M, F)` -> `(N, M)`."""
     return np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2 * a @ b.T, 0.0)
 
 
-def rbf_fit(x: np.ndarray, y: np.ndarray, strength: float, scale: float) -> Callable[[np.ndarray], np.ndarray]:
-    """Kernel ridge regression with `k(a, b) = exp(-|a - b|^2 / (scale * median |x_i - x_j|^2))`: returns the
-    predictor `(M, F) -> (M, K)` minimising `|K alpha + mean - y|^2 + strength * alpha' K alpha`."""
-    d_train = _squared_distances(x, x)
-    width = scale * float(np.median(d_train[np.triu_indices(len(x), 1)])) + 1e-12
+def rbf_predict(d_train: np.ndarray, d_new: np.ndarray, y: np.ndarray, strength: float, scale: float) -> np.ndarray:
+    """Kernel ridge regression with `k(a, b) = exp(-|a - b|^2 / (scale * median_{i<j} |x_i - x_j|^2))`, from the
+    training rows' squared distances `(N, N)` and the new rows' to them `(M, N)`: the predictions `(M, K)` of
+    `K alpha + mean(y)` with `alpha = (K + strength I)^-1 (y - mean(y))`."""
+    width = scale * float(np.median(d_train[np.triu_indices(len(d_train), 1)])) + 1e-12
     y_mean = y.mean(0)
-    alpha = np.linalg.solve(np.exp(-d_train / width) + strength * np.eye(len(x)), y - y_mean)
-    return lambda x_new: np.exp(-_squared_distances(x_new, x) / width) @ alpha + y_mean
+    alpha = np.linalg.solve(np.exp(-d_train / width) + strength * np.eye(len(d_train)), y - y_mean)
+    return np.exp(-d_new / width) @ alpha + y_mean
 
 
-def _rbf_predict(x: np.ndarray, y: np.ndarray, x_new: np.ndarray, params: tuple[float, float]) -> np.ndarray:
-    return rbf_fit(x, y, *params)(x_new)
-
-
-def _readout(name: str) -> tuple[Predict, list[Any]]:
-    """The fit-and-predict function of a readout and the parameter grid its cross-validation searches."""
+def _readout(name: str) -> Readout:
+    """A readout by name, with the parameter grid its cross-validation searches."""
     if name == "linear":
-        return _ridge_predict, list(RIDGE_GRID)
+        return Readout(lambda x, x_new: (x, x_new), _ridge_predict, list(RIDGE_GRID))
     if name == "rbf":
-        return _rbf_predict, [(lam, sc) for lam in RBF_STRENGTHS for sc in RBF_SCALES]
+        return Readout(lambda x, x_new: (squared_distances(x, x), squared_distances(x_new, x)),
+                       lambda d, y, params: rbf_predict(*d, y, *params),
+                       [(lam, sc) for lam in RBF_STRENGTHS for sc in RBF_SCALES])
     raise ValueError(f"probe: readout expected one of {list(READOUTS)}, got {name!r}")
 
 
-def _cv_pick(x: np.ndarray, y: np.ndarray, seeds: np.ndarray, predict: Predict, grid: Sequence[Any]) -> Any:
+def _cv_pick(x: np.ndarray, y: np.ndarray, seeds: np.ndarray, readout: Readout) -> Any:
     """The grid point with the least held-out squared error over `FOLDS` folds of whole seeds."""
     unique = np.unique(seeds)
     if len(unique) < 2:
@@ -155,15 +160,13 @@ def _cv_pick(x: np.ndarray, y: np.ndarray, seeds: np.ndarray, predict: Predict, 
     count = min(FOLDS, len(unique))
     fold_of = {s: i % count for i, s in enumerate(unique)}
     folds = np.array([fold_of[s] for s in seeds])
-    errors = []
-    for params in grid:
-        err = 0.0
-        for f in range(count):
-            tr, va = folds != f, folds == f
-            xtr, xva = _standardise(x[tr], x[va])
-            err += float(((predict(xtr, y[tr], xva, params) - y[va]) ** 2).sum())
-        errors.append(err)
-    return grid[int(np.argmin(errors))]
+    errors = np.zeros(len(readout.grid))
+    for f in range(count):
+        tr, va = folds != f, folds == f
+        prepared = readout.prepare(*_standardise(x[tr], x[va]))
+        for i, params in enumerate(readout.grid):
+            errors[i] += float(((readout.predict(prepared, y[tr], params) - y[va]) ** 2).sum())
+    return readout.grid[int(np.argmin(errors))]
 
 
 def probe(train: Mapping[str, Any], test: Mapping[str, Any], name: str, indices: Sequence[int],
@@ -173,12 +176,11 @@ def probe(train: Mapping[str, Any], test: Mapping[str, Any], name: str, indices:
     Returns `{"strength", "right", "rows", "accuracy", "rmse_cm"}` (`rmse_cm`: the predicted position's error;
     `strength`: the cross-validated parameters, `[strength, scale]` for `rbf`).
     """
-    predict, grid = _readout(readout)
+    chosen = _readout(readout)
     x_tr = train["tokens"][name][:, indices].reshape(len(train["target"]), -1)
     x_te = test["tokens"][name][:, indices].reshape(len(test["target"]), -1)
-    params = _cv_pick(x_tr, train["target"], train["seed"], predict, grid)
-    xs_tr, xs_te = _standardise(x_tr, x_te)
-    pred = predict(xs_tr, train["target"], xs_te, params)
+    params = _cv_pick(x_tr, train["target"], train["seed"], chosen)
+    pred = chosen.predict(chosen.prepare(*_standardise(x_tr, x_te)), train["target"], params)
     right = nearest_right(pred, test["phones"], test["ringing"])
     rmse = float(np.sqrt(((pred - test["target"]) ** 2).sum(1).mean()) * 100)
     return {"strength": list(params) if isinstance(params, tuple) else params, "right": int(right.sum()), "rows": int(len(right)),
@@ -192,23 +194,55 @@ def prior_accuracy(train: Mapping[str, Any], test: Mapping[str, Any]) -> dict[st
     return {"right": int(right.sum()), "rows": int(len(right)), "accuracy": float(right.mean())}
 
 
+def first_seeds(rows: Mapping[str, Any], count: int) -> dict[str, Any]:
+    """The rows of `encode_variants` that belong to its first `count` seeds (all of each seed's variants)."""
+    seeds = list(dict.fromkeys(rows["seed"].tolist()))
+    if not 2 <= count <= len(seeds):
+        raise ValueError(f"probe: a curve point expected 2 to {len(seeds)} training seeds, got {count}")
+    keep = np.isin(rows["seed"], seeds[:count])
+    return {k: ({n: t[keep] for n, t in v.items()} if k == "tokens" else v[keep]) for k, v in rows.items()}
+
+
+def _probe_networks(policies: Mapping[str, FlowPolicy], train: Mapping[str, Any], test: Mapping[str, Any],
+                    readout: str, groups: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
+    """`{network: {group: probe result}}` for every policy's token groups (those in `groups`, or all) and the
+    spectrogram's."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, policy in policies.items():
+        out[name] = {group: probe(train, test, name, idx, readout) for group, idx in token_groups(policy).items()
+                     if groups is None or group in groups}
+    if SPECTROGRAM in train["tokens"]:
+        channels = list(range(train["tokens"][SPECTROGRAM].shape[1]))
+        out[SPECTROGRAM] = {"audio": probe(train, test, SPECTROGRAM, channels, readout)}
+    return out
+
+
 def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], test_seeds: Sequence[int],
-              task: str = "phone", readout: str = "linear") -> dict[str, Any]:
+              task: str = "phone", readout: str = "linear", curve: Sequence[int] = ()) -> dict[str, Any]:
     """`{"networks": {name: {group: probe result}, "spectrogram": {"audio": ...}}, "prior": ..., "readout",
-    "train_seeds", "test_seeds"}`."""
+    "train_seeds", "test_seeds"}`; with `curve` (training-seed counts), also `"curve": {count: {name: {"audio",
+    "all": probe result}}}`: the same probe fitted on the first `count` training seeds only, i.e. how many layouts
+    a readout needs to find what it finds (the demos give the task proxy 50)."""
     _readout(readout)  # an unknown readout fails before any encoding
+    if curve and not all(2 <= c <= len(train_seeds) for c in curve):
+        raise ValueError(f"probe: curve expected seed counts from 2 to {len(train_seeds)}, got {list(curve)}")
     train = encode_variants(policies, train_seeds, task)
     test = encode_variants(policies, test_seeds, task)
     result: dict[str, Any] = {"task": task, "readout": readout, "train_seeds": [int(s) for s in train_seeds],
                               "test_seeds": [int(s) for s in test_seeds], "prior": prior_accuracy(train, test),
-                              "networks": {}}
-    for name, policy in policies.items():
-        result["networks"][name] = {group: probe(train, test, name, idx, readout)
-                                    for group, idx in token_groups(policy).items()}
-    if SPECTROGRAM in train["tokens"]:
-        channels = list(range(train["tokens"][SPECTROGRAM].shape[1]))
-        result["networks"][SPECTROGRAM] = {"audio": probe(train, test, SPECTROGRAM, channels, readout)}
+                              "networks": _probe_networks(policies, train, test, readout)}
+    if curve:
+        result["curve"] = {str(c): _probe_networks(policies, first_seeds(train, c), test, readout, ("audio", "all"))
+                           for c in curve}
     return result
+
+
+def seed_counts(text: str, flag: str) -> list[int]:
+    try:
+        counts = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"{flag}: expected comma-separated seed counts, got {text!r}") from None
+    return counts
 
 
 def seed_range(text: str, flag: str) -> range:
@@ -228,6 +262,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--test-seeds", default="1000:1100", help="START:STOP, seeds it is read on (the bench's)")
     p.add_argument("--readout", choices=READOUTS, default="linear",
                    help="linear: ridge regression; rbf: Gaussian-kernel ridge (a nonlinear readout)")
+    p.add_argument("--curve", default="", help="comma-separated training-seed counts: the probe refitted on the "
+                   "first N training seeds of each, e.g. 25,50,100,200")
     p.add_argument("--base", default=None, help="base checkpoint or ws:// address (default: the shipped base)")
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     args = p.parse_args(argv)
@@ -235,6 +271,9 @@ def main(argv: list[str] | None = None) -> None:
     train, test = seed_range(args.train_seeds, "--train-seeds"), seed_range(args.test_seeds, "--test-seeds")
     if set(train) & set(test):
         p.error(f"--train-seeds and --test-seeds overlap ({args.train_seeds} vs {args.test_seeds})")
+    curve = seed_counts(args.curve, "--curve")
+    if not all(2 <= c <= len(train) for c in curve):
+        p.error(f"--curve: expected seed counts from 2 to {len(train)} (the --train-seeds), got {args.curve!r}")
     from ppsmm.bases import make_base
     from ppsmm.diagnostics.sensitivity import networks, run_method
 
@@ -243,12 +282,16 @@ def main(argv: list[str] | None = None) -> None:
         method = run_method(args.run)
     except ValueError as exc:
         p.error(str(exc))
-    result = run_probe(networks(args.run, method, make_base(args.base)), train, test, readout=args.readout)
+    result = run_probe(networks(args.run, method, make_base(args.base)), train, test, readout=args.readout,
+                       curve=curve)
     result.update(run=str(args.run), commit=commit)
     write_json(args.out, result)
     for name, groups in result["networks"].items():
         print(name, " ".join(f"{g}: {r['right']}/{r['rows']} ({r['rmse_cm']:.1f} cm)" for g, r in groups.items()))
     print(f"prior (mean position): {result['prior']['right']}/{result['prior']['rows']}")
+    for count, nets in result.get("curve", {}).items():
+        print(f"fitted on {count} seeds:", "; ".join(f"{name} " + " ".join(f"{g} {r['right']}" for g, r in groups.items())
+                                                  for name, groups in nets.items()))
 
 
 if __name__ == "__main__":
