@@ -192,7 +192,7 @@ def test_the_kernel_readout_reads_a_position_a_linear_probe_cannot_unfold():
 
 
 def test_a_curve_point_keeps_whole_seeds_and_fewer_layouts_read_less():
-    from ppsmm.diagnostics.probe import first_seeds, probe
+    from ppsmm.diagnostics.probe import first_seeds, one_ringing, probe
 
     rng = np.random.default_rng(0)
     train, test = _folded_rows(rng, 60), _folded_rows(rng, 30)
@@ -202,6 +202,10 @@ def test_a_curve_point_keeps_whole_seeds_and_fewer_layouts_read_less():
     assert probe(few, test, "net", [1], "rbf")["rmse_cm"] > probe(train, test, "net", [1], "rbf")["rmse_cm"]
     with pytest.raises(ValueError, match="a curve point expected 2 to 60 training seeds, got 61"):
         first_seeds(train, 61)
+    single = one_ringing(few)
+    assert single["seed"].tolist() == [0, 1, 2, 3] and single["tokens"]["net"].shape == (4, 2, 8)
+    assert all(t in few["target"].tolist() for t in single["target"].tolist())
+    assert single["ringing"].tolist() != one_ringing(few, seed=1)["ringing"].tolist()  # a draw, not the first phone
 
 
 def test_ridge_recovers_a_linear_map_and_the_nearest_phone_is_counted_by_hand():
@@ -222,8 +226,10 @@ def test_probe_command_fits_on_a_run_and_refuses_overlapping_seeds(tiny_runs, ti
 
     out = tmp_path / "probe.json"
     args = ["--run", str(tiny_runs / "pps"), "--base", str(tiny_base), "--out", str(out)]
-    probe.main(args + ["--train-seeds", "2000:2002", "--test-seeds", "1000:1001", "--readout", "rbf", "--curve", "2"])
+    probe.main(args + ["--train-seeds", "2000:2002", "--test-seeds", "1000:1001", "--readout", "rbf", "--curve", "2",
+                        "--single"])
     result = json.loads(out.read_text())
+    assert result["curve_single"]["2"]["task_proxy"]["all"]["rows"] == 3
     assert set(result["curve"]["2"]["task_proxy"]) == {"audio", "all"}
     assert result["curve"]["2"]["task_proxy"] == {g: result["networks"]["task_proxy"][g] for g in ("audio", "all")}
     assert result["readout"] == "rbf" and set(result["networks"]) == {"reference", "task_proxy", "spectrogram"} and result["test_seeds"] == [1000]
@@ -238,6 +244,9 @@ def test_probe_command_fits_on_a_run_and_refuses_overlapping_seeds(tiny_runs, ti
         probe.main(args + ["--train-seeds", "2000:2002", "--curve", "2,3"])
     assert exc.value.code == 2 and "--curve: expected seed counts from 2 to 2 (the --train-seeds), got '2,3'" in \
         capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        probe.main(args + ["--single"])
+    assert exc.value.code == 2 and "--single: needs --curve" in capsys.readouterr().err
 
 
 def test_an_auxiliary_term_is_added_to_the_flow_matching_loss_of_the_same_batch(phone_demos, tiny_base):

@@ -203,6 +203,17 @@ def first_seeds(rows: Mapping[str, Any], count: int) -> dict[str, Any]:
     return {k: ({n: t[keep] for n, t in v.items()} if k == "tokens" else v[keep]) for k, v in rows.items()}
 
 
+def one_ringing(rows: Mapping[str, Any], seed: int = 0) -> dict[str, Any]:
+    """One variant per seed, drawn at random (`seed`): the structure of the demos, where each layout is seen with
+    one phone ringing, so the layout alone names the answer on every training row (a shortcut that the held-out
+    layouts do not reward). Against the full rows of as many seeds, it tells what that confound costs a readout."""
+    rng = np.random.default_rng(seed)
+    keep = np.zeros(len(rows["seed"]), bool)
+    for s in dict.fromkeys(rows["seed"].tolist()):
+        keep[rng.choice(np.flatnonzero(rows["seed"] == s))] = True
+    return {k: ({n: t[keep] for n, t in v.items()} if k == "tokens" else v[keep]) for k, v in rows.items()}
+
+
 def _probe_networks(policies: Mapping[str, FlowPolicy], train: Mapping[str, Any], test: Mapping[str, Any],
                     readout: str, groups: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
     """`{network: {group: probe result}}` for every policy's token groups (those in `groups`, or all) and the
@@ -218,11 +229,13 @@ def _probe_networks(policies: Mapping[str, FlowPolicy], train: Mapping[str, Any]
 
 
 def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], test_seeds: Sequence[int],
-              task: str = "phone", readout: str = "linear", curve: Sequence[int] = ()) -> dict[str, Any]:
+              task: str = "phone", readout: str = "linear", curve: Sequence[int] = (), single: bool = False
+              ) -> dict[str, Any]:
     """`{"networks": {name: {group: probe result}, "spectrogram": {"audio": ...}}, "prior": ..., "readout",
     "train_seeds", "test_seeds"}`; with `curve` (training-seed counts), also `"curve": {count: {name: {"audio",
     "all": probe result}}}`: the same probe fitted on the first `count` training seeds only, i.e. how many layouts
-    a readout needs to find what it finds (the demos give the task proxy 50)."""
+    a readout needs to find what it finds (the demos give the task proxy 50); with `single`, also `"curve_single"`:
+    each count's seeds with one phone ringing each (`one_ringing`), the demos' structure."""
     _readout(readout)  # an unknown readout fails before any encoding
     if curve and not all(2 <= c <= len(train_seeds) for c in curve):
         raise ValueError(f"probe: curve expected seed counts from 2 to {len(train_seeds)}, got {list(curve)}")
@@ -234,6 +247,9 @@ def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], te
     if curve:
         result["curve"] = {str(c): _probe_networks(policies, first_seeds(train, c), test, readout, ("audio", "all"))
                            for c in curve}
+    if curve and single:
+        result["curve_single"] = {str(c): _probe_networks(policies, one_ringing(first_seeds(train, c)), test, readout,
+                                                          ("audio", "all")) for c in curve}
     return result
 
 
@@ -264,6 +280,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="linear: ridge regression; rbf: Gaussian-kernel ridge (a nonlinear readout)")
     p.add_argument("--curve", default="", help="comma-separated training-seed counts: the probe refitted on the "
                    "first N training seeds of each, e.g. 25,50,100,200")
+    p.add_argument("--single", action="store_true", help="also fit each curve point on one ringing phone per seed "
+                   "(the demos' structure: each layout seen with one phone ringing)")
     p.add_argument("--base", default=None, help="base checkpoint or ws:// address (default: the shipped base)")
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     args = p.parse_args(argv)
@@ -282,14 +300,17 @@ def main(argv: list[str] | None = None) -> None:
         method = run_method(args.run)
     except ValueError as exc:
         p.error(str(exc))
+    if args.single and not curve:
+        p.error("--single: needs --curve (it refits each curve point)")
     result = run_probe(networks(args.run, method, make_base(args.base)), train, test, readout=args.readout,
-                       curve=curve)
+                       curve=curve, single=args.single)
     result.update(run=str(args.run), commit=commit)
     write_json(args.out, result)
     for name, groups in result["networks"].items():
         print(name, " ".join(f"{g}: {r['right']}/{r['rows']} ({r['rmse_cm']:.1f} cm)" for g, r in groups.items()))
     print(f"prior (mean position): {result['prior']['right']}/{result['prior']['rows']}")
-    for count, nets in result.get("curve", {}).items():
+    for count, nets in [*result.get("curve", {}).items(), *((f"{c} (one phone ringing)", n) for c, n in
+                                                            result.get("curve_single", {}).items())]:
         print(f"fitted on {count} seeds:", "; ".join(f"{name} " + " ".join(f"{g} {r['right']}" for g, r in groups.items())
                                                   for name, groups in nets.items()))
 
