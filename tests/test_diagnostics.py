@@ -208,6 +208,28 @@ def test_a_curve_point_keeps_whole_seeds_and_fewer_layouts_read_less():
     assert single["ringing"].tolist() != one_ringing(few, seed=1)["ringing"].tolist()  # a draw, not the first phone
 
 
+def test_the_probe_curve_figure_draws_each_arm_and_refuses_a_result_without_a_curve(tmp_path, capsys):
+    import json
+
+    from ppsmm.plots import probe as figure
+
+    point = {"accuracy": 0.7, "right": 210, "rows": 300}
+    nets = {"task_proxy": {"all": point, "audio": point}, "spectrogram": {"audio": point}}
+    result = {"readout": "rbf", "test_seeds": list(range(100)), "prior": {"accuracy": 1 / 3},
+              "curve": {"25": nets, "50": nets}, "curve_single": {"25": nets, "50": nets}}
+    arm, plain = tmp_path / "arm.json", tmp_path / "plain.json"
+    arm.write_text(json.dumps(result))
+    plain.write_text(json.dumps({k: v for k, v in result.items() if not k.startswith("curve")}))
+    figure.main([str(arm), str(arm), "--labels", "a,b", "--out", str(tmp_path / "curve.png")])
+    assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    bad = {"--labels: expected 2 labels (one per result), got 3": [str(arm), str(arm), "--labels", "a,b,c"],
+           "expected results run with --curve, got none in ['plain']": [str(arm), str(plain)]}
+    for message, args in bad.items():
+        with pytest.raises(SystemExit) as exc:
+            figure.main([*args, "--out", str(tmp_path / "x.png")])
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
 def test_ridge_recovers_a_linear_map_and_the_nearest_phone_is_counted_by_hand():
     from ppsmm.diagnostics.probe import nearest_right, ridge_fit
 
