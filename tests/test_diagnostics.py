@@ -220,9 +220,9 @@ def test_the_probe_curve_figure_draws_each_arm_and_refuses_a_result_without_a_cu
     arm, plain = tmp_path / "arm.json", tmp_path / "plain.json"
     arm.write_text(json.dumps(result))
     plain.write_text(json.dumps({k: v for k, v in result.items() if not k.startswith("curve")}))
-    figure.main([str(arm), str(arm), "--labels", "a,b", "--out", str(tmp_path / "curve.png")])
+    figure.main([str(arm), str(arm), "--label", "a, 1,000", "--label", "b", "--out", str(tmp_path / "curve.png")])
     assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    bad = {"--labels: expected 2 labels (one per result), got 3": [str(arm), str(arm), "--labels", "a,b,c"],
+    bad = {"--label: expected 2 labels (one per result), got 1": [str(arm), str(arm), "--label", "a"],
            "expected results run with --curve, got none in ['plain']": [str(arm), str(plain)]}
     for message, args in bad.items():
         with pytest.raises(SystemExit) as exc:

@@ -2,7 +2,7 @@
 many layouts a readout needs to find the ringing phone in a network's tokens, with every phone of a layout ringing
 (solid) or one, as in the demos (dashed).
 
-    python -m ppsmm.plots.probe ARM.json [ARM.json ...] --labels "50 demos,200 demos" --out probe-curve.png
+    python -m ppsmm.plots.probe ARM.json [ARM.json ...] --label "50 demos" --label "200 demos" --out curve.png
 """
 from __future__ import annotations
 
@@ -58,12 +58,13 @@ def probe_curves(results: Mapping[str, Mapping], out: Path) -> None:
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("results", nargs="+", type=Path, help="probe result JSONs run with --curve")
-    p.add_argument("--labels", default=None, help="comma-separated panel titles (default: the file names)")
+    p.add_argument("--label", action="append", default=None, help="a panel's title, once per result in order "
+                   "(default: the file names)")
     p.add_argument("--out", type=Path, required=True, help="PNG")
     args = p.parse_args(argv)
-    labels = args.labels.split(",") if args.labels else [r.stem for r in args.results]
+    labels = args.label or [r.stem for r in args.results]
     if len(labels) != len(args.results):
-        p.error(f"--labels: expected {len(args.results)} labels (one per result), got {len(labels)}")
+        p.error(f"--label: expected {len(args.results)} labels (one per result), got {len(labels)}")
     try:
         probe_curves({lab: json.loads(r.read_text()) for lab, r in zip(labels, args.results)}, args.out)
     except ValueError as exc:
