@@ -194,13 +194,18 @@ def prior_accuracy(train: Mapping[str, Any], test: Mapping[str, Any]) -> dict[st
     return {"right": int(right.sum()), "rows": int(len(right)), "accuracy": float(right.mean())}
 
 
+def _rows_where(rows: Mapping[str, Any], keep: np.ndarray) -> dict[str, Any]:
+    """The `encode_variants` rows where `keep` `(N,)` is true, every field and every network's tokens alike."""
+    return {k: ({n: t[keep] for n, t in v.items()} if k == "tokens" else v[keep]) for k, v in rows.items()}
+
+
 def first_seeds(rows: Mapping[str, Any], count: int) -> dict[str, Any]:
     """The rows of `encode_variants` that belong to its first `count` seeds (all of each seed's variants)."""
     seeds = list(dict.fromkeys(rows["seed"].tolist()))
     if not 2 <= count <= len(seeds):
         raise ValueError(f"probe: a curve point expected 2 to {len(seeds)} training seeds, got {count}")
     keep = np.isin(rows["seed"], seeds[:count])
-    return {k: ({n: t[keep] for n, t in v.items()} if k == "tokens" else v[keep]) for k, v in rows.items()}
+    return _rows_where(rows, keep)
 
 
 def one_ringing(rows: Mapping[str, Any], seed: int = 0) -> dict[str, Any]:
@@ -211,7 +216,7 @@ def one_ringing(rows: Mapping[str, Any], seed: int = 0) -> dict[str, Any]:
     keep = np.zeros(len(rows["seed"]), bool)
     for s in dict.fromkeys(rows["seed"].tolist()):
         keep[rng.choice(np.flatnonzero(rows["seed"] == s))] = True
-    return {k: ({n: t[keep] for n, t in v.items()} if k == "tokens" else v[keep]) for k, v in rows.items()}
+    return _rows_where(rows, keep)
 
 
 def _probe_networks(policies: Mapping[str, FlowPolicy], train: Mapping[str, Any], test: Mapping[str, Any],
