@@ -135,7 +135,8 @@ def rbf_predict(d_train: np.ndarray, d_new: np.ndarray, y: np.ndarray, strength:
     """Kernel ridge regression with `k(a, b) = exp(-|a - b|^2 / (scale * median_{i<j} |x_i - x_j|^2))`, from the
     training rows' squared distances `(N, N)` and the new rows' to them `(M, N)`: the predictions `(M, K)` of
     `K alpha + mean(y)` with `alpha = (K + strength I)^-1 (y - mean(y))`."""
-    width = scale * float(np.median(d_train[np.triu_indices(len(d_train), 1)])) + 1e-12
+    pairs = d_train[np.triu_indices(len(d_train), 1)]
+    width = scale * (float(np.median(pairs)) if len(pairs) else 1.0) + 1e-12  # one row: no pair to scale by
     y_mean = y.mean(0)
     alpha = np.linalg.solve(np.exp(-d_train / width) + strength * np.eye(len(d_train)), y - y_mean)
     return np.exp(-d_new / width) @ alpha + y_mean
