@@ -29,7 +29,6 @@ def make_task(name: str, **overrides: Any) -> Any:
     return cls(cls.Config(**overrides))
 
 
-
 def ringing_variants(seed: int, task: str = "phone") -> list[tuple[dict[str, Any], Any]]:
     """Seed `seed`'s first observation with each phone in turn made the ringing one (`ringing_index`), the layout
     otherwise the seed's: `[(obs, phone positions (P, 2) in the task's order)]`, one entry per phone."""

@@ -184,8 +184,8 @@ def probe(train: Mapping[str, Any], test: Mapping[str, Any], name: str, indices:
     pred = chosen.predict(chosen.prepare(*_standardise(x_tr, x_te)), train["target"], params)
     right = nearest_right(pred, test["phones"], test["ringing"])
     rmse = float(np.sqrt(((pred - test["target"]) ** 2).sum(1).mean()) * 100)
-    return {"strength": list(params) if isinstance(params, tuple) else params, "right": int(right.sum()), "rows": int(len(right)),
-            "accuracy": float(right.mean()), "rmse_cm": rmse}
+    return {"strength": list(params) if isinstance(params, tuple) else params, "right": int(right.sum()),
+            "rows": int(len(right)), "accuracy": float(right.mean()), "rmse_cm": rmse}
 
 
 def prior_accuracy(train: Mapping[str, Any], test: Mapping[str, Any]) -> dict[str, Any]:
@@ -205,8 +205,7 @@ def first_seeds(rows: Mapping[str, Any], count: int) -> dict[str, Any]:
     seeds = list(dict.fromkeys(rows["seed"].tolist()))
     if not 2 <= count <= len(seeds):
         raise ValueError(f"probe: a curve point expected 2 to {len(seeds)} training seeds, got {count}")
-    keep = np.isin(rows["seed"], seeds[:count])
-    return _rows_where(rows, keep)
+    return _rows_where(rows, np.isin(rows["seed"], seeds[:count]))
 
 
 def one_ringing(rows: Mapping[str, Any], seed: int = 0) -> dict[str, Any]:
@@ -243,7 +242,7 @@ def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], te
     a readout needs to find what it finds (the demos give the task proxy 50); with `single`, also `"curve_single"`:
     each count's seeds with one phone ringing each (`one_ringing`), the demos' structure."""
     _readout(readout)  # an unknown readout fails before any encoding
-    if curve and not all(2 <= c <= len(train_seeds) for c in curve):
+    if not curve_fits(curve, len(train_seeds)):
         raise ValueError(f"probe: curve expected seed counts from 2 to {len(train_seeds)}, got {list(curve)}")
     train = encode_variants(policies, train_seeds, task)
     test = encode_variants(policies, test_seeds, task)
@@ -259,12 +258,16 @@ def run_probe(policies: Mapping[str, FlowPolicy], train_seeds: Sequence[int], te
     return result
 
 
+def curve_fits(counts: Sequence[int], train_seeds: int) -> bool:
+    """Can every curve point be fitted: at least 2 seeds to cross-validate, at most the training seeds?"""
+    return all(2 <= c <= train_seeds for c in counts)
+
+
 def seed_counts(text: str, flag: str) -> list[int]:
     try:
-        counts = [int(v) for v in text.split(",") if v.strip()]
+        return [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise SystemExit(f"{flag}: expected comma-separated seed counts, got {text!r}") from None
-    return counts
 
 
 def seed_range(text: str, flag: str) -> range:
@@ -296,7 +299,7 @@ def main(argv: list[str] | None = None) -> None:
     if set(train) & set(test):
         p.error(f"--train-seeds and --test-seeds overlap ({args.train_seeds} vs {args.test_seeds})")
     curve = seed_counts(args.curve, "--curve")
-    if not all(2 <= c <= len(train) for c in curve):
+    if not curve_fits(curve, len(train)):
         p.error(f"--curve: expected seed counts from 2 to {len(train)} (the --train-seeds), got {args.curve!r}")
     from ppsmm.bases import make_base
     from ppsmm.diagnostics.sensitivity import networks, run_method

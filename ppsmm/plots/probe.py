@@ -42,7 +42,8 @@ def probe_curves(results: Mapping[str, Mapping], out: Path) -> None:
                     ax.plot(xs, ys, style, marker="o", color=colour, label=f"{name}, {suffix}")
         ax.axhline(100 * result["prior"]["accuracy"], color="black", lw=0.8, ls=":", label="prior (no features)")
         ax.set_xscale("log")
-        ax.set_xticks(xs, [str(x) for x in xs])
+        ticks = sorted(int(c) for c in result["curve"])  # from the curve, whichever series were drawn
+        ax.set_xticks(ticks, [str(t) for t in ticks])
         ax.minorticks_off()
         ax.set_xlabel("training layouts (seeds)")
         ax.set_title(f"{label}: {result.get('readout', 'linear')} readout, {len(result['test_seeds'])} test seeds",
