@@ -1,37 +1,33 @@
-"""The bench's stages, in the order that makes a partial run most useful: data, the base, PPS, its ablation that
-needs no training, the baselines and other ablations, the gamma sweep, velocity alignment, robustness, and last the
-budget axis (methods evaluated again at earlier training steps, from snapshots their runs keep). Every stage is
-recorded in the ledger with a key over its inputs, so a rerun of the same command skips finished stages and a
-killed one continues (training and evaluation also resume inside a stage). The report is rewritten after each."""
+"""The bench: one directory of stages (data, training, evaluations, studies), each recorded in the ledger with a
+key over its inputs, so a rerun of the same command skips finished stages and a killed one continues (training and
+evaluation also resume inside a stage); the report is rewritten after each. `Bench` holds the keys, the data, the
+training and the evaluations; its studies are in `ppsmm.bench.studies`, the order of its stages in
+`ppsmm.bench.plan`."""
 from __future__ import annotations
 
-import dataclasses
-import shutil
 import time
 import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 import torch
 from filelock import FileLock
 
-from ppsmm.methods import run_record
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
-from ppsmm.bench.config import (FLOP_METHODS, HELD_OUT_SEED, REBUILT_SUFFIX, UPPER_BOUND_ROWS, BenchConfig,
-                                budget_label, diagnostic_owner, needs_training, run_owner, stage_key,
-                                velocity_field_owner)
+from ppsmm.bench.config import (HELD_OUT_SEED, REBUILT_SUFFIX, BenchConfig, budget_label, diagnostic_owner,
+                                needs_training, run_owner, stage_key)
 from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.machines import replay_machine_note
-from ppsmm.measure import alignment, frame_sample, steered_path, time_policies
+from ppsmm.bench.plan import Stage, bench_plan
+from ppsmm.bench.studies import Studies
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.dataset_files import SIDECAR
-from ppsmm.methods import RunContext, load_method_policy, train_run
+from ppsmm.methods import RunContext, load_method_policy, run_record, train_run
 from ppsmm.methods.common import snapshot_option, stage_budgets
 from ppsmm.models.flow_policy import FlowPolicy
-from ppsmm.policies import BaseAlone, ChunkPolicy, base_device
+from ppsmm.policies import ChunkPolicy, base_device
 from ppsmm.precision import precision_name
 from ppsmm.provenance import KeyMismatch, data_fingerprint, weights_fingerprint
 from ppsmm.registry import METHODS
@@ -39,7 +35,7 @@ from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
 
 
-class Bench:
+class Bench(Studies):
     """One benchmark directory: `data/`, `runs/`, `evals/`, `stages/`, `figures/`, `REPORT.md`, `summary.json`."""
 
     def __init__(self, cfg: BenchConfig, out: Path, base_path: Path | None, command: str = "ppsmm bench",
@@ -274,118 +270,12 @@ class Bench:
 
         return self.ledger.run(stage, key, work, on_stale=clear)
 
-    def upper_bound(self, task: str, row: str) -> dict:
-        """PPS with the privileged task proxy (`ppsmm.diagnostics.privileged`: the scripted expert's next chunk,
-        given the simulator state) at `cfg.gamma`: `row` "pps-privileged" with the PPS run's trained reference,
-        "pps-privileged-ref-base" with the base as a perfect reference. How far steering this base can go."""
-        from ppsmm.diagnostics.privileged import PrivilegedSteered
-
-        learned = row == "pps-privileged"
-
-        def make_policy() -> ChunkPolicy:
-            reference = self._pps_reference(task) if learned else None
-            return PrivilegedSteered(self.base, self.dataset(task).instruction, reference, self.cfg.gamma)
-
-        parts = {"row": row, "reference": self.train_key(task, "pps") if learned else None, "base": self.base_sha}
-        return self._episodes(f"upper-bound/{task}/{row}", task, row, make_policy, self.cfg.gamma, parts)
-
-    def first_chunk(self, task: str) -> dict:
-        """Which object each policy's first clean chunk heads for (`ppsmm.diagnostics.first_chunk`), open loop on
-        the evaluation seeds: the base, PPS's task proxy alone, the Specialist (if trained), PPS at every gamma,
-        and the privileged rows at `cfg.gamma`. `{"candidates", "rows": {name: pick shares}}`."""
-        from ppsmm.diagnostics.first_chunk import first_chunk_set, pick_share
-        from ppsmm.diagnostics.privileged import privileged_policies
-
-        owners = [m for m in ("pps", "specialist") if m in self.cfg.methods_to_train()]
-        parts = {m: self.train_key(task, m) for m in owners}
-        key = stage_key(**parts, gammas=self.cfg.gammas, gamma=self.cfg.gamma, episodes=self.cfg.episodes,
-                        seed_start=self.cfg.seed_start, base=self.base_sha, precision=self.precision, version=1)
-
-        def work() -> dict:
-            seeds = range(self.cfg.seed_start, self.cfg.seed_start + self.cfg.episodes)
-            picks = first_chunk_set(task, seeds, self.base.normalizer)
-            instruction = self.dataset(task).instruction
-            rows: dict[str, ChunkPolicy] = {"base": BaseAlone(self.base, instruction),
-                                            "task-proxy": self.policy(task, "task-proxy", self.cfg.gamma)}
-            if "specialist" in owners:
-                rows["specialist"] = self.policy(task, "specialist", self.cfg.gamma)
-            rows.update({f"pps@{g:g}": self.policy(task, "pps", g) for g in self.cfg.gammas})
-            rows.update(privileged_policies(self.base, instruction, [self.cfg.gamma], self._pps_reference(task)))
-            return {"candidates": picks.names, "right": picks.right.tolist(),
-                    "rows": {name: pick_share(policy, picks, self.base.normalizer) for name, policy in rows.items()}}
-
-        return self.ledger.run(f"first-chunk/{task}", key, work)
-
     def budget(self, task: str, label: str, step: int) -> dict:
         """`label` evaluated at training step `step` (the budget axis); the last step is the final model, i.e. the
         main evaluation `eval/<task>/<label>`."""
         if step >= self.cfg.train.steps:
             return self.evaluate(task, label)
         return self.evaluate(task, label, label=budget_label(label, step), checkpoint=step)
-
-    def grasps(self, task: str, label: str, step: int | None = None) -> dict:
-        """How `label`'s failed episodes went, grasp by grasp (`ppsmm.diagnostics.grasps`): its evaluation's
-        episodes run again with the task's per-episode detail (at training step `step` for a budget point, whose
-        row is `label@step`); `identical` counts the recorded evaluation's episodes the replay matched. An
-        evaluation that logged the grasp detail as it ran is counted from its own episodes instead (`replayed`
-        False): the same counts, without running 100 episodes again."""
-        from ppsmm.diagnostics.grasps import from_evaluation, grasp_study
-
-        final = step is None or step >= self.cfg.train.steps
-        row, checkpoint = (label, None) if final else (budget_label(label, step), step)
-        key = stage_key(train=self.train_key(task, label), checkpoint=checkpoint, gamma=self.cfg.gamma,
-                        episodes=self.cfg.episodes, seed_start=self.cfg.seed_start,
-                        overrides=dict(self.cfg.task_overrides), precision=self.precision, version=1)
-
-        def work() -> dict:
-            evaluation = self.out / "evals" / task / f"{row}.json"
-            recorded = read_json(evaluation) if evaluation.is_file() else None
-            seeds = range(self.cfg.seed_start, self.cfg.seed_start + self.cfg.episodes)
-            own = recorded is not None and recorded.get("seeds") == list(seeds)  # this bench's episodes
-            counted = from_evaluation(recorded) if own else None
-            if counted is not None:
-                return {"evaluation": f"eval/{task}/{row}", "commit": commit_at_start(), **counted}
-            policy = self.policy(task, label, self.cfg.gamma, checkpoint)
-            return {"evaluation": f"eval/{task}/{row}" if recorded is not None else None, "commit": commit_at_start(),
-                    **grasp_study(task, policy, seeds, self.cfg.num_envs, self.cfg.task_overrides,
-                                 None if recorded is None else recorded["per_episode"])}
-
-        return self.ledger.run(f"grasps/{task}/{row}", key, work)
-
-    def latency(self, task: str, method: str) -> dict:
-        key = stage_key(train=self.train_key(task, method), batches=self.cfg.latency_batches,
-                        chunks=self.cfg.latency_chunks, precision=self.precision)
-
-        def work() -> dict:
-            data = self.dataset(task)
-            policies = {"base": BaseAlone(self.base, data.instruction)}
-            if needs_training(method):
-                policies[method] = self.policy(task, method, self.cfg.gamma)
-            result = time_policies(policies, data, self.cfg.latency_batches, self.cfg.latency_chunks)
-            result["threads"], result["precision"] = torch.get_num_threads(), self.precision
-            return result
-
-        return self.ledger.run(f"latency/{task}/{method}", key, work)
-
-    def cost(self, task: str) -> dict:
-        """FLOPs of one training step of each stage of `FLOP_METHODS` (those this bench trains), counted by a
-        one-step training of the same configuration in a scratch folder (so stages trained before steps were
-        counted get a figure too): `{method: {stage: flops}}`."""
-        methods = [m for m in FLOP_METHODS if m in self.cfg.methods_to_train()]
-        key = stage_key(**{m: self.train_key(task, m) for m in methods}, version=1)
-
-        def work() -> dict:
-            out = {}
-            for method in methods:
-                scratch = self.out / "scratch" / f"cost-{task}-{method}"
-                shutil.rmtree(scratch, ignore_errors=True)
-                self._train_into(task, method, scratch, dataclasses.replace(
-                    self.cfg.run_train(method), steps=1, snapshot_steps=(), count_flops=True))
-                out[method] = {stage: b.get("flops_per_step") for stage, b in stage_budgets(scratch).items()}
-                shutil.rmtree(scratch, ignore_errors=True)
-            return out
-
-        return self.ledger.run(f"cost/{task}", key, work)
 
     def perturb_step(self, task: str) -> int:
         data = self.dataset(task)
@@ -394,123 +284,9 @@ class Bench:
     def robustness(self, task: str, method: str) -> dict:
         return self.evaluate(task, method, perturb_at=self.perturb_step(task), label=f"{method}-perturbed")
 
-    def alignment(self, task: str, tuned: bool = False) -> dict:
-        """Velocity alignment along PPS's steered denoising paths (and the steering figure). `tuned=True` adds
-        the LoRA-tuned base's velocity (tuned-base) as a separate stage, so the PPS-only part need not wait for
-        that extra training."""
-        from ppsmm.plots.steering import steering_figure
-
-        parts = {"pps": self.train_key(task, "pps"), "gamma": self.cfg.gamma, "frames": self.cfg.alignment_frames,
-                 "shown": self.cfg.steering_frames, "held_out": [HELD_OUT_SEED, self.cfg.held_out_demos],
-                 "precision": self.precision, "version": 3}
-        if tuned:
-            parts["tuned"] = self.train_key(task, velocity_field_owner("tuned"))
-        figure = self.out / "figures" / f"steering-{task}.png"
-
-        def work() -> dict:
-            data = self.held_out(task)  # frames of episodes no method trained on
-            idx = frame_sample(data, self.cfg.alignment_frames)
-            obs = data.observation(idx)
-            owners = ["pps", velocity_field_owner("tuned")] if tuned else ["pps"]
-            fields = {}
-            for owner in owners:
-                self.train(task, owner)
-                fields.update(METHODS.get(owner)().load_velocity_fields(self.run_dir(task, owner), self.base,
-                                                                        data.instruction, obs))
-            with torch.no_grad():
-                path = steered_path(self.base, data.instruction, fields, obs, self.cfg.gamma)
-            result = {"frames": idx.tolist(), "held_out_seeds": data.meta.get("attempted_seeds"),
-                      "gamma": self.cfg.gamma, "cosine": alignment(path)}
-            if not tuned:
-                shown = np.arange(min(self.cfg.steering_frames, len(idx)))
-                steering_figure(path, shown, self.base, f"{task}: steered denoising (gamma {self.cfg.gamma})", figure)
-                result["figure"] = str(figure.relative_to(self.out))
-            return result
-
-        return self.ledger.run(f"alignment/{task}" + ("/tuned" if tuned else ""), stage_key(**parts), work)
-
-    # ----- the plan
-    def plan(self) -> list[tuple[str, Callable[[], Any]]]:
-        """Stages in the order that makes a partial run most useful: what needs no baseline training (the base,
-        PPS, its reference-free ablation, the gamma sweep, their robustness) comes before the baselines."""
-        cfg, tasks = self.cfg, self.cfg.tasks
-        stages: list[tuple[str, Callable[[], Any]]] = []
-        add = lambda name, fn: stages.append((name, fn))  # noqa: E731
-
-        def method_stages(m: str) -> None:
-            for t in tasks:
-                if run_owner(m) == m and needs_training(m):
-                    add(f"train/{t}/{m}", lambda t=t, m=m: self.train(t, m))
-                if m in cfg.methods:
-                    add(f"eval/{t}/{m}", lambda t=t, m=m: self.evaluate(t, m))
-                    if needs_training(m):
-                        add(f"latency/{t}/{m}", lambda t=t, m=m: self.latency(t, m))
-
-        def robustness_stages(methods: list[str]) -> None:
-            for t in tasks:
-                for m in methods:
-                    add(f"eval/{t}/{m}-perturbed", lambda t=t, m=m: self.robustness(t, m))
-
-        for t in tasks:
-            add(f"data/{t}", lambda t=t: self.data(t))
-        first = [m for m in ("base", "pps", "pps-no-ref") if m in cfg.methods or m in cfg.robustness]
-        for m in first:
-            method_stages(m)
-        if "pps" in cfg.methods:
-            for t in tasks:
-                for g in cfg.gammas:
-                    if g not in (0.0, cfg.gamma):  # 0 is the base bit for bit; cfg.gamma is the main row
-                        add(f"eval/{t}/pps-g{g:g}", lambda t=t, g=g: self.evaluate(t, "pps", g, label=f"pps-g{g:g}"))
-            for t in tasks:
-                for d in METHODS.get("pps").diagnostics:
-                    add(f"eval/{t}/{d}", lambda t=t, d=d: self.evaluate(t, d))
-            for t in tasks:
-                add(f"alignment/{t}", lambda t=t: self.alignment(t))
-        robustness_stages([m for m in cfg.robustness if m in first])
-        rest = [m for m in cfg.methods_to_train() if m not in first]
-        for m in rest[:2]:  # the two strongest baselines in the paper (Specialist, LoRA-MM) before the analysis
-            method_stages(m)
-        if "pps" in cfg.methods:
-            tuned = velocity_field_owner("tuned")
-            for t in tasks:
-                add(f"train/{t}/{tuned}", lambda t=t: self.train(t, tuned))
-                add(f"alignment/{t}/tuned", lambda t=t: self.alignment(t, tuned=True))
-        for m in rest[2:]:
-            method_stages(m)
-        robustness_stages([m for m in cfg.robustness if m not in first])
-        if "pps" in cfg.methods_to_train():  # the upper bound of steering and the first-chunk picks
-            for t in tasks:
-                for row in UPPER_BOUND_ROWS:
-                    add(f"upper-bound/{t}/{row}", lambda t=t, row=row: self.upper_bound(t, row))
-                add(f"first-chunk/{t}", lambda t=t: self.first_chunk(t))
-        if any(m in cfg.methods_to_train() for m in FLOP_METHODS):
-            for t in tasks:
-                add(f"cost/{t}", lambda t=t: self.cost(t))
-        self._budget_stages(stages)
-        self._grasp_stages(stages)
-        return stages
-
-    def _grasp_stages(self, stages: list[tuple[str, Callable[[], Any]]]) -> None:
-        """After everything else: the grasp study of the base and of every budget-axis row (the same episodes as
-        their evaluations), so how failures change with training steps is told apart by grasp stage."""
-        for t in self.cfg.tasks:
-            stages.append((f"grasps/{t}/base", lambda t=t: self.grasps(t, "base")))
-            for m in self.cfg.budget_labels():
-                for s in self.cfg.budget_points():
-                    row = m if s >= self.cfg.train.steps else budget_label(m, s)
-                    stages.append((f"grasps/{t}/{row}", lambda t=t, m=m, s=s: self.grasps(t, m, s)))
-
-    def _budget_stages(self, stages: list[tuple[str, Callable[[], Any]]]) -> None:
-        """The budget axis last: each label at each budget step (the final step's stage is the main evaluation,
-        added here only if the main plan lacks it)."""
-        planned = {name for name, _ in stages}
-        for t in self.cfg.tasks:
-            for m in self.cfg.budget_labels():
-                for s in self.cfg.budget_points():
-                    name = f"eval/{t}/{m}" if s >= self.cfg.train.steps else f"eval/{t}/{budget_label(m, s)}"
-                    if name not in planned:
-                        stages.append((name, lambda t=t, m=m, s=s: self.budget(t, m, s)))
-                        planned.add(name)
+    def plan(self) -> list[Stage]:
+        """Every stage in run order (`ppsmm.bench.plan`)."""
+        return bench_plan(self)
 
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
