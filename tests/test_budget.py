@@ -78,7 +78,7 @@ def test_a_method_loads_its_snapshot_through_the_contract(tiny, tmp_path, name):
 def test_pps_at_a_snapshot_is_the_final_reference_plus_the_task_proxy_then(tiny, tmp_path):
     from ppsmm.methods.pps.method import TASK_PROXY, TASK_STAGE
     from ppsmm.methods.shared import load_proxy
-    from ppsmm.training import load_snapshot
+    from ppsmm.train_checkpoint import load_snapshot
 
     base, data = tiny
     train_run("pps", RunContext("phone", data, base, tmp_path, SNAPSHOT), {"instruction": data.instruction})

@@ -217,7 +217,7 @@ def _recording(loss_fn, model, seen):
 
 
 def test_snapshots_hold_the_weights_at_their_steps_and_are_checked_on_load(tmp_path):
-    from ppsmm.training import load_snapshot, snapshot_steps
+    from ppsmm.train_checkpoint import load_snapshot, snapshot_steps
 
     model, loss_fn = _problem()
     seen = {}
@@ -239,7 +239,7 @@ def test_snapshots_hold_the_weights_at_their_steps_and_are_checked_on_load(tmp_p
 def test_an_interrupted_run_writes_the_same_snapshots(tmp_path):
     import json
 
-    from ppsmm.training import load_snapshot, snapshot_steps
+    from ppsmm.train_checkpoint import load_snapshot, snapshot_steps
 
     model, loss_fn = _problem()
     train(model, loss_fn, SNAP, tmp_path / "straight")

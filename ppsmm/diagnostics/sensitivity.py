@@ -50,7 +50,7 @@ def networks(run: Path, method: str, base: Any) -> dict[str, Any]:
 def measure(run: Path, steps: list[int], base: Any) -> dict[str, Any]:
     """`{"run", "method", name@step..., name...}`, each value `audio_sensitivity_parts` of that network."""
     from ppsmm.diagnostics.stage2 import audio_sensitivity_parts
-    from ppsmm.training import load_snapshot
+    from ppsmm.train_checkpoint import load_snapshot
 
     method = run_method(run)
     out: dict[str, Any] = {"run": str(run), "method": method}

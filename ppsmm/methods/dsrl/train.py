@@ -38,8 +38,8 @@ from ppsmm.checkpoint import load_state, load_tensors
 from ppsmm.methods.dsrl.data import Transitions, batch
 from ppsmm.methods.dsrl.nets import DSRLAgent
 from ppsmm.precision import autocast
-from ppsmm.training import (MANIFEST, optimizer_tensors, read_checkpoint, restore_optimizer, truncate_log,
-                             write_checkpoint)
+from ppsmm.train_checkpoint import (MANIFEST, optimizer_tensors, read_checkpoint, restore_optimizer,
+                                    truncate_log, write_checkpoint)
 
 
 class BaseDecoder:
@@ -252,7 +252,7 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
     """Run up to `steps` updates; keep the weights of the last healthy checkpoint (every `checkpoint_every` steps,
     and step 0) before the critic loss diverges. `augmentation`: of the networks' observations (`augmented`).
 
-    Each checkpoint is also written to `log_path.parent` (`ppsmm.training.write_checkpoint`: agent, optimizers,
+    Each checkpoint is also written to `log_path.parent` (`ppsmm.train_checkpoint.write_checkpoint`: agent, optimizers,
     monitor, generator), so a killed run resumes from its last checkpoint, drawing what an uninterrupted run
     would, with the log rows after it dropped. Returns `{"steps_run", "kept_step", "diverged_at", "seconds"}`
     (`seconds`: of training, the resumed parts included)."""

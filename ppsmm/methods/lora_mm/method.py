@@ -27,7 +27,7 @@ from ppsmm.models.flow_policy import ActionNormalizer
 from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.policy_io import load_policy
 from ppsmm.registry import METHODS
-from ppsmm.training import load_snapshot, snapshot_steps
+from ppsmm.train_checkpoint import load_snapshot, snapshot_steps
 from ppsmm.specs import SensorSpec, SpecError
 
 STAGE, WEIGHTS, FORMAT = "lora_mm", "adapters.safetensors", "ppsmm.lora_mm.v2"

@@ -23,7 +23,7 @@ from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.registry import METHODS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
-from ppsmm.training import load_snapshot, snapshot_steps
+from ppsmm.train_checkpoint import load_snapshot, snapshot_steps
 
 TASK_STAGE = "task"
 TASK_PROXY = "task-proxy"  # diagnostic: the task proxy sampled on its own (can the proxy do the task at all?)

@@ -16,7 +16,7 @@ from ppsmm.methods.run_record import stage_done
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy, policy_config_json, save_policy_weights
 from ppsmm.registry import METHODS
-from ppsmm.training import load_snapshot, snapshot_steps
+from ppsmm.train_checkpoint import load_snapshot, snapshot_steps
 
 STAGE = "residual"
 CHUNK_ENCODER = "chunk_encoder.safetensors"

@@ -12,7 +12,7 @@ from ppsmm.methods.shared import (ProxyAlone, build_proxy, flow_matching_loss, f
                                   train_policy_stage)
 from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.registry import METHODS
-from ppsmm.training import load_snapshot, snapshot_steps
+from ppsmm.train_checkpoint import load_snapshot, snapshot_steps
 
 STAGE = "specialist"
 
