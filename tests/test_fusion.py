@@ -1,6 +1,7 @@
 """Observation validation, encoder selection (key beats modality, plugins) and the fused token sequence."""
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import re
@@ -191,7 +192,9 @@ def test_bad_configuration_raises():
         ObservationEncoder(SPECS, encoders={"pointcloud": "pointclod"})
 
 
-PLUGIN_MODULE = '''
+# The same class as a user's module: registered on import, the way DESIGN.md section 3 writes it.
+PLUGIN_MODULE = """
+import inspect
 import math
 
 import torch
@@ -200,13 +203,7 @@ from ppsmm import ENCODERS, SensorEncoder
 
 
 @ENCODERS.register("my_sensor")
-class MySensorEncoder(SensorEncoder):
-    def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128):
-        super().__init__(input_shape, out_dim)
-        self.net = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(math.prod(input_shape), out_dim))
-    def forward(self, x: torch.Tensor) -> torch.Tensor:   # (B, *input_shape) -> (B, out_dim)
-        return self.net(x)
-'''
+""" + inspect.getsource(MySensorEncoder)
 
 PLUGIN_SCRIPT = '''
 import torch
@@ -225,7 +222,7 @@ print(type(fusion.encoders["pointcloud/front"]).__name__, tuple(fusion(obs).shap
 
 @pytest.mark.slow  # a fresh interpreter (to leave this process's registry untouched): ~2.5 s, mostly torch import
 def test_design_md_plugin_through_load_plugins(tmp_path: Path):
-    """The DESIGN.md section 3 example, verbatim as a user module, loaded the way `--plugin` loads it."""
+    """The DESIGN.md section 3 example as a user module, loaded the way `--plugin` loads it."""
     (tmp_path / "my_ppsmm_plugin.py").write_text(PLUGIN_MODULE)
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(root)]), "OPENBLAS_NUM_THREADS": "1"}
