@@ -3,12 +3,20 @@ key matches is not rerun; one whose key changed is rerun (and its stale outputs 
 committed but a stage's outputs (datasets, trained runs) are not: a record whose outputs are gone (a new machine)
 is rebuilt under the same key, the earlier record (its result and time) kept in the new one as `rebuilt_from`.
 `machine` (`ppsmm.machine.host`; absent in records from before it) says where the stage ran: its wall time, and an
-evaluation's episodes, belong to that machine."""
+evaluation's episodes, belong to that machine.
+
+Two processes working one bench directory (two `ppsmm bench` commands whose stage lists overlap, or Ray workers)
+never run a stage at once: `run` holds a file lock per stage (`.locks/`, beside the records, never committed), so
+the second waits and then finds the stage done. A stage's work takes other stages' locks only down the order
+evaluation -> training -> data (an evaluation trains its run first, a training collects its data), never back,
+so two processes cannot wait on each other."""
 from __future__ import annotations
 
 import time
 from pathlib import Path
 from typing import Any, Callable
+
+from filelock import FileLock
 
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.machine import host
@@ -17,6 +25,7 @@ from ppsmm.machine import host
 class Ledger:
     def __init__(self, out: Path):
         self.dir = Path(out) / "stages"
+        self.locks = Path(out) / ".locks"
 
     def _path(self, name: str) -> Path:
         return self.dir / f"{name.replace('/', '__')}.json"
@@ -44,19 +53,21 @@ class Ledger:
             outputs_present: Callable[[], bool] | None = None) -> Any:
         """The cached result of stage `name`, or `fn()` (recorded) when it has not run with this key, or when
         `outputs_present()` is False (the files later stages read from it are gone)."""
-        done = self.get(name, key)
-        if done is not None and (outputs_present is None or outputs_present()):
-            return done
-        earlier = read_json(self._path(name)) if done is not None else None
-        if done is not None:
-            print(f"[bench] {name}: recorded as done but its outputs are gone (records are kept, outputs are not); "
-                  "rebuilding it under the same key")
-        elif on_stale is not None and self.stale(name, key):
-            on_stale()
-        start = time.time()
-        result = fn()
-        self.put(name, key, result, time.time() - start, rebuilt_from=earlier)
-        return result
+        self.locks.mkdir(parents=True, exist_ok=True)
+        with FileLock(str(self.locks / f"{name.replace('/', '__')}.lock")):  # checked and run under the lock
+            done = self.get(name, key)
+            if done is not None and (outputs_present is None or outputs_present()):
+                return done
+            earlier = read_json(self._path(name)) if done is not None else None
+            if done is not None:
+                print(f"[bench] {name}: recorded as done but its outputs are gone (records are kept, outputs are "
+                      "not); rebuilding it under the same key")
+            elif on_stale is not None and self.stale(name, key):
+                on_stale()
+            start = time.time()
+            result = fn()
+            self.put(name, key, result, time.time() - start, rebuilt_from=earlier)
+            return result
 
     def records(self) -> dict[str, dict]:
         """Every stage record by name: `{key, seconds, machine?, result, rebuilt_from?}`."""
