@@ -169,6 +169,26 @@ def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(
         assert f"| {label} | " in ended and sum(counts.values()) == 2, label
 
 
+def test_status_lists_each_stage_as_done_running_or_pending_and_writes_nothing(tiny_bench, tmp_path, capsys):
+    from filelock import FileLock
+
+    out, base = tiny_bench
+    before, report = stage_mtimes(out), (out / "REPORT.md").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(bench_args(out, base) + ["--status"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1] == f"{len(before)} of {len(before)} stages done, 0 running, 0 pending"
+    assert any(line.split()[:2] == ["done", "train/phone/pps"] for line in lines)
+    assert stage_mtimes(out) == before and (out / "REPORT.md").stat().st_mtime_ns == report
+    # another worker rerunning a stage (e.g. after a changed setting) holds its lock: running, not done
+    with FileLock(str(out / ".locks" / "eval__phone__pps.lock")):
+        assert main(bench_args(out, base) + ["--status", "--only", "eval/phone/pps"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["  running  eval/phone/pps",
+                                                    "0 of 1 stages done, 1 running, 0 pending"]
+    assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--status"]) == 2
+    assert "--status: expected a bench directory" in capsys.readouterr().err
+
+
 def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(tiny_bench):
     out, base = tiny_bench
     before = stage_mtimes(out)

@@ -51,3 +51,16 @@ def test_other_stages_run_while_one_is_held(tmp_path: Path):
     assert Ledger(tmp_path).run("eval/phone/base", "k", lambda: {"ok": True}) == {"ok": True}
     release.set()
     worker.join(10)
+
+
+def test_running_is_true_only_while_another_worker_holds_the_stage(tmp_path: Path):
+    ledger, held, release, seen = Ledger(tmp_path), threading.Event(), threading.Event(), []
+    assert not ledger.running("train/phone/pps")  # never run: no lock file at all
+    worker = threading.Thread(target=lambda: ledger.run(
+        "train/phone/pps", "k", lambda: held.set() or release.wait(10) or {}))
+    worker.start()
+    assert held.wait(10)
+    seen.append(Ledger(tmp_path).running("train/phone/pps"))
+    release.set()
+    worker.join(10)
+    assert seen == [True] and not ledger.running("train/phone/pps")

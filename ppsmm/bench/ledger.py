@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from filelock import FileLock
+from filelock import FileLock, Timeout
 
 from ppsmm.checkpoint import read_json, write_json
 from ppsmm.machine import host
@@ -29,6 +29,19 @@ class Ledger:
 
     def _path(self, name: str) -> Path:
         return self.dir / f"{name.replace('/', '__')}.json"
+
+    def _lock(self, name: str) -> FileLock:
+        return FileLock(str(self.locks / f"{name.replace('/', '__')}.lock"))
+
+    def running(self, name: str) -> bool:
+        """True while another process (or thread) holds stage `name`'s lock, i.e. runs it now."""
+        if not (self.locks / f"{name.replace('/', '__')}.lock").exists():
+            return False
+        try:
+            with self._lock(name).acquire(timeout=0):
+                return False
+        except Timeout:
+            return True
 
     def get(self, name: str, key: str) -> Any | None:
         """The stored result of `name` if it was produced with `key`, else None."""
@@ -54,7 +67,7 @@ class Ledger:
         """The cached result of stage `name`, or `fn()` (recorded) when it has not run with this key, or when
         `outputs_present()` is False (the files later stages read from it are gone)."""
         self.locks.mkdir(parents=True, exist_ok=True)
-        with FileLock(str(self.locks / f"{name.replace('/', '__')}.lock")):  # checked and run under the lock
+        with self._lock(name):  # checked and run under the lock
             done = self.get(name, key)
             if done is not None and (outputs_present is None or outputs_present()):
                 return done

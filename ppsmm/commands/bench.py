@@ -78,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--only", default="", help="comma-separated stage names or groups to run, e.g. 'eval/' (every "
                         "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only: a stage's own name "
                         "never selects the stages below it; end it with '/' for those)")
+    parser.add_argument("--status", action="store_true",
+                        help="print each planned stage (of --only's selection) as done, running or pending, and exit "
+                        "without running or writing anything")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="config override: proxy.<key>, train.<key>, augment.<key>, eval.<task option> "
                              "(e.g. eval.max_steps=10, augment.cached_views=8)")
@@ -158,6 +161,20 @@ def _command_without_only(argv: list[str]) -> str:
     return shlex.join(["ppsmm", *kept])
 
 
+def _print_status(cfg: BenchConfig, args: argparse.Namespace) -> int:
+    from ppsmm.bench.runner import Bench
+    from ppsmm.bench.status import format_status, stage_states
+
+    if not (args.out / "stages").is_dir():
+        raise CommandError(f"--status: expected a bench directory with stage records in {args.out / 'stages'}, "
+                           "got none (nothing has run there)")
+    bench = Bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]))
+    names = [n for n, _ in bench.plan()]
+    only = _stage_filter(_names(args.only))
+    print(format_status(stage_states(bench.ledger, names if only is None else only(names))))
+    return 0
+
+
 def build_executor(args: argparse.Namespace):
     """None for the in-process executor; the Ray executor (ray imported only when it runs) otherwise."""
     device = resolve_device(args.device)
@@ -178,6 +195,8 @@ def build_executor(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
+    if args.status:
+        return _print_status(cfg, args)
     executor = build_executor(args)
     only = _stage_filter(_names(args.only))
     device = resolve_device(args.device)  # in-process stages run there; Ray workers get it through the executor
