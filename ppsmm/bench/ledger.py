@@ -30,15 +30,16 @@ class Ledger:
     def _path(self, name: str) -> Path:
         return self.dir / f"{name.replace('/', '__')}.json"
 
-    def _lock(self, name: str) -> FileLock:
-        return FileLock(str(self.locks / f"{name.replace('/', '__')}.lock"))
+    def _lock_path(self, name: str) -> Path:
+        return self.locks / self._path(name).with_suffix(".lock").name
 
     def running(self, name: str) -> bool:
         """True while another process (or thread) holds stage `name`'s lock, i.e. runs it now."""
-        if not (self.locks / f"{name.replace('/', '__')}.lock").exists():
+        lock = self._lock_path(name)
+        if not lock.exists():
             return False
         try:
-            with self._lock(name).acquire(timeout=0):
+            with FileLock(str(lock)).acquire(timeout=0):
                 return False
         except Timeout:
             return True
@@ -67,7 +68,7 @@ class Ledger:
         """The cached result of stage `name`, or `fn()` (recorded) when it has not run with this key, or when
         `outputs_present()` is False (the files later stages read from it are gone)."""
         self.locks.mkdir(parents=True, exist_ok=True)
-        with self._lock(name):  # checked and run under the lock
+        with FileLock(str(self._lock_path(name))):  # checked and run under the lock
             done = self.get(name, key)
             if done is not None and (outputs_present is None or outputs_present()):
                 return done
