@@ -116,6 +116,7 @@ def test_an_evaluation_recorded_without_grasp_detail_is_replayed_and_compared(ti
     import shutil
 
     from ppsmm.bench.runner import Bench
+    from ppsmm.bench.studies import grasps
     from ppsmm.cli import build_parser
     from ppsmm.commands.bench import build_config
 
@@ -127,7 +128,7 @@ def test_an_evaluation_recorded_without_grasp_detail_is_replayed_and_compared(ti
                                         for r in evaluation["per_episode"]])
     (tmp_path / "evals/phone/base.json").write_text(json.dumps(old))
     bench = Bench(build_config(build_parser().parse_args(bench_args(tmp_path, base))), tmp_path, base)
-    study = bench.grasps("phone", "base")
+    study = grasps(bench, "phone", "base")
     assert study["replayed"] is True and study["identical"] == study["episodes"] == 2
     counted = json.loads((out / "stages/grasps__phone__base.json").read_text())["result"]
     assert study["failures"] == counted["failures"] and study["per_episode"] == counted["per_episode"]

@@ -1,13 +1,15 @@
-"""The bench's stages in order: `[(name, run)]`, each `run()` one of `Bench`'s stage methods. The order makes a
-partial run most useful: what needs no baseline training (the base, PPS, its reference-free ablation, the gamma
-sweep, their robustness) comes before the baselines, and the budget axis and the grasp studies come last. The names
-are the ledger's (`stages/*.json`) and `--only`'s, so a change here renames recorded stages: keep them stable."""
+"""The bench's stages in order: `[(name, run)]`, each `run()` one of `Bench`'s stage methods or a study of
+`ppsmm.bench.studies`. The order makes a partial run most useful: what needs no baseline training (the base, PPS,
+its reference-free ablation, the gamma sweep, their robustness) comes before the baselines, and the budget axis and
+the grasp studies come last. The names are the ledger's (`stages/*.json`) and `--only`'s, so a change here renames
+recorded stages: keep them stable."""
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Callable
 
 from ppsmm.bench.config import FLOP_METHODS, UPPER_BOUND_ROWS, budget_label, needs_training, run_owner, \
     velocity_field_owner
+from ppsmm.bench import studies
 from ppsmm.registry import METHODS
 
 if TYPE_CHECKING:
@@ -36,7 +38,7 @@ def bench_plan(bench: Bench) -> list[Stage]:
             for d in METHODS.get("pps").diagnostics:
                 add(f"eval/{t}/{d}", lambda t=t, d=d: bench.evaluate(t, d))
         for t in tasks:
-            add(f"alignment/{t}", lambda t=t: bench.alignment(t))
+            add(f"alignment/{t}", lambda t=t: studies.alignment(bench, t))
     _robustness_stages(bench, [m for m in cfg.robustness if m in first], stages)
     rest = [m for m in cfg.methods_to_train() if m not in first]
     for m in rest[:2]:  # the two strongest baselines in the paper (Specialist, LoRA-MM) before the analysis
@@ -45,18 +47,18 @@ def bench_plan(bench: Bench) -> list[Stage]:
         tuned = velocity_field_owner("tuned")
         for t in tasks:
             add(f"train/{t}/{tuned}", lambda t=t: bench.train(t, tuned))
-            add(f"alignment/{t}/tuned", lambda t=t: bench.alignment(t, tuned=True))
+            add(f"alignment/{t}/tuned", lambda t=t: studies.alignment(bench, t, tuned=True))
     for m in rest[2:]:
         _method_stages(bench, m, stages)
     _robustness_stages(bench, [m for m in cfg.robustness if m not in first], stages)
     if "pps" in cfg.methods_to_train():  # the upper bound of steering and the first-chunk picks
         for t in tasks:
             for row in UPPER_BOUND_ROWS:
-                add(f"upper-bound/{t}/{row}", lambda t=t, row=row: bench.upper_bound(t, row))
-            add(f"first-chunk/{t}", lambda t=t: bench.first_chunk(t))
+                add(f"upper-bound/{t}/{row}", lambda t=t, row=row: studies.upper_bound(bench, t, row))
+            add(f"first-chunk/{t}", lambda t=t: studies.first_chunk(bench, t))
     if any(m in cfg.methods_to_train() for m in FLOP_METHODS):
         for t in tasks:
-            add(f"cost/{t}", lambda t=t: bench.cost(t))
+            add(f"cost/{t}", lambda t=t: studies.cost(bench, t))
     _budget_stages(bench, stages)
     _grasp_stages(bench, stages)
     return stages
@@ -70,7 +72,7 @@ def _method_stages(bench: Bench, method: str, stages: list[Stage]) -> None:
         if method in bench.cfg.methods:
             stages.append((f"eval/{t}/{method}", lambda t=t: bench.evaluate(t, method)))
             if needs_training(method):
-                stages.append((f"latency/{t}/{method}", lambda t=t: bench.latency(t, method)))
+                stages.append((f"latency/{t}/{method}", lambda t=t: studies.latency(bench, t, method)))
 
 
 def _robustness_stages(bench: Bench, methods: list[str], stages: list[Stage]) -> None:
@@ -97,8 +99,8 @@ def _grasp_stages(bench: Bench, stages: list[Stage]) -> None:
     failures change with training steps is told apart by grasp stage."""
     cfg = bench.cfg
     for t in cfg.tasks:
-        stages.append((f"grasps/{t}/base", lambda t=t: bench.grasps(t, "base")))
+        stages.append((f"grasps/{t}/base", lambda t=t: studies.grasps(bench, t, "base")))
         for m in cfg.budget_labels():
             for s in cfg.budget_points():
                 row = m if s >= cfg.train.steps else budget_label(m, s)
-                stages.append((f"grasps/{t}/{row}", lambda t=t, m=m, s=s: bench.grasps(t, m, s)))
+                stages.append((f"grasps/{t}/{row}", lambda t=t, m=m, s=s: studies.grasps(bench, t, m, s)))

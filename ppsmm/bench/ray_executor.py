@@ -128,11 +128,12 @@ def _run_stage(spec: dict, name: str, *upstream: Any) -> Any:
     """One stage in a Ray worker (the `upstream` results only order it after the stages it needs)."""
     import torch
 
+    from ppsmm.bench.plan import bench_plan
     from ppsmm.bench.runner import Bench
 
     torch.set_num_threads(spec["threads"])  # the CPUs this task reserved
     bench = _bench(spec, Bench)
-    stages = dict(bench.plan())
+    stages = dict(bench_plan(bench))
     if name not in stages:
         raise KeyError(f"stage {name!r}: expected one of the bench's planned stages, got none of that name")
     print(f"[bench] stage {name} (pid {os.getpid()})", flush=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from ppsmm.bench.machines import machines_section
+from ppsmm.bench.plan import bench_plan
 from ppsmm.bench.report_sections import (ablation_section, alignment_section, budget_section, cost_section,
                                          gamma_section, grasp_section, robustness_section, stage_lr_text,
                                          upper_bound_section)
@@ -20,7 +21,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     cfg = bench.cfg
     info = read_json(bench.out / "bench.json")
     pending = summary["pending"]
-    done = len(bench.plan()) - len(pending)
+    done = len(bench_plan(bench)) - len(pending)
     more = f" and {len(pending) - 12} more" if len(pending) > 12 else ""
     lines = ["# ppsmm benchmark report", "",
              f"Cross-modality comparison on {', '.join(cfg.tasks)}: the frozen RGB-only base, PPS and its ablations, "
@@ -35,7 +36,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
              f"trained are under \"Training budget\"); proxy {cfg.proxy.expert.width} wide x "
              f"{cfg.proxy.expert.depth} layers; gamma {cfg.gamma}; training in {'bf16' if cfg.train.bf16 else 'fp32'}, "
              f"inference in {bench.precision} (bf16 only where the CPU computes it natively).",
-             f"- Stages finished: {done} of {len(bench.plan())}."
+             f"- Stages finished: {done} of {len(bench_plan(bench))}."
              + (f" Pending: {', '.join(pending[:12])}{more}." if pending else ""), ""]
     if summary["errors"]:
         lines += ["**Failed stages (retried on the next run):**", ""]

@@ -2,13 +2,11 @@
 key over its inputs, so a rerun of the same command skips finished stages and a killed one continues (training and
 evaluation also resume inside a stage); the report is rewritten after each. `Bench` holds the keys, the data, the
 training and the evaluations; its studies are in `ppsmm.bench.studies`, the order of its stages in
-`ppsmm.bench.plan`."""
+`ppsmm.bench.plan`, running them in `ppsmm.bench.driver`."""
 from __future__ import annotations
 
-import time
-import traceback
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import torch
 from filelock import FileLock
@@ -19,9 +17,7 @@ from ppsmm.bench.config import (HELD_OUT_SEED, REBUILT_SUFFIX, BenchConfig, budg
                                 needs_training, run_owner, stage_key)
 from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.machines import replay_machine_note
-from ppsmm.bench.plan import Stage, bench_plan
-from ppsmm.bench.studies import Studies
-from ppsmm.checkpoint import read_json, write_json
+from ppsmm.checkpoint import read_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.dataset_files import SIDECAR
 from ppsmm.methods import RunContext, load_method_policy, run_record, train_run
@@ -35,7 +31,7 @@ from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
 
 
-class Bench(Studies):
+class Bench:
     """One benchmark directory: `data/`, `runs/`, `evals/`, `stages/`, `figures/`, `REPORT.md`, `summary.json`."""
 
     def __init__(self, cfg: BenchConfig, out: Path, base_path: Path | None, command: str = "ppsmm bench",
@@ -129,7 +125,7 @@ class Bench(Studies):
         recorded = self.ledger.get(f"train/{task}/{method}", key)
 
         def work() -> dict:
-            self._train_into(task, method, run_dir, self.cfg.run_train(method))
+            self.train_into(task, method, run_dir, self.cfg.run_train(method))
             info = read_json(run_dir / "run.json")
             parameters = METHODS.get(method)().trainable_parameters(run_dir)
             weights = weights_fingerprint(run_dir)
@@ -185,7 +181,7 @@ class Bench(Studies):
         if run_dir.exists():
             print(f"[bench] {run_dir}: its stage changed; moved to {run_record.set_aside(run_dir).name}")
 
-    def _train_into(self, task: str, method: str, run_dir: Path, train: TrainConfig) -> None:
+    def train_into(self, task: str, method: str, run_dir: Path, train: TrainConfig) -> None:
         """Train (or resume) `method` on the bench's data into `run_dir` with `train`; proxies train where the
         base runs."""
         data = self.dataset(task)
@@ -204,7 +200,7 @@ class Bench(Studies):
                                 "base": self.base.source, "command": self.command, "commit": commit_at_start()},
                   donors=donors)
 
-    def _pps_reference(self, task: str) -> FlowPolicy:
+    def pps_reference(self, task: str) -> FlowPolicy:
         """The trained reference proxy of the bench's PPS run (trained first if it is not)."""
         self.train(task, "pps")
         return METHODS.get("pps")().proxies(self.run_dir(task, "pps"), self.base)[1]
@@ -236,10 +232,11 @@ class Bench(Studies):
         gamma = self.cfg.gamma if gamma is None else gamma
         label = label or method
         parts = {} if checkpoint is None else {"checkpoint": checkpoint}
-        return self._episodes(f"eval/{task}/{label}", task, method, lambda: self.policy(task, method, gamma, checkpoint),
-                              gamma, dict(train=self.train_key(task, method), **parts), perturb_at, checkpoint)
+        make_policy = lambda: self.policy(task, method, gamma, checkpoint)  # noqa: E731
+        return self.episode_stage(f"eval/{task}/{label}", task, method, make_policy, gamma,
+                                  dict(train=self.train_key(task, method), **parts), perturb_at, checkpoint)
 
-    def _episodes(self, stage: str, task: str, method: str, make_policy: Callable[[], ChunkPolicy], gamma: float,
+    def episode_stage(self, stage: str, task: str, method: str, make_policy: Callable[[], ChunkPolicy], gamma: float,
                   parts: dict, perturb_at: int | None = None, checkpoint: int | None = None) -> dict:
         """The closed-loop evaluation stage `stage` (`<kind>/<task>/<label>`) of the policy `make_policy()` builds:
         `cfg.episodes` episodes from `cfg.seed_start`, resumable in `evals/<task>/<label>.jsonl`."""
@@ -283,48 +280,3 @@ class Bench(Studies):
 
     def robustness(self, task: str, method: str) -> dict:
         return self.evaluate(task, method, perturb_at=self.perturb_step(task), label=f"{method}-perturbed")
-
-    def plan(self) -> list[Stage]:
-        """Every stage in run order (`ppsmm.bench.plan`)."""
-        return bench_plan(self)
-
-
-def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
-              only: Callable[[list[str]], list[str]] | None = None, executor: Any = None,
-              device: torch.device | str | None = None) -> dict:
-    """Run (or continue) every stage, rewriting the report after each; a failed stage is reported and retried on
-    the next run while the others go on. Returns the summary. `only`: the plan's stage names to run, given all of
-    them (None: every stage).
-
-    `executor`: None runs the stages here, in plan order; otherwise an object with
-    `run(bench, base_path, stage_names, after_each)` that runs them elsewhere and records failures in
-    `bench.errors` (`ppsmm.bench.ray_executor.RayExecutor`)."""
-    from ppsmm.bench.report import write_report
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    bench = Bench(cfg, out, base_path, command, device)
-    if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run does not restart the record
-        write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": commit_at_start(),
-                                        "inference_precision": bench.precision,
-                                        "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})
-    plan = bench.plan()
-    chosen = None if only is None else set(only([n for n, _ in plan]))  # `--only` (`commands.bench._stage_filter`)
-    stages = [(n, fn) for n, fn in plan if chosen is None or n in chosen]
-    if executor is not None:
-        executor.run(bench, None if base_path is None else str(base_path), [n for n, _ in stages],
-                     lambda: write_report(bench))
-        return write_report(bench)
-    for i, (name, fn) in enumerate(stages):
-        print(f"[bench] stage {i + 1}/{len(stages)}: {name}", flush=True)
-        try:
-            fn()
-            bench.errors.pop(name, None)
-        except (KeyboardInterrupt, SystemExit):
-            raise
-        except Exception as err:  # noqa: BLE001 (one failed stage must not stop the benchmark)
-            bench.errors[name] = f"{type(err).__name__}: {err}"
-            print(f"[bench] stage {name} failed: {bench.errors[name]}\n{traceback.format_exc()}", flush=True)
-        write_report(bench)
-    return write_report(bench)
-

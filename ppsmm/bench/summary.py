@@ -7,6 +7,7 @@ from typing import Any
 
 from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diagnostic_owner, run_owner
 from ppsmm.bench.machines import replay_machine_note, stage_machines, train_machines
+from ppsmm.bench.plan import bench_plan
 from ppsmm.checkpoint import read_json
 from ppsmm.evaluation import paired_comparison
 
@@ -57,7 +58,7 @@ def _paired(rows: dict[str, list[dict]], against: str, reverse: bool = False) ->
 def summarize(bench) -> dict[str, Any]:
     records, cfg = bench.ledger.records(), bench.cfg
     results = {name: record["result"] for name, record in records.items()}
-    plan = [n for n, _ in bench.plan()]
+    plan = [n for n, _ in bench_plan(bench)]
     summary: dict[str, Any] = {"config": cfg.to_dict(), "base_sha256": bench.base_sha, "tasks": {},
                                "pending": [n for n in plan if n not in results],
                                "errors": dict(bench.errors)}

@@ -162,6 +162,7 @@ def _command_without_only(argv: list[str]) -> str:
 
 
 def _print_status(cfg: BenchConfig, args: argparse.Namespace) -> int:
+    from ppsmm.bench.plan import bench_plan
     from ppsmm.bench.runner import Bench
     from ppsmm.bench.status import format_status, stage_states
 
@@ -169,7 +170,7 @@ def _print_status(cfg: BenchConfig, args: argparse.Namespace) -> int:
         raise CommandError(f"--status: expected a bench directory with stage records in {args.out / 'stages'}, "
                            "got none (nothing has run there)")
     bench = Bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]))
-    names = [n for n, _ in bench.plan()]
+    names = [n for n, _ in bench_plan(bench)]
     only = _stage_filter(_names(args.only))
     print(format_status(stage_states(bench.ledger, names if only is None else only(names))))
     return 0

@@ -1,0 +1,57 @@
+"""Running a bench: its plan's stages (`ppsmm.bench.plan`), here in plan order or through an executor, the report
+rewritten after each (`ppsmm.bench.report`)."""
+from __future__ import annotations
+
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from ppsmm.bench.config import BenchConfig
+from ppsmm.bench.plan import bench_plan
+from ppsmm.bench.runner import Bench
+from ppsmm.checkpoint import write_json
+from ppsmm.versioning import commit_at_start
+
+
+def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
+              only: Callable[[list[str]], list[str]] | None = None, executor: Any = None,
+              device: torch.device | str | None = None) -> dict:
+    """Run (or continue) every stage, rewriting the report after each; a failed stage is reported and retried on
+    the next run while the others go on. Returns the summary. `only`: the plan's stage names to run, given all of
+    them (None: every stage).
+
+    `executor`: None runs the stages here, in plan order; otherwise an object with
+    `run(bench, base_path, stage_names, after_each)` that runs them elsewhere and records failures in
+    `bench.errors` (`ppsmm.bench.ray_executor.RayExecutor`)."""
+    from ppsmm.bench.report import write_report
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    bench = Bench(cfg, out, base_path, command, device)
+    if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run does not restart the record
+        write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": commit_at_start(),
+                                        "inference_precision": bench.precision,
+                                        "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})
+    plan = bench_plan(bench)
+    chosen = None if only is None else set(only([n for n, _ in plan]))  # `--only` (`commands.bench._stage_filter`)
+    stages = [(n, fn) for n, fn in plan if chosen is None or n in chosen]
+    if executor is not None:
+        executor.run(bench, None if base_path is None else str(base_path), [n for n, _ in stages],
+                     lambda: write_report(bench))
+        return write_report(bench)
+    for i, (name, fn) in enumerate(stages):
+        print(f"[bench] stage {i + 1}/{len(stages)}: {name}", flush=True)
+        try:
+            fn()
+            bench.errors.pop(name, None)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as err:  # noqa: BLE001 (one failed stage must not stop the benchmark)
+            bench.errors[name] = f"{type(err).__name__}: {err}"
+            print(f"[bench] stage {name} failed: {bench.errors[name]}\n{traceback.format_exc()}", flush=True)
+        write_report(bench)
+    return write_report(bench)
+
