@@ -236,8 +236,9 @@ class Bench:
         return self.episode_stage(f"eval/{task}/{label}", task, method, make_policy, gamma,
                                   dict(train=self.train_key(task, method), **parts), perturb_at, checkpoint)
 
-    def episode_stage(self, stage: str, task: str, method: str, make_policy: Callable[[], ChunkPolicy], gamma: float,
-                  parts: dict, perturb_at: int | None = None, checkpoint: int | None = None) -> dict:
+    def episode_stage(self, stage: str, task: str, method: str, make_policy: Callable[[], ChunkPolicy],
+                      gamma: float, parts: dict, perturb_at: int | None = None,
+                      checkpoint: int | None = None) -> dict:
         """The closed-loop evaluation stage `stage` (`<kind>/<task>/<label>`) of the policy `make_policy()` builds:
         `cfg.episodes` episodes from `cfg.seed_start`, resumable in `evals/<task>/<label>.jsonl`."""
         from ppsmm.evaluation import evaluate

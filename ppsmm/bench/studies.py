@@ -40,6 +40,7 @@ def upper_bound(bench: Bench, task: str, row: str) -> dict:
     parts = {"row": row, "reference": bench.train_key(task, "pps") if learned else None, "base": bench.base_sha}
     return bench.episode_stage(f"upper-bound/{task}/{row}", task, row, make_policy, bench.cfg.gamma, parts)
 
+
 def first_chunk(bench: Bench, task: str) -> dict:
     """Which object each policy's first clean chunk heads for (`ppsmm.diagnostics.first_chunk`), open loop on
     the evaluation seeds: the base, PPS's task proxy alone, the Specialist (if trained), PPS at every gamma,
@@ -67,6 +68,7 @@ def first_chunk(bench: Bench, task: str) -> dict:
 
     return bench.ledger.run(f"first-chunk/{task}", key, work)
 
+
 def grasps(bench: Bench, task: str, label: str, step: int | None = None) -> dict:
     """How `label`'s failed episodes went, grasp by grasp (`ppsmm.diagnostics.grasps`): its evaluation's
     episodes run again with the task's per-episode detail (at training step `step` for a budget point, whose
@@ -92,9 +94,10 @@ def grasps(bench: Bench, task: str, label: str, step: int | None = None) -> dict
         policy = bench.policy(task, label, bench.cfg.gamma, checkpoint)
         return {"evaluation": f"eval/{task}/{row}" if recorded is not None else None, "commit": commit_at_start(),
                 **grasp_study(task, policy, seeds, bench.cfg.num_envs, bench.cfg.task_overrides,
-                             None if recorded is None else recorded["per_episode"])}
+                              None if recorded is None else recorded["per_episode"])}
 
     return bench.ledger.run(f"grasps/{task}/{row}", key, work)
+
 
 def latency(bench: Bench, task: str, method: str) -> dict:
     key = stage_key(train=bench.train_key(task, method), batches=bench.cfg.latency_batches,
@@ -110,6 +113,7 @@ def latency(bench: Bench, task: str, method: str) -> dict:
         return result
 
     return bench.ledger.run(f"latency/{task}/{method}", key, work)
+
 
 def cost(bench: Bench, task: str) -> dict:
     """FLOPs of one training step of each stage of `FLOP_METHODS` (those this bench trains), counted by a
@@ -130,6 +134,7 @@ def cost(bench: Bench, task: str) -> dict:
         return out
 
     return bench.ledger.run(f"cost/{task}", key, work)
+
 
 def alignment(bench: Bench, task: str, tuned: bool = False) -> dict:
     """Velocity alignment along PPS's steered denoising paths (and the steering figure). `tuned=True` adds
