@@ -151,7 +151,8 @@ def train_stage(ctx: RunContext, name: str, build: Callable[[], M], loss: Callab
     cfg = (train_cfg or ctx.train).for_stage(name)  # the stage's own peak lr (TrainConfig.stage_lr)
     seed_everything(cfg.seed, stage=name)  # same initial weights whether resumed or not
     module, start = build().to(ctx.device), time.time()
-    progress = train(module, loss(module), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{name}")
+    # The bar names the run too: plain LoRA and LoRA-MM share the stage name "lora_mm".
+    progress = train(module, loss(module), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{ctx.run_dir.name}/{name}")
     if distributed.is_writer():  # under torchrun rank 0 saves; every rank holds the same weights
         config = save(model_dir, module)
         config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,
