@@ -184,10 +184,20 @@ def test_status_lists_each_stage_as_done_running_or_pending_and_writes_nothing(t
     # another worker rerunning a stage (e.g. after a changed setting) holds its lock: running, not done
     with FileLock(str(out / ".locks" / "eval__phone__pps.lock")):
         assert main(bench_args(out, base) + ["--status", "--only", "eval/phone/pps"]) == 0
-    assert capsys.readouterr().out.splitlines() == ["  running  eval/phone/pps",
-                                                    "0 of 1 stages done, 1 running, 0 pending"]
+    assert capsys.readouterr().out.splitlines() == ["  running  eval/phone/pps  (recorded before: running again)",
+                                                    "0 of 1 stages done, 1 running (1 recorded before), 0 pending"]
     assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--status"]) == 2
     assert "--status: expected a bench directory" in capsys.readouterr().err
+    # a stage never recorded, held by a worker now: running, not "running again"
+    from ppsmm.bench.ledger import Ledger
+    from ppsmm.bench.status import StageState, stage_states
+
+    ledger = Ledger(tmp_path)
+    ledger.locks.mkdir(parents=True)
+    with FileLock(str(ledger.locks / "train__phone__lora.lock")):
+        held = stage_states(ledger, ["train/phone/lora", "eval/phone/lora"])
+    assert held == [StageState("train/phone/lora", "running", None, None, False),
+                    StageState("eval/phone/lora", "pending", None, None, False)]
 
 
 def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(tiny_bench):
