@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Callable
 
+from ppsmm.bench import studies
 from ppsmm.bench.config import FLOP_METHODS, UPPER_BOUND_ROWS, budget_label, needs_training, run_owner, \
     velocity_field_owner
-from ppsmm.bench import studies
 from ppsmm.registry import METHODS
 
 if TYPE_CHECKING:

@@ -21,7 +21,8 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     cfg = bench.cfg
     info = read_json(bench.out / "bench.json")
     pending = summary["pending"]
-    done = len(bench_plan(bench)) - len(pending)
+    planned = len(bench_plan(bench))
+    done = planned - len(pending)
     more = f" and {len(pending) - 12} more" if len(pending) > 12 else ""
     lines = ["# ppsmm benchmark report", "",
              f"Cross-modality comparison on {', '.join(cfg.tasks)}: the frozen RGB-only base, PPS and its ablations, "
@@ -36,7 +37,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
              f"trained are under \"Training budget\"); proxy {cfg.proxy.expert.width} wide x "
              f"{cfg.proxy.expert.depth} layers; gamma {cfg.gamma}; training in {'bf16' if cfg.train.bf16 else 'fp32'}, "
              f"inference in {bench.precision} (bf16 only where the CPU computes it natively).",
-             f"- Stages finished: {done} of {len(bench_plan(bench))}."
+             f"- Stages finished: {done} of {planned}."
              + (f" Pending: {', '.join(pending[:12])}{more}." if pending else ""), ""]
     if summary["errors"]:
         lines += ["**Failed stages (retried on the next run):**", ""]
