@@ -6,7 +6,7 @@ import pytest
 
 from ppsmm.cli import main
 
-SECTIONS = ("## Main comparison", "## Steering strength", "## Ablations", "## Training budget", "## Robustness",
+SECTIONS = ("## Main comparison", "## What limits PPS", "## Steering strength", "## Ablations", "## Training budget", "## Robustness",
             "## How the grasps went", "## Upper bound and first-chunk picks", "## Velocity alignment", "## Cost",
             "## Machines", "## Reproduce")
 
@@ -267,6 +267,39 @@ def test_verdict_says_whether_pps_wins_and_whether_the_intervals_separate():
         "Paired on the same 100 seeds (exact two-sided McNemar test): against lora-mm, PPS alone succeeds on 10 "
         "seeds and lora-mm alone on 25 (p = 0.0167); against base, PPS alone succeeds on 21 seeds and base alone "
         "on 6 (p = 0.00592).")
+
+
+def test_limits_section_sets_steering_the_task_proxy_and_the_best_baseline_side_by_side():
+    from ppsmm.bench.report_limits import limits_section
+
+    def row(rate, lo, hi):
+        return {"success_rate": rate, "ci95": [lo, hi]}
+
+    def entry(privileged, proxy_p):
+        return {"methods": {"base": row(0.26, 0.18, 0.35), "pps": row(0.41, 0.32, 0.51),
+                            "task-proxy": row(0.46, 0.37, 0.56), "pps-no-ref": row(0.9, 0.8, 1.0),
+                            "residual": row(0.56, 0.46, 0.65), "specialist": row(0.36, 0.27, 0.46)},
+                "gamma": {"0": row(0.26, 0.18, 0.35), "0.4": row(0.41, 0.32, 0.51), "1": row(0.43, 0.34, 0.53)},
+                "upper_bound": {"pps-privileged": privileged} if privileged else {},
+                "paired": {"task-proxy": {"only_a": 12, "only_b": 17, "p_value": proxy_p}},
+                "budget": {"task-proxy": {"1000": row(0.56, 0.46, 0.65), "20000": row(0.46, 0.37, 0.56)}},
+                "first_chunk": {"rows": {"base": {"right_share": 0.27}, "task-proxy": {"right_share": 0.63}}}}
+
+    lines = limits_section(0.4, {"tasks": {"phone": entry(row(0.98, 0.93, 0.99), 0.46),
+                                           "marble": entry(row(0.03, 0.01, 0.08), 0.01)}})
+    text = "\n".join(lines)
+    assert ("| phone | 26% [18, 35] (first chunk 27%) | 41% [32, 51] | 43% [34, 53] at gamma 1 | 98% [93, 99] "
+            "| 46% [37, 56] (first chunk 63%) | residual 56% [46, 65] |") in lines  # an ablation is no baseline
+    assert "Steering is not the limit on phone: steered by a privileged task proxy PPS succeeds in 98% [93, 99]" in text
+    assert "Steering limits PPS on marble at gamma 0.4: even a privileged task proxy reaches only 3% [1, 8]" in text
+    assert "exact McNemar p = 0.46), a gap these seeds do not separate." in text  # p >= 0.05: no reading of it
+    assert "p = 0.01): mixing in the base's field keeps part of the base's choice." in text
+    assert "below residual, the best baseline (56% [46, 65]), with overlapping intervals." in text
+    assert "the task proxy alone falls: 56% / 46% at 1,000 / 20,000 steps (first and last intervals overlap)." in text
+    pending = limits_section(0.4, {"tasks": {"phone": {**entry(None, 0.5), "methods": {"pps": row(0.4, 0.3, 0.5)},
+                                                       "paired": {}, "budget": {}, "gamma": {}, "first_chunk": None}}})
+    assert "| phone | pending | 40% [30, 50] | pending | pending | pending | pending |" in pending
+    assert not any(line.startswith("- ") for line in pending)  # nothing measured, nothing concluded
 
 
 def test_an_unfinished_run_is_resumed_when_its_key_matches_and_set_aside_never_deleted_when_not(tiny_bench, tmp_path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from ppsmm.bench.machines import machines_section
+from ppsmm.bench.report_limits import limits_section
 from ppsmm.bench.plan import bench_plan
 from ppsmm.bench.report_sections import (ablation_section, alignment_section, budget_section, cost_section,
                                          gamma_section, grasp_section, robustness_section, stage_lr_text,
@@ -56,6 +57,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += (rebuilt_lines(entry) + outcome_table(f"How {task} episodes ended:", outcomes)
                   + against_base_table(task, entry))
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
+    lines += limits_section(cfg.gamma, summary)
     lines += gamma_section(summary, figs) + ablation_section(summary) + budget_section(bench, summary, figs)
     lines += grasp_section(summary, figs) + robustness_section(summary, figs)
     lines += upper_bound_section(bench, summary)

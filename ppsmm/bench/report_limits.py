@@ -1,0 +1,118 @@
+"""The report's "What limits PPS" section: the factors of PPS's success side by side, per task, each read off a
+row the bench already measured on the same seeds, and one computed sentence per factor.
+
+PPS succeeds when its task proxy knows what to do, steering carries that into the base's field, and the base's own
+field does not outweigh it at the chosen gamma (paper Sec. 4). The bench measures each apart: the task proxy
+sampled alone, PPS steered by a privileged task proxy (the upper bound), the gamma sweep, and the best baseline
+trained on the same demos. Nothing here is measured anew; a factor not yet measured is "pending"."""
+from __future__ import annotations
+
+from ppsmm.bench.report_sections import ABLATIONS
+from ppsmm.bench.report_tables import ci, pct
+from ppsmm.bench.summary import is_diagnostic
+
+SIGNIFICANT = 0.05  # the exact McNemar p below which the report reads a same-seed difference as one
+
+
+def _rate(r: dict | None) -> str:
+    return "pending" if r is None else f"{pct(r['success_rate'])} {ci(r)}"
+
+
+def _apart(low: dict, high: dict) -> bool:
+    """Do the Wilson intervals separate `high` above `low`?"""
+    return high["ci95"][0] > low["ci95"][1]
+
+
+def best_baseline(methods: dict[str, dict]) -> str | None:
+    """The most successful trained method that is neither PPS, one of its ablations, the base nor a diagnostic."""
+    rivals = [m for m in methods if m not in ABLATIONS and m != "base" and not is_diagnostic(m)]
+    return max(rivals, key=lambda m: methods[m]["success_rate"]) if rivals else None
+
+
+def _first_chunk(entry: dict, row: str) -> str:
+    share = ((entry.get("first_chunk") or {}).get("rows") or {}).get(row)
+    return "" if share is None else f" (first chunk {pct(share['right_share'])})"
+
+
+def _best_gamma(entry: dict) -> tuple[str, dict] | None:
+    steered = {g: r for g, r in entry["gamma"].items() if float(g) > 0}
+    return max(steered.items(), key=lambda kv: kv[1]["success_rate"]) if steered else None
+
+
+def _steering_sentence(task: str, gamma: float, pps: dict, privileged: dict | None) -> str | None:
+    if privileged is None:
+        return None
+    if _apart(pps, privileged):
+        return (f"Steering is not the limit on {task}: steered by a privileged task proxy PPS succeeds in "
+                f"{_rate(privileged)} at gamma {gamma:g}, against {_rate(pps)} with its learned one (intervals "
+                "apart), so the learned task proxy is what PPS lacks.")
+    return (f"Steering limits PPS on {task} at gamma {gamma:g}: even a privileged task proxy reaches only "
+            f"{_rate(privileged)} (the learned one {_rate(pps)}), so at this gamma the base's own field outweighs "
+            "whatever the task proxy knows.")
+
+
+def _proxy_sentences(task: str, entry: dict, pps: dict, proxy: dict | None, best: str | None) -> list[str]:
+    if proxy is None:
+        return []
+    methods, out = entry["methods"], []
+    pair = entry["paired"].get("task-proxy")
+    paired = (f" (paired: PPS alone on {pair['only_a']} seeds, the task proxy alone on {pair['only_b']}, exact "
+              f"McNemar p = {pair['p_value']:.2g})" if pair else "")
+    separated = pair is not None and pair["p_value"] < SIGNIFICANT
+    if proxy["success_rate"] > pps["success_rate"]:
+        why = (": mixing in the base's field keeps part of the base's choice" if separated
+               else ", a gap these seeds do not separate")
+        out.append(f"PPS is below its own task proxy sampled alone, {_rate(pps)} against {_rate(proxy)}{paired}{why}.")
+    else:
+        out.append(f"PPS reaches its own task proxy's rate or more, {_rate(pps)} against {_rate(proxy)}{paired}.")
+    if best is not None:
+        b = methods[best]
+        if proxy["success_rate"] < b["success_rate"]:
+            gap = (f"with intervals apart: on the same demos and sensors {best} does more than the task proxy"
+                   if _apart(proxy, b) else "with overlapping intervals")
+            out.append(f"The task proxy alone is below {best}, the best baseline ({_rate(b)}), {gap}.")
+        else:
+            out.append(f"The task proxy alone is at or above {best}, the best baseline ({_rate(b)}).")
+    steps = entry["budget"].get("task-proxy") or {}
+    if len(steps) >= 2:
+        order = sorted(steps, key=int)
+        first, last = steps[order[0]], steps[order[-1]]
+        trend = ("rises" if last["success_rate"] > first["success_rate"] else
+                 "falls" if last["success_rate"] < first["success_rate"] else "stays level")
+        apart = _apart(first, last) or _apart(last, first)
+        out.append(f"Over training the task proxy alone {trend}: "
+                   + " / ".join(pct(steps[s]["success_rate"]) for s in order)
+                   + f" at {' / '.join(f'{int(s):,}' for s in order)} steps"
+                   + (" (first and last intervals apart)." if apart else " (first and last intervals overlap)."))
+    return out
+
+
+def limits_section(gamma: float, summary: dict) -> list[str]:
+    """Markdown lines: a table of the factors of PPS's success per task and the computed sentences below it."""
+    lines = ["## What limits PPS", "",
+             "PPS succeeds when its task proxy knows the task, steering carries that into the base's field, and the "
+             "base's own field does not outweigh it at the chosen gamma (paper Sec. 4). Each factor below is a row "
+             "measured above on the same seeds (success with Wilson 95% intervals; in brackets the share of seeds "
+             "whose first chunk heads for the right object, where measured).", "",
+             f"| task | base | PPS, gamma {gamma:g} | PPS, best gamma | PPS steered by a privileged task proxy, gamma "
+             f"{gamma:g} | task proxy alone | best baseline |", "|---|---|---|---|---|---|---|"]
+    notes: list[str] = []
+    for task, entry in summary["tasks"].items():
+        methods = entry["methods"]
+        pps = methods.get("pps")
+        if pps is None:
+            continue
+        best, top = best_baseline(methods), _best_gamma(entry)
+        privileged, proxy = entry["upper_bound"].get("pps-privileged"), methods.get("task-proxy")
+        lines.append(
+            f"| {task} | {_rate(methods.get('base'))}{_first_chunk(entry, 'base')} "
+            f"| {_rate(pps)}{_first_chunk(entry, f'pps@{gamma:g}')} "
+            f"| {'pending' if top is None else f'{_rate(top[1])} at gamma {top[0]}'} "
+            f"| {_rate(privileged)}{_first_chunk(entry, f'pps-privileged@{gamma:g}')} "
+            f"| {_rate(proxy)}{_first_chunk(entry, 'task-proxy')} "
+            f"| {'pending' if best is None else f'{best} {_rate(methods[best])}'} |")
+        found = [s for s in [_steering_sentence(task, gamma, pps, privileged)] if s]
+        found += _proxy_sentences(task, entry, pps, proxy, best)
+        if found:
+            notes += [f"**{task}**", "", *[f"- {s}" for s in found], ""]
+    return lines + [""] + notes
