@@ -6,8 +6,8 @@ import pytest
 
 from ppsmm.cli import main
 
-SECTIONS = ("## Main comparison", "## What limits PPS", "## Steering strength", "## Ablations", "## Training budget", "## Robustness",
-            "## How the grasps went", "## Upper bound and first-chunk picks", "## Velocity alignment", "## Cost",
+SECTIONS = ("## At a glance", "## Main comparison", "## What limits PPS", "## Steering strength", "## Ablations",
+            "## Training budget", "## Robustness", "## How the grasps went", "## Upper bound and first-chunk picks", "## Velocity alignment", "## Cost",
             "## Machines", "## Reproduce")
 
 
@@ -441,3 +441,19 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     line = rebuilt_lines({"rebuilt": {"pps": again}})[0]  # weights that are not the recorded ones
     assert "came from other weights. Evaluated on the same seeds the rebuilt weights succeed in " in line
     assert f"exact McNemar p = {again['paired']['p_value']:.3g}" in line
+
+
+def test_the_readmes_results_table_is_the_committed_summarys():
+    """The README's benchmark table is `glance_table` of `results/bench/summary.json`, line for line: a synced
+    summary with new numbers fails here until the README carries them."""
+    from pathlib import Path
+
+    from ppsmm.bench.report_glance import glance_table
+
+    root = Path(__file__).resolve().parents[1]
+    summary = json.loads((root / "results" / "bench" / "summary.json").read_text())
+    table = glance_table(summary, summary["config"]["gamma"])
+    readme = (root / "README.md").read_text().splitlines()
+    assert table[0] in readme, "README: the benchmark table's header is missing"
+    start = readme.index(table[0])
+    assert readme[start:start + len(table)] == table
