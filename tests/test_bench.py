@@ -7,8 +7,8 @@ import pytest
 from ppsmm.cli import main
 
 SECTIONS = ("## At a glance", "## Main comparison", "## What limits PPS", "## Steering strength", "## Ablations",
-            "## Training budget", "## Robustness", "## How the grasps went", "## Upper bound and first-chunk picks", "## Velocity alignment", "## Cost",
-            "## Machines", "## Reproduce")
+            "## Training budget", "## Robustness", "## How the grasps went", "## Upper bound and first-chunk picks",
+            "## Velocity alignment", "## Cost", "## Machines", "## Reproduce")
 
 
 def bench_args(out, base, episodes="2"):

@@ -44,8 +44,9 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     if summary["errors"]:
         lines += ["**Failed stages (retried on the next run):**", ""]
         lines += [f"- `{name}`: {msg}" for name, msg in summary["errors"].items()] + [""]
-    lines += ["## At a glance", "", f"Success with Wilson 95% intervals, {cfg.episodes} episodes per method (the best "
-              "trained method of each task in bold; the rows' details below).", "", *glance_table(summary, cfg.gamma), ""]
+    lines += ["## At a glance", "", f"Success with Wilson 95% intervals, {cfg.episodes} episodes per method (the "
+              "best trained method of each task in bold; the rows' details below).", "",
+              *glance_table(summary, cfg.gamma), ""]
     lines += ["## Main comparison", "", "Success with Wilson 95% intervals; training wall time of all of a method's "
               "stages; chunk latency p50 (10 denoising steps, 2 threads) measured beside the base in the same "
               "process. `pps-no-ref` uses PPS's trained proxies (its training is identical); `pps-no-tune` adopts PPS's "

@@ -44,6 +44,7 @@ def glance_table(summary: dict, gamma: float) -> list[str]:
         cells = [_cell(entry["methods"].get(m), bold=best[t] == m) for t, entry in tasks.items()]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
         if m == "pps":
-            lines.append("| PPS, best gamma of the sweep | " + " | ".join(_best_gamma(e) for e in tasks.values()) + " |")
+            sweep = " | ".join(_best_gamma(e) for e in tasks.values())
+            lines.append(f"| PPS, best gamma of the sweep | {sweep} |")
     paper = [f"*~{PAPER['success'][t] * 100:.0f}%*" if t in PAPER["success"] else "-" for t in tasks]
     return lines + ["| *paper, PPS (their tasks)* | " + " | ".join(paper) + " |"]
