@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from ppsmm.bench.config import ALL_METHODS
 from ppsmm.bench.report_sections import PAPER
-from ppsmm.bench.report_tables import ci, pct
+from ppsmm.bench.report_tables import best_gamma, rate
 from ppsmm.bench.summary import is_diagnostic
 
 NAMES = {"base": "base (RGB only)", "task-proxy": "task proxy alone (diagnostic)", "specialist": "Specialist",
@@ -13,18 +13,12 @@ NAMES = {"base": "base (RGB only)", "task-proxy": "task proxy alone (diagnostic)
 
 
 def _cell(r: dict | None, bold: bool = False) -> str:
-    if r is None:
-        return "pending"
-    text = f"{pct(r['success_rate'])} {ci(r)}"
-    return f"**{text}**" if bold else text
+    return f"**{rate(r)}**" if bold and r is not None else rate(r)
 
 
 def _best_gamma(entry: dict) -> str:
-    steered = {g: r for g, r in entry["gamma"].items() if float(g) > 0}
-    if not steered:
-        return "pending"
-    g, r = max(steered.items(), key=lambda kv: kv[1]["success_rate"])
-    return f"{_cell(r)} (gamma {float(g):.1f})"
+    top = best_gamma(entry)
+    return "pending" if top is None else f"{rate(top[1])} (gamma {float(top[0]):.1f})"
 
 
 def glance_table(summary: dict, gamma: float) -> list[str]:

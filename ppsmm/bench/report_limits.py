@@ -8,14 +8,10 @@ trained on the same demos. Nothing here is measured anew; a factor not yet measu
 from __future__ import annotations
 
 from ppsmm.bench.report_sections import ABLATIONS
-from ppsmm.bench.report_tables import ci, pct
+from ppsmm.bench.report_tables import best_gamma, pct, rate
 from ppsmm.bench.summary import is_diagnostic
 
 SIGNIFICANT = 0.05  # the exact McNemar p below which the report reads a same-seed difference as one
-
-
-def _rate(r: dict | None) -> str:
-    return "pending" if r is None else f"{pct(r['success_rate'])} {ci(r)}"
 
 
 def _apart(low: dict, high: dict) -> bool:
@@ -34,20 +30,15 @@ def _first_chunk(entry: dict, row: str) -> str:
     return "" if share is None else f" (first chunk {pct(share['right_share'])})"
 
 
-def _best_gamma(entry: dict) -> tuple[str, dict] | None:
-    steered = {g: r for g, r in entry["gamma"].items() if float(g) > 0}
-    return max(steered.items(), key=lambda kv: kv[1]["success_rate"]) if steered else None
-
-
 def _steering_sentence(task: str, gamma: float, pps: dict, privileged: dict | None) -> str | None:
     if privileged is None:
         return None
     if _apart(pps, privileged):
         return (f"Steering is not the limit on {task}: steered by a privileged task proxy PPS succeeds in "
-                f"{_rate(privileged)} at gamma {gamma:g}, against {_rate(pps)} with its learned one (intervals "
+                f"{rate(privileged)} at gamma {gamma:g}, against {rate(pps)} with its learned one (intervals "
                 "apart), so the learned task proxy is what PPS lacks.")
     return (f"Steering limits PPS on {task} at gamma {gamma:g}: even a privileged task proxy reaches only "
-            f"{_rate(privileged)} (the learned one {_rate(pps)}), so at this gamma the base's own field outweighs "
+            f"{rate(privileged)} (the learned one {rate(pps)}), so at this gamma the base's own field outweighs "
             "whatever the task proxy knows.")
 
 
@@ -62,17 +53,17 @@ def _proxy_sentences(task: str, entry: dict, pps: dict, proxy: dict | None, best
     if proxy["success_rate"] > pps["success_rate"]:
         why = (": mixing in the base's field keeps part of the base's choice" if separated
                else ", a gap these seeds do not separate")
-        out.append(f"PPS is below its own task proxy sampled alone, {_rate(pps)} against {_rate(proxy)}{paired}{why}.")
+        out.append(f"PPS is below its own task proxy sampled alone, {rate(pps)} against {rate(proxy)}{paired}{why}.")
     else:
-        out.append(f"PPS reaches its own task proxy's rate or more, {_rate(pps)} against {_rate(proxy)}{paired}.")
+        out.append(f"PPS reaches its own task proxy's rate or more, {rate(pps)} against {rate(proxy)}{paired}.")
     if best is not None:
         b = methods[best]
         if proxy["success_rate"] < b["success_rate"]:
             gap = (f"with intervals apart: on the same demos and sensors {best} does more than the task proxy"
                    if _apart(proxy, b) else "with overlapping intervals")
-            out.append(f"The task proxy alone is below {best}, the best baseline ({_rate(b)}), {gap}.")
+            out.append(f"The task proxy alone is below {best}, the best baseline ({rate(b)}), {gap}.")
         else:
-            out.append(f"The task proxy alone is at or above {best}, the best baseline ({_rate(b)}).")
+            out.append(f"The task proxy alone is at or above {best}, the best baseline ({rate(b)}).")
     steps = entry["budget"].get("task-proxy") or {}
     if len(steps) >= 2:
         order = sorted(steps, key=int)
@@ -102,15 +93,15 @@ def limits_section(gamma: float, summary: dict) -> list[str]:
         pps = methods.get("pps")
         if pps is None:
             continue
-        best, top = best_baseline(methods), _best_gamma(entry)
+        best, top = best_baseline(methods), best_gamma(entry)
         privileged, proxy = entry["upper_bound"].get("pps-privileged"), methods.get("task-proxy")
         lines.append(
-            f"| {task} | {_rate(methods.get('base'))}{_first_chunk(entry, 'base')} "
-            f"| {_rate(pps)}{_first_chunk(entry, f'pps@{gamma:g}')} "
-            f"| {'pending' if top is None else f'{_rate(top[1])} at gamma {top[0]}'} "
-            f"| {_rate(privileged)}{_first_chunk(entry, f'pps-privileged@{gamma:g}')} "
-            f"| {_rate(proxy)}{_first_chunk(entry, 'task-proxy')} "
-            f"| {'pending' if best is None else f'{best} {_rate(methods[best])}'} |")
+            f"| {task} | {rate(methods.get('base'))}{_first_chunk(entry, 'base')} "
+            f"| {rate(pps)}{_first_chunk(entry, f'pps@{gamma:g}')} "
+            f"| {'pending' if top is None else f'{rate(top[1])} at gamma {top[0]}'} "
+            f"| {rate(privileged)}{_first_chunk(entry, f'pps-privileged@{gamma:g}')} "
+            f"| {rate(proxy)}{_first_chunk(entry, 'task-proxy')} "
+            f"| {'pending' if best is None else f'{best} {rate(methods[best])}'} |")
         found = [s for s in [_steering_sentence(task, gamma, pps, privileged)] if s]
         found += _proxy_sentences(task, entry, pps, proxy, best)
         if found:

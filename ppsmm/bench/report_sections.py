@@ -4,7 +4,7 @@ picks, velocity alignment, cost."""
 from __future__ import annotations
 
 from ppsmm.bench.machines import UNRECORDED
-from ppsmm.bench.report_tables import budget_outcomes, ci, grasp_rows, outcome_table, pct
+from ppsmm.bench.report_tables import budget_outcomes, ci, grasp_rows, outcome_table, pct, rate
 from ppsmm.flops import gflops
 
 # Authors' reference values (DESIGN.md section 1, from the paper's project page and analysis section).
@@ -33,8 +33,7 @@ def ablation_section(summary: dict) -> list[str]:
     lines = ["## Ablations", "", "Paper (their sim tasks): PPS 64%, without ref 55%, without vel 50%, without tune 48%.",
              "", "| task | " + " | ".join(ABLATIONS) + " |", "|---|" + "---|" * len(ABLATIONS)]
     for task, entry in summary["tasks"].items():
-        cells = [(f"{pct(entry['methods'][m]['success_rate'])} {ci(entry['methods'][m])}"
-                  if m in entry["methods"] else "pending") for m in ABLATIONS]
+        cells = [rate(entry["methods"].get(m)) for m in ABLATIONS]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     return lines + [""]
 
@@ -65,8 +64,7 @@ def budget_section(bench, summary: dict, figs: list[str]) -> list[str]:
     for task, entry in summary["tasks"].items():
         for m in cfg.budget_labels():
             got = entry["budget"].get(m, {})
-            cells = [f"{pct(got[str(s)]['success_rate'])} {ci(got[str(s)])}" if str(s) in got else "pending"
-                     for s in points]
+            cells = [rate(got.get(str(s))) for s in points]
             lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
     lines.append("")
     for task in summary["tasks"]:
@@ -164,7 +162,7 @@ def upper_bound_section(bench, summary: dict) -> list[str]:
             share = pct(picks["rows"][row]["right_share"]) if picks else "pending"
             loop = _closed_loop_of(entry, row, bench.cfg.gamma)
             lines.append(f"| {task} | {row} | {share} | "
-                         + (f"{pct(loop['success_rate'])} {ci(loop)}" if loop else "n/a") + " |")
+                         + (rate(loop) if loop else "n/a") + " |")
     lines.append("")
     for task, entry in summary["tasks"].items():
         split = (entry.get("first_chunk") or {}).get("outcomes") or {}

@@ -15,6 +15,17 @@ def ci(r: dict) -> str:
     return f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]"
 
 
+def rate(r: dict | None) -> str:
+    """`41% [32, 51]`: a success rate and its Wilson interval, or `pending` for a row not yet measured."""
+    return "pending" if r is None else f"{pct(r['success_rate'])} {ci(r)}"
+
+
+def best_gamma(entry: dict) -> tuple[str, dict] | None:
+    """The steered (gamma > 0) point of a task's gamma sweep with the highest success, or None before any."""
+    steered = {g: r for g, r in entry["gamma"].items() if float(g) > 0}
+    return max(steered.items(), key=lambda kv: kv[1]["success_rate"]) if steered else None
+
+
 def verdict(task: str, methods: dict[str, dict], paired: dict[str, dict] | None = None) -> list[str]:
     """One computed sentence per task: does PPS beat every other trained method, and do the Wilson intervals
     separate it from the best of them? (The issue's target; the report must say so when it is missed.) With
@@ -32,12 +43,12 @@ def verdict(task: str, methods: dict[str, dict], paired: dict[str, dict] | None 
     if pps["success_rate"] > b["success_rate"]:
         relation = "is separated from" if pps["ci95"][0] > b["ci95"][1] else "overlaps"
         text = (f"PPS leads every other method on {task}; its interval {relation} the next best, "
-                f"{best} {pct(b['success_rate'])} {ci(b)}.")
+                f"{best} {rate(b)}.")
     else:
         ahead = sorted((m for m, r in rivals.items() if r["success_rate"] > pps["success_rate"]),
                        key=lambda m: -rivals[m]["success_rate"])
-        others = ", ".join(f"{m} {pct(rivals[m]['success_rate'])} {ci(rivals[m])}" for m in ahead)
-        text = (f"**PPS does not win on {task}**: {pct(pps['success_rate'])} {ci(pps)}, "
+        others = ", ".join(f"{m} {rate(rivals[m])}" for m in ahead)
+        text = (f"**PPS does not win on {task}**: {rate(pps)}, "
                 + (f"behind {others}." if ahead else f"tied with {best}."))
     return [text, *_paired_sentence(paired or {}, [best, "base"]), ""]
 
