@@ -13,7 +13,6 @@ import hashlib
 import json
 import math
 import random
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -27,6 +26,7 @@ from ppsmm.flops import StepFlops
 from ppsmm.machine import describe, host
 from ppsmm.precision import autocast, module_device, native_bf16
 from ppsmm.provenance import KEYED_WHEN_SET
+from ppsmm.train_clock import TrainClock
 from ppsmm.train_checkpoint import (MANIFEST, checkpoint_training, prune_snapshots, resume_training,
                                     write_snapshot)
 
@@ -192,8 +192,10 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
 
     Writes `out_dir/{weights,optimizer}-<step>.safetensors`, `progress.json`, the snapshots of
     `cfg.snapshot_steps` under `out_dir/snapshots/`, and appends to `losses.jsonl`. Returns
-    `{"steps", "seconds", "final_loss", "machines"}` (`machines`: `{machine line: {"steps", "seconds"}}`, where the
-    steps ran: a run resumed elsewhere has wall time from two machines); a run that already finished returns at once.
+    `{"step", "steps", "seconds", "paused_seconds", "final_loss", "machines"}` (`seconds`: wall time of the steps,
+    stretches the process was stopped left out and counted in `paused_seconds`, `ppsmm.train_clock`; `machines`:
+    `{machine line: {"steps", "seconds"}}`, where the steps ran: a run resumed elsewhere has wall time from two
+    machines); a run that already finished returns at once.
 
     Inside a process group (`ppsmm.distributed`, e.g. under torchrun) every rank calls this with the same
     arguments: gradients are averaged over the ranks each step and only rank 0 writes; alone, nothing changes.
@@ -217,7 +219,7 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
     model.train()
     bar = tqdm(range(progress["step"], cfg.steps), desc=desc, initial=progress["step"], total=cfg.steps,
                dynamic_ncols=True, leave=False, disable=not writer)
-    start, running = time.time() - progress["seconds"], []
+    clock, running = TrainClock(progress["seconds"], progress.get("paused_seconds", 0.0)), []
     here = _MachineShare(progress)
     log = (out_dir / "losses.jsonl").open("a") if writer else None
     device, counter = module_device(model), StepFlops()
@@ -253,8 +255,10 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
             progress["final_loss"] = mean
         if step + 1 in snapshots and writer:  # before the checkpoint of the same step: a kill redoes both
             write_snapshot(model, step + 1, out_dir)
+        clock.tick()
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps or step + 1 in snapshots:
-            progress.update(step=step + 1, seconds=time.time() - start, machines=here.count(step + 1))
+            progress.update(step=step + 1, steps=cfg.steps, seconds=clock.seconds,  # steps: for --status
+                            paused_seconds=round(clock.paused, 1), machines=here.count(step + 1, clock.seconds))
             if writer:
                 checkpoint_training(model, opt, params, progress, out_dir)
     if log is not None:
@@ -265,13 +269,14 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
 
 
 class _MachineShare:
-    """The steps and seconds of a training loop per machine: what the checkpoint resumed from, plus this process's."""
+    """The steps and seconds of a training loop per machine: what the checkpoint resumed from, plus this process's
+    (its `TrainClock` seconds since the resume)."""
 
     def __init__(self, progress: Mapping[str, Any]):
-        self.name, self.step, self.time = describe(host()), progress["step"], time.time()
+        self.name, self.step, self.seconds = describe(host()), progress["step"], progress["seconds"]
         self.before = dict(progress.get("machines") or {})
         self.mine = dict(self.before.get(self.name, {"steps": 0, "seconds": 0.0}))
 
-    def count(self, step: int) -> dict[str, dict[str, float]]:
+    def count(self, step: int, seconds: float) -> dict[str, dict[str, float]]:
         return {**self.before, self.name: {"steps": self.mine["steps"] + step - self.step,
-                                           "seconds": round(self.mine["seconds"] + time.time() - self.time, 1)}}
+                                           "seconds": round(self.mine["seconds"] + seconds - self.seconds, 1)}}

@@ -265,7 +265,7 @@ def test_dsrl_resumes_a_killed_run_as_if_it_had_never_stopped(dsrl_run, tmp_path
     assert [json.loads(line)["step"] for line in log] == [1, 2, 3]
     resumed, resumed_result = run("killed")
     for result in (whole_result, resumed_result):
-        assert result.pop("seconds") > 0
+        assert result.pop("seconds") > 0 and result.pop("paused_seconds") >= 0  # a stop left out (train_clock)
     assert resumed_result == whole_result == {"steps_run": 4, "kept_step": 4, "diverged_at": None}
     for name, value in whole.state_dict().items():
         assert torch.equal(resumed.state_dict()[name], value), name

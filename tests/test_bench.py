@@ -185,6 +185,7 @@ def test_status_lists_each_stage_as_done_running_or_pending_and_writes_nothing(t
     with FileLock(str(out / ".locks" / "eval__phone__pps.lock")):
         assert main(bench_args(out, base) + ["--status", "--only", "eval/phone/pps"]) == 0
     assert capsys.readouterr().out.splitlines() == ["  running  eval/phone/pps  (recorded before: running again)",
+                                                    "             2 of 2 episodes logged",  # its log as it stands
                                                     "0 of 1 stages done, 1 running (1 recorded before), 0 pending"]
     assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--status"]) == 2
     assert "--status: expected a bench directory" in capsys.readouterr().err
@@ -198,6 +199,24 @@ def test_status_lists_each_stage_as_done_running_or_pending_and_writes_nothing(t
         held = stage_states(ledger, ["train/phone/lora", "eval/phone/lora"])
     assert held == [StageState("train/phone/lora", "running", None, None, False),
                     StageState("eval/phone/lora", "pending", None, None, False)]
+
+
+def test_status_reads_how_far_a_running_training_has_got_from_its_checkpoints(tmp_path):
+    from ppsmm.bench.status import episodes_logged, training_progress
+    from ppsmm.checkpoint import write_json
+
+    run = tmp_path / "runs" / "phone" / "pps"
+    write_json(run / "reference" / "progress.json", {"step": 20000, "steps": 20000, "seconds": 6000.0})
+    write_json(run / "task" / "progress.json", {"step": 5000, "seconds": 2000.0})  # before manifests had steps
+    write_json(run / "run.json", {"train": {"steps": 20000}})
+    assert training_progress(run) == ["reference: 20,000 of 20,000 steps, done",
+                                      "task: 5,000 of 20,000 steps, 0.40 s/step so far, ~1.7 h to go"]
+    assert training_progress(tmp_path / "runs" / "phone" / "lora") == []  # not begun
+    log = tmp_path / "evals" / "phone" / "pps.jsonl"
+    log.parent.mkdir(parents=True)
+    log.write_text('{"key": {}}\n{"seed": 1000}\n{"seed": 1001}\n{"seed": 1000}\n{"seed": 10')  # a kill's cut line
+    assert episodes_logged(log, 100) == ["2 of 100 episodes logged"]
+    assert episodes_logged(log.with_name("dsrl.jsonl"), 100) == []
 
 
 def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(tiny_bench):

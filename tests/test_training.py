@@ -40,6 +40,30 @@ def test_loss_decreases_and_progress_is_written(tmp_path):
     assert (tmp_path / "losses.jsonl").read_text().count("\n") == 6
 
 
+def test_a_stopped_stretch_is_left_out_of_the_training_seconds_and_resumes_kept_apart(tmp_path):
+    import json
+    import time
+
+    model, loss_fn = _problem()
+
+    def stopped_at_20(step, g):  # to the loop's clock a stop is one step far longer than the others
+        if step == 20:
+            time.sleep(0.6)
+        return loss_fn(step, g)
+
+    begun = time.time()
+    progress = train(model, stopped_at_20, dataclasses.replace(CFG, steps=25), tmp_path)
+    wall = time.time() - begun
+    assert progress["paused_seconds"] >= 0.5 and progress["seconds"] <= wall - 0.5
+    assert progress["machines"][next(iter(progress["machines"]))]["seconds"] == pytest.approx(progress["seconds"],
+                                                                                             abs=0.1)
+    saved = json.loads((tmp_path / "progress.json").read_text())
+    assert saved["steps"] == 25 and saved["paused_seconds"] == round(progress["paused_seconds"], 1)
+    resumed = train(model, loss_fn, CFG, tmp_path)  # 5 more steps: the stop stays counted apart
+    assert resumed["paused_seconds"] >= saved["paused_seconds"] and resumed["steps"] == 30
+    assert resumed["seconds"] >= saved["seconds"]
+
+
 def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
     model, loss_fn = _problem()
     train(model, loss_fn, CFG, tmp_path / "straight")

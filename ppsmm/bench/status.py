@@ -2,14 +2,19 @@
 anything: `running` (another process holds its lock now; one recorded before is running again, e.g. its run being
 rebuilt), `done` (recorded in `stages/`, with its wall time and machine) or `pending`. "done" is by name, as the
 report's pending list is: a stage recorded under another key (a changed setting) shows as done here and is rerun
-by the next `ppsmm bench`."""
+by the next `ppsmm bench`. A running stage also says how far it has got: its training stages' last checkpoints
+(step of steps, seconds per step so far, hours to go) and, for an evaluation, the episodes logged."""
 from __future__ import annotations
 
+import json
 from collections import Counter
-from typing import NamedTuple, Sequence
+from pathlib import Path
+from typing import Callable, NamedTuple, Sequence
 
 from ppsmm.bench.ledger import Ledger
+from ppsmm.checkpoint import read_json
 from ppsmm.machine import describe
+from ppsmm.train_checkpoint import MANIFEST
 
 
 class StageState(NamedTuple):
@@ -18,16 +23,58 @@ class StageState(NamedTuple):
     seconds: float | None  # wall time of a done stage
     machine: str | None  # where a done stage ran, `ppsmm.machine.describe`'s line (None: not done)
     recorded: bool = False  # a running stage that has a record: running again (a changed key, or a rebuilt run)
+    progress: tuple[str, ...] = ()  # a running stage: how far it has got, one line per training stage or log
 
 
-def stage_states(ledger: Ledger, names: Sequence[str]) -> list[StageState]:
-    """The state of each of `names` (the plan's stage names, in plan order)."""
+def training_progress(run_dir: Path) -> list[str]:
+    """One line per training stage of a run folder that has a checkpoint (`<stage>/progress.json`), e.g.
+    `reference: 4,500 of 20,000 steps, 1.11 s/step so far, ~4.8 h to go`; a finished stage says `done`."""
+    lines = []
+    manifests = sorted(run_dir.glob(f"*/{MANIFEST}")) if run_dir.is_dir() else []
+    for path in manifests:
+        progress = read_json(path)
+        step, steps, seconds = progress.get("step", 0), progress.get("steps"), progress.get("seconds", 0.0)
+        if steps is None:  # a checkpoint written before manifests recorded the planned steps: the run's own
+            steps = (read_json(run_dir / "run.json").get("train") or {}).get("steps") if (
+                run_dir / "run.json").is_file() else None
+        where = f"{step:,} of {steps:,} steps" if steps else f"{step:,} steps"
+        if steps and step >= steps:
+            lines.append(f"{path.parent.name}: {where}, done")
+        elif step > 0:
+            rate = seconds / step
+            to_go = f", ~{(steps - step) * rate / 3600:.1f} h to go" if steps else ""
+            lines.append(f"{path.parent.name}: {where}, {rate:.2f} s/step so far{to_go}")
+        else:
+            lines.append(f"{path.parent.name}: {where}")
+    return lines
+
+
+def episodes_logged(log: Path, episodes: int) -> list[str]:
+    """`37 of 100 episodes logged` from an evaluation's resumable log (its distinct seeds), if it exists."""
+    if not log.is_file():
+        return []
+    seeds = set()
+    for line in log.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:  # the line a kill cut short
+            continue
+        if isinstance(row, dict) and isinstance(row.get("seed"), int):
+            seeds.add(row["seed"])
+    return [f"{len(seeds)} of {episodes} episodes logged"]
+
+
+def stage_states(ledger: Ledger, names: Sequence[str],
+                 progress: Callable[[str], list[str]] | None = None) -> list[StageState]:
+    """The state of each of `names` (the plan's stage names, in plan order); `progress(name)`, if given, the
+    lines that say how far a running stage has got."""
     records = ledger.records()
     states = []
     for name in names:
         record = records.get(name)
         if ledger.running(name):  # a recorded stage may be running again (its key changed)
-            states.append(StageState(name, "running", None, None, record is not None))
+            lines = tuple(progress(name)) if progress is not None else ()
+            states.append(StageState(name, "running", None, None, record is not None, lines))
         elif record is not None:
             states.append(StageState(name, "done", record.get("seconds"), describe(record.get("machine"))))
         else:
@@ -45,8 +92,27 @@ def format_status(states: Sequence[StageState]) -> str:
         else:
             again = "  (recorded before: running again)" if s.recorded else ""
             lines.append(f"  {s.state:<8} {s.name}{again}")
+            lines += [f"             {line}" for line in s.progress]
     counts = Counter(s.state for s in states)
     again = sum(s.recorded for s in states)
     lines.append(f"{counts['done']} of {len(states)} stages done, {counts['running']} running"
                  f"{f' ({again} recorded before)' if again else ''}, {counts['pending']} pending")
     return "\n".join(lines)
+
+
+def bench_progress(bench) -> Callable[[str], list[str]]:
+    """`progress(name)` for `stage_states` over a bench (`ppsmm.bench.runner.Bench`): a running `train/` stage's
+    run folder (a `grasps/` stage's too: it rebuilds a lost run first), a running `eval/` stage's episode log."""
+    def progress(name: str) -> list[str]:
+        kind, task, label = name.split("/", 2)
+        lines = []
+        if kind in ("train", "grasps"):
+            try:
+                lines += training_progress(bench.run_dir(task, label.split("@")[0]))
+            except KeyError:  # a label no longer registered (a plugin not loaded): nothing to read
+                pass
+        if kind == "eval":
+            lines += episodes_logged(bench.out / "evals" / task / f"{label}.jsonl", bench.cfg.episodes)
+        return lines
+
+    return progress

@@ -164,7 +164,7 @@ def _command_without_only(argv: list[str]) -> str:
 def _print_status(cfg: BenchConfig, args: argparse.Namespace) -> int:
     from ppsmm.bench.plan import bench_plan
     from ppsmm.bench.runner import Bench
-    from ppsmm.bench.status import format_status, stage_states
+    from ppsmm.bench.status import bench_progress, format_status, stage_states
 
     if not (args.out / "stages").is_dir():
         raise CommandError(f"--status: expected a bench directory with stage records in {args.out / 'stages'}, "
@@ -172,7 +172,7 @@ def _print_status(cfg: BenchConfig, args: argparse.Namespace) -> int:
     bench = Bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]))
     names = [n for n, _ in bench_plan(bench)]
     only = _stage_filter(_names(args.only))
-    print(format_status(stage_states(bench.ledger, names if only is None else only(names))))
+    print(format_status(stage_states(bench.ledger, names if only is None else only(names), bench_progress(bench))))
     return 0
 
 

@@ -109,14 +109,16 @@ def snapshot_option(method: Method, checkpoint: int | None) -> dict[str, Any]:
 
 def stage_budgets(run_dir: Path) -> dict[str, dict[str, Any]]:
     """What each finished stage of a run was trained with, from its saved config: `{stage: {"steps", "lr",
-    "flops_per_step", "machines"}}` (None for what a stage saved before stages recorded it; `machines`: where its
-    steps ran, `ppsmm.training.train`)."""
+    "flops_per_step", "machines", "paused_seconds"}}` (None for what a stage saved before stages recorded it;
+    `machines`: where its steps ran, `ppsmm.training.train`; `paused_seconds`: stops its training time leaves out,
+    `ppsmm.train_clock`)."""
     out = {}
     for cfg in sorted(Path(run_dir).glob("*/model/config.json")):
         meta = read_json(cfg).get("meta", {})
         out[meta.get("stage", cfg.parent.parent.name)] = {"steps": meta.get("steps"), "lr": meta.get("lr"),
                                                            "flops_per_step": meta.get("flops_per_step"),
-                                                           "machines": meta.get("machines")}
+                                                           "machines": meta.get("machines"),
+                                                           "paused_seconds": meta.get("paused_seconds")}
     return out
 
 

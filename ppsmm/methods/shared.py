@@ -157,6 +157,7 @@ def train_stage(ctx: RunContext, name: str, build: Callable[[], M], loss: Callab
         config = save(model_dir, module)
         config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,
                           "lr": cfg.lr, "train_seconds": progress["seconds"],
+                          "paused_seconds": progress.get("paused_seconds"),  # left out of train_seconds
                           "flops_per_step": progress.get("flops_per_step"), "machines": progress.get("machines")}
         write_json(model_dir / STAGE_CONFIG, config)
     distributed.barrier()  # the stage is saved before any rank moves on

@@ -113,7 +113,8 @@ class DSRL(Method):
             "proxy": ctx.proxy.to_dict(), "action_spec": vars(ctx.base.action_spec),
             "nets": dataclasses.asdict(self.config.nets), "transitions": len(data),
             "rewarded": int(data.reward.sum()), "trainable": agent.trainable_counts(), **result,
-            "meta": {"stage": STAGE, "task": ctx.task, "steps": steps, "lr": lr, "train_seconds": seconds}})
+            "meta": {"stage": STAGE, "task": ctx.task, "steps": steps, "lr": lr, "train_seconds": seconds,
+                     "paused_seconds": result.get("paused_seconds")}})
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
              device: torch.device | str | None = None) -> ChunkPolicy:

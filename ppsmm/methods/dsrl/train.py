@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -38,6 +37,7 @@ from ppsmm.checkpoint import load_state, load_tensors
 from ppsmm.methods.dsrl.data import Transitions, batch
 from ppsmm.methods.dsrl.nets import DSRLAgent
 from ppsmm.precision import autocast
+from ppsmm.train_clock import TrainClock
 from ppsmm.train_checkpoint import (MANIFEST, optimizer_tensors, read_checkpoint, restore_optimizer,
                                     truncate_log, write_checkpoint)
 
@@ -218,12 +218,14 @@ def snapshot(agent: DSRLAgent) -> dict[str, torch.Tensor]:
 
 
 def _save_checkpoint(out_dir: Path, agent: DSRLAgent, opts: dict[str, torch.optim.Optimizer],
-                     monitor: DivergenceMonitor, step: int, seconds: float) -> None:
+                     monitor: DivergenceMonitor, step: int, steps: int, clock: TrainClock) -> None:
     """Everything step `step + 1` needs: the agent (targets included), the three optimizers' moments, the
-    divergence monitor and torch's global generator (the actor's reparametrisation draws come from it)."""
+    divergence monitor and torch's global generator (the actor's reparametrisation draws come from it); `steps`,
+    the run's planned total, is for `ppsmm bench --status`."""
     moments = {f"{name}/{k}": v for name, opt in opts.items()
                for k, v in optimizer_tensors(opt, _params(opt)).items()}
-    write_checkpoint(out_dir, {"step": step, "seconds": seconds, "monitor": monitor.state()},
+    write_checkpoint(out_dir, {"step": step, "steps": steps, "seconds": clock.seconds,
+                               "paused_seconds": round(clock.paused, 1), "monitor": monitor.state()},
                      {"weights": agent.state_dict(), "optimizer": moments, "rng": {"torch": torch.get_rng_state()}})
 
 
@@ -254,8 +256,8 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
 
     Each checkpoint is also written to `log_path.parent` (`ppsmm.train_checkpoint.write_checkpoint`: agent, optimizers,
     monitor, generator), so a killed run resumes from its last checkpoint, drawing what an uninterrupted run
-    would, with the log rows after it dropped. Returns `{"steps_run", "kept_step", "diverged_at", "seconds"}`
-    (`seconds`: of training, the resumed parts included)."""
+    would, with the log rows after it dropped. Returns `{"steps_run", "kept_step", "diverged_at", "seconds",
+    "paused_seconds"}` (`seconds`: of training, the resumed parts included, stops left out: `ppsmm.train_clock`)."""
     opts, monitor = optimizers(agent, lr), DivergenceMonitor(cfg)
     out_dir, writer = log_path.parent, distributed.is_writer()
     progress = {"step": 0, "seconds": 0.0}
@@ -264,7 +266,7 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
         progress = _resume(out_dir, agent, opts, monitor, tidy=writer)
     if distributed.current() is not None:
         distributed.broadcast_parameters(agent)  # rank 0's weights everywhere, as DDP does
-    start = time.time() - progress["seconds"]
+    clock = TrainClock(progress["seconds"], progress.get("paused_seconds", 0.0))
     kept, kept_step, diverged_at, done = snapshot(agent), progress["step"], None, progress["step"]
     if writer:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -282,6 +284,7 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
                 diverged_at = step + 1  # 1-based, as in losses.jsonl; this step's update is not applied
                 break
             _step(agent, opts, out, grad_clip)
+            clock.tick()
             done = step + 1
             if log is not None:
                 log.write(json.dumps({"step": step + 1, **stats}) + "\n")
@@ -289,6 +292,7 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
             if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == steps:
                 kept, kept_step = snapshot(agent), step + 1
                 if writer:
-                    _save_checkpoint(out_dir, agent, opts, monitor, step + 1, time.time() - start)
+                    _save_checkpoint(out_dir, agent, opts, monitor, step + 1, steps, clock)
     agent.load_state_dict(kept)
-    return {"steps_run": done, "kept_step": kept_step, "diverged_at": diverged_at, "seconds": time.time() - start}
+    return {"steps_run": done, "kept_step": kept_step, "diverged_at": diverged_at, "seconds": clock.seconds,
+            "paused_seconds": clock.paused}
