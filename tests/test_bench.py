@@ -160,7 +160,9 @@ def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(
         early = json.loads((out / "stages" / f"eval__phone__{label}@1.json").read_text())["result"]
         assert early["checkpoint"] == 1 and early["episodes"] == 2 and points["1"]["success_rate"] == early["success_rate"]
     report = (out / "REPORT.md").read_text()
-    assert "| phone | pps | reference | 2 | 0.0003 |" in report and "| phone | pps | task | 2 | 0.0009 |" in report
+    # 2 steps: fewer than train_clock.MIN_STEPS, so none can be called a stop
+    assert all(b["paused_seconds"] == 0 for b in stages.values())
+    assert "| phone | pps | reference | 2 | 0.0003 | 0 |" in report and "| phone | pps | task | 2 | 0.0009 | 0 |" in report
     assert " GFLOP" in report.split("## Cost")[1]
     assert "*final* reference" in report and "| task | method | step 1 | step 2 |" in report
     assert "![phone budget](figures/budget-phone.png)" in report

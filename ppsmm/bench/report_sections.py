@@ -45,12 +45,16 @@ def stage_lr_text(stage_lr) -> str:
 def budget_section(bench, summary: dict, figs: list[str]) -> list[str]:
     cfg, points = bench.cfg, bench.cfg.budget_points()
     lines = ["## Training budget", "", "Steps and peak learning rate of every trained stage, as each run recorded "
-             "them.", "", "| task | method | stage | steps | peak lr |", "|---|---|---|---|---|"]
+             "them, and the seconds its training process was stopped (a `kill -STOP`, a machine asleep), which its "
+             "wall time leaves out (`ppsmm.train_clock`); `-`: a stage trained before stages recorded them, whose "
+             "wall time counts its stops.", "", "| task | method | stage | steps | peak lr | stopped (s) |",
+             "|---|---|---|---|---|---|"]
     for task, entry in summary["tasks"].items():
         for m, stages in entry["stages"].items():
             for stage, b in stages.items():
                 lr = "-" if b.get("lr") is None else f"{b['lr']:g}"
-                lines.append(f"| {task} | {m} | {stage} | {b.get('steps')} | {lr} |")
+                stopped = "-" if b.get("paused_seconds") is None else f"{b['paused_seconds']:.0f}"
+                lines.append(f"| {task} | {m} | {stage} | {b.get('steps')} | {lr} | {stopped} |")
     lines.append("")
     if not cfg.budget_labels():
         return lines
