@@ -86,7 +86,7 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert "episodes ended, by where the first chunk headed" in report
     assert "## Upper bound and first-chunk picks" in report and "| phone | pps-privileged@0.4 | " in report
     for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone",
-                "budget-outcomes-phone"):
+                "budget-outcomes-phone", "limits-phone"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
 
 
@@ -317,6 +317,15 @@ def test_limits_section_sets_steering_the_task_proxy_and_the_best_baseline_side_
     assert "p = 0.01): mixing in the base's field keeps part of the base's choice." in text
     assert "below residual, the best baseline (56% [46, 65]), with overlapping intervals." in text
     assert "the task proxy alone falls: 56% / 46% at 1,000 / 20,000 steps (first and last intervals overlap)." in text
+    from ppsmm.bench.report_limits import limit_rows
+
+    bars = limit_rows(entry(row(0.98, 0.93, 0.99), 0.46), 0.4)
+    assert [(b["method"], b["success_rate"]) for b in bars] == [
+        ("base", 0.26), ("PPS\ngamma 0.4", 0.41), ("PPS\ngamma 1", 0.43),
+        ("PPS gamma 0.4,\nprivileged\ntask proxy", 0.98), ("task proxy\nalone", 0.46),
+        ("residual\n(best baseline)", 0.56)]
+    assert "![phone limits](figures/limits-phone.png)" in limits_section(
+        0.4, {"tasks": {"phone": entry(None, 0.5)}}, ("limits-phone",))
     pending = limits_section(0.4, {"tasks": {"phone": {**entry(None, 0.5), "methods": {"pps": row(0.4, 0.3, 0.5)},
                                                        "paired": {}, "budget": {}, "gamma": {}, "first_chunk": None}}})
     assert "| phone | pending | 40% [30, 50] | pending | pending | pending | pending |" in pending

@@ -6,7 +6,7 @@ import time
 
 from ppsmm.bench.machines import machines_section
 from ppsmm.bench.report_glance import glance_table
-from ppsmm.bench.report_limits import limits_section
+from ppsmm.bench.report_limits import limit_rows, limits_section
 from ppsmm.bench.plan import bench_plan
 from ppsmm.bench.report_sections import (ablation_section, alignment_section, budget_section, cost_section,
                                          gamma_section, grasp_section, robustness_section, stage_lr_text,
@@ -61,7 +61,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += (rebuilt_lines(entry) + outcome_table(f"How {task} episodes ended:", outcomes)
                   + against_base_table(task, entry))
     lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
-    lines += limits_section(cfg.gamma, summary)
+    lines += limits_section(cfg.gamma, summary, tuple(figs))
     lines += gamma_section(summary, figs) + ablation_section(summary) + budget_section(bench, summary, figs)
     lines += grasp_section(summary, figs) + robustness_section(summary, figs)
     lines += upper_bound_section(bench, summary)
@@ -87,6 +87,11 @@ def _figures(bench, summary: dict) -> list[str]:
             success_bars(rows, f"{task}: success, {bench.cfg.episodes} episodes, seeds {bench.cfg.seed_start}+",
                          out / f"success-{task}.png")
             figs.append(f"success-{task}")
+        factors = limit_rows(entry, bench.cfg.gamma)
+        if len(factors) >= 3:
+            success_bars(factors, f"{task}: what limits PPS, {bench.cfg.episodes} episodes, seeds "
+                         f"{bench.cfg.seed_start}+", out / f"limits-{task}.png")
+            figs.append(f"limits-{task}")
         if len(entry["gamma"]) >= 2:
             gs = sorted(entry["gamma"], key=float)
             curve([float(g) for g in gs], [entry["gamma"][g] for g in gs], "steering strength gamma",

@@ -78,8 +78,21 @@ def _proxy_sentences(task: str, entry: dict, pps: dict, proxy: dict | None, best
     return out
 
 
-def limits_section(gamma: float, summary: dict) -> list[str]:
-    """Markdown lines: a table of the factors of PPS's success per task and the computed sentences below it."""
+def limit_rows(entry: dict, gamma: float) -> list[dict]:
+    """The measured factors of one task as bars for `ppsmm.plots.figures.success_bars` (`method`: the bar's
+    label): base, PPS, PPS at its best gamma, PPS with the privileged task proxy, the task proxy, the best baseline."""
+    methods, top, best = entry["methods"], best_gamma(entry), best_baseline(entry["methods"])
+    bars = [("base", methods.get("base")), (f"PPS\ngamma {gamma:g}", methods.get("pps")),
+            (f"PPS\ngamma {float(top[0]):g}" if top else "", top[1] if top and float(top[0]) != gamma else None),
+            (f"PPS gamma {gamma:g},\nprivileged\ntask proxy", entry["upper_bound"].get("pps-privileged")),
+            ("task proxy\nalone", methods.get("task-proxy")),
+            (f"{best}\n(best baseline)", methods.get(best) if best else None)]
+    return [{**r, "method": label} for label, r in bars if r is not None]
+
+
+def limits_section(gamma: float, summary: dict, figs: tuple[str, ...] = ()) -> list[str]:
+    """Markdown lines: a table of the factors of PPS's success per task and the computed sentences below it;
+    `figs`: the figures written (`limits-<task>` is linked where present)."""
     lines = ["## What limits PPS", "",
              "PPS succeeds when its task proxy knows the task, steering carries that into the base's field, and the "
              "base's own field does not outweigh it at the chosen gamma (paper Sec. 4). Each factor below is a row "
@@ -106,4 +119,6 @@ def limits_section(gamma: float, summary: dict) -> list[str]:
         found += _proxy_sentences(task, entry, pps, proxy, best)
         if found:
             notes += [f"**{task}**", "", *[f"- {s}" for s in found], ""]
+        if f"limits-{task}" in figs:
+            notes += [f"![{task} limits](figures/limits-{task}.png)", ""]
     return lines + [""] + notes
