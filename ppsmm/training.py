@@ -257,7 +257,9 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
             write_snapshot(model, step + 1, out_dir)
         clock.tick()
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps or step + 1 in snapshots:
-            progress.update(step=step + 1, steps=cfg.steps, seconds=clock.seconds,  # steps: for --status
+            # steps, recent: for `ppsmm bench --status` (how far, and how fast since the last checkpoint)
+            recent = {"steps": step + 1 - progress["step"], "seconds": round(clock.seconds - progress["seconds"], 2)}
+            progress.update(step=step + 1, steps=cfg.steps, seconds=clock.seconds, recent=recent,
                             paused_seconds=round(clock.paused, 1), machines=here.count(step + 1, clock.seconds))
             if writer:
                 checkpoint_training(model, opt, params, progress, out_dir)

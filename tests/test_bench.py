@@ -213,6 +213,9 @@ def test_status_reads_how_far_a_running_training_has_got_from_its_checkpoints(tm
     write_json(run / "run.json", {"train": {"steps": 20000}})
     assert training_progress(run) == ["reference: 20,000 of 20,000 steps, done",
                                       "task: 5,000 of 20,000 steps, 0.40 s/step so far, ~1.7 h to go"]
+    write_json(run / "task" / "progress.json", {"step": 5000, "steps": 20000, "seconds": 2000.0,
+                                                "recent": {"steps": 250, "seconds": 60.0}})
+    assert training_progress(run)[1] == "task: 5,000 of 20,000 steps, 0.24 s/step lately, ~1.0 h to go"
     assert training_progress(tmp_path / "runs" / "phone" / "lora") == []  # not begun
     log = tmp_path / "evals" / "phone" / "pps.jsonl"
     log.parent.mkdir(parents=True)

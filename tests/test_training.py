@@ -59,6 +59,7 @@ def test_a_stopped_stretch_is_left_out_of_the_training_seconds_and_resumes_kept_
                                                                                              abs=0.1)
     saved = json.loads((tmp_path / "progress.json").read_text())
     assert saved["steps"] == 25 and saved["paused_seconds"] == round(progress["paused_seconds"], 1)
+    assert saved["recent"]["steps"] == 5 and 0 <= saved["recent"]["seconds"] <= saved["seconds"]  # since step 20
     resumed = train(model, loss_fn, CFG, tmp_path)  # 5 more steps: the stop stays counted apart
     assert resumed["paused_seconds"] >= saved["paused_seconds"] and resumed["steps"] == 30
     assert resumed["seconds"] >= saved["seconds"]

@@ -28,7 +28,8 @@ class StageState(NamedTuple):
 
 def training_progress(run_dir: Path) -> list[str]:
     """One line per training stage of a run folder that has a checkpoint (`<stage>/progress.json`), e.g.
-    `reference: 4,500 of 20,000 steps, 1.11 s/step so far, ~4.8 h to go`; a finished stage says `done`."""
+    `reference: 4,500 of 20,000 steps, 0.37 s/step lately, ~1.6 h to go` (the speed between its last two
+    checkpoints; `so far`, over all its steps, for a checkpoint that does not record it); a finished stage: `done`."""
     lines = []
     manifests = sorted(run_dir.glob(f"*/{MANIFEST}")) if run_dir.is_dir() else []
     for path in manifests:
@@ -41,9 +42,13 @@ def training_progress(run_dir: Path) -> list[str]:
         if steps and step >= steps:
             lines.append(f"{path.parent.name}: {where}, done")
         elif step > 0:
-            rate = seconds / step
+            recent = progress.get("recent") or {}
+            if recent.get("steps"):  # since the checkpoint before: today's speed, not an earlier machine's
+                rate, how = recent["seconds"] / recent["steps"], "lately"
+            else:
+                rate, how = seconds / step, "so far"
             to_go = f", ~{(steps - step) * rate / 3600:.1f} h to go" if steps else ""
-            lines.append(f"{path.parent.name}: {where}, {rate:.2f} s/step so far{to_go}")
+            lines.append(f"{path.parent.name}: {where}, {rate:.2f} s/step {how}{to_go}")
         else:
             lines.append(f"{path.parent.name}: {where}")
     return lines
