@@ -233,7 +233,7 @@ def test_dsrl_keeps_the_last_checkpoint_before_divergence(dsrl_run, tmp_path):
 
     result = train_dsrl(agent, BaseDecoder(ctx.base, data, ctx.data.instruction), data, 8, 4, 3e-4,
                         RLConfig(checkpoint_every=3), tmp_path / "losses.jsonl", on_step=poison)
-    assert result.pop("seconds") > 0
+    assert result.pop("seconds") > 0 and result.pop("paused_seconds") >= 0
     assert result == {"steps_run": 4, "kept_step": 3, "diverged_at": 5}
     assert all(torch.isfinite(v).all() for v in agent.state_dict().values())  # the NaN step was never applied
 
