@@ -222,6 +222,20 @@ def test_status_reads_how_far_a_running_training_has_got_from_its_checkpoints(tm
     log.write_text('{"key": {}}\n{"seed": 1000}\n{"seed": 1001}\n{"seed": 1000}\n{"seed": 10')  # a kill's cut line
     assert episodes_logged(log, 100) == ["2 of 100 episodes logged"]
     assert episodes_logged(log.with_name("dsrl.jsonl"), 100) == []
+    from types import SimpleNamespace
+
+    from ppsmm.bench.status import bench_progress
+
+    def run_dir(task, method):
+        if method == "gone":
+            raise KeyError(method)  # a plugin's method no longer registered
+        return tmp_path / "runs" / task / method
+
+    progress = bench_progress(SimpleNamespace(run_dir=run_dir, out=tmp_path, cfg=SimpleNamespace(episodes=100)))
+    assert progress("train/phone/pps") == training_progress(run)
+    assert progress("grasps/phone/pps@1000") == training_progress(run)  # a grasp replay rebuilds the run first
+    assert progress("eval/phone/pps") == ["2 of 100 episodes logged"]
+    assert progress("train/phone/gone") == [] and progress("latency/phone/pps") == []
 
 
 def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(tiny_bench):
