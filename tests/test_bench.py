@@ -330,6 +330,9 @@ def test_limits_section_sets_steering_the_task_proxy_and_the_best_baseline_side_
             "| 46% [37, 56] (first chunk 63%) | residual 56% [46, 65] |") in lines  # an ablation is no baseline
     assert "Steering is not the limit on phone: steered by a privileged task proxy PPS succeeds in 98% [93, 99]" in text
     assert "Steering limits PPS on marble at gamma 0.4: even a privileged task proxy reaches only 3% [1, 8]" in text
+    close = limits_section(0.4, {"tasks": {"phone": {**entry(row(0.98, 0.93, 0.99), 0.5),
+                                                     "methods": {"pps": row(0.95, 0.89, 0.98)}}}})
+    assert any("is within the interval of PPS steered by a privileged one, 98% [93, 99]" in line for line in close)
     assert "exact McNemar p = 0.46), a gap these seeds do not separate." in text  # p >= 0.05: no reading of it
     assert "p = 0.01): mixing in the base's field keeps part of the base's choice." in text
     assert "below residual, the best baseline (56% [46, 65]), with overlapping intervals." in text

@@ -30,16 +30,22 @@ def _first_chunk(entry: dict, row: str) -> str:
     return "" if share is None else f" (first chunk {pct(share['right_share'])})"
 
 
-def _steering_sentence(task: str, gamma: float, pps: dict, privileged: dict | None) -> str | None:
+def _steering_sentence(task: str, gamma: float, pps: dict, privileged: dict | None, best: dict | None) -> str | None:
+    """What the privileged task proxy says of the steering: it lifts PPS clear of the learned one (the task proxy
+    is the limit), it does not even reach the best baseline (the steering at this gamma is), or PPS is already
+    within its interval."""
     if privileged is None:
         return None
     if _apart(pps, privileged):
         return (f"Steering is not the limit on {task}: steered by a privileged task proxy PPS succeeds in "
                 f"{rate(privileged)} at gamma {gamma:g}, against {rate(pps)} with its learned one (intervals "
                 "apart), so the learned task proxy is what PPS lacks.")
-    return (f"Steering limits PPS on {task} at gamma {gamma:g}: even a privileged task proxy reaches only "
-            f"{rate(privileged)} (the learned one {rate(pps)}), so at this gamma the base's own field outweighs "
-            "whatever the task proxy knows.")
+    if best is not None and not _apart(best, privileged):
+        return (f"Steering limits PPS on {task} at gamma {gamma:g}: even a privileged task proxy reaches only "
+                f"{rate(privileged)} (the learned one {rate(pps)}; the best baseline {rate(best)}), so at this "
+                "gamma the base's own field outweighs whatever the task proxy knows.")
+    return (f"PPS with its learned task proxy, {rate(pps)}, is within the interval of PPS steered by a privileged "
+            f"one, {rate(privileged)}, at gamma {gamma:g}: neither the task proxy nor the steering holds it back.")
 
 
 def _proxy_sentences(task: str, entry: dict, pps: dict, proxy: dict | None, best: str | None) -> list[str]:
@@ -115,7 +121,7 @@ def limits_section(gamma: float, summary: dict, figs: tuple[str, ...] = ()) -> l
             f"| {rate(privileged)}{_first_chunk(entry, f'pps-privileged@{gamma:g}')} "
             f"| {rate(proxy)}{_first_chunk(entry, 'task-proxy')} "
             f"| {'pending' if best is None else f'{best} {rate(methods[best])}'} |")
-        found = [s for s in [_steering_sentence(task, gamma, pps, privileged)] if s]
+        found = [s for s in [_steering_sentence(task, gamma, pps, privileged, methods.get(best))] if s]
         found += _proxy_sentences(task, entry, pps, proxy, best)
         if found:
             notes += [f"**{task}**", "", *[f"- {s}" for s in found], ""]
