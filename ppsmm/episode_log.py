@@ -113,6 +113,13 @@ class EpisodeLog:
             self._sink = None
 
 
+def logged_seeds(path: Path) -> set[int]:
+    """The seeds a log holds rows for, read without its key or row checks (how far an evaluation has got, for
+    `ppsmm bench --status`); empty if there is no log yet. A line a kill cut short is skipped."""
+    lines = Path(path).read_text().splitlines() if Path(path).is_file() else []
+    return {row["seed"] for line in lines if type((row := _parse(line) or {}).get("seed")) is int}
+
+
 def _parse(line: str) -> dict | None:
     try:
         entry = json.loads(line)

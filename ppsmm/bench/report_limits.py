@@ -8,15 +8,10 @@ trained on the same demos. Nothing here is measured anew; a factor not yet measu
 from __future__ import annotations
 
 from ppsmm.bench.report_sections import ABLATIONS
-from ppsmm.bench.report_tables import best_gamma, pct, rate
+from ppsmm.bench.report_tables import best_gamma, pct, rate, separated
 from ppsmm.bench.summary import is_diagnostic
 
 SIGNIFICANT = 0.05  # the exact McNemar p below which the report reads a same-seed difference as one
-
-
-def _apart(low: dict, high: dict) -> bool:
-    """Do the Wilson intervals separate `high` above `low`?"""
-    return high["ci95"][0] > low["ci95"][1]
 
 
 def best_baseline(methods: dict[str, dict]) -> str | None:
@@ -36,11 +31,11 @@ def _steering_sentence(task: str, gamma: float, pps: dict, privileged: dict | No
     within its interval."""
     if privileged is None:
         return None
-    if _apart(pps, privileged):
+    if separated(pps, privileged):
         return (f"Steering is not the limit on {task}: steered by a privileged task proxy PPS succeeds in "
                 f"{rate(privileged)} at gamma {gamma:g}, against {rate(pps)} with its learned one (intervals "
                 "apart), so the learned task proxy is what PPS lacks.")
-    if best is not None and not _apart(best, privileged):
+    if best is not None and not separated(best, privileged):
         return (f"Steering limits PPS on {task} at gamma {gamma:g}: even a privileged task proxy reaches only "
                 f"{rate(privileged)} (the learned one {rate(pps)}; the best baseline {rate(best)}), so at this "
                 "gamma the base's own field outweighs whatever the task proxy knows.")
@@ -55,9 +50,9 @@ def _proxy_sentences(task: str, entry: dict, pps: dict, proxy: dict | None, best
     pair = entry["paired"].get("task-proxy")
     paired = (f" (paired: PPS alone on {pair['only_a']} seeds, the task proxy alone on {pair['only_b']}, exact "
               f"McNemar p = {pair['p_value']:.2g})" if pair else "")
-    separated = pair is not None and pair["p_value"] < SIGNIFICANT
+    significant = pair is not None and pair["p_value"] < SIGNIFICANT
     if proxy["success_rate"] > pps["success_rate"]:
-        why = (": mixing in the base's field keeps part of the base's choice" if separated
+        why = (": mixing in the base's field keeps part of the base's choice" if significant
                else ", a gap these seeds do not separate")
         out.append(f"PPS is below its own task proxy sampled alone, {rate(pps)} against {rate(proxy)}{paired}{why}.")
     else:
@@ -66,7 +61,7 @@ def _proxy_sentences(task: str, entry: dict, pps: dict, proxy: dict | None, best
         b = methods[best]
         if proxy["success_rate"] < b["success_rate"]:
             gap = (f"with intervals apart: on the same demos and sensors {best} does more than the task proxy"
-                   if _apart(proxy, b) else "with overlapping intervals")
+                   if separated(proxy, b) else "with overlapping intervals")
             out.append(f"The task proxy alone is below {best}, the best baseline ({rate(b)}), {gap}.")
         else:
             out.append(f"The task proxy alone is at or above {best}, the best baseline ({rate(b)}).")
@@ -76,7 +71,7 @@ def _proxy_sentences(task: str, entry: dict, pps: dict, proxy: dict | None, best
         first, last = steps[order[0]], steps[order[-1]]
         trend = ("rises" if last["success_rate"] > first["success_rate"] else
                  "falls" if last["success_rate"] < first["success_rate"] else "stays level")
-        apart = _apart(first, last) or _apart(last, first)
+        apart = separated(first, last) or separated(last, first)
         out.append(f"Over training the task proxy alone {trend}: "
                    + " / ".join(pct(steps[s]["success_rate"]) for s in order)
                    + f" at {' / '.join(f'{int(s):,}' for s in order)} steps"

@@ -20,6 +20,11 @@ def rate(r: dict | None) -> str:
     return "pending" if r is None else f"{pct(r['success_rate'])} {ci(r)}"
 
 
+def separated(low: dict, high: dict) -> bool:
+    """Do the Wilson intervals separate `high` above `low`?"""
+    return high["ci95"][0] > low["ci95"][1]
+
+
 def best_gamma(entry: dict) -> tuple[str, dict] | None:
     """The steered (gamma > 0) point of a task's gamma sweep with the highest success, or None before any."""
     steered = {g: r for g, r in entry["gamma"].items() if float(g) > 0}
@@ -41,7 +46,7 @@ def verdict(task: str, methods: dict[str, dict], paired: dict[str, dict] | None 
     best = max(rivals, key=lambda m: rivals[m]["success_rate"])
     b = rivals[best]
     if pps["success_rate"] > b["success_rate"]:
-        relation = "is separated from" if pps["ci95"][0] > b["ci95"][1] else "overlaps"
+        relation = "is separated from" if separated(b, pps) else "overlaps"
         text = (f"PPS leads every other method on {task}; its interval {relation} the next best, "
                 f"{best} {rate(b)}.")
     else:

@@ -6,13 +6,13 @@ by the next `ppsmm bench`. A running stage also says how far it has got: its tra
 (step of steps, seconds per step so far, hours to go) and, for an evaluation, the episodes logged."""
 from __future__ import annotations
 
-import json
 from collections import Counter
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
 from ppsmm.bench.ledger import Ledger
 from ppsmm.checkpoint import read_json
+from ppsmm.episode_log import logged_seeds
 from ppsmm.machine import describe
 from ppsmm.train_checkpoint import MANIFEST
 
@@ -32,12 +32,13 @@ def training_progress(run_dir: Path) -> list[str]:
     checkpoints; `so far`, over all its steps, for a checkpoint that does not record it); a finished stage: `done`."""
     lines = []
     manifests = sorted(run_dir.glob(f"*/{MANIFEST}")) if run_dir.is_dir() else []
+    record = run_dir / "run.json"
+    # For a checkpoint written before manifests recorded the planned steps: the run's own.
+    run_steps = (read_json(record).get("train") or {}).get("steps") if manifests and record.is_file() else None
     for path in manifests:
         progress = read_json(path)
-        step, steps, seconds = progress.get("step", 0), progress.get("steps"), progress.get("seconds", 0.0)
-        if steps is None:  # a checkpoint written before manifests recorded the planned steps: the run's own
-            steps = (read_json(run_dir / "run.json").get("train") or {}).get("steps") if (
-                run_dir / "run.json").is_file() else None
+        step, seconds = progress.get("step", 0), progress.get("seconds", 0.0)
+        steps = progress.get("steps", run_steps)
         where = f"{step:,} of {steps:,} steps" if steps else f"{step:,} steps"
         if steps and step >= steps:
             lines.append(f"{path.parent.name}: {where}, done")
@@ -56,17 +57,7 @@ def training_progress(run_dir: Path) -> list[str]:
 
 def episodes_logged(log: Path, episodes: int) -> list[str]:
     """`37 of 100 episodes logged` from an evaluation's resumable log (its distinct seeds), if it exists."""
-    if not log.is_file():
-        return []
-    seeds = set()
-    for line in log.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:  # the line a kill cut short
-            continue
-        if isinstance(row, dict) and isinstance(row.get("seed"), int):
-            seeds.add(row["seed"])
-    return [f"{len(seeds)} of {episodes} episodes logged"]
+    return [f"{len(logged_seeds(log))} of {episodes} episodes logged"] if log.is_file() else []
 
 
 def stage_states(ledger: Ledger, names: Sequence[str],
