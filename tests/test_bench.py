@@ -507,3 +507,24 @@ def test_the_readmes_results_table_is_the_committed_summarys():
     assert table[0] in readme, "README: the benchmark table's header is missing"
     start = readme.index(table[0])
     assert readme[start:start + len(table)] == table
+
+
+def test_the_readmes_stage_counts_are_the_committed_summarys():
+    """The README's "N of the plan's M stages are recorded" and its pending count are those of
+    `results/bench/summary.json` (recorded: the stages its machines table counts); once nothing is pending, the
+    README's pending paragraph is gone."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    summary = json.loads((root / "results" / "bench" / "summary.json").read_text())
+    recorded = sum(entry["stages"] for entry in summary["machines"].values())
+    pending = len(summary["pending"])
+    readme = (root / "README.md").read_text()
+    said = re.search(r"(\d+) of the plan's (\d+) stages are recorded", readme)
+    assert said, "README: the sentence 'N of the plan's M stages are recorded' is missing"
+    assert (int(said[1]), int(said[2])) == (recorded, recorded + pending)
+    if pending:
+        assert f"**Pending ({pending} stages" in readme, f"README: the pending paragraph should count {pending}"
+    else:
+        assert "**Pending (" not in readme, "README: nothing is pending, but the pending paragraph is still there"
