@@ -483,7 +483,8 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     from ppsmm.bench.report import write_report
 
     (tmp_path / "bench.json").write_text((out / "bench.json").read_text())
-    assert write_report(bench)["tasks"]["phone"]["rebuilt"] == {"pps": rebuilt["replayed"]}
+    # The earlier record has no fingerprint: whether the weights differ is not known.
+    assert write_report(bench)["tasks"]["phone"]["rebuilt"] == {"pps": {**rebuilt["replayed"], "weights_differ": None}}
     assert (f"Rebuilt run `pps` (trained again under its recorded key): it replays {n} of {n} recorded episodes of "
             "`eval/phone/pps` exactly" in (tmp_path / "REPORT.md").read_text())
     from ppsmm.bench.report_tables import rebuilt_lines
@@ -491,6 +492,9 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     line = rebuilt_lines({"rebuilt": {"pps": again}})[0]  # weights that are not the recorded ones
     assert "came from other weights. Evaluated on the same seeds the rebuilt weights succeed in " in line
     assert f"exact McNemar p = {again['paired']['p_value']:.3g}" in line
+    alike = rebuilt_lines({"rebuilt": {"pps": {**rebuilt["replayed"], "weights_differ": True}}})[0]
+    assert "not the recorded run's (their fingerprints differ), yet they end every one" in alike  # not "same weights"
+    assert "came from the same weights" in rebuilt_lines({"rebuilt": {"pps": rebuilt["replayed"]}})[0]
 
 
 def test_the_readmes_results_table_is_the_committed_summarys():

@@ -91,6 +91,14 @@ def main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
     return lines + [""]
 
 
+def _same_replay_clause(r: dict) -> str:
+    """Every episode replayed alike: the same weights, unless the two runs' fingerprints say otherwise."""
+    if r.get("weights_differ"):
+        return ("; the rebuilt weights are not the recorded run's (their fingerprints differ), yet they end every one "
+                "of these episodes alike.")
+    return "; the recorded evaluations came from the same weights."
+
+
 def rebuilt_lines(entry: dict) -> list[str]:
     """One line per run trained again under its recorded key (its weights were not kept): how many of its recorded
     evaluation's episodes the rebuilt weights replay exactly, i.e. whether the recorded rows are theirs, and, where
@@ -100,7 +108,7 @@ def rebuilt_lines(entry: dict) -> list[str]:
         same = r["identical"] == r["episodes"]
         line = (f"- Rebuilt run `{m}` (trained again under its recorded key): it replays {r['identical']} of "
                 f"{r['episodes']} recorded episodes of `{r['evaluation']}` exactly (success, steps, outcome)"
-                + ("; the recorded evaluations came from the same weights." if same else
+                + (_same_replay_clause(r) if same else
                    "; the recorded evaluations came from other weights" + _machine_clause(r.get("machine")) + "."))
         again, paired = r.get("rebuilt"), r.get("paired")
         if again and paired and not same:

@@ -115,8 +115,8 @@ def summarize(bench) -> dict[str, Any]:
             "outcomes": _first_chunk_outcomes(bench, task, picks, rows)}
         entry["grasps"] = {k.split("/", 2)[2]: _grasp_entry(results, k)
                            for k in plan if k.startswith(f"grasps/{task}/") and k in results}  # plan order
-        entry["rebuilt"] = {k.rsplit("/", 1)[1]: r["replayed"] for k, r in results.items()
-                            if k.startswith(f"train/{task}/") and r.get("replayed")}
+        entry["rebuilt"] = {k.rsplit("/", 1)[1]: {**r["replayed"], "weights_differ": _weights_differ(records.get(k), r)}
+                            for k, r in results.items() if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
                            and "stages" in r for m in [k.rsplit("/", 1)[1]]}
         entry["train_machines"] = {m: train_machines(entry["stages"].get(m), records.get(f"train/{task}/{m}"))
@@ -124,6 +124,14 @@ def summarize(bench) -> dict[str, Any]:
         summary["tasks"][task] = entry
     summary["machines"] = stage_machines(records)
     return summary
+
+
+def _weights_differ(record: dict | None, result: dict) -> bool | None:
+    """Whether a rebuilt run's weights fingerprint differs from that of the record it replaced (`rebuilt_from`);
+    None where either has none. Identical replays alone cannot tell: on Marble two networks can end every episode
+    alike."""
+    earlier = (((record or {}).get("rebuilt_from") or {}).get("result") or {}).get("weights")
+    return None if earlier is None or "weights" not in result else earlier != result["weights"]
 
 
 def _grasp_entry(results: dict, name: str) -> dict:
