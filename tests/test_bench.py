@@ -494,7 +494,30 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     assert f"exact McNemar p = {again['paired']['p_value']:.3g}" in line
     alike = rebuilt_lines({"rebuilt": {"pps": {**rebuilt["replayed"], "weights_differ": True}}})[0]
     assert "not the recorded run's (their fingerprints differ), yet they end every one" in alike  # not "same weights"
-    assert "came from the same weights" in rebuilt_lines({"rebuilt": {"pps": rebuilt["replayed"]}})[0]
+    succeeded = {**rebuilt["replayed"], "rebuilt": {**rebuilt["replayed"]["rebuilt"], "successes": 1}}
+    assert "came from the same weights" in rebuilt_lines({"rebuilt": {"pps": succeeded}})[0]
+
+
+def test_a_rebuilt_runs_weights_are_compared_with_those_that_made_the_recorded_evaluation():
+    # The recorded evaluation ran with the first training's weights; a rebuild whose own replay ended some episode
+    # differently did not make it, so a later rebuild is not compared with that one's fingerprint.
+    from ppsmm.bench.report_tables import rebuilt_lines
+    from ppsmm.bench.summary import _weights_differ
+
+    def record(weights, replayed=None, earlier=None):
+        result = {"weights": weights} if weights else {}
+        return {"result": {**result, **({"replayed": replayed} if replayed else {})}, "rebuilt_from": earlier}
+
+    otherwise, alike = {"identical": 3, "episodes": 10}, {"identical": 10, "episodes": 10}
+    now = {"weights": "c"}
+    assert _weights_differ(record("c", alike, record("b", otherwise, record(None))), now) is None  # first: unknown
+    assert _weights_differ(record("c", alike, record("b", otherwise, record("a"))), now) is True
+    assert _weights_differ(record("c", alike, record("b", otherwise, record("c"))), now) is False
+    assert _weights_differ(record("c", alike, record("b", alike, record("a"))), now) is True  # b's replay was exact
+    assert _weights_differ(record("c", alike), now) is None and _weights_differ(None, now) is None
+    failures = {**alike, "evaluation": "eval/marble/pps", "rebuilt": {"successes": 0}}
+    line = rebuilt_lines({"rebuilt": {"pps": failures}})[0]
+    assert "all of them failures" in line and "same weights." in line and "came from the same weights" not in line
 
 
 def test_the_readmes_results_table_is_the_committed_summarys():

@@ -92,10 +92,14 @@ def main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
 
 
 def _same_replay_clause(r: dict) -> str:
-    """Every episode replayed alike: the same weights, unless the two runs' fingerprints say otherwise."""
+    """Every episode replayed alike: the same weights, unless the fingerprints say otherwise or every episode is a
+    failure (weights that differ can end those alike)."""
     if r.get("weights_differ"):
         return ("; the rebuilt weights are not the recorded run's (their fingerprints differ), yet they end every one "
                 "of these episodes alike.")
+    if (r.get("rebuilt") or {}).get("successes") == 0:
+        return ("; all of them failures, which weights that differ can end alike too, so this does not show the same "
+                "weights.")
     return "; the recorded evaluations came from the same weights."
 
 

@@ -127,11 +127,20 @@ def summarize(bench) -> dict[str, Any]:
 
 
 def _weights_differ(record: dict | None, result: dict) -> bool | None:
-    """Whether a rebuilt run's weights fingerprint differs from that of the record it replaced (`rebuilt_from`);
-    None where either has none. Identical replays alone cannot tell: on Marble two networks can end every episode
-    alike."""
-    earlier = (((record or {}).get("rebuilt_from") or {}).get("result") or {}).get("weights")
-    return None if earlier is None or "weights" not in result else earlier != result["weights"]
+    """Whether a rebuilt run's weights fingerprint differs from that of the weights that made the recorded
+    evaluation: the newest earlier record (`rebuilt_from`, and so on back) not shown to be other weights by a replay
+    of its own that ended some episode differently. None where that record has no fingerprint. Identical replays
+    alone cannot tell where every episode fails: other weights can end them all alike."""
+    earlier = (record or {}).get("rebuilt_from")
+    while earlier and _replayed_otherwise((earlier.get("result") or {}).get("replayed")):
+        earlier = earlier.get("rebuilt_from")
+    weights = ((earlier or {}).get("result") or {}).get("weights")
+    return None if weights is None or "weights" not in result else weights != result["weights"]
+
+
+def _replayed_otherwise(replayed: dict | None) -> bool:
+    """A rebuilt run's replay that ended some recorded episode differently: its weights did not make them."""
+    return bool(replayed) and replayed["identical"] < replayed["episodes"]
 
 
 def _grasp_entry(results: dict, name: str) -> dict:
