@@ -243,16 +243,20 @@ def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(t
     before = stage_mtimes(out)
     assert main(bench_args(out, base)) == 0
     assert stage_mtimes(out) == before  # nothing reran
-    assert main(bench_args(out, base, episodes="3")) == 0
+    # 3 episodes for the data, the trainings and two evaluations: the state halfway through a full rerun, where
+    # some evaluations cover 3 seeds and the rest still 2 (a full rerun redoes every evaluation, ~3x slower)
+    only = ["--only", "data/,train/,eval/phone/pps,eval/phone/base"]
+    assert main(bench_args(out, base, episodes="3") + only) == 0
     after = stage_mtimes(out)
     assert after["train__phone__pps.json"] == before["train__phone__pps.json"]  # training reused
     assert after["data__phone.json"] == before["data__phone.json"]
     assert after["eval__phone__pps.json"] != before["eval__phone__pps.json"]  # evaluations redone with 3 episodes
+    assert after["eval__phone__task-proxy.json"] == before["eval__phone__task-proxy.json"]  # not asked for
     result = json.loads((out / "evals" / "phone" / "pps.json").read_text())
     assert result["episodes"] == 3 and [r["seed"] for r in result["per_episode"]] == [1000, 1001, 1002]
-    # the report written after each stage pairs only evaluations on the same seeds (mid-rerun some had 2, some 3)
-    summary = json.loads((out / "summary.json").read_text())
-    assert {c["episodes"] for c in summary["tasks"]["phone"]["paired"].values()} == {3}
+    # the report pairs only evaluations on the same seeds: PPS with the base (3 each), not with the task proxy (2)
+    paired = json.loads((out / "summary.json").read_text())["tasks"]["phone"]["paired"]
+    assert "task-proxy" not in paired and paired["base"]["episodes"] == 3
 
 
 def test_bench_rejects_bad_arguments(tiny_base, tmp_path, capsys):
