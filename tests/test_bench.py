@@ -505,20 +505,21 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
 def test_a_rebuilt_runs_weights_are_compared_with_those_that_made_the_recorded_evaluation():
     # The recorded evaluation ran with the first training's weights; a rebuild whose own replay ended some episode
     # differently did not make it, so a later rebuild is not compared with that one's fingerprint.
+    from ppsmm.bench.lineage import weights_differ
     from ppsmm.bench.report_tables import rebuilt_lines
-    from ppsmm.bench.summary import _weights_differ
 
     def record(weights, replayed=None, earlier=None):
         result = {"weights": weights} if weights else {}
         return {"result": {**result, **({"replayed": replayed} if replayed else {})}, "rebuilt_from": earlier}
 
     otherwise, alike = {"identical": 3, "episodes": 10}, {"identical": 10, "episodes": 10}
-    now = {"weights": "c"}
-    assert _weights_differ(record("c", alike, record("b", otherwise, record(None))), now) is None  # first: unknown
-    assert _weights_differ(record("c", alike, record("b", otherwise, record("a"))), now) is True
-    assert _weights_differ(record("c", alike, record("b", otherwise, record("c"))), now) is False
-    assert _weights_differ(record("c", alike, record("b", alike, record("a"))), now) is True  # b's replay was exact
-    assert _weights_differ(record("c", alike), now) is None and _weights_differ(None, now) is None
+    # `earlier`: the record the new rebuild (weights "c") replaces
+    assert weights_differ(record("b", otherwise, record(None)), "c") is None  # the first training: unknown
+    assert weights_differ(record("b", otherwise, record("a")), "c") is True
+    assert weights_differ(record("b", otherwise, record("c")), "c") is False
+    assert weights_differ(record("b", alike, record("a")), "c") is True  # b's replay was exact: b made them
+    assert weights_differ(record("b", otherwise), "b") is None  # the same weights as b, whose replay differed
+    assert weights_differ(None, "c") is None and weights_differ(record("c"), None) is None
     failures = {**alike, "evaluation": "eval/marble/pps", "rebuilt": {"successes": 0}}
     line = rebuilt_lines({"rebuilt": {"pps": failures}})[0]
     assert "all of them failures" in line and "same weights." in line and "came from the same weights" not in line

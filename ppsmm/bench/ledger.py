@@ -46,16 +46,18 @@ class Ledger:
 
     def get(self, name: str, key: str) -> Any | None:
         """The stored result of `name` if it was produced with `key`, else None."""
+        record = self.record(name)
+        return record["result"] if record is not None and record.get("key") == key else None
+
+    def record(self, name: str) -> dict | None:
+        """The whole stored record of `name` (`records()`'s entry), whatever its key; None if it has none."""
         path = self._path(name)
-        if not path.exists():
-            return None
-        record = read_json(path)
-        return record["result"] if record.get("key") == key else None
+        return read_json(path) if path.exists() else None
 
     def stale(self, name: str, key: str) -> bool:
         """True when `name` was recorded with a different key (its outputs must not be resumed from)."""
-        path = self._path(name)
-        return path.exists() and read_json(path).get("key") != key
+        record = self.record(name)
+        return record is not None and record.get("key") != key
 
     def put(self, name: str, key: str, result: Any, seconds: float, rebuilt_from: dict | None = None) -> None:
         record = {"key": key, "seconds": seconds, "machine": host(), "result": result}

@@ -16,6 +16,7 @@ from ppsmm.bases import make_base
 from ppsmm.bench.config import (HELD_OUT_SEED, REBUILT_SUFFIX, BenchConfig, budget_label, diagnostic_owner,
                                 needs_training, run_owner, stage_key)
 from ppsmm.bench.ledger import Ledger
+from ppsmm.bench.lineage import evaluated_weights
 from ppsmm.bench.machines import replay_machine_note
 from ppsmm.checkpoint import read_json
 from ppsmm.data import DemoData, load_dataset
@@ -123,21 +124,22 @@ class Bench:
         method = run_owner(method)
         run_dir, key = self.run_dir(task, method), self.train_key(task, method)
         recorded = self.ledger.get(f"train/{task}/{method}", key)
+        earlier = self.ledger.record(f"train/{task}/{method}") if recorded is not None else None  # being replaced
 
         def work() -> dict:
             self.train_into(task, method, run_dir, self.cfg.run_train(method))
             info = read_json(run_dir / "run.json")
             parameters = METHODS.get(method)().trainable_parameters(run_dir)
             weights = weights_fingerprint(run_dir)
-            differ = (recorded or {}).get("weights") not in (None, weights)
-            if differ:
-                print(f"[bench] train/{task}/{method}: the rebuilt weights differ from the recorded run's "
-                      f"({weights[:12]} vs {recorded['weights'][:12]}): the stages recorded before ran the earlier "
+            made_it = evaluated_weights(earlier)
+            if made_it not in (None, weights):
+                print(f"[bench] train/{task}/{method}: the rebuilt weights differ from those that made the recorded "
+                      f"evaluation ({weights[:12]} vs {made_it[:12]}): the stages recorded before ran the earlier "
                       "weights")
             result = {"train_seconds": info["train_seconds"], "parameters": parameters,
                       "commit": info.get("commit"), "stages": stage_budgets(run_dir), "weights": weights,
                       "adopted_stages": {s: Path(d).name for s, d in info.get("adopted_stages", {}).items()}}
-            if recorded is not None and (differ or "weights" not in recorded):  # not shown to be the same weights
+            if recorded is not None and made_it != weights:  # not shown to be the weights that made the evaluation
                 result["replayed"] = self._replay(task, method)
             return result
 

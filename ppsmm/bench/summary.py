@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diagnostic_owner, run_owner
+from ppsmm.bench.lineage import weights_differ
 from ppsmm.bench.machines import replay_machine_note, stage_machines, train_machines
 from ppsmm.bench.plan import bench_plan
 from ppsmm.checkpoint import read_json
@@ -115,8 +116,8 @@ def summarize(bench) -> dict[str, Any]:
             "outcomes": _first_chunk_outcomes(bench, task, picks, rows)}
         entry["grasps"] = {k.split("/", 2)[2]: _grasp_entry(results, k)
                            for k in plan if k.startswith(f"grasps/{task}/") and k in results}  # plan order
-        entry["rebuilt"] = {k.rsplit("/", 1)[1]: {**r["replayed"], "weights_differ": _weights_differ(records.get(k), r)}
-                            for k, r in results.items() if k.startswith(f"train/{task}/") and r.get("replayed")}
+        entry["rebuilt"] = {k.rsplit("/", 1)[1]: _rebuilt_entry(records[k]) for k, r in results.items()
+                            if k.startswith(f"train/{task}/") and r.get("replayed")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
                            and "stages" in r for m in [k.rsplit("/", 1)[1]]}
         entry["train_machines"] = {m: train_machines(entry["stages"].get(m), records.get(f"train/{task}/{m}"))
@@ -126,21 +127,10 @@ def summarize(bench) -> dict[str, Any]:
     return summary
 
 
-def _weights_differ(record: dict | None, result: dict) -> bool | None:
-    """Whether a rebuilt run's weights fingerprint differs from that of the weights that made the recorded
-    evaluation: the newest earlier record (`rebuilt_from`, and so on back) not shown to be other weights by a replay
-    of its own that ended some episode differently. None where that record has no fingerprint. Identical replays
-    alone cannot tell where every episode fails: other weights can end them all alike."""
-    earlier = (record or {}).get("rebuilt_from")
-    while earlier and _replayed_otherwise((earlier.get("result") or {}).get("replayed")):
-        earlier = earlier.get("rebuilt_from")
-    weights = ((earlier or {}).get("result") or {}).get("weights")
-    return None if weights is None or "weights" not in result else weights != result["weights"]
-
-
-def _replayed_otherwise(replayed: dict | None) -> bool:
-    """A rebuilt run's replay that ended some recorded episode differently: its weights did not make them."""
-    return bool(replayed) and replayed["identical"] < replayed["episodes"]
+def _rebuilt_entry(record: dict) -> dict:
+    """A rebuilt run's replay of the recorded evaluation, and whether its weights are not those that made it."""
+    result = record["result"]
+    return {**result["replayed"], "weights_differ": weights_differ(record.get("rebuilt_from"), result.get("weights"))}
 
 
 def _grasp_entry(results: dict, name: str) -> dict:
