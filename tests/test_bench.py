@@ -523,6 +523,13 @@ def test_a_rebuilt_runs_weights_are_compared_with_those_that_made_the_recorded_e
     failures = {**alike, "evaluation": "eval/marble/pps", "rebuilt": {"successes": 0}}
     line = rebuilt_lines({"rebuilt": {"pps": failures}})[0]
     assert "all of them failures" in line and "same weights." in line and "came from the same weights" not in line
+    # A rebuild with the fingerprint of the weights that made the evaluation is not replayed: it is listed as such.
+    from ppsmm.bench.summary import _rebuilt_entry
+
+    matched = _rebuilt_entry(record("06c02eebf47ab041", earlier=record("06c02eebf47ab041")))
+    assert matched == {"weights_differ": False, "weights": "06c02eebf47ab041"}
+    line = rebuilt_lines({"rebuilt": {"residual": matched}})[0]
+    assert "Rebuilt run `residual`" in line and "tensor for tensor" in line and "`06c02eebf47a`" in line
 
 
 def test_the_readmes_results_table_is_the_committed_summarys():

@@ -109,6 +109,11 @@ def rebuilt_lines(entry: dict) -> list[str]:
     they are not, the rebuilt run's own result on the same seeds, paired with the recorded one."""
     lines = []
     for m, r in entry.get("rebuilt", {}).items():
+        if "identical" not in r:  # not replayed: its fingerprint is that of the weights that made the evaluation
+            lines.append(f"- Rebuilt run `{m}` (trained again under its recorded key): its weights are, tensor for "
+                         f"tensor, those that made the recorded evaluation (fingerprint `{(r['weights'] or '')[:12]}`"
+                         "), so the recorded rows are theirs without a replay.")
+            continue
         same = r["identical"] == r["episodes"]
         line = (f"- Rebuilt run `{m}` (trained again under its recorded key): it replays {r['identical']} of "
                 f"{r['episodes']} recorded episodes of `{r['evaluation']}` exactly (success, steps, outcome)"

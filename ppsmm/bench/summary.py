@@ -116,8 +116,8 @@ def summarize(bench) -> dict[str, Any]:
             "outcomes": _first_chunk_outcomes(bench, task, picks, rows)}
         entry["grasps"] = {k.split("/", 2)[2]: _grasp_entry(results, k)
                            for k in plan if k.startswith(f"grasps/{task}/") and k in results}  # plan order
-        entry["rebuilt"] = {k.rsplit("/", 1)[1]: _rebuilt_entry(records[k]) for k, r in results.items()
-                            if k.startswith(f"train/{task}/") and r.get("replayed")}
+        entry["rebuilt"] = {k.rsplit("/", 1)[1]: _rebuilt_entry(records[k]) for k in results
+                            if k.startswith(f"train/{task}/") and records[k].get("rebuilt_from")}
         entry["stages"] = {m: r["stages"] for k, r in results.items() if k.startswith(f"train/{task}/")
                            and "stages" in r for m in [k.rsplit("/", 1)[1]]}
         entry["train_machines"] = {m: train_machines(entry["stages"].get(m), records.get(f"train/{task}/{m}"))
@@ -128,9 +128,14 @@ def summarize(bench) -> dict[str, Any]:
 
 
 def _rebuilt_entry(record: dict) -> dict:
-    """A rebuilt run's replay of the recorded evaluation, and whether its weights are not those that made it."""
+    """A rebuilt run's replay of the recorded evaluation, and whether its weights are not those that made it. A
+    rebuild whose fingerprint is that of the weights that made the evaluation is not replayed (`runner.Bench.train`):
+    its entry is the fingerprint alone."""
     result = record["result"]
-    return {**result["replayed"], "weights_differ": weights_differ(record.get("rebuilt_from"), result.get("weights"))}
+    differ = weights_differ(record.get("rebuilt_from"), result.get("weights"))
+    if "replayed" not in result:
+        return {"weights_differ": differ, "weights": result.get("weights")}
+    return {**result["replayed"], "weights_differ": differ}
 
 
 def _grasp_entry(results: dict, name: str) -> dict:
