@@ -109,10 +109,13 @@ def rebuilt_lines(entry: dict) -> list[str]:
     they are not, the rebuilt run's own result on the same seeds, paired with the recorded one."""
     lines = []
     for m, r in entry.get("rebuilt", {}).items():
-        if "identical" not in r:  # not replayed: its fingerprint is that of the weights that made the evaluation
-            lines.append(f"- Rebuilt run `{m}` (trained again under its recorded key): its weights are, tensor for "
-                         f"tensor, those that made the recorded evaluation (fingerprint `{(r['weights'] or '')[:12]}`"
-                         "), so the recorded rows are theirs without a replay.")
+        if "identical" not in r:  # not replayed: `runner.Bench.train` skips it where the fingerprints match
+            lines.append(f"- Rebuilt run `{m}` (trained again under its recorded key, fingerprint "
+                         f"`{(r['weights'] or '')[:12]}`): " + (
+                             "its weights are, tensor for tensor, those that made the recorded evaluation, so the "
+                             "recorded rows are theirs without a replay." if r["weights_differ"] is False else
+                             "not replayed, and its weights cannot be shown to be those that made the recorded "
+                             "evaluation."))
             continue
         same = r["identical"] == r["episodes"]
         line = (f"- Rebuilt run `{m}` (trained again under its recorded key): it replays {r['identical']} of "
