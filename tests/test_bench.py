@@ -1,6 +1,7 @@
 """`ppsmm bench` on tiny settings: every stage runs, the report has every section, a rerun reuses finished stages
 and a changed setting reruns only what depends on it."""
 import json
+import shutil
 
 import pytest
 
@@ -217,6 +218,17 @@ def test_status_reads_how_far_a_running_training_has_got_from_its_checkpoints(tm
                                                 "recent": {"steps": 250, "seconds": 60.0}})
     assert training_progress(run)[1] == "task: 5,000 of 20,000 steps, 0.24 s/step lately, ~1.0 h to go"
     assert training_progress(tmp_path / "runs" / "phone" / "lora") == []  # not begun
+    # Given the method's stages, one not begun is listed (the hours to go are then one stage's, not the run's), and
+    # one copied from another run (a finished model, no checkpoint of its own) is done.
+    shutil.rmtree(run / "task")
+    assert training_progress(run, ("reference", "task")) == ["reference: 20,000 of 20,000 steps, done",
+                                                             "task: not started, 20,000 steps"]
+    write_json(run / "task" / "progress.json", {"step": 5000, "steps": 20000, "seconds": 2000.0,
+                                                "recent": {"steps": 250, "seconds": 60.0}})
+    (run / "reference" / "progress.json").unlink()
+    write_json(run / "reference" / "model" / "config.json", {})  # adopted: `adopt_stage` copies the model alone
+    assert training_progress(run, ("reference", "task")) == [
+        "reference: done", "task: 5,000 of 20,000 steps, 0.24 s/step lately, ~1.0 h to go"]
     log = tmp_path / "evals" / "phone" / "pps.jsonl"
     log.parent.mkdir(parents=True)
     log.write_text('{"key": {}}\n{"seed": 1000}\n{"seed": 1001}\n{"seed": 1000}\n{"seed": 10')  # a kill's cut line
@@ -232,8 +244,8 @@ def test_status_reads_how_far_a_running_training_has_got_from_its_checkpoints(tm
         return tmp_path / "runs" / task / method
 
     progress = bench_progress(SimpleNamespace(run_dir=run_dir, out=tmp_path, cfg=SimpleNamespace(episodes=100)))
-    assert progress("train/phone/pps") == training_progress(run)
-    assert progress("grasps/phone/pps@1000") == training_progress(run)  # a grasp replay rebuilds the run first
+    assert progress("train/phone/pps") == training_progress(run, ("reference", "task"))  # PPS's stages, in order
+    assert progress("grasps/phone/pps@1000") == progress("train/phone/pps")  # a grasp replay rebuilds the run first
     assert progress("eval/phone/pps") == ["2 of 100 episodes logged"]
     assert progress("train/phone/gone") == [] and progress("latency/phone/pps") == []
 

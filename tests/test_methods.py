@@ -15,6 +15,7 @@ from ppsmm.bases import LocalBase
 from ppsmm.bench.config import BenchConfig, diagnostic_owner, run_owner, velocity_field_owner
 from ppsmm.data import load_dataset
 from ppsmm.methods import Method, RunContext, load_method_policy, train_run
+from ppsmm.methods.run_record import stage_done
 from ppsmm.policies import BaseAlone, ChunkPolicy
 from ppsmm.registry import METHODS
 from ppsmm.specs import SpecError
@@ -56,6 +57,9 @@ def test_every_method_trains_saves_loads_and_acts_deterministically(tiny, tmp_pa
         assert counts and all(c > 0 for c in counts.values()), counts
     else:
         assert counts == {}
+    # The stages it declares (what `ppsmm bench --status` lists) are the ones its training finished, in its run.
+    assert bool(method.stages) == method.needs_training, method.stages
+    assert all(stage_done(tmp_path / "a" / stage / "model") for stage in method.stages), method.stages
 
 
 def test_steering_strength_reaches_only_the_methods_that_use_it(tiny, tmp_path):

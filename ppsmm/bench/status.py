@@ -3,7 +3,8 @@ anything: `running` (another process holds its lock now; one recorded before is 
 rebuilt), `done` (recorded in `stages/`, with its wall time and machine) or `pending`. "done" is by name, as the
 report's pending list is: a stage recorded under another key (a changed setting) shows as done here and is rerun
 by the next `ppsmm bench`. A running stage also says how far it has got: its training stages' last checkpoints
-(step of steps, seconds per step so far, hours to go) and, for an evaluation, the episodes logged."""
+(step of steps, seconds per step, that stage's hours to go) and those not begun yet, or, for an evaluation, the
+episodes logged."""
 from __future__ import annotations
 
 from collections import Counter
@@ -14,6 +15,8 @@ from ppsmm.bench.ledger import Ledger
 from ppsmm.checkpoint import read_json
 from ppsmm.episode_log import logged_seeds
 from ppsmm.machine import describe
+from ppsmm.methods.run_record import stage_done
+from ppsmm.registry import METHODS
 from ppsmm.train_checkpoint import MANIFEST
 
 
@@ -26,33 +29,46 @@ class StageState(NamedTuple):
     progress: tuple[str, ...] = ()  # a running stage: how far it has got, one line per training stage or log
 
 
-def training_progress(run_dir: Path) -> list[str]:
-    """One line per training stage of a run folder that has a checkpoint (`<stage>/progress.json`), e.g.
+def training_progress(run_dir: Path, stages: Sequence[str] = ()) -> list[str]:
+    """One line per training stage of a run folder that has begun (a `<stage>/progress.json` checkpoint), e.g.
     `reference: 4,500 of 20,000 steps, 0.37 s/step lately, ~1.6 h to go` (the speed between its last two
-    checkpoints; `so far`, over all its steps, for a checkpoint that does not record it); a finished stage: `done`."""
-    lines = []
-    manifests = sorted(run_dir.glob(f"*/{MANIFEST}")) if run_dir.is_dir() else []
+    checkpoints; `so far`, over all its steps, for a checkpoint that does not record it); a finished stage: `done`.
+    `stages`: the method's stages in training order (`Method.stages`), so that one not begun yet is listed too
+    (`task: not started, 20,000 steps`) and the hours to go are not read as the run's; a listed stage with no
+    checkpoint but a finished model (copied from another run, `Method.adopts_stages`) is `done`."""
+    manifests = {p.parent.name: p for p in sorted(run_dir.glob(f"*/{MANIFEST}"))} if run_dir.is_dir() else {}
+    if not manifests:
+        return []
     record = run_dir / "run.json"
     # For a checkpoint written before manifests recorded the planned steps: the run's own.
-    run_steps = (read_json(record).get("train") or {}).get("steps") if manifests and record.is_file() else None
-    for path in manifests:
-        progress = read_json(path)
-        step, seconds = progress.get("step", 0), progress.get("seconds", 0.0)
-        steps = progress.get("steps", run_steps)
-        where = f"{step:,} of {steps:,} steps" if steps else f"{step:,} steps"
-        if steps and step >= steps:
-            lines.append(f"{path.parent.name}: {where}, done")
-        elif step > 0:
-            recent = progress.get("recent") or {}
-            if recent.get("steps"):  # since the checkpoint before: today's speed, not an earlier machine's
-                rate, how = recent["seconds"] / recent["steps"], "lately"
-            else:
-                rate, how = seconds / step, "so far"
-            to_go = f", ~{(steps - step) * rate / 3600:.1f} h to go" if steps else ""
-            lines.append(f"{path.parent.name}: {where}, {rate:.2f} s/step {how}{to_go}")
+    run_steps = (read_json(record).get("train") or {}).get("steps") if record.is_file() else None
+    lines = []
+    for name in [*stages, *(n for n in manifests if n not in stages)]:
+        if name in manifests:
+            lines.append(f"{name}: {_checkpoint_line(read_json(manifests[name]), run_steps)}")
+        elif stage_done(run_dir / name / "model"):
+            lines.append(f"{name}: done")
         else:
-            lines.append(f"{path.parent.name}: {where}")
+            lines.append(f"{name}: not started" + (f", {run_steps:,} steps" if run_steps else ""))
     return lines
+
+
+def _checkpoint_line(progress: dict, run_steps: int | None) -> str:
+    """How far one stage's checkpoint manifest says it has got."""
+    step, seconds = progress.get("step", 0), progress.get("seconds", 0.0)
+    steps = progress.get("steps", run_steps)
+    where = f"{step:,} of {steps:,} steps" if steps else f"{step:,} steps"
+    if steps and step >= steps:
+        return f"{where}, done"
+    if step <= 0:
+        return where
+    recent = progress.get("recent") or {}
+    if recent.get("steps"):  # since the checkpoint before: today's speed, not an earlier machine's
+        rate, how = recent["seconds"] / recent["steps"], "lately"
+    else:
+        rate, how = seconds / step, "so far"
+    to_go = f", ~{(steps - step) * rate / 3600:.1f} h to go" if steps else ""
+    return f"{where}, {rate:.2f} s/step {how}{to_go}"
 
 
 def episodes_logged(log: Path, episodes: int) -> list[str]:
@@ -104,7 +120,8 @@ def bench_progress(bench) -> Callable[[str], list[str]]:
         lines = []
         if kind in ("train", "grasps"):
             try:
-                lines += training_progress(bench.run_dir(task, label.split("@")[0]))
+                run = bench.run_dir(task, label.split("@")[0])
+                lines += training_progress(run, METHODS.get(run.name)().stages)  # the folder is named for its owner
             except KeyError:  # a label no longer registered (a plugin not loaded): nothing to read
                 pass
         if kind == "eval":

@@ -36,6 +36,8 @@ class Method(abc.ABC):
             snapshot (`TrainConfig.snapshot_steps`) to load instead of the final weights (the bench's budget
             axis); `snapshot_steps(run_dir)` lists the steps a run holds. For a method of several stages the step
             is one of its last stage; the earlier stages are their final weights.
+        stages: the run's training stages in order (each a folder of the run, `<stage>/model` once finished);
+            `ppsmm bench --status` lists those not begun yet beside the running one.
         adopts_stages: stage name -> the registered method whose run trains that stage with the same code and
             inputs (`pps-no-tune` adopts PPS's reference: only its stage 2 differs). `train_run` given that
             method's run as a donor copies its finished stage instead of training it again, when the two runs'
@@ -48,6 +50,7 @@ class Method(abc.ABC):
     diagnostics: tuple[str, ...] = ()
     velocity_fields: tuple[str, ...] = ()
     loads_snapshots: bool = False
+    stages: tuple[str, ...] = ()
     adopts_stages: Mapping[str, str] = {}
 
     @abc.abstractmethod

@@ -80,6 +80,8 @@ def build_agent(specs: dict[str, SensorSpec], proxy: PolicyConfig, action: Actio
 class DSRL(Method):
     """DSRL (offline noise-aliased): a latent-noise actor on Q^W, distilled from a TD critic Q^A, steering the base."""
 
+    stages = (STAGE,)
+
     def __init__(self, config: DSRLConfig = DSRLConfig()):
         self.config = config
 

@@ -83,6 +83,7 @@ class LoRAMM(Method):
     """LoRA-MM: LoRA in the base's encoders and transformer + a new-modality encoder, end to end, on a proxy's budget."""
 
     loads_snapshots = True
+    stages = (STAGE,)
 
     def __init__(self, config: LoRAMMConfig = LoRAMMConfig()):
         self.config = config

@@ -44,6 +44,10 @@ class _PPSFamily(Method):
     # reference with the task proxy after s steps of stage 2.
     loads_snapshots = True
 
+    @property
+    def stages(self) -> tuple[str, ...]:  # type: ignore[override]  # a subclass may rename its reference stage
+        return (self.reference_stage, TASK_STAGE)
+
     def _distill_data(self, ctx: RunContext) -> DemoData:
         """Stage 1's observations: the demo frames, plus the base's own closed-loop frames when asked for."""
         if not ctx.distill.closed_loop_episodes:
@@ -98,7 +102,7 @@ class _PPSFamily(Method):
         return Steered(base, instruction, *self.proxies(run_dir, base, checkpoint), steering_strength, device=device)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
-        return flow_policy_parameters(run_dir, (self.reference_stage, TASK_STAGE))
+        return flow_policy_parameters(run_dir, self.stages)
 
 
 @METHODS.register("pps")

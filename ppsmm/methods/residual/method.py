@@ -45,6 +45,7 @@ class Residual(Method):
     """
 
     loads_snapshots = True
+    stages = (STAGE,)
 
     def build(self, ctx: RunContext) -> ResidualPolicy:
         return ResidualPolicy(build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "residual"))

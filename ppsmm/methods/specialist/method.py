@@ -22,6 +22,7 @@ class Specialist(Method):
     """Specialist: the proxy architecture with the extra modality, trained from scratch on the demos, alone."""
 
     loads_snapshots = True
+    stages = (STAGE,)
 
     def train(self, ctx: RunContext) -> None:
         train_policy_stage(ctx, STAGE, lambda: build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "specialist"),
