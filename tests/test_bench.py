@@ -248,6 +248,18 @@ def test_status_reads_how_far_a_running_training_has_got_from_its_checkpoints(tm
     assert progress("grasps/phone/pps@1000") == progress("train/phone/pps")  # a grasp replay rebuilds the run first
     assert progress("eval/phone/pps") == ["2 of 100 episodes logged"]
     assert progress("train/phone/gone") == [] and progress("latency/phone/pps") == []
+    # Given the plan, a running stage with nothing of its own to show names what it waits on that is running.
+    from filelock import FileLock
+
+    from ppsmm.bench.ledger import Ledger
+
+    ledger = Ledger(tmp_path)
+    ledger.locks.mkdir(parents=True)
+    bench = SimpleNamespace(run_dir=run_dir, out=tmp_path, cfg=SimpleNamespace(episodes=100), ledger=ledger)
+    progress = bench_progress(bench, ["data/phone", "train/phone/pps", "latency/phone/pps"])
+    assert progress("latency/phone/pps") == []  # nothing it needs is running
+    with FileLock(str(ledger.locks / "train__phone__pps.lock")):
+        assert progress("latency/phone/pps") == ["waits on train/phone/pps, running"]
 
 
 def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(tiny_bench):

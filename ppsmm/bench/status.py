@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
 from ppsmm.bench.ledger import Ledger
+from ppsmm.bench.stage_graph import dependencies
 from ppsmm.checkpoint import read_json
 from ppsmm.episode_log import logged_seeds
 from ppsmm.machine import describe
@@ -112,9 +113,13 @@ def format_status(states: Sequence[StageState]) -> str:
     return "\n".join(lines)
 
 
-def bench_progress(bench) -> Callable[[str], list[str]]:
+def bench_progress(bench, plan: Sequence[str] = ()) -> Callable[[str], list[str]]:
     """`progress(name)` for `stage_states` over a bench (`ppsmm.bench.runner.Bench`): a running `train/` stage's
-    run folder (a `grasps/` stage's too: it rebuilds a lost run first), a running `eval/` stage's episode log."""
+    run folder (a `grasps/` stage's too: it rebuilds a lost run first), a running `eval/` stage's episode log; with
+    the bench's `plan` (stage names in order), a running stage with nothing of its own to show names the stages it
+    needs that are running now (`waits on train/marble/pps, running`: e.g. a lost run being rebuilt first)."""
+    needs = dependencies(list(plan))
+
     def progress(name: str) -> list[str]:
         kind, task, label = name.split("/", 2)
         lines = []
@@ -126,6 +131,8 @@ def bench_progress(bench) -> Callable[[str], list[str]]:
                 pass
         if kind == "eval":
             lines += episodes_logged(bench.out / "evals" / task / f"{label}.jsonl", bench.cfg.episodes)
+        if not lines:
+            lines += [f"waits on {need}, running" for need in needs.get(name, ()) if bench.ledger.running(need)]
         return lines
 
     return progress
