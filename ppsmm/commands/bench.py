@@ -172,7 +172,8 @@ def _print_status(cfg: BenchConfig, args: argparse.Namespace) -> int:
     bench = Bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]))
     names = [n for n, _ in bench_plan(bench)]
     only = _stage_filter(_names(args.only))
-    print(format_status(stage_states(bench.ledger, names if only is None else only(names), bench_progress(bench, names))))
+    shown = names if only is None else only(names)
+    print(format_status(stage_states(bench.ledger, shown, bench_progress(bench, names))))
     return 0
 
 
