@@ -41,6 +41,7 @@ from ppsmm.training import TrainConfig, train
 from ppsmm.vector_env import VectorTask
 
 EVAL_SEEDS = range(1000, 1100)
+VALIDATION_SEED_START = 3000  # validation layouts: disjoint from the demos (0-49) and the evaluation seeds (1000-)
 SENSITIVITY_SEEDS = range(2000, 2012)
 
 
@@ -139,7 +140,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steer", default="", help="steering strengths for PPS with each variant, e.g. 0.4,1.0")
     p.add_argument("--audio-tokens", action="store_true",
                    help="proxies read the audio as an 8 x 4 grid of tokens instead of one pooled feature")
-    p.add_argument("--episodes", type=int, default=100, help="closed-loop episodes, seeds 1000.. (default 100)")
+    p.add_argument("--episodes", type=int, default=100, help="closed-loop episodes (default 100)")
+    p.add_argument("--seed-start", type=int, default=VALIDATION_SEED_START,
+                   help=f"first closed-loop seed (default {VALIDATION_SEED_START}, the validation layouts: recipes "
+                        "are compared there, never on the evaluation seeds 1000..)")
     p.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
     p.add_argument("--task", default="phone", choices=("phone", "marble"),
                    help="the demos' task (default: phone; the audio sensitivity is measured on Phone only)")
@@ -176,9 +180,9 @@ def main(argv: list[str] | None = None) -> None:
         policy = _variant_policy(name, reference, ctx)
         entry = results.setdefault(name, {})
         entry.setdefault("sensitivity", sensitivity(policy))
-        seeds = range(EVAL_SEEDS.start, EVAL_SEEDS.start + args.episodes)
+        seeds = range(args.seed_start, args.seed_start + args.episodes)
         key = {"diagnostic": "stage2", "variant": name, "steps": args.steps, "data": str(args.data),
-               "task": args.task, "proxy": proxy.to_dict()}
+               "task": args.task, "proxy": proxy.to_dict(), "seed_start": args.seed_start}
         entry.setdefault("alone", closed_loop(ProxyAlone(policy, normalizer), args.out / name / "alone.jsonl",
                                               {**key, "policy": "alone"}, seeds, task=args.task))
         for gamma in [float(g) for g in args.steer.split(",") if g]:
