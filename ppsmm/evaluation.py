@@ -279,9 +279,10 @@ def eval_key(task: str, method: str, gamma: float, task_overrides: dict | None =
 
 
 def machine_of(policy: ChunkPolicy, device: torch.device | str) -> dict[str, Any]:
-    """This process's float path on `device`, plus the base's own (`"base"`) where it computes elsewhere or
-    otherwise (a served base: the server's; "not reported" from a server that sends none)."""
-    here = float_path(device)
+    """This process's float path on `device` in the policy's precision (`ChunkPolicy.bf16`), plus the base's own
+    (`"base"`) where it computes elsewhere or otherwise (a served base: the server's; "not reported" from a server
+    that sends none)."""
+    here = float_path(device, policy.bf16)
     base = getattr(policy, "base", None)
     if base is None:
         return here
@@ -317,7 +318,7 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     rows = episodes_of(task, policy, seeds, num_envs, task_overrides or {}, log, EpisodeHooks(perturb_at, on_frame))
     result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
                        task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=commit_at_start(), key=key,
-                       key_id=log.id, rows_ignored=log.ignored, precision=precision_name(device),
+                       key_id=log.id, rows_ignored=log.ignored, precision=precision_name(enabled=policy.bf16),
                        machine=key["machine"])
     write_result(out, result)
     return result

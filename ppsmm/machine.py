@@ -73,10 +73,10 @@ def _software() -> dict[str, Any]:
             "torch": torch.__version__, "numpy": np.__version__, "mujoco": _version("mujoco")}
 
 
-def float_path(device: torch.device | str = "cpu", bf16: bool = True) -> dict[str, Any]:
+def float_path(device: torch.device | str = "cpu", bf16: bool = False) -> dict[str, Any]:
     """`{cpu, cpu_flags, cpu_capability, torch, numpy, mujoco, device, precision}`: what an evaluation's floats depend on
     beyond code, weights and seed (the simulator runs on the CPU whatever `device` the networks use). `bf16`: whether
-    inference asks for bf16 (it runs in it only where `device` computes it natively)."""
+    the networks run under bf16 autocast (`ppsmm.precision.resolve_precision`)."""
     return {**_software(), "device": _device_name(device), "precision": precision_name(device, bf16)}
 
 

@@ -20,6 +20,8 @@ class ChunkPolicy(abc.ABC):
     wherever the networks run)."""
 
     action_spec: ActionSpec
+    bf16: bool = False
+    """Whether the policy's own networks run under bf16 autocast (`ppsmm.precision`; the command's --precision)."""
 
     @abc.abstractmethod
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray: ...
@@ -41,6 +43,7 @@ class BaseAlone(ChunkPolicy):
 
     def __init__(self, base: BasePolicy, instruction: str):
         self.base, self.instruction, self.action_spec = base, instruction, base.action_spec
+        self.bf16 = base.bf16
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 from typing import ContextManager
 
 import torch
@@ -11,46 +12,77 @@ import torch
 DEVICE_CHOICES = ("auto", "cpu", "cuda")
 
 
-@functools.lru_cache(maxsize=None)
+PRECISIONS = ("fp32", "bf16", "auto")
+DEFAULT_PRECISION = "fp32"
+"""Every command's `--precision` default. fp32 gives the same floats on every CPU of a kind and on a served and a
+local base alike; bf16 is a speed option a user asks for (`bf16`, or `auto`: bf16 only where it is native).
+docs/design.md section 5 says which figures depend on the machine."""
+NATIVE_BF16_ENV = "PPSMM_NATIVE_BF16"
+"""Set to 1 or 0 to make `native_bf16` answer so for the CPU whatever the hardware: the test suite runs on both
+float paths on one machine (`PPSMM_NATIVE_BF16=1 pytest`), and no test depends on which CPU it runs on."""
+
+
 def native_bf16(device: torch.device | str = "cpu") -> bool:
     """Whether `device`'s hardware computes in bf16 natively: a GPU that supports it, or a CPU with AVX512-BF16
-    or AMX. Elsewhere PyTorch emulates bf16, and autocast costs more than it saves: on an idle 2-core AVX2 CPU a
-    frozen-backbone proxy training step took 2,511 ms in bf16 against 329 ms in fp32, its audio encoder 1,210
-    against 217 (`python -m ppsmm.benchmarks.train_step --task phone --repeats 3`, batch 64, one thread), where on
-    a CPU with AVX512-BF16 bf16 inference was ~2.6x faster than fp32 (DESIGN.md section 5)."""
+    or AMX (unless `PPSMM_NATIVE_BF16` says otherwise). Elsewhere PyTorch emulates bf16, and autocast costs more
+    than it saves: on an idle 2-core AVX2 CPU a frozen-backbone proxy training step took 2,511 ms in bf16 against
+    329 ms in fp32, its audio encoder 1,210 against 217 (`python -m ppsmm.benchmarks.train_step --task phone
+    --repeats 3`, batch 64, one thread), where on a CPU with AVX512-BF16 bf16 inference was ~2.6x faster than
+    fp32 (docs/design.md section 5)."""
     kind = torch.device(device).type
     if kind == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     if kind != "cpu":
         return False
+    forced = os.environ.get(NATIVE_BF16_ENV)
+    if forced is not None:
+        if forced not in ("0", "1"):
+            raise ValueError(f"{NATIVE_BF16_ENV}: expected 0 or 1, got {forced!r}")
+        return forced == "1"
+    return _cpu_has_bf16()
+
+
+@functools.lru_cache(maxsize=None)
+def _cpu_has_bf16() -> bool:
     cpu = torch._C._cpu
     return bool(cpu._is_avx512_bf16_supported() or cpu._is_amx_tile_supported())
 
 
-def runs_bf16(enabled: bool, device: torch.device | str) -> bool:
-    """Whether an inference forward asked for bf16 (`enabled`) runs in it on `device` (only where it is native)."""
-    return bool(enabled) and native_bf16(torch.device(device).type)
+def check_precision(choice: str) -> str:
+    """`choice` if it is one of `PRECISIONS`, else a ValueError naming `--precision`, the choices and the value."""
+    if choice not in PRECISIONS:
+        raise ValueError(f"--precision: expected one of {', '.join(PRECISIONS)}, got {choice!r}")
+    return choice
 
 
-def autocast(device: torch.device | str, enabled: bool = True, *, only_native: bool = True) -> ContextManager:
+def resolve_precision(choice: str | None, device: torch.device | str = "cpu") -> bool:
+    """Whether `--precision choice` runs bf16 on `device`: fp32 never, bf16 always (emulated, slowly, where the
+    hardware lacks it), auto where `native_bf16`. None is the default, fp32."""
+    choice = check_precision(DEFAULT_PRECISION if choice is None else choice)
+    return choice == "bf16" or (choice == "auto" and native_bf16(device))
+
+
+def runs_bf16(enabled: bool, device: torch.device | str | None = None) -> bool:
+    """Whether a forward asked for bf16 (`enabled`, resolved by `resolve_precision`) runs in it: always, so what
+    a run or an evaluation records is what ran, on any machine. `device` is accepted for older callers."""
+    return bool(enabled)
+
+
+def autocast(device: torch.device | str, enabled: bool = True) -> ContextManager:
     """bf16 autocast on `device` (a tensor's device, or "cpu" / "cuda"), or a no-op when `enabled` is False.
 
-    For inference (`only_native=True`) bf16 is a speed option, so it is also a no-op where the hardware lacks
-    native bf16 (`native_bf16`: there fp32 is faster, and within the tolerance bf16 is held to). Training passes
-    `only_native=False`: its precision is part of the run's key (`TrainConfig.bf16`, which defaults to
-    `native_bf16()`), so what the key says is what runs.
-
-    bf16 rather than fp16: the same exponent range as float32, so no loss scaling (DESIGN.md section 5 measures
-    its inference speed-up on CPU).
+    `enabled` is a resolved precision (`resolve_precision`): the command's `--precision` decides, one policy for
+    training and inference, local and served bases, recorded in every key (docs/design.md section 5).
+    bf16 rather than fp16: the same exponent range as float32, so no loss scaling.
     """
-    if not (runs_bf16(enabled, device) if only_native else enabled):
+    if not enabled:
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
 
 
-def precision_name(device: torch.device | str, enabled: bool = True) -> str:
-    """"bf16" or "fp32": what an inference forward on `device` asked for bf16 (`enabled`) runs in."""
-    return "bf16" if runs_bf16(enabled, device) else "fp32"
+def precision_name(device: torch.device | str | None = None, enabled: bool = False) -> str:
+    """"bf16" or "fp32": what a forward that asked for bf16 (`enabled`) runs in."""
+    return "bf16" if enabled else "fp32"
 
 
 def resolve_device(choice: str | torch.device | None) -> torch.device:

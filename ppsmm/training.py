@@ -24,7 +24,7 @@ from tqdm import tqdm
 from ppsmm import distributed
 from ppsmm.flops import StepFlops
 from ppsmm.machine import describe, host
-from ppsmm.precision import autocast, module_device, native_bf16
+from ppsmm.precision import autocast, module_device
 from ppsmm.provenance import KEYED_WHEN_SET
 from ppsmm.train_clock import TrainClock
 from ppsmm.train_checkpoint import (MANIFEST, checkpoint_training, prune_snapshots, resume_training,
@@ -36,8 +36,9 @@ LossFn = Callable[[int, torch.Generator], tuple[torch.Tensor, dict[str, float]]]
 @dataclass(frozen=True)
 class TrainConfig:
     """Attributes: steps, batch_size, lr, weight_decay, warmup (steps of linear LR warm-up, then cosine decay to
-    10%), grad_clip, checkpoint_every, log_every, seed, bf16 (autocast; default `precision.native_bf16()`: bf16
-    only where the CPU computes it natively, since emulated bf16 is ~8x slower than fp32), stage_lr, snapshot_steps.
+    10%), grad_clip, checkpoint_every, log_every, seed, bf16 (autocast; default fp32, the command's `--precision`
+    sets it: `auto` is bf16 only where the CPU computes it natively, emulated bf16 being ~8x slower than fp32),
+    stage_lr, snapshot_steps.
 
     stage_lr: stage name -> peak learning rate of that stage, in place of `lr` (`--set train.stage_lr.task=9e-4`).
         The rule: a stage trained by `ppsmm.methods.shared.train_stage` (or DSRL's loop) named in `stage_lr` uses
@@ -63,7 +64,7 @@ class TrainConfig:
     checkpoint_every: int = 250
     log_every: int = 25
     seed: int = 0
-    bf16: bool = field(default_factory=native_bf16)  # bf16 where the CPU has it natively (`native_bf16`)
+    bf16: bool = False  # fp32 unless asked (`--precision`, `train.bf16`): the same weights on every CPU
     stage_lr: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_STAGE_LR))
     snapshot_steps: tuple[int, ...] = ()
     count_flops: bool = field(default=False, metadata={KEYED_WHEN_SET: True})
@@ -231,7 +232,7 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
         counting = (counter.counting() if cfg.count_flops and "flops_per_step" not in progress
                     else contextlib.nullcontext())
         with counting:
-            with autocast(device, cfg.bf16, only_native=False):
+            with autocast(device, cfg.bf16):
                 loss, info = loss_fn(step, step_generator(cfg.seed, step))
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -31,7 +31,7 @@ def tiny(tiny_base, phone_demos):
 
 def context(tiny, run_dir: Path, train: TrainConfig = TINY) -> RunContext:
     base_dir, data = tiny
-    return RunContext(task="phone", data=data, base=LocalBase(base_dir, bf16=True), run_dir=run_dir, train=train)
+    return RunContext(task="phone", data=data, base=LocalBase(base_dir), run_dir=run_dir, train=train)
 
 
 def first_frames(ctx: RunContext, n: int = 3) -> dict:

@@ -27,9 +27,9 @@ def copy_base(src, dst, change_weights: bool = False):
 
 
 def test_folder_spec_is_a_local_base(tiny_base):
-    base = make_base(str(tiny_base), bf16=False)
+    base = make_base(str(tiny_base), "fp32")
     assert isinstance(base, LocalBase) and base.source == str(tiny_base) and not base.bf16
-    assert make_base(tiny_base).bf16  # a Path works too; bf16 is the default
+    assert not make_base(tiny_base).bf16  # a Path works too; fp32 is the default
 
 
 def test_no_spec_is_the_default_base(tiny_base, monkeypatch):
@@ -110,7 +110,7 @@ def test_train_and_eval_against_a_served_base_match_the_local_base(tiny_base, ph
     """`--base ws://...` through the CLI: the same run (base trajectories and proxy weights) and the same episodes."""
     from ppsmm.cli import main
 
-    served = ServerThread(LocalBase(tiny_base, bf16=True))  # as `make_base(folder)` builds it for the CLI
+    served = ServerThread(LocalBase(tiny_base))  # fp32, as `make_base(folder)` builds it for the CLI
     specs = {"local": str(tiny_base), "served": served.url}
     try:
         for name, spec in specs.items():

@@ -140,10 +140,8 @@ def test_bench_records_its_budget_and_evaluates_snapshots_along_the_budget_axis(
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["steps_per_stage"], summary["batch_size"], summary["budget_steps"]) == (2, 8, [1, 2])
     assert summary["stage_lr"] == {"task": 9e-4} and summary["lr"] == 3e-4
-    from ppsmm.precision import native_bf16, precision_name
-
-    assert summary["train_bf16"] is native_bf16() and summary["inference_precision"] == precision_name("cpu")
-    assert f"inference in {precision_name('cpu')}" in (out / "REPORT.md").read_text()
+    assert summary["train_bf16"] is False and summary["inference_precision"] == "fp32"  # on any CPU by default
+    assert "inference in fp32" in (out / "REPORT.md").read_text()
     phone = summary["tasks"]["phone"]
     stages = phone["stages"]["pps"]
     assert {s: (b["steps"], b["lr"]) for s, b in stages.items()} == {"reference": (2, 3e-4), "task": (2, 9e-4)}

@@ -52,7 +52,7 @@ def test_bench_command_defaults_follow_the_config():
 
 @pytest.fixture(scope="module")
 def tiny(tiny_base, phone_demos):
-    return LocalBase(tiny_base, bf16=True), load_dataset(phone_demos)
+    return LocalBase(tiny_base), load_dataset(phone_demos)
 
 
 def _act(policy, data) -> np.ndarray:

@@ -76,7 +76,7 @@ def test_an_evaluation_begun_on_another_machine_is_not_resumed_on_this_one(base_
 class _ServedElsewhere:
     """A policy whose base reports another machine's float path, as a served base does."""
 
-    device = "cpu"
+    device, bf16 = "cpu", False
 
     def __init__(self, theirs):
         self.base = type("Base", (), {"machine": lambda _self: theirs})()

@@ -27,7 +27,7 @@ PLUGINS = Path(__file__).parent / "plugins"
 
 @pytest.fixture(scope="module")
 def tiny(tiny_base, phone_demos):
-    return LocalBase(tiny_base, bf16=True), load_dataset(phone_demos)
+    return LocalBase(tiny_base), load_dataset(phone_demos)
 
 
 def trained_actions(tiny, run_dir: Path, name: str) -> tuple[np.ndarray, Method]:

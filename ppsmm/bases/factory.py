@@ -11,11 +11,15 @@ import os
 import re
 from pathlib import Path
 
+import torch
+
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.bases.lerobot_vla import LerobotBase  # noqa: F401  (registers the "lerobot" scheme; lerobot loads lazily)
 from ppsmm.bases.local import LocalBase, default_base_path
 from ppsmm.bases.remote import RemoteBase  # noqa: F401  (registers the "ws" scheme)
+from ppsmm.precision import DEFAULT_PRECISION, precision_name, resolve_precision
 from ppsmm.registry import BASES
+from ppsmm.specs import SpecError
 
 # Two characters at least, so a Windows drive letter (C:\...) is never read as a scheme.
 SCHEME = re.compile(r"([A-Za-z][A-Za-z0-9+.-]+):")
@@ -34,12 +38,16 @@ def known_schemes() -> dict[str, str]:
     return {scheme: name for name in BASES.names() for scheme in getattr(BASES.get(name), "schemes", ())}
 
 
-def make_base(spec: str | os.PathLike | None = None, bf16: bool = True) -> BasePolicy:
+def make_base(spec: str | os.PathLike | None = None, precision: str = DEFAULT_PRECISION,
+              device: torch.device | str = "cpu") -> BasePolicy:
     """The base a spec names: a checkpoint folder (None or "": the shipped base) or `ws://HOST:PORT`.
 
-    `bf16` sets the local base's autocast; a served base runs as its server was started. A spec that names
-    nothing usable raises a one-line FileNotFoundError or ValueError that quotes it.
+    `precision` (`--precision fp32|bf16|auto`, `ppsmm.precision`) is what the base computes in on `device`. A
+    served base computes as its server was started: it must be the precision asked for (`auto` follows the
+    server), else a SpecError names both, so a served and a local base never give other episodes unnoticed. A spec
+    that names nothing usable raises a one-line FileNotFoundError or ValueError that quotes it.
     """
+    bf16 = resolve_precision(precision, device)
     if spec is None or str(spec) == "":
         return LocalBase.from_spec(str(default_base_path()), bf16=bf16)
     text = os.fspath(spec)
@@ -51,4 +59,17 @@ def make_base(spec: str | os.PathLike | None = None, bf16: bool = True) -> BaseP
         listed = ", ".join(f"{s}:... ({schemes[s]})" for s in sorted(schemes))
         raise ValueError(f"base {text!r}: unknown scheme {scheme + ':'!r}; expected a checkpoint folder or one of "
                          f"{listed} (write ./{text} for a folder whose name has a colon)")
-    return BASES.get(schemes[scheme]).from_spec(text, bf16=bf16)
+    base = BASES.get(schemes[scheme]).from_spec(text, bf16=bf16)
+    check_served_precision(base, precision, bf16)
+    return base
+
+
+def check_served_precision(base: BasePolicy, precision: str, bf16: bool) -> None:
+    """A base computing elsewhere (`base.serves_own_precision`) must compute in the precision asked for, unless
+    `precision` is `auto`."""
+    if not base.serves_own_precision or precision == "auto" or base.bf16 == bf16:
+        return
+    theirs, ours = precision_name(enabled=base.bf16), precision_name(enabled=bf16)
+    raise SpecError(f"--base {base.source}: the server computes in {theirs}, this command asks for --precision "
+                    f"{precision} ({ours}); restart it with `ppsmm serve-base --precision {precision}`, or pass "
+                    f"--precision {theirs} (or auto, to follow the server)")

@@ -36,9 +36,14 @@ class BasePolicy(abc.ABC):
     action_std: np.ndarray
     source: str
     schemes: tuple[str, ...] = ()
+    bf16: bool = False
+    """Whether the base computes under bf16 autocast (a served base: as its server does, read from its metadata).
+    Methods that wrap the base run their own networks in the same precision (`ppsmm.precision`)."""
+    serves_own_precision: bool = False
+    """True for a base whose precision is its server's (`bf16` is read from it, not set by `from_spec`)."""
 
     @classmethod
-    def from_spec(cls, spec: str, bf16: bool = True) -> "BasePolicy":
+    def from_spec(cls, spec: str, bf16: bool = False) -> "BasePolicy":
         """Build the base a `make_base` spec names (a folder, or a URL of one of `schemes`)."""
         raise NotImplementedError(f"{cls.__name__} cannot be built from a spec")
 
@@ -49,7 +54,7 @@ class BasePolicy(abc.ABC):
     def machine(self) -> dict[str, Any] | None:
         """Where the base's networks compute (`ppsmm.machine.float_path`): its `device` in this process, in the
         precision its `bf16` asks for; a served base reports its server's (None from a server that does not)."""
-        return float_path(getattr(self, "device", "cpu"), bool(getattr(self, "bf16", True)))
+        return float_path(getattr(self, "device", "cpu"), self.bf16)
 
     @abc.abstractmethod
     def encode(self, obs: Mapping[str, np.ndarray | torch.Tensor], instruction: Sequence[str]) -> Context:

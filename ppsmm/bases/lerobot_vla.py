@@ -198,7 +198,7 @@ class LerobotBase(BasePolicy):
         self._fingerprint = weights_sha256(self.folder / "model.safetensors")
 
     @classmethod
-    def from_spec(cls, spec: str, bf16: bool = True) -> "LerobotBase":
+    def from_spec(cls, spec: str, bf16: bool = False) -> "LerobotBase":
         return cls(spec)
 
     def fingerprint(self) -> str:

@@ -51,9 +51,9 @@ def weights_sha256(path: Path) -> str:
 class LocalBase(BasePolicy):
     """Loads `config.json` + `model.safetensors`; weights stay frozen (no grad, eval mode).
 
-    `bf16=True` runs the network under bf16 autocast where the hardware computes bf16 natively
-    (`precision.native_bf16`: ~2.6x faster than fp32 on a CPU with AVX512-BF16, DESIGN.md section 5; on one
-    without, fp32 runs, which is faster there); outputs are returned as float32.
+    `bf16=True` runs the network under bf16 autocast (`--precision bf16`, or `auto` where the hardware computes
+    bf16 natively: ~2.6x faster than fp32 on a CPU with AVX512-BF16, docs/design.md section 5); fp32 by default,
+    the same floats on every CPU of a kind. Outputs are returned as float32.
     """
 
     def __init__(self, path: Path | str | None = None, bf16: bool = False):
@@ -71,7 +71,7 @@ class LocalBase(BasePolicy):
         self._fingerprint = weights_sha256(self.path / "model.safetensors")
 
     @classmethod
-    def from_spec(cls, spec: str, bf16: bool = True) -> "LocalBase":
+    def from_spec(cls, spec: str, bf16: bool = False) -> "LocalBase":
         return cls(spec, bf16=bf16)
 
     def fingerprint(self) -> str:

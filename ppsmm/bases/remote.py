@@ -94,6 +94,7 @@ class RemoteBase(BasePolicy):
     """
 
     schemes = ("ws",)
+    serves_own_precision = True
 
     def __init__(self, url: str, timeout: float = 10.0, token: str | None = None):
         if not timeout > 0:
@@ -107,13 +108,19 @@ class RemoteBase(BasePolicy):
         self._connect(time.monotonic() + self.timeout)
 
     @classmethod
-    def from_spec(cls, spec: str, bf16: bool = True) -> "RemoteBase":
-        """`bf16` is the server's choice (`ppsmm serve-base --bf16`), not the client's."""
+    def from_spec(cls, spec: str, bf16: bool = False) -> "RemoteBase":
+        """`bf16` is the server's choice (`ppsmm serve-base --precision`), not the client's: `make_base` checks that
+        it is the one asked for."""
         return cls(check_url(spec))
 
     def fingerprint(self) -> str:
         """The fingerprint the server reports for the base it serves (fixed for this client's lifetime)."""
         return self._fingerprint
+
+    @property
+    def bf16(self) -> bool:
+        """Whether the server computes in bf16 (its metadata's `machine.precision`; fp32 from one that sends none)."""
+        return bool(self._machine) and self._machine.get("precision") == "bf16"
 
     def machine(self) -> dict[str, Any] | None:
         """The float path the server computes on (its metadata's `machine`); None from a server that sends none."""

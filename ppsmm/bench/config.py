@@ -14,6 +14,7 @@ from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.registry import METHODS, RegistryError
 from ppsmm.specs import SpecError
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
+from ppsmm.precision import DEFAULT_PRECISION
 from ppsmm.training import TrainConfig
 
 # The default comparison (a preset: `--methods` takes any registered method, a plugin's included).
@@ -95,6 +96,8 @@ class BenchConfig:
         latency_chunks: timed chunks per policy and batch size (after 3 untimed ones).
         latency_batches: batch sizes of the latency measurement.
         num_envs: environments stepped in lockstep during evaluation.
+        precision: `--precision` of the base and every method's networks at inference (`ppsmm.precision`; the
+            training precision is `train.bf16`, which `--precision` sets too).
         task_overrides: options of the evaluation tasks (e.g. {"max_steps": 10} in tests); demos are always
             collected on the task's defaults.
     """
@@ -120,6 +123,7 @@ class BenchConfig:
     task_overrides: Mapping[str, Any] = field(default_factory=dict)
     budget_steps: tuple[int, ...] = BUDGET_STEPS
     budget_methods: tuple[str, ...] = BUDGET_METHODS
+    precision: str = DEFAULT_PRECISION
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))

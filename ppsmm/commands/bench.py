@@ -15,8 +15,8 @@ from ppsmm import overrides
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.cli import CommandError
-from ppsmm.commands.options import add_device_argument
-from ppsmm.precision import resolve_device
+from ppsmm.commands.options import add_device_argument, add_precision_argument
+from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
 
@@ -95,6 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--stage-cpus", type=int, default=1,
                         help="with --executor ray: CPUs (and torch threads) of each stage task")
     add_device_argument(parser)
+    add_precision_argument(parser)
 
 
 def build_config(args: argparse.Namespace) -> BenchConfig:
@@ -124,10 +125,12 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     sets = overrides.parse_sets(args.sets)
     task_sets = {k.split(".", 1)[1]: v for k, v in sets.items() if k.startswith("eval.")}
     other = {k: v for k, v in sets.items() if not k.startswith("eval.")}
-    train = cfg.train.__class__(**{**cfg.train.__dict__, "steps": args.steps})
+    bf16 = resolve_precision(args.precision, resolve_device(args.device))  # `--set train.bf16` may override it
+    train = cfg.train.__class__(**{**cfg.train.__dict__, "steps": args.steps, "bf16": bf16})
     sections = overrides.apply_all({"proxy": cfg.proxy, "train": train, "augment": cfg.augment}, other)
     cfg = cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
-                           "augment": sections["augment"], "task_overrides": task_sets})
+                           "augment": sections["augment"], "task_overrides": task_sets,
+                           "precision": args.precision})
     cfg.budget_labels()  # every budget-axis method must load snapshots: refused here, not after training
     return cfg
 

@@ -10,6 +10,8 @@ import argparse
 import time
 from pathlib import Path
 
+from ppsmm.commands.options import add_precision_argument
+from ppsmm.precision import resolve_precision
 from ppsmm.methods import run_record
 from ppsmm.bases import make_base
 from ppsmm.collection import collect
@@ -32,18 +34,20 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--steps", type=int, default=600, help="gradient steps per PPS stage")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH, help="steering strength")
+    add_precision_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     start = time.time()
-    base = make_base(args.base)  # before any work: a missing base or server is a one-line error
+    base = make_base(args.base, args.precision)  # before any work: a missing base or server is a one-line error
     out = args.out
     data_dir, run_dir = out / "data" / args.task, out / "runs" / f"{args.task}-pps"
     if not data_dir.exists():
         print(collect(args.task, args.demos, data_dir, seed=0, command="ppsmm demo").line())
     data = load_dataset(data_dir)
     if not run_record.is_done(run_dir):
-        ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, train=TrainConfig(steps=args.steps))
+        ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, train=TrainConfig(steps=args.steps,
+                         bf16=resolve_precision(args.precision)))
         train_run("pps", ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
                                "command": "ppsmm demo", "commit": commit_at_start()})
     pps, _ = load_run(run_dir, base, args.gamma, task=args.task)

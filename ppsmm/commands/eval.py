@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
-from ppsmm.commands.options import add_device_argument
+from ppsmm.commands.options import add_device_argument, add_precision_argument
 from ppsmm.envs import make_task
 from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
@@ -46,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="task option, e.g. --set num_phones=2")
     add_device_argument(parser)
+    add_precision_argument(parser)
 
 
 def _check_args(args: argparse.Namespace) -> float:
@@ -70,7 +71,8 @@ def _check_args(args: argparse.Namespace) -> float:
 def run(args: argparse.Namespace) -> int:
     gamma = _check_args(args)
     overrides = parse_sets(args.sets)
-    base, device = make_base(args.base), resolve_device(args.device)
+    device = resolve_device(args.device)
+    base = make_base(args.base, args.precision, device)
     movable = hasattr(base, "to")  # a served base runs where its server put it
     if movable:
         base.to(device)

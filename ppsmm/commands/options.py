@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from ppsmm.precision import DEVICE_CHOICES
+from ppsmm.precision import DEFAULT_PRECISION, DEVICE_CHOICES, PRECISIONS
 
 
 def add_device_argument(parser: argparse.ArgumentParser) -> None:
@@ -11,3 +11,12 @@ def add_device_argument(parser: argparse.ArgumentParser) -> None:
     CPU-first default of DESIGN.md; auto takes a GPU when one is visible)."""
     parser.add_argument("--device", default="cpu", metavar="|".join(DEVICE_CHOICES),
                         help="where the networks run: cpu, cuda[:N] or auto (cuda if available, else cpu)")
+
+
+def add_precision_argument(parser: argparse.ArgumentParser) -> None:
+    """`--precision fp32|bf16|auto` (`ppsmm.precision.resolve_precision`): one policy for every command, the base
+    and the method's networks alike, recorded in every run and evaluation key. fp32 by default: the same floats on
+    every CPU of a kind and for a served and a local base."""
+    parser.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS,
+                        help=f"what the networks compute in: fp32, bf16, or auto (bf16 only where the hardware "
+                             f"has it natively); default {DEFAULT_PRECISION}, the same results on any CPU")

@@ -14,8 +14,8 @@ from ppsmm.bases.auth import TOKEN_ENV, check_bind, is_loopback, read_token
 from ppsmm.bases.factory import make_base
 from ppsmm.bases.server import BaseServer, ServerLimits, serve_forever, url_of
 from ppsmm.cli import CommandError
-from ppsmm.commands.options import add_device_argument
-from ppsmm.precision import resolve_device
+from ppsmm.commands.options import add_device_argument, add_precision_argument
+from ppsmm.precision import precision_name, resolve_device
 
 MAX_PORT = 65535
 
@@ -32,9 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help=f"file holding the token clients must present (default: ${TOKEN_ENV} if set)")
     parser.add_argument("--max-batch", type=int, default=256, help="largest batch one request may carry")
     parser.add_argument("--max-connections", type=int, default=8, help="clients served at once; more are refused")
-    parser.add_argument("--bf16", action="store_true",
-                        help="run the base under bf16 autocast (~2.6x faster on CPU; fp32 by default, bit-exact)")
     add_device_argument(parser)
+    add_precision_argument(parser)
 
 
 def check_args(args: argparse.Namespace) -> str | None:
@@ -59,8 +58,8 @@ def warn_if_exposed(host: str, token: str | None) -> None:
 
 def run(args: argparse.Namespace) -> int:
     token = check_args(args)
-    base = make_base(args.base, bf16=args.bf16)
     device = resolve_device(args.device)
+    base = make_base(args.base, args.precision, device)
     if hasattr(base, "to"):
         base.to(device)
     limits = ServerLimits.for_base(base, max_batch=args.max_batch, max_connections=args.max_connections)
@@ -70,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     def ready(port: int) -> None:
         print(f"serving base {base.source} (sha256 {base.fingerprint()[:12]}) at {url_of(args.host, port)} "
               f"(max batch {args.max_batch}, max connections {args.max_connections}, "
-              f"{'bf16' if args.bf16 else 'fp32'} on {device}, {'token required' if token else 'no token'}); "
+              f"{precision_name(enabled=base.bf16)} on {device}, {'token required' if token else 'no token'}); "
               "Ctrl-C to stop",
               flush=True)
 

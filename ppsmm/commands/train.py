@@ -5,6 +5,7 @@ torchrun) trains on N ranks with the same global batch (`ppsmm.distributed`); ra
 from __future__ import annotations
 
 import argparse
+
 import json
 import shlex
 import sys
@@ -17,8 +18,8 @@ from ppsmm.cli import CommandError
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, train_run
 from ppsmm.methods.context import DEFAULT_PROXY
-from ppsmm.commands.options import add_device_argument
-from ppsmm.precision import resolve_device
+from ppsmm.commands.options import add_device_argument, add_precision_argument
+from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
 from ppsmm.training import MAX_SEED, DistillConfig, TrainConfig
@@ -39,12 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="config override, e.g. proxy.encoders.pointcloud=my_sensor, train.lr=1e-3, "
                              "augment.enabled=true")
     add_device_argument(parser)
+    add_precision_argument(parser)
     parser.add_argument("--ddp", action="store_true",
                         help="join the data-parallel process group torchrun set up (automatic under torchrun)")
 
 
 
-def _configs(args: argparse.Namespace) -> dict:
+def _configs(args: argparse.Namespace, device: torch.device | str = "cpu") -> dict:
     """The train and proxy configs from the arguments, every value checked (nothing is read or written yet)."""
     TASKS.get(args.task)  # an unknown task fails here, with suggestions
     METHODS.get(args.method)
@@ -52,7 +54,8 @@ def _configs(args: argparse.Namespace) -> dict:
         raise CommandError(f"--steps: expected an integer >= 1, got {args.steps}")
     if not 0 <= args.seed <= MAX_SEED:
         raise CommandError(f"--seed: expected an integer from 0 to {MAX_SEED}, got {args.seed}")
-    train_cfg = TrainConfig(seed=args.seed, **({"steps": args.steps} if args.steps is not None else {}))
+    bf16 = resolve_precision(getattr(args, "precision", None), device)  # `train.bf16` may still override it
+    train_cfg = TrainConfig(seed=args.seed, bf16=bf16, **({"steps": args.steps} if args.steps is not None else {}))
     return overrides.apply_all({"proxy": DEFAULT_PROXY, "train": train_cfg, "augment": DEFAULT_AUGMENTATION,
                                 "distill": DistillConfig()},
                                overrides.parse_sets(args.sets))
@@ -61,14 +64,14 @@ def _configs(args: argparse.Namespace) -> dict:
 def build_context(args: argparse.Namespace, world: distributed.World | None = None) -> RunContext:
     """The run context of the arguments: the base and the proxies on `--device` (under torchrun: the rank's)."""
     device = resolve_device(args.device) if world is None else world.device  # fails before anything is loaded
-    sections = _configs(args)
+    sections = _configs(args, device)
     data = load_dataset(args.data)
     if data.meta.get("task") not in (None, args.task):
         raise SpecError(f"--data {args.data}: collected for task {data.meta['task']!r}, got --task {args.task!r}")
     proxy = sections["proxy"]
     if proxy.keys is not None:
         data.require_keys(proxy.keys)
-    base = make_base(args.base)
+    base = make_base(args.base, getattr(args, "precision", None) or "fp32", device)
     if hasattr(base, "to"):  # a served base runs where its server put it
         base.to(device)
     return RunContext(task=args.task, data=data, base=base, run_dir=args.out, train=sections["train"], proxy=proxy,

@@ -90,11 +90,12 @@ class PrivilegedSteered(ChunkPolicy):
     reads_privileged = True
 
     def __init__(self, base: BasePolicy, instruction: str, reference: FlowPolicy | None, steering_strength: float,
-                 bf16: bool = True):
+                 bf16: bool | None = None):
         if reference is not None:  # (A1): the oracle acts in the base's representation by construction, a proxy
             check_compatible("base", base.action_spec, base.schedule, "reference_proxy", reference.action_spec,
                              reference.schedule)
         self.base, self.instruction, self.reference = base, instruction, reference
+        bf16 = base.bf16 if bf16 is None else bf16
         self.gamma, self.bf16, self.action_spec = check_strength(steering_strength), bf16, base.action_spec
 
     def _reference_fn(self, obs: Obs) -> flow.VelocityFn | None:

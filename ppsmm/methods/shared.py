@@ -202,16 +202,16 @@ class ProxyAlone(ChunkPolicy):
     """A proxy-architecture policy sampled on its own (Specialist; PPS's task proxy as a diagnostic), mapped to
     physical actions by the normaliser it was saved with."""
 
-    def __init__(self, policy: FlowPolicy, normalizer: ActionNormalizer, bf16: bool = True,
+    def __init__(self, policy: FlowPolicy, normalizer: ActionNormalizer, bf16: bool = False,
                  device: torch.device | str = "cpu"):
         self.device = torch.device(device)
         self.policy, self.normalizer, self.bf16 = policy.to(self.device).eval(), normalizer, bf16
         self.action_spec = policy.action_spec
 
     @classmethod
-    def load(cls, model_dir: Path, device: torch.device | str = "cpu") -> "ProxyAlone":
+    def load(cls, model_dir: Path, device: torch.device | str = "cpu", bf16: bool = False) -> "ProxyAlone":
         policy, normalizer, _ = load_policy(model_dir)
-        return cls(policy, normalizer, device=device)
+        return cls(policy, normalizer, bf16=bf16, device=device)
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:

@@ -152,6 +152,7 @@ class NoiseSteered(ChunkPolicy):
             raise SpecError(f"dsrl noise mode: expected one of {NOISE_MODES}, got {mode!r}")
         self.device = policy_device(base, device)
         self.base, self.instruction, self.agent, self.mode = base, instruction, agent.to(self.device).eval(), mode
+        self.bf16 = False  # the actor runs in fp32 (a few small layers); the base in its own precision
         self.action_spec = base.action_spec
 
     @torch.no_grad()

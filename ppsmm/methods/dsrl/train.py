@@ -126,7 +126,7 @@ def frozen(module: torch.nn.Module) -> Iterator[None]:
 def _features(agent: DSRLAgent, obs: dict, bf16: bool, target: bool = False) -> torch.Tensor:
     encoder = agent.target_encoder if target else agent.encoder
     obs = {k: obs[k] for k in agent.obs_keys}
-    with autocast(encoder.device, bf16, only_native=False):  # training: the run's key says its precision
+    with autocast(encoder.device, bf16):  # the run's key says its precision
         return encoder(obs).float()
 
 

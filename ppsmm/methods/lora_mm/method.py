@@ -121,7 +121,8 @@ class LoRAMM(Method):
         policy, cfg = load_lora_mm(Path(run_dir) / STAGE / "model")
         if checkpoint is not None:  # a snapshot holds what the stage saves: the adapters and the new encoder
             load_snapshot(policy, Path(run_dir) / STAGE, checkpoint)
-        return LoRAMMAlone(policy, instruction, saved_normalizer(cfg), device=policy_device(base, device))
+        return LoRAMMAlone(policy, instruction, saved_normalizer(cfg), bf16=base.bf16,
+                           device=policy_device(base, device))
 
     def snapshot_steps(self, run_dir: Path) -> list[int]:
         return snapshot_steps(Path(run_dir) / STAGE)

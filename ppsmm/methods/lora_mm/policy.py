@@ -127,7 +127,7 @@ class LoRAMMAlone(ChunkPolicy):
     """The adapted base with its new encoder, sampled on its own from the episode noise on `device` and mapped to
     physical actions (CPU numpy) by the normaliser the run was trained with."""
 
-    def __init__(self, policy: LoRAMMPolicy, instruction: str, normalizer: ActionNormalizer, bf16: bool = True,
+    def __init__(self, policy: LoRAMMPolicy, instruction: str, normalizer: ActionNormalizer, bf16: bool = False,
                  device: torch.device | str = "cpu"):
         self.device = torch.device(device)
         self.policy = policy.to(self.device).eval()

@@ -116,7 +116,7 @@ class PPS(_PPSFamily):
                         checkpoint: int | None = None, device: torch.device | str | None = None) -> ChunkPolicy:
         if name != TASK_PROXY:
             return super().load_diagnostic(name, run_dir, base, instruction)
-        alone = ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model", policy_device(base, device))
+        alone = ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model", policy_device(base, device), base.bf16)
         if checkpoint is not None:
             load_snapshot(alone.policy, Path(run_dir) / TASK_STAGE, checkpoint)
         return alone

@@ -49,7 +49,7 @@ class Steered(ChunkPolicy):
     PAIRED_FP32_MAX_BATCH = 16
 
     def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
-                 steering_strength: float, bf16: bool = True, paired: bool = True,
+                 steering_strength: float, bf16: bool | None = None, paired: bool = True,
                  device: torch.device | str | None = None):
         for name, proxy in (("task_proxy", task_proxy), ("reference_proxy", reference)):
             if proxy is not None:  # assumption (A1): velocities are only addable in a shared representation
@@ -58,6 +58,7 @@ class Steered(ChunkPolicy):
         # Moved before the paired expert below copies their weights (it keeps them on their device).
         self.task_proxy = task_proxy.to(self.device).eval()
         self.reference = reference.to(self.device).eval() if reference is not None else None
+        bf16 = base.bf16 if bf16 is None else bf16  # the base's precision unless asked otherwise
         self.gamma, self.bf16, self.action_spec = check_strength(steering_strength), bf16, base.action_spec
         # Cameras whose frozen backbone both proxies share: encoded once per chunk for both.
         self._shared = shared_frozen_keys(self.task_proxy, self.reference) if self.reference is not None else ()

@@ -104,10 +104,10 @@ class ResidualOnBase(ChunkPolicy):
     """The base samples its chunk from the episode noise; the residual policy corrects it, on `device` (default:
     where the base runs)."""
 
-    def __init__(self, base: BasePolicy, instruction: str, policy: ResidualPolicy, bf16: bool = True,
+    def __init__(self, base: BasePolicy, instruction: str, policy: ResidualPolicy, bf16: bool | None = None,
                  device: torch.device | str | None = None):
         self.device = policy_device(base, device)
-        self.base, self.instruction, self.bf16 = base, instruction, bf16
+        self.base, self.instruction, self.bf16 = base, instruction, base.bf16 if bf16 is None else bf16
         self.policy = policy.to(self.device).eval()
         self.action_spec = base.action_spec
 

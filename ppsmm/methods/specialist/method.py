@@ -31,7 +31,7 @@ class Specialist(Method):
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None,
              device: torch.device | str | None = None) -> ChunkPolicy:
-        policy = ProxyAlone.load(Path(run_dir) / STAGE / "model", policy_device(base, device))
+        policy = ProxyAlone.load(Path(run_dir) / STAGE / "model", policy_device(base, device), base.bf16)
         if checkpoint is not None:
             load_snapshot(policy.policy, Path(run_dir) / STAGE, checkpoint)
         return policy
