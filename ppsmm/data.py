@@ -172,6 +172,27 @@ def load_dataset(root: Path) -> "DemoData":
     return data
 
 
+# Actions are physical commands (metres, gripper targets); a magnitude past this is corruption, not a command, and
+# its square in a float32 flow-matching loss (~1e12 after normalisation at most) stays far from overflow (3e38).
+MAX_ABS_ACTION = 1e6
+
+
+def check_actions(actions: np.ndarray, action_dim: int | None, episodes: np.ndarray, frames: np.ndarray) -> None:
+    """Actions `(N, A)` of the sidecar's `action_dim`, finite and below `MAX_ABS_ACTION`; a SpecError names the
+    first bad episode and frame. Training on one NaN action would otherwise finish with NaN weights."""
+    if actions.ndim != 2:
+        raise SpecError(f"dataset column {ACTION!r}: expected frames of shape (A,), got {actions.shape[1:]}")
+    if action_dim is not None and actions.shape[1] != int(action_dim):
+        raise SpecError(f"dataset column {ACTION!r}: the sidecar says action_dim {action_dim}, the data holds "
+                        f"{actions.shape[1]}")
+    bad = ~np.isfinite(actions) | (np.abs(actions) > MAX_ABS_ACTION)
+    if bad.any():
+        row, col = map(int, np.argwhere(bad)[0])
+        raise SpecError(f"dataset column {ACTION!r}: episode {int(episodes[row])}, frame {int(frames[row])}, "
+                        f"action[{col}] = {float(actions[row, col])!r}; expected a finite value within "
+                        f"+-{MAX_ABS_ACTION:g} ({int(bad.any(1).sum())} bad frames in all)")
+
+
 def read_sidecar(root: Path) -> dict[str, Any]:
     """A dataset's `ppsmm.json`, checked: a known layout version whose feature names match that layout."""
     path = Path(root) / SIDECAR
@@ -281,8 +302,9 @@ class DemoData:
                 raise SpecError(f"column {feature!r}: frames must have shape {spec.shape}, got {array.shape[1:]}")
             obs[key] = array
         actions = columns[ACTION].astype(np.float32, copy=False)
-        return cls(obs, actions, columns["episode_index"].astype(np.int64),
-                   columns["frame_index"].astype(np.int64), meta)
+        episodes, frames = columns["episode_index"].astype(np.int64), columns["frame_index"].astype(np.int64)
+        check_actions(actions, meta.get("action_dim"), episodes, frames)
+        return cls(obs, actions, episodes, frames, meta)
 
     @property
     def num_frames(self) -> int:

@@ -244,7 +244,8 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
             if step == progress["step"]:
                 distributed.check_sharded(world)
             running.append(distributed.average_gradients(params, loss))
-        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        check_finite_step(running[-1], float(grad_norm), step + 1, progress["step"], out_dir)
         opt.step()
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             mean = sum(running) / len(running)
@@ -269,6 +270,22 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
     distributed.barrier()  # the final checkpoint exists before any rank moves on
     model.eval()
     return progress
+
+
+class NonFiniteLoss(ValueError):
+    """A training step whose loss or gradient is not finite: the stage stops before the optimiser applies it."""
+
+
+def check_finite_step(loss: float, grad_norm: float, step: int, last_checkpoint: int, out_dir: Path) -> None:
+    """Stop a stage at its first non-finite loss or gradient norm, before its weights take the step: its last
+    checkpoint (`last_checkpoint`, 0: none yet) stays the last good state. One NaN action in a dataset would
+    otherwise train a run whose weights are largely NaN and record it as done."""
+    if math.isfinite(loss) and math.isfinite(grad_norm):
+        return
+    kept = f"its checkpoint of step {last_checkpoint} is kept" if last_checkpoint else "no checkpoint was written yet"
+    raise NonFiniteLoss(f"{out_dir}: training stopped at step {step}: loss {loss!r}, gradient norm {grad_norm!r} "
+                        f"(expected finite numbers); {kept}. Check the dataset for non-finite or huge actions or "
+                        f"observations, or lower train.lr")
 
 
 class _MachineShare:

@@ -6,12 +6,14 @@ continues. Writes DIR/REPORT.md, DIR/summary.json and DIR/figures/.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shlex
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
 from ppsmm import overrides
+from ppsmm.output_lock import output_lock
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.cli import CommandError
@@ -205,8 +207,12 @@ def run(args: argparse.Namespace) -> int:
     executor = build_executor(args)
     only = _stage_filter(_names(args.only))
     device = resolve_device(args.device)  # in-process stages run there; Ray workers get it through the executor
-    summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor,
-                        device if executor is None else None)
+    with contextlib.ExitStack() as locks:
+        # One process per task of a bench folder (`--tasks marble` and `--tasks phone` may run side by side).
+        for task in sorted(cfg.tasks):
+            locks.enter_context(output_lock(args.out / f"task-{task}", what=f"bench task {task!r} in --out"))
+        summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor,
+                            device if executor is None else None)
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
             lo, hi = r["ci95"]

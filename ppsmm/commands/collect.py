@@ -9,6 +9,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from ppsmm.output_lock import output_lock
 from ppsmm.collection import collect
 from ppsmm.overrides import parse_sets
 
@@ -42,9 +43,10 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    tally = collect(args.task, args.episodes, args.out, args.seed, parse_sets(args.overrides),
-                    only_success=not args.keep_failures, max_attempts=args.max_attempts,
-                    overwrite=args.overwrite, command=command_line(args))
+    with output_lock(args.out):
+        tally = collect(args.task, args.episodes, args.out, args.seed, parse_sets(args.overrides),
+                        only_success=not args.keep_failures, max_attempts=args.max_attempts,
+                        overwrite=args.overwrite, command=command_line(args))
     stored = len(tally.seeds) if args.keep_failures else sum(tally.successes)
     print(f"{tally.line()} (seeds {tally.seeds[0]}..{tally.seeds[-1]})")
     print(f"wrote {stored} episodes to {args.out}")

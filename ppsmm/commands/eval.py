@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ppsmm.output_lock import output_lock
 from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
 from ppsmm.commands.options import add_device_argument, add_precision_argument
@@ -70,6 +71,11 @@ def _check_args(args: argparse.Namespace) -> float:
 
 def run(args: argparse.Namespace) -> int:
     gamma = _check_args(args)
+    with output_lock(args.out):
+        return _run(args, gamma)
+
+
+def _run(args: argparse.Namespace, gamma: float) -> int:
     overrides = parse_sets(args.sets)
     device = resolve_device(args.device)
     base = make_base(args.base, args.precision, device)

@@ -5,6 +5,7 @@ torchrun) trains on N ranks with the same global batch (`ppsmm.distributed`); ra
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 import json
 import shlex
@@ -12,6 +13,7 @@ import sys
 from pathlib import Path
 
 from ppsmm import distributed, overrides
+from ppsmm.output_lock import output_lock
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
 from ppsmm.cli import CommandError
@@ -80,12 +82,14 @@ def build_context(args: argparse.Namespace, world: distributed.World | None = No
 
 def run(args: argparse.Namespace) -> int:
     if not (args.ddp or distributed.launched_by_torchrun()):
-        return _train(args, None)
+        with output_lock(args.out):
+            return _train(args, None)
     if args.restart:  # every rank would delete the run directory the others are reading
         raise CommandError("--restart: expected a single-process run, got --ddp; delete --out instead")
     world = distributed.init(args.device)
     try:
-        return _train(args, world)
+        with output_lock(args.out) if world.is_writer else contextlib.nullcontext():  # rank 0 writes the run
+            return _train(args, world)
     finally:
         distributed.shutdown()
 

@@ -148,6 +148,9 @@ def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart
     if restart:
         run_record.discard_run(ctx.run_dir)
     run_record.check_run_dir(ctx.run_dir, key)
+    if run_record.is_done(ctx.run_dir):  # the same key, finished: verified, and its record left as it is
+        run_record.verify_done(ctx.run_dir, key)
+        return
     adopted = {stage: Path(donors[owner]) for stage, owner in method.adopts_stages.items()
                if owner in (donors or {}) and run_record.adoptable(Path(donors[owner]), stage, key)}
     if adopted:

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 from ppsmm import distributed
 from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.plugins import load_plugins, loaded_plugins
-from ppsmm.provenance import (base_fingerprint, config_key, data_fingerprint, differences, key_id,
+from ppsmm.provenance import (base_fingerprint, file_sha256, config_key, data_fingerprint, differences, key_id,
                               require_same_key, run_fingerprint, short)
 from ppsmm.specs import SpecError
 
@@ -38,6 +38,33 @@ STAGE_CONFIG = "config.json"
 def stage_done(model_dir: Path) -> bool:
     """A stage is finished once its `config.json` exists (it is always written last)."""
     return (Path(model_dir) / STAGE_CONFIG).exists()
+
+
+def weight_digests(root: Path, pattern: str = "**/*.safetensors") -> dict[str, str]:
+    """`{path relative to root: sha256}` of the weights files under `root` matching `pattern`."""
+    root = Path(root)
+    return {p.relative_to(root).as_posix(): file_sha256(p) for p in sorted(root.glob(pattern)) if p.is_file()}
+
+
+def changed_weights(root: Path, recorded: Mapping[str, str], pattern: str = "**/*.safetensors") -> list[str]:
+    """The files (relative to `root`) whose digest differs from `recorded`, or that were added or removed."""
+    now = weight_digests(root, pattern)
+    return sorted(name for name in set(now) | set(recorded) if now.get(name) != recorded.get(name))
+
+
+def finished_stage(model_dir: Path) -> bool:
+    """`stage_done`, and its weights are the ones saved (the digests its config records, `meta.weights`), before a
+    rerun skips it: a corrupted or replaced file is a CheckpointError naming it, never a stage taken as good."""
+    model_dir = Path(model_dir)
+    if not stage_done(model_dir):
+        return False
+    recorded = read_json(model_dir / STAGE_CONFIG).get("meta", {}).get("weights")
+    changed = [] if recorded is None else changed_weights(model_dir, recorded)
+    if changed:
+        raise CheckpointError(f"stage {model_dir.parent}: {model_dir / changed[0]} is not the file training saved "
+                              f"(its sha256 differs from the one in {model_dir / STAGE_CONFIG}); retrain with "
+                              "--restart")
+    return True
 
 
 def train_key(method_name: str, ctx: "RunContext") -> dict[str, Any]:
@@ -163,6 +190,26 @@ def start_run(ctx: "RunContext", key: Mapping[str, Any], record: Mapping[str, An
     distributed.barrier()
 
 
+RUN_WEIGHTS = "*/model/**/*.safetensors"
+"""The weights a run's fingerprint covers (`ppsmm.provenance.weights_fingerprint`)."""
+
+
+def verify_done(run_dir: Path, key: Mapping[str, Any]) -> None:
+    """A finished run's weights are still the ones it recorded (`run.json`'s `weights` digests, else its
+    fingerprint): a CheckpointError naming the changed file otherwise, so a rerun never records a corrupted run
+    as good. `run.json` is left as it was either way."""
+    run_dir = Path(run_dir)
+    info = read_json(run_dir / RUN_JSON)
+    if info.get("weights") is not None:
+        changed = changed_weights(run_dir, info["weights"], RUN_WEIGHTS)
+        if changed:
+            raise CheckpointError(f"run {run_dir}: {run_dir / changed[0]} changed after training (its sha256 is not "
+                                  f"the one {run_dir / RUN_JSON} records); retrain with --restart")
+    elif info.get("fingerprint") not in (None, run_fingerprint(run_dir, info.get("key") or key)):
+        raise CheckpointError(f"run {run_dir}: its model files changed after training (fingerprint "
+                              f"{short(info['fingerprint'])} recorded); retrain with --restart")
+
+
 def is_done(run_dir: Path) -> bool:
     """Whether `run_dir` holds a run whose training finished (its `run.json` says so)."""
     path = Path(run_dir) / RUN_JSON
@@ -175,7 +222,8 @@ def finish_run(run_dir: Path, train_seconds: float) -> dict[str, Any]:
     distributed.barrier()  # every rank's training has finished
     if distributed.is_writer():
         info = read_json(Path(run_dir) / RUN_JSON)
-        info.update(status="done", train_seconds=train_seconds, fingerprint=run_fingerprint(run_dir, info["key"]))
+        info.update(status="done", train_seconds=train_seconds, fingerprint=run_fingerprint(run_dir, info["key"]),
+                    weights=weight_digests(run_dir, RUN_WEIGHTS))
         write_json(Path(run_dir) / RUN_JSON, info)
     distributed.barrier()
     return read_json(Path(run_dir) / RUN_JSON)

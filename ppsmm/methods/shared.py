@@ -25,7 +25,7 @@ from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
 from ppsmm.policies import ChunkPolicy, Obs
 from ppsmm.policy_io import load_policy, policy_config_json, save_policy_weights
 from ppsmm.precision import autocast
-from ppsmm.methods.run_record import STAGE_CONFIG, stage_done
+from ppsmm.methods.run_record import STAGE_CONFIG, finished_stage, stage_done, weight_digests
 from ppsmm.specs import SensorSpec, SpecError, check_compatible
 from ppsmm.training import LossFn, TrainConfig, seed_everything, train
 
@@ -146,7 +146,7 @@ def train_stage(ctx: RunContext, name: str, build: Callable[[], M], loss: Callab
     which `ppsmm.methods.common.stage_seconds` sums into `run.json`.
     """
     model_dir = ctx.run_dir / name / "model"
-    if stage_done(model_dir):
+    if finished_stage(model_dir):
         return load(model_dir)
     cfg = (train_cfg or ctx.train).for_stage(name)  # the stage's own peak lr (TrainConfig.stage_lr)
     seed_everything(cfg.seed, stage=name)  # same initial weights whether resumed or not
@@ -158,7 +158,8 @@ def train_stage(ctx: RunContext, name: str, build: Callable[[], M], loss: Callab
         config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,
                           "lr": cfg.lr, "train_seconds": progress["seconds"],
                           "paused_seconds": progress.get("paused_seconds"),  # left out of train_seconds
-                          "flops_per_step": progress.get("flops_per_step"), "machines": progress.get("machines")}
+                          "flops_per_step": progress.get("flops_per_step"), "machines": progress.get("machines"),
+                          "weights": weight_digests(model_dir)}
         write_json(model_dir / STAGE_CONFIG, config)
     distributed.barrier()  # the stage is saved before any rank moves on
     ctx.stage_seconds[name] = time.time() - start

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from ppsmm import distributed
+from ppsmm.methods.run_record import finished_stage, weight_digests
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_state, read_json, record_timing, save_tensors, write_json
 from ppsmm.fusion import to_tensors
@@ -87,7 +88,7 @@ class DSRL(Method):
 
     def train(self, ctx: RunContext) -> None:
         model_dir = ctx.run_dir / STAGE / "model"
-        if (model_dir / "config.json").exists():
+        if finished_stage(model_dir):
             return
         data = offline_data(ctx, self.config)
         torch.manual_seed(ctx.train.seed)
@@ -116,7 +117,7 @@ class DSRL(Method):
             "nets": dataclasses.asdict(self.config.nets), "transitions": len(data),
             "rewarded": int(data.reward.sum()), "trainable": agent.trainable_counts(), **result,
             "meta": {"stage": STAGE, "task": ctx.task, "steps": steps, "lr": lr, "train_seconds": seconds,
-                     "paused_seconds": result.get("paused_seconds")}})
+                     "paused_seconds": result.get("paused_seconds"), "weights": weight_digests(model_dir)}})
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
              device: torch.device | str | None = None) -> ChunkPolicy:

@@ -22,7 +22,7 @@ from ppsmm.fusion import resolve_encoder_name, to_tensors
 from ppsmm.methods.common import Method, RunContext, VelocityFn
 from ppsmm.methods.lora_mm.policy import LoRAMMAlone, LoRAMMPolicy, lora_mm_loss
 from ppsmm.methods.shared import build_proxy, train_stage
-from ppsmm.methods.run_record import STAGE_CONFIG, stage_done
+from ppsmm.methods.run_record import STAGE_CONFIG, finished_stage, stage_done
 from ppsmm.models.flow_policy import ActionNormalizer
 from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.policy_io import load_policy
@@ -96,7 +96,7 @@ class LoRAMM(Method):
                         self.config.encoder_width or ctx.proxy.token_dim)
 
     def train(self, ctx: RunContext) -> None:
-        if stage_done(ctx.run_dir / STAGE / "model"):
+        if finished_stage(ctx.run_dir / STAGE / "model"):
             return
         build = self.builder(ctx)
         budget = build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "budget").trainable_parameters()

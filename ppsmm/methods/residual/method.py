@@ -12,7 +12,7 @@ from ppsmm.methods.common import Method, RunContext
 from ppsmm.methods.residual.base_chunks import base_chunks
 from ppsmm.methods.residual.policy import ResidualOnBase, ResidualPolicy, residual_loss
 from ppsmm.methods.shared import build_proxy, load_proxy, train_stage
-from ppsmm.methods.run_record import stage_done
+from ppsmm.methods.run_record import finished_stage, stage_done
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy, policy_config_json, save_policy_weights
 from ppsmm.registry import METHODS
@@ -51,7 +51,7 @@ class Residual(Method):
         return ResidualPolicy(build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "residual"))
 
     def train(self, ctx: RunContext) -> None:
-        if stage_done(ctx.run_dir / STAGE / "model"):
+        if finished_stage(ctx.run_dir / STAGE / "model"):
             return
         chunks = writer_first(lambda: base_chunks(ctx.base, ctx.data, ctx.run_dir / "base_chunks.safetensors",
                                                   ctx.train.seed))  # rank 0 computes, the others read

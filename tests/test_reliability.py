@@ -1,0 +1,151 @@
+"""What a hostile or unlucky user meets: a rerun over corrupted weights, garbage in the data, a diverging loss, and
+two commands writing one output. Each case once passed silently and is now a one-line error that loses nothing."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from ppsmm.checkpoint import read_json
+from ppsmm.cli import main
+from ppsmm.output_lock import OutputBusy, lock_path, output_lock
+
+TINY = ["--set", "train.batch_size=4", "--set", "train.warmup=1"]
+
+
+def _train(tiny_base, phone_demos, out, *extra):
+    return main(["train", "--task", "phone", "--method", "specialist", "--data", str(phone_demos), "--out", str(out),
+                 "--base", str(tiny_base), "--steps", "2", *TINY, *extra])
+
+
+@pytest.fixture
+def finished(tiny_base, phone_demos, tmp_path_factory):
+    """A finished tiny Specialist run, copied per test so each may damage it."""
+    run = tmp_path_factory.mktemp("reliability") / "run"
+    assert _train(tiny_base, phone_demos, run) == 0
+    return run
+
+
+def _flip_byte(path, offset=-9):
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_a_rerun_over_corrupted_weights_is_refused_naming_the_file_and_keeps_the_record(
+        finished, tiny_base, phone_demos, capsys):
+    weights = finished / "specialist" / "model" / "model.safetensors"
+    record = (finished / "run.json").read_text()
+    _flip_byte(weights)
+    assert _train(tiny_base, phone_demos, finished) == 2
+    err = capsys.readouterr().err
+    assert f"{weights} changed after training" in err and "--restart" in err
+    assert (finished / "run.json").read_text() == record  # status, fingerprint and plugins as they were
+    assert _train(tiny_base, phone_demos, finished, "--restart") == 0
+
+
+def test_a_finished_stage_of_an_unfinished_run_is_verified_before_it_is_skipped(finished, tiny_base, phone_demos,
+                                                                                 capsys):
+    info = read_json(finished / "run.json")
+    (finished / "run.json").write_text(json.dumps({**info, "status": "training"}))  # as if cut off after the stage
+    weights = finished / "specialist" / "model" / "model.safetensors"
+    _flip_byte(weights)
+    assert _train(tiny_base, phone_demos, finished) == 2
+    assert f"{weights} is not the file training saved" in capsys.readouterr().err
+
+
+def test_an_unchanged_finished_run_is_not_rewritten_by_a_rerun(finished, tiny_base, phone_demos):
+    record = (finished / "run.json").read_text()
+    assert _train(tiny_base, phone_demos, finished) == 0
+    assert (finished / "run.json").read_text() == record
+
+
+@pytest.mark.parametrize("bad", [float("nan"), 1e30, float("-inf")])
+def test_a_dataset_with_a_non_finite_or_huge_action_is_refused_naming_episode_and_frame(phone_demos, tmp_path,
+                                                                                         bad):
+    from ppsmm.data import load_dataset
+    from ppsmm.specs import SpecError
+    import pyarrow.parquet as pq
+
+    copy = shutil.copytree(phone_demos, tmp_path / "demos")
+    part = sorted((copy / "data").rglob("*.parquet"))[0]
+    table = pq.read_table(part)
+    actions = np.stack(table.column("action").to_numpy(zero_copy_only=False)).astype(np.float32)
+    actions[3, 1] = bad
+    table = table.set_column(table.schema.get_field_index("action"), "action",
+                             [[list(map(float, row)) for row in actions]])
+    pq.write_table(table, part)
+    episode, frame = table.column("episode_index")[3].as_py(), table.column("frame_index")[3].as_py()
+    with pytest.raises(SpecError, match=rf"episode {episode}, frame {frame}, action\[1\] = .*expected a finite"):
+        load_dataset(copy)
+
+
+def test_check_actions_refuses_another_action_dimension_than_the_sidecars():
+    from ppsmm.data import check_actions
+    from ppsmm.specs import SpecError
+
+    index = np.zeros(2, dtype=np.int64)
+    check_actions(np.zeros((2, 4), np.float32), 4, index, index)
+    with pytest.raises(SpecError, match="the sidecar says action_dim 4, the data holds 3"):
+        check_actions(np.zeros((2, 3), np.float32), 4, index, index)
+
+
+def test_a_non_finite_loss_stops_the_stage_and_keeps_the_last_good_checkpoint(tmp_path):
+    from ppsmm.training import NonFiniteLoss, TrainConfig, train
+
+    model = torch.nn.Linear(2, 1)
+    cfg = TrainConfig(steps=6, batch_size=1, warmup=1, checkpoint_every=2, log_every=1)
+
+    def loss(step, generator):
+        value = model(torch.ones(1, 2)).sum()
+        return (value * float("nan") if step == 3 else value ** 2), {}
+
+    with pytest.raises(NonFiniteLoss, match=r"stopped at step 4: loss nan.*checkpoint of step 2 is kept"):
+        train(model, loss, cfg, tmp_path / "stage")
+    assert all(torch.isfinite(p).all() for p in model.parameters())  # the bad step was never applied
+    logged = [json.loads(line) for line in (tmp_path / "stage" / "losses.jsonl").read_text().splitlines()]
+    assert [row["step"] for row in logged] == [1, 2, 3]  # strict JSON: no bare NaN was written
+
+
+def test_a_second_writer_of_one_output_fails_at_once_naming_the_holder(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from ppsmm.output_lock import output_lock
+        with output_lock({str(tmp_path / 'eval.json')!r}):
+            print("held", flush=True)
+            time.sleep(30)
+        """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(OutputBusy, match=rf"pid {holder.pid} \(.*\) is writing it"):
+            with output_lock(tmp_path / "eval.json"):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with output_lock(tmp_path / "eval.json"):  # released when its holder died, however it died
+        assert lock_path(tmp_path / "eval.json").parent == tmp_path
+
+
+def test_eval_and_collect_into_a_busy_output_are_refused_before_any_work(tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    with output_lock(out):
+        assert main(["eval", "--task", "phone", "--method", "base", "--episodes", "1", "--out", str(out)]) == 2
+        assert "is writing it" in capsys.readouterr().err
+    data = tmp_path / "demos"
+    with output_lock(data):
+        assert main(["collect", "--task", "phone", "--episodes", "1", "--out", str(data)]) == 2
+        assert "is writing it" in capsys.readouterr().err and not data.exists()
+
+
+def test_an_out_under_an_existing_file_names_the_file(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    assert main(["eval", "--task", "phone", "--method", "base", "--episodes", "1",
+                 "--out", str(tmp_path / "file" / "eval.json")]) == 2
+    assert f"{tmp_path / 'file'} is an existing file" in capsys.readouterr().err
