@@ -19,7 +19,7 @@ from ppsmm.registry import ENCODERS
 AMIN = 1e-10
 DB_OFFSET = -40.0
 DB_SCALE = 25.0
-# Level differences between mics: directional mics differ by up to about +-16 dB (DESIGN.md section 2), so
+# Level differences between mics: directional mics differ by up to about +-16 dB (docs/design.md section 2), so
 # dividing by 10 dB keeps the ILD channel of order one.
 ILD_SCALE_DB = 10.0
 
@@ -90,7 +90,7 @@ class AudioEncoder(SensorEncoder):
         sample_rate, n_fft, hop_length, n_mels, f_min, f_max: the mel spectrogram (defaults: 25 ms windows, 10 ms
             hop, 64 mel bands up to Nyquist).
         ild: add M - 1 inter-microphone level-difference channels (log-mel of mic m minus mic 0); None -> on when
-            M >= 2. The level difference tells the direction of a sound (DESIGN.md section 2, Phone).
+            M >= 2. The level difference tells the direction of a sound (docs/design.md section 2, Phone).
         tokens: False -> one pooled `(B, out_dim)` feature; True -> a `token_grid[0] x token_grid[1]`
             (mel x time) grid of tokens `(B, T, out_dim)` with learned position embeddings, as the authors' audio
             CNN keeps a grid over frequency and time for the transformer to attend to.
@@ -154,7 +154,7 @@ class AudioEncoder(SensorEncoder):
 
     @classmethod
     def example_input_shape(cls) -> tuple[int, ...]:
-        """Two microphones, 0.2 s at 16 kHz (DESIGN.md observation conventions)."""
+        """Two microphones, 0.2 s at 16 kHz (docs/design.md observation conventions)."""
         return (2, 3200)
 
     def fake_input(self, batch: int, seed: int = 0) -> torch.Tensor:

@@ -1,7 +1,7 @@
 """CPU cost of every registered encoder: `python -m encoders.benchmark [--batch 64] [--threads 2]`.
 
 Prints, per encoder (and a few option variants), the parameter count and the best-of-N wall time of a forward pass
-and of forward + backward at the given batch size, on the team's default input shapes (DESIGN.md section 3).
+and of forward + backward at the given batch size, on the team's default input shapes (docs/design.md section 3).
 Best-of-N rather than the median (as `timeit` advises): on the shared 2-core VMs the median of the same row moved
 by up to 10x between runs while other jobs ran; rerun on an idle machine for numbers to quote.
 """
@@ -12,7 +12,7 @@ import os
 import time
 from collections.abc import Callable
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # 2-core machines stall in OpenBLAS otherwise (DESIGN.md 2)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # 2-core machines stall in OpenBLAS otherwise (docs/design.md 2)
 
 import torch  # noqa: E402
 

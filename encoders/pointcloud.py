@@ -30,7 +30,7 @@ class PointCloudEncoder(SensorEncoder):
 
     Invariant to the order of the points: a shared per-point MLP followed by a max over the N axis. Points stay in
     the world frame (no per-cloud centring), because where a marble lies on the table is the information the proxy
-    needs (DESIGN.md section 2, Marble).
+    needs (docs/design.md section 2, Marble).
     """
 
     input_dtypes: ClassVar[tuple[torch.dtype, ...]] = (torch.float32,)
@@ -62,7 +62,7 @@ class PointCloudEncoder(SensorEncoder):
 
     @classmethod
     def example_input_shape(cls) -> tuple[int, ...]:
-        """The default cloud: 512 farthest-point-sampled XYZ points (DESIGN.md section 2)."""
+        """The default cloud: 512 farthest-point-sampled XYZ points (docs/design.md section 2)."""
         return (512, 3)
 
     def fake_input(self, batch: int, seed: int = 0) -> torch.Tensor:

@@ -141,7 +141,7 @@ class RGBEncoder(SensorEncoder):
 
     @classmethod
     def example_input_shape(cls) -> tuple[int, ...]:
-        """The default camera frame (DESIGN.md observation conventions)."""
+        """The default camera frame (docs/design.md observation conventions)."""
         return (64, 64, 3)
 
     def fake_input(self, batch: int, seed: int = 0) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Student-side augmentation of observations, keyed by modality (paper App. training details; DESIGN.md sec. 6).
+"""Student-side augmentation of observations, keyed by modality (paper App. training details; docs/design.md sec. 6).
 
 The authors augment the proxy (the student) in both stages and never the base (the teacher is queried on the clean
 observation): RGB ~95% crop, +-5 deg rotation and colour jitter; point clouds 5 mm jitter, 5% dropout and

@@ -22,7 +22,7 @@ from ppsmm.specs import ActionSpec, FlowSchedule, SpecError
 from ppsmm.training import LossFn, TrainConfig, train
 
 BASE_KEYS = ("rgb/front", "rgb/wrist", "state/ee")  # the base never sees depth, clouds or audio
-# ~4M parameters: several times a proxy, and ~170 ms a batch of 64 on 2 cores (DESIGN.md section 5).
+# ~4M parameters: several times a proxy, and ~170 ms a batch of 64 on 2 cores (docs/design.md section 5).
 BASE_POLICY = PolicyConfig(encoders={"rgb": "rgb", "state": "state"}, keys=BASE_KEYS, token_dim=256,
                            expert=ExpertConfig(width=256, depth=4, heads=8), use_instruction=True)
 

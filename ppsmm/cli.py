@@ -1,4 +1,4 @@
-"""`ppsmm` command line (DESIGN.md section 4). Each subcommand lives in `ppsmm/commands/<name>.py`."""
+"""`ppsmm` command line (docs/design.md section 4). Each subcommand lives in `ppsmm/commands/<name>.py`."""
 from __future__ import annotations
 
 import argparse
@@ -11,6 +11,7 @@ import warnings
 import traceback
 from typing import NoReturn
 
+from ppsmm.commands.errors import CommandError
 from ppsmm.registry import RegistryError
 from ppsmm.specs import SpecError
 from ppsmm.versioning import commit_at_start
@@ -33,18 +34,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class CommandError(Exception):
-    """A user-facing failure: printed as one line, exit code 2."""
-
-
 def _quiet_dependencies() -> None:
     # peft 0.22 warns at import that transformers < 5.6 is deprecated; the pinned stack needs transformers 4.57
-    # (DESIGN.md section 5), so the warning tells a user nothing they can act on.
+    # (docs/design.md section 5), so the warning tells a user nothing they can act on.
     warnings.filterwarnings("ignore", category=FutureWarning, module=r"peft(\.|$)")
 
 
 def _set_threads() -> None:
-    # 2-core machines stall ~16 ms in OpenBLAS with its default threading (DESIGN.md section 2).
+    # 2-core machines stall ~16 ms in OpenBLAS with its default threading (docs/design.md section 2).
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 

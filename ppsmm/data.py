@@ -1,4 +1,4 @@
-"""Demonstrations on disk as a lerobot `LeRobotDataset`, and in memory as `DemoData` (DESIGN.md sec. 3, 5).
+"""Demonstrations on disk as a lerobot `LeRobotDataset`, and in memory as `DemoData` (docs/design.md sec. 3, 5).
 
 On disk: one lerobot feature per sensor stream, named by lerobot's conventions (`observation.images.front`,
 `observation.state`, `observation.audio.mics`; the mapping and what lerobot makes of each: `dataset_layout`),
@@ -8,7 +8,7 @@ version, the sensor specs, per-episode seeds and success, and whatever the write
 A dataset of the previous layout is read as it is (its sidecar names its features) with a warning; `convert_dataset`
 (`ppsmm convert`) rewrites it for lerobot's tools.
 
-In memory: lerobot's per-frame reads with `delta_timestamps` cost 14-33 ms a frame (DESIGN.md sec. 5), so
+In memory: lerobot's per-frame reads with `delta_timestamps` cost 14-33 ms a frame (docs/design.md sec. 5), so
 `load_dataset` reads every column once into numpy and cuts action chunks itself, strictly from local files (never
 the Hub). Which directories `overwrite` may replace, staging folders and the strict reading: `dataset_files`.
 

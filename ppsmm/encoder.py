@@ -1,4 +1,4 @@
-"""The sensor-encoder contract every registered encoder follows (DESIGN.md section 3)."""
+"""The sensor-encoder contract every registered encoder follows (docs/design.md section 3)."""
 from __future__ import annotations
 
 from typing import ClassVar

@@ -231,7 +231,7 @@ def count_outcomes(rows: list[dict]) -> dict[str, int]:
 
 
 def summarize(rows: list[dict], **fields: Any) -> dict:
-    """The eval JSON of DESIGN.md section 4 (success rate with a Wilson 95% interval, per-episode rows)."""
+    """The eval JSON of docs/design.md section 4 (success rate with a Wilson 95% interval, per-episode rows)."""
     n, k = len(rows), sum(bool(r["success"]) for r in rows)
     return {**fields, "episodes": n, "successes": k, "success_rate": k / n if n else 0.0,
             "ci95": list(wilson_interval(k, n)), "outcomes": count_outcomes(rows),
@@ -295,7 +295,7 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
              on_frame: Callable[[int, int, dict], None] | None = None, *, run_fingerprint: str | None = None,
              base_fingerprint: str | None = None, restart: bool = False, rerun_seeds: Sequence[int] = ()) -> dict:
     """Run and write one evaluation of seeds `seed_start .. seed_start + episodes - 1`, resuming from `out` with
-    `.jsonl` when it holds episodes of the same key; returns the result dict (DESIGN.md section 4).
+    `.jsonl` when it holds episodes of the same key; returns the result dict (docs/design.md section 4).
 
     `restart` discards an earlier evaluation in `out`; `rerun_seeds` (e.g. recorded on video) are run again.
     Another key's episodes in `out` raise KeyMismatch, a bad request ValueError, both before any work.

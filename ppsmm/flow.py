@@ -41,7 +41,7 @@ def time_grid(batch: int, steps: int = 10, jitter: bool = False, generator: torc
     """Sampler times `(B, steps + 1)` from 1 down to 0.
 
     Without jitter it is the uniform Euler grid `1, 1 - 1/K, ..., 0`. With jitter, the `K` visited times are drawn
-    one uniformly inside each of the K bins (the authors' on-policy distillation, DESIGN.md section 1), the end point
+    one uniformly inside each of the K bins (the authors' on-policy distillation, docs/design.md section 1), the end point
     stays 0, so the path visits states off the exact inference grid.
     """
     grid = torch.linspace(1.0, 0.0, steps + 1).expand(batch, steps + 1).clone()

@@ -15,7 +15,7 @@ from torch import nn
 from ppsmm.registry import ENCODERS
 from ppsmm.specs import SensorSpec, SpecError, modality_of
 
-# Modality -> encoder name used when a config names no encoder (DESIGN.md section 3).
+# Modality -> encoder name used when a config names no encoder (docs/design.md section 3).
 DEFAULT_ENCODERS: dict[str, str] = {"rgb": "rgb", "pointcloud": "pointcloud", "audio": "audio", "state": "state"}
 
 ArrayLike = np.ndarray | torch.Tensor

@@ -2,9 +2,9 @@
 
 Two commands writing one output lose data without it: two `collect` into one `--out` each swap their dataset into
 place (one is silently replaced), two `eval` into one file append to one log under two headers. The lock is a
-file beside the output (`.NAME.lock`, so a dataset or run folder holds nothing ppsmm did not write) held with an
+file beside the output (`.ppsmm-lock.NAME`, so a dataset or run folder holds nothing ppsmm did not write) held with an
 OS file lock: it is released when the process ends, however it ends, so a killed command never leaves a stale
-lock. A second writer fails at once, naming the holder's pid and command.
+lock (only its file, which the next holder reuses and removes). A second writer fails at once, naming the holder's pid and command.
 """
 from __future__ import annotations
 
@@ -23,15 +23,15 @@ class OutputBusy(OSError):
 
 
 def lock_path(output: Path) -> Path:
-    """The lock file of `output` (a file or a folder): `.NAME.lock` beside it."""
+    """The lock file of `output` (a file or a folder): `.ppsmm-lock.NAME` beside it."""
     output = Path(os.path.abspath(output))
-    return output.parent / f".{output.name}.lock"
+    return output.parent / f".ppsmm-lock.{output.name}"
 
 
 def _holder(path: Path) -> str:
     """Who holds the lock, from what it wrote beside it (`pid N (command)`), or "another process"."""
     try:
-        info = json.loads(path.with_suffix(".holder").read_text())
+        info = json.loads(path.with_name(path.name + ".holder").read_text())
         return f"pid {info['pid']} ({info['command']})"
     except (OSError, ValueError, KeyError, TypeError):
         return "another process"
@@ -54,9 +54,14 @@ def output_lock(output: Path, what: str = "--out") -> Iterator[None]:
     except Timeout:
         raise OutputBusy(f"{what} {output}: {_holder(path)} is writing it; wait for it to finish, or choose "
                          f"another {what}") from None
+    holder = path.with_name(path.name + ".holder")
     try:
-        holder = path.with_suffix(".holder")
         holder.write_text(json.dumps({"pid": os.getpid(), "command": " ".join(["ppsmm", *sys.argv[1:]])[:300]}))
         yield
     finally:
+        # Removed while still held, so a command leaves nothing beside its output (a process that opened the old
+        # file in the instant before could still lock it: a window of microseconds, and only for a second writer
+        # started at the very moment the first ends).
+        holder.unlink(missing_ok=True)
+        path.unlink(missing_ok=True)
         lock.release()

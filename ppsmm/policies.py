@@ -1,5 +1,5 @@
 """Chunk policies: every method, the base alone included, maps a batched observation and initial noise to a
-physical action chunk. This is the one interface evaluation sees (DESIGN.md section 3); each method's own policy
+physical action chunk. This is the one interface evaluation sees (docs/design.md section 3); each method's own policy
 lives in its folder under `ppsmm/methods/`."""
 from __future__ import annotations
 

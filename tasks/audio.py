@@ -1,4 +1,4 @@
-"""Physical microphone model for the Phone task (DESIGN.md sec. 2). Numpy only.
+"""Physical microphone model for the Phone task (docs/design.md sec. 2). Numpy only.
 
 Each microphone hears the ringing phone along two paths, the direct one and its mirror image in the table plane
 (a first-order image source, scaled by `reflection_coeff`). Along each path the analytic ringtone is evaluated at
@@ -6,7 +6,7 @@ the retarded time `t - r / c` (a fractional delay, no rounding to samples), atte
 the microphone's directional gain towards that (image) source. Gaussian background noise is added last.
 
 Why directional microphones: two omni capsules 6 cm apart differ by only 1-2 dB, too little to tell which phone
-rings; cardioids angled apart give about +-16 dB (DESIGN.md sec. 2, checked in tests/test_audio.py).
+rings; cardioids angled apart give about +-16 dB (docs/design.md sec. 2, checked in tests/test_audio.py).
 """
 from __future__ import annotations
 

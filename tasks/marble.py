@@ -1,5 +1,5 @@
 """Marble: put every marble in the cup. The marbles wear the table's texture, so RGB barely shows them, while the
-front point cloud does (DESIGN.md sec. 2; paper App. "Cross-modality Steering").
+front point cloud does (docs/design.md sec. 2; paper App. "Cross-modality Steering").
 
 Point cloud: linear depth of the front camera (same render pass as its RGB when `cloud_size == image_size`),
 back-projected to the world frame, cropped to the workspace box starting `cloud_min_height` above the table top
@@ -140,7 +140,7 @@ def camouflage_contrast(task: ObjectTask, camera: str, obj: ObjectHandle, min_pi
 
     max over channels of |mean object pixel - mean table pixel| / std of the table pixels; objects and table are
     segmented with MuJoCo's segmentation rendering. None when fewer than `min_pixels` object pixels are visible.
-    DESIGN.md sec. 2: ~0.4-1.3 under the ambient-dominated light, 2.5-7.5 under default light.
+    docs/design.md sec. 2: ~0.4-1.3 under the ambient-dominated light, 2.5-7.5 under default light.
     """
     size = task.config.image_size
     rgb = task.rig.render(task.data, camera, size).rgb.astype(np.float64)

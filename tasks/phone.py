@@ -1,7 +1,7 @@
 """Phone: N visually identical phones, one rings; pick up the ringing one. Only `audio/mics` tells which.
 
 The ringing index comes from its own generator stream (`default_rng([seed, 3])`), drawn after and apart from the
-layout, so for one seed "phone A rings" and "phone B rings" render identical RGB (DESIGN.md sec. 2). Audio: the
+layout, so for one seed "phone A rings" and "phone B rings" render identical RGB (docs/design.md sec. 2). Audio: the
 physical model of tasks/audio.py with two cardioid mics on the palm, 6 cm apart, pointing outward and down.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Depth image -> world-frame point cloud -> workspace crop -> fixed-size farthest-point sample (DESIGN.md sec. 2).
+"""Depth image -> world-frame point cloud -> workspace crop -> fixed-size farthest-point sample (docs/design.md sec. 2).
 
 Pure numpy (open3d only inside `farthest_point_sample`), so the geometry can be tested without a simulator.
 
@@ -105,7 +105,7 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator) 
 
 
 def _open3d_fps(points: np.ndarray, n: int) -> np.ndarray:
-    import open3d as o3d  # lazy: ~600 MB library, only the sensor pipeline needs it (DESIGN.md sec. 5)
+    import open3d as o3d  # lazy: ~600 MB library, only the sensor pipeline needs it (docs/design.md sec. 5)
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     sampled = cloud.farthest_point_down_sample(n)

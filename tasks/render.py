@@ -1,7 +1,7 @@
 """Headless camera rendering: RGB and linear depth from ONE render pass, optional segmentation.
 
 `mujoco.Renderer` reads either colour or depth per `render()` call (two passes for RGB-D); here `mjr_render` runs
-once and `mjr_readPixels` fetches both buffers (DESIGN.md sec. 2: a whole env step with two RGB-D cameras
+once and `mjr_readPixels` fetches both buffers (docs/design.md sec. 2: a whole env step with two RGB-D cameras
 ~4-9 ms). The GL context is created in the constructor, so in multiprocessing it must be built inside the child.
 """
 from __future__ import annotations

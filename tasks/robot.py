@@ -6,7 +6,7 @@ Action per control step, float32 (4,): `[dx, dy, dz, grip]`.
   gripper glides instead of jumping; the target is clipped to the workspace and to MAX_LEAD from the actual
   end effector, so pushing against the table cannot wind up a large weld force.
 - `grip` in [-1 (open), +1 (closed)], mapped linearly onto the finger position-actuator targets.
-The gripper body is welded to the mocap body and gravity-compensated (DESIGN.md sec. 2); the fingers slide along
+The gripper body is welded to the mocap body and gravity-compensated (docs/design.md sec. 2); the fingers slide along
 the world y axis, so objects are grasped across their y extent.
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The one table-top scene family every task shares: table, lighting, cameras, physics options, object bodies.
 
 The MJCF is composed as a string (no asset files). Everything that makes the tasks look alike is fixed here, so a
-base trained on the pretraining suite sees the same table and light on Marble and Phone (DESIGN.md sec. 2):
+base trained on the pretraining suite sees the same table and light on Marble and Phone (docs/design.md sec. 2):
 - ambient-dominated headlight (ambient 0.85, diffuse 0.05, no specular): the measured setting under which a
   table-textured marble is within ~0.4-1.3 table-noise std of the table (default light gives 2.5-7.5);
 - shadows and anti-aliasing off (`shadowsize=0 offsamples=0`: 44 ms -> ~1.4 ms a frame);
@@ -104,7 +104,7 @@ CUP_WALL = 0.006
 
 def cup_body(name: str = "cup", material: str = "cup") -> str:
     """A static open cup made of five boxes (floor + 4 walls), so objects can fall in; a single mesh would be
-    filled in by MuJoCo's convex hull (DESIGN.md sec. 2). Its origin is the centre of the floor's bottom."""
+    filled in by MuJoCo's convex hull (docs/design.md sec. 2). Its origin is the centre of the floor's bottom."""
     a, h, t = CUP_INNER_HALF, CUP_HEIGHT, CUP_WALL
     outer = a + t
     walls = [(f"{name}_floor", (0, 0, t / 2), (outer, outer, t / 2)),

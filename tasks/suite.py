@@ -1,4 +1,4 @@
-"""The pretraining suite for the RGB-only base (DESIGN.md sec. 2): every target is visible and named.
+"""The pretraining suite for the RGB-only base (docs/design.md sec. 2): every target is visible and named.
 
 The tasks cover the skills the target tasks need, on the same shapes: grasp a 3 cm sphere and drop it into the
 cup (Marble), grasp a phone-shaped box and lift it (Phone), plus blocks and pushing for breadth. Distractors of

@@ -17,7 +17,7 @@ def rms(x: np.ndarray) -> np.ndarray:
 
 
 def level_difference_db(config: AudioConfig, source: np.ndarray, axes: np.ndarray) -> float:
-    """Left-minus-right level (dB) of a 6 cm stereo pair at 0.3 m above the table (DESIGN.md sec. 2)."""
+    """Left-minus-right level (dB) of a 6 cm stereo pair at 0.3 m above the table (docs/design.md sec. 2)."""
     mics = np.array([[-0.03, 0.0, 0.3], [0.03, 0.0, 0.3]])
     window = AudioSimulator(config, np.random.default_rng(0)).window(2.0, source, mics, axes, table_z=0.0)
     left, right = rms(window)
@@ -79,7 +79,7 @@ def test_omni_pair_barely_differs():
     config = AudioConfig(noise_std=0.0, mic_pattern="omni")
     axes = np.array([[-HALF, HALF, 0.0], [HALF, HALF, 0.0]])
     diff = level_difference_db(config, np.array([-0.5, 0.1, 0.3]), axes)
-    assert 0.2 < diff < 2.5, diff  # DESIGN.md sec. 2: omni capsules 6 cm apart give only 1-2 dB
+    assert 0.2 < diff < 2.5, diff  # docs/design.md sec. 2: omni capsules 6 cm apart give only 1-2 dB
 
 
 def test_table_reflection_adds_an_image_source():
@@ -121,7 +121,7 @@ def test_bad_inputs_name_the_argument():
 
 
 def test_cost_per_window():
-    # DESIGN.md sec. 2 budget: under 1 ms a control step (measured ~0.4 ms); generous bound for a shared box.
+    # docs/design.md sec. 2 budget: under 1 ms a control step (measured ~0.4 ms); generous bound for a shared box.
     sim = AudioSimulator(AudioConfig(), np.random.default_rng(0))
     mics = np.array([[-0.03, 0.0, 0.3], [0.03, 0.0, 0.3]])
     axes = np.array([[-HALF, HALF, 0.0], [HALF, HALF, 0.0]])

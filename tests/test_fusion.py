@@ -22,7 +22,7 @@ from ppsmm.specs import SensorSpec, SpecError
 
 torch.set_num_threads(1)
 
-# Small versions of the team's conventions (DESIGN.md section 3), so every test stays fast.
+# Small versions of the team's conventions (docs/design.md section 3), so every test stays fast.
 SPECS = {
     "rgb/front": SensorSpec("rgb", (64, 64, 3), "uint8", 15.0),
     "rgb/wrist": SensorSpec("rgb", (64, 64, 3), "uint8", 15.0),
@@ -45,7 +45,7 @@ def fake_obs(batch: int | None = 2, seed: int = 0, specs: dict[str, SensorSpec] 
 
 
 class MySensorEncoder(SensorEncoder):
-    """The DESIGN.md section 3 plugin example, registered temporarily by the tests that need it."""
+    """The docs/design.md section 3 plugin example, registered temporarily by the tests that need it."""
 
     def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128):
         super().__init__(input_shape, out_dim)
@@ -192,7 +192,7 @@ def test_bad_configuration_raises():
         ObservationEncoder(SPECS, encoders={"pointcloud": "pointclod"})
 
 
-# The same class as a user's module: registered on import, the way DESIGN.md section 3 writes it.
+# The same class as a user's module: registered on import, the way docs/design.md section 3 writes it.
 PLUGIN_MODULE = """
 import inspect
 import math
@@ -222,7 +222,7 @@ print(type(fusion.encoders["pointcloud/front"]).__name__, tuple(fusion(obs).shap
 
 @pytest.mark.slow  # a fresh interpreter (to leave this process's registry untouched): ~2.5 s, mostly torch import
 def test_design_md_plugin_through_load_plugins(tmp_path: Path):
-    """The DESIGN.md section 3 example as a user module, loaded the way `--plugin` loads it."""
+    """The docs/design.md section 3 example as a user module, loaded the way `--plugin` loads it."""
     (tmp_path / "my_ppsmm_plugin.py").write_text(PLUGIN_MODULE)
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(root)]), "OPENBLAS_NUM_THREADS": "1"}

@@ -1,4 +1,4 @@
-"""The two cross-modality tasks hide their cue from RGB and show it in the extra sensor (DESIGN.md sec. 2)."""
+"""The two cross-modality tasks hide their cue from RGB and show it in the extra sensor (docs/design.md sec. 2)."""
 from __future__ import annotations
 
 import mujoco

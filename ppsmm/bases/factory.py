@@ -1,4 +1,4 @@
-"""`make_base(spec)`: the one way callers build a base policy (DESIGN.md section 4, `--base`).
+"""`make_base(spec)`: the one way callers build a base policy (docs/design.md section 4, `--base`).
 
 A spec is a checkpoint folder (the local base; default: the shipped base) or `SCHEME:...` for a base class in the
 `BASES` registry that lists SCHEME in its `schemes` (`ws://HOST:PORT`: a base served by `ppsmm serve-base`). A new
@@ -42,18 +42,19 @@ def make_base(spec: str | os.PathLike | None = None, precision: str = DEFAULT_PR
               device: torch.device | str = "cpu") -> BasePolicy:
     """The base a spec names: a checkpoint folder (None or "": the shipped base) or `ws://HOST:PORT`.
 
-    `precision` (`--precision fp32|bf16|auto`, `ppsmm.precision`) is what the base computes in on `device`. A
+    `precision` (`--precision fp32|bf16|auto`, `ppsmm.precision`) is what the base computes in on `device`, where
+    a movable base (`BasePolicy.movable`) is placed. A
     served base computes as its server was started: it must be the precision asked for (`auto` follows the
     server), else a SpecError names both, so a served and a local base never give other episodes unnoticed. A spec
     that names nothing usable raises a one-line FileNotFoundError or ValueError that quotes it.
     """
     bf16 = resolve_precision(precision, device)
     if spec is None or str(spec) == "":
-        return LocalBase.from_spec(str(default_base_path()), bf16=bf16)
+        return LocalBase.from_spec(str(default_base_path()), bf16=bf16).to(device)
     text = os.fspath(spec)
     scheme = scheme_of(text)
     if scheme is None:
-        return LocalBase.from_spec(text, bf16=bf16)
+        return LocalBase.from_spec(text, bf16=bf16).to(device)
     schemes = known_schemes()
     if scheme not in schemes:
         listed = ", ".join(f"{s}:... ({schemes[s]})" for s in sorted(schemes))
@@ -61,7 +62,7 @@ def make_base(spec: str | os.PathLike | None = None, precision: str = DEFAULT_PR
                          f"{listed} (write ./{text} for a folder whose name has a colon)")
     base = BASES.get(schemes[scheme]).from_spec(text, bf16=bf16)
     check_served_precision(base, precision, bf16)
-    return base
+    return base.to(device) if base.movable else base
 
 
 def check_served_precision(base: BasePolicy, precision: str, bf16: bool) -> None:

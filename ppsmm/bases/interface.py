@@ -41,6 +41,13 @@ class BasePolicy(abc.ABC):
     Methods that wrap the base run their own networks in the same precision (`ppsmm.precision`)."""
     serves_own_precision: bool = False
     """True for a base whose precision is its server's (`bf16` is read from it, not set by `from_spec`)."""
+    movable: bool = False
+    """Whether `to(device)` moves the base's networks (a local checkpoint): `make_base` then places it on the
+    command's `--device`. A served base computes where its server put it, a lerobot VLA where its config says."""
+
+    def to(self, device: torch.device | str) -> "BasePolicy":
+        """Move the networks to `device` (a `movable` base); any other base is left where it computes."""
+        return self
 
     @classmethod
     def from_spec(cls, spec: str, bf16: bool = False) -> "BasePolicy":
@@ -65,7 +72,7 @@ class BasePolicy(abc.ABC):
         """`v_base(x (B, H, A), k (B,), context) -> (B, H, A)` float32."""
 
     def velocity(self, x: torch.Tensor, k: torch.Tensor, obs: Mapping[str, Any], instruction: Sequence[str]) -> torch.Tensor:
-        """The DESIGN.md contract `velocity(x, k, obs)`: encodes `obs` on every call (prefer `velocity_fn`)."""
+        """The docs/design.md contract `velocity(x, k, obs)`: encodes `obs` on every call (prefer `velocity_fn`)."""
         return self.velocity_from(x, k, self.encode(obs, instruction))
 
     def velocity_fn(self, obs: Mapping[str, Any], instruction: Sequence[str]) -> VelocityFn:

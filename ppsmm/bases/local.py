@@ -82,6 +82,8 @@ class LocalBase(BasePolicy):
     def device(self) -> torch.device:
         return module_device(self.policy)
 
+    movable = True
+
     def to(self, device: torch.device | str) -> "LocalBase":
         """Run the network on `device` (`--device`); callers keep passing and receiving tensors where they are:
         inputs are moved to the network, velocities come back on the device of `x`."""

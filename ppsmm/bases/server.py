@@ -1,4 +1,4 @@
-"""Serve a base policy for velocity queries over websockets (`ppsmm serve-base`, DESIGN.md section 3).
+"""Serve a base policy for velocity queries over websockets (`ppsmm serve-base`, docs/design.md section 3).
 
 One connection = one client. On connect the server sends the metadata (`wire.metadata_of`); then each binary
 message is one request, answered by exactly one reply `{"ok": True, ...}` or `{"ok": False, "error": "..."}`:

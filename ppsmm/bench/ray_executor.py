@@ -21,7 +21,7 @@ from typing import Any, Callable, Sequence
 
 from ppsmm.bench.stage_graph import dependencies, dependency_order
 
-# Passed to every worker: the thread settings a 2-core machine needs (DESIGN.md section 2), offline hubs, the base.
+# Passed to every worker: the thread settings a 2-core machine needs (docs/design.md section 2), offline hubs, the base.
 WORKER_ENV = ("OPENBLAS_NUM_THREADS", "MUJOCO_GL", "HF_HUB_OFFLINE", "PPSMM_BASE", "PYTHONPATH")
 _BENCHES: dict[str, Any] = {}  # per worker process: Bench objects by their spec, so a reused worker loads once
 
@@ -149,8 +149,7 @@ def _bench(spec: dict, bench_class: type) -> Any:
         load_builtins()
         load_entry_points()
         load_plugins(spec["plugins"])
-        bench = bench_class(spec["config"], Path(spec["out"]), spec["base"], spec["command"])
-        if spec["device"] is not None and hasattr(bench.base, "to"):  # Ray made the stage's GPU the visible one
-            bench.base.to(spec["device"])
+        # Ray made the stage's GPU the visible one; a movable base is placed there.
+        bench = bench_class(spec["config"], Path(spec["out"]), spec["base"], spec["command"], spec["device"])
         _BENCHES[key] = bench
     return _BENCHES[key]

@@ -7,7 +7,7 @@ from ppsmm.bench.machines import UNRECORDED
 from ppsmm.bench.report_tables import budget_outcomes, ci, grasp_rows, outcome_table, pct, rate
 from ppsmm.flops import gflops
 
-# Authors' reference values (DESIGN.md section 1, from the paper's project page and analysis section).
+# Authors' reference values (docs/design.md section 1, from the paper's project page and analysis section).
 PAPER = {"success": {"marble": 0.82, "phone": 0.86},
          "cosine": {"ref-base": 0.946, "task-ref": 0.865, "task-base": 0.767, "tuned-base": 0.890}}
 

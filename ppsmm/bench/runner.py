@@ -38,9 +38,8 @@ class Bench:
     def __init__(self, cfg: BenchConfig, out: Path, base_path: Path | None, command: str = "ppsmm bench",
                  device: torch.device | str | None = None):
         self.cfg, self.out, self.command = cfg, Path(out), command
+        # A movable base is placed on `device`; every stage's networks then run there too.
         self.base = make_base(base_path, cfg.precision, device or "cpu")
-        if device is not None and hasattr(self.base, "to"):  # every stage's networks then run there too
-            self.base.to(device)
         self.base_sha = self.base.fingerprint()
         # What inference runs in (`cfg.precision`, resolved): part of every measured stage's key, so a bench
         # continued with another precision reruns its evaluations instead of mixing them.

@@ -16,7 +16,7 @@ from ppsmm import overrides
 from ppsmm.output_lock import output_lock
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
-from ppsmm.cli import CommandError
+from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import TASKS

@@ -1,4 +1,4 @@
-"""`ppsmm collect`: run a task's scripted expert and write the demos as a LeRobotDataset (DESIGN.md sec. 4).
+"""`ppsmm collect`: run a task's scripted expert and write the demos as a LeRobotDataset (docs/design.md sec. 4).
 
 The work is `ppsmm.collection.collect`; this module parses the arguments and prints the expert success rate.
 """

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ppsmm.output_lock import output_lock
 from ppsmm.bases import make_base
-from ppsmm.cli import CommandError
+from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_device_argument, add_precision_argument
 from ppsmm.envs import make_task
 from ppsmm.evaluation import check_request, evaluate
@@ -79,9 +79,7 @@ def _run(args: argparse.Namespace, gamma: float) -> int:
     overrides = parse_sets(args.sets)
     device = resolve_device(args.device)
     base = make_base(args.base, args.precision, device)
-    movable = hasattr(base, "to")  # a served base runs where its server put it
-    if movable:
-        base.to(device)
+    movable = base.movable  # placed on --device by make_base; a served base runs where its server put it
     run_fingerprint = None
     if args.run is not None:
         # The run's networks follow a local base onto --device; beside a served base they are sent there (named

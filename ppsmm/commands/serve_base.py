@@ -13,7 +13,7 @@ import sys
 from ppsmm.bases.auth import TOKEN_ENV, check_bind, is_loopback, read_token
 from ppsmm.bases.factory import make_base
 from ppsmm.bases.server import BaseServer, ServerLimits, serve_forever, url_of
-from ppsmm.cli import CommandError
+from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_device_argument, add_precision_argument
 from ppsmm.precision import precision_name, resolve_device
 
@@ -59,9 +59,7 @@ def warn_if_exposed(host: str, token: str | None) -> None:
 def run(args: argparse.Namespace) -> int:
     token = check_args(args)
     device = resolve_device(args.device)
-    base = make_base(args.base, args.precision, device)
-    if hasattr(base, "to"):
-        base.to(device)
+    base = make_base(args.base, args.precision, device)  # a movable base is placed on --device
     limits = ServerLimits.for_base(base, max_batch=args.max_batch, max_connections=args.max_connections)
     server = BaseServer(base, limits, token=token)
     warn_if_exposed(args.host, token)

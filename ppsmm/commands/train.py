@@ -16,7 +16,7 @@ from ppsmm import distributed, overrides
 from ppsmm.output_lock import output_lock
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
-from ppsmm.cli import CommandError
+from ppsmm.commands.errors import CommandError
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, train_run
 from ppsmm.methods.context import DEFAULT_PROXY
@@ -73,9 +73,7 @@ def build_context(args: argparse.Namespace, world: distributed.World | None = No
     proxy = sections["proxy"]
     if proxy.keys is not None:
         data.require_keys(proxy.keys)
-    base = make_base(args.base, getattr(args, "precision", None) or "fp32", device)
-    if hasattr(base, "to"):  # a served base runs where its server put it
-        base.to(device)
+    base = make_base(args.base, getattr(args, "precision", None) or "fp32", device)  # placed on device if movable
     return RunContext(task=args.task, data=data, base=base, run_dir=args.out, train=sections["train"], proxy=proxy,
                       augment=sections["augment"], distill=sections["distill"], device=device)
 

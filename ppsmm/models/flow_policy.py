@@ -69,7 +69,7 @@ class FlowPolicy(nn.Module):
     """`condition(obs, instruction) -> cond (B, T, D)`, then `velocity(x (B, H, A), k (B,), cond) -> (B, H, A)`.
 
     Encoding once per chunk and reusing `cond` across the denoising steps halves the cost of a chunk
-    (DESIGN.md section 5). Inputs may live anywhere (training batches are built on the CPU from numpy): both
+    (docs/design.md section 5). Inputs may live anywhere (training batches are built on the CPU from numpy): both
     methods move them to the module's device, and their outputs are on that device.
     """
 

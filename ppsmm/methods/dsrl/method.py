@@ -1,5 +1,5 @@
 """The DSRL baseline, offline noise-aliased variant (Wagenmaker et al. 2025; paper Sec. 5, App. "Training
-Hyperparameters"; DESIGN.md section 1): a latent-noise policy over the frozen base's initial noise, with the
+Hyperparameters"; docs/design.md section 1): a latent-noise policy over the frozen base's initial noise, with the
 extra modality, trained by offline RL on the demos plus labelled base rollouts.
 
 Authors' prescriptions that override ctx.train: at most 1,000 steps (`min(ctx.train.steps, RLConfig.max_steps)`,

@@ -80,7 +80,7 @@ def _parametrize_attention(attention: nn.MultiheadAttention, rank: int, alpha: f
 def add_lora(policy: nn.Module, rank: int, alpha: float | None = None) -> nn.Module:
     """Freeze every weight of `policy`, then add rank-`rank` adapters (scale alpha / r, alpha defaults to r) to
     its encoders and transformer layers (see the module docstring). Returns the same module, modified in place."""
-    from peft import LoraConfig, inject_adapter_in_model  # peft only where LoRA is used (DESIGN.md section 3)
+    from peft import LoraConfig, inject_adapter_in_model  # peft only where LoRA is used (docs/design.md section 3)
 
     if rank < 1:
         raise ValueError(f"LoRA rank must be >= 1, got {rank}")

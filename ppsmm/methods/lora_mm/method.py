@@ -1,4 +1,4 @@
-"""The LoRA-MM baseline (paper App. "Cross-modality Steering"; DESIGN.md section 1).
+"""The LoRA-MM baseline (paper App. "Cross-modality Steering"; docs/design.md section 1).
 
 Trainable budget: one PPS proxy's (`build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy)`), paper Sec. 5 ("the
 same trainable-parameter budget as PPS"). The new-modality encoder is the proxy's encoder for that sensor (width

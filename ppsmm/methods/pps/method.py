@@ -1,4 +1,4 @@
-"""PPS and its three ablations (paper Sec. 4; DESIGN.md section 1): stage 1 distils the frozen base's velocities
+"""PPS and its three ablations (paper Sec. 4; docs/design.md section 1): stage 1 distils the frozen base's velocities
 into a reference proxy that sees the task's sensors, stage 2 fine-tunes a copy of it on the demos into the task
 proxy, and inference steers the base by their difference."""
 from __future__ import annotations

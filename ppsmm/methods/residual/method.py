@@ -1,4 +1,4 @@
-"""The Residual baseline (paper Sec. 5; DESIGN.md section 1); its networks, loss and policy are in `policy`."""
+"""The Residual baseline (paper Sec. 5; docs/design.md section 1); its networks, loss and policy are in `policy`."""
 from __future__ import annotations
 
 from pathlib import Path
