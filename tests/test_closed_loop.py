@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from ppsmm.provenance import KEYED_WHEN_SET, config_key
-from ppsmm.training import DistillConfig
+from ppsmm.methods.pps.config import DistillConfig, PPSConfig
 
 
 def test_an_option_keyed_when_set_leaves_earlier_keys_unchanged():
@@ -68,12 +68,13 @@ def test_pps_distils_on_the_closed_loop_frames_too(local, phone_demos, tmp_path,
                         lambda *a, **kw: real(*a, **kw, num_envs=1, task_overrides={"max_steps": 8}))
     data = load_dataset(phone_demos)
     ctx = RunContext(task="phone", data=data, base=local, run_dir=tmp_path / "run",
-                     train=TrainConfig(steps=2, batch_size=4), distill=DistillConfig(closed_loop_episodes=1),
+                     train=TrainConfig(steps=2, batch_size=4),
                      proxy=PolicyConfig(token_dim=32, expert=ExpertConfig(width=32, depth=1, heads=2)))
     ctx.run_dir.mkdir()
-    stage_one = PPS()._distill_data(ctx)
+    pps_method = PPS(PPSConfig(distill=DistillConfig(closed_loop_episodes=1)))
+    stage_one = pps_method._distill_data(ctx)
     assert stage_one.num_frames == data.num_frames + 8 // local.action_spec.execute_steps
-    traj = PPS()._trajectories(ctx, stage_one)
+    traj = pps_method._trajectories(ctx, stage_one)
     assert traj["x"].shape[0] == stage_one.num_frames
     assert (ctx.run_dir / "closed_loop_observations.safetensors").is_file()
     assert torch.isfinite(traj["v"]).all()

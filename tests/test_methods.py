@@ -120,9 +120,11 @@ def test_a_plugin_method_is_listed_trained_and_evaluated_through_the_cli(tiny_ba
     assert listed.returncode == 0 and "state-mlp " in listed.stdout, listed.stderr
     run = tmp_path / "run"
     trained = _cli("train", "--task", "phone", "--method", "state-mlp", "--data", str(phone_demos), "--out", str(run),
-                   "--base", str(tiny_base), "--steps", "2", "--plugin", "state_mlp_method", cwd=tmp_path)
+                   "--base", str(tiny_base), "--steps", "2", "--plugin", "state_mlp_method",
+                   "--set", "state-mlp.hidden=16", cwd=tmp_path)
     assert trained.returncode == 0, trained.stderr[-2000:]
     assert (run / "mlp" / "model" / "mlp.safetensors").exists()
+    assert json.loads((run / "run.json").read_text())["method_config"] == {"hidden": 16}  # the plugin's own config
     out = tmp_path / "eval.json"
     evaluated = _cli("eval", "--task", "phone", "--run", str(run), "--base", str(tiny_base), "--episodes", "1",
                      "--num-envs", "1", "--set", "max_steps=8", "--out", str(out), "--plugin", "state_mlp_method",
@@ -136,12 +138,15 @@ def test_the_bench_runs_a_plugin_method(tiny_base, tmp_path):
     out = tmp_path / "bench"
     ran = _cli("bench", "--tasks", "phone", "--out", str(out), "--base", str(tiny_base), "--methods", "base,state-mlp",
                "--robustness", "", "--demos", "2", "--episodes", "1", "--steps", "2", "--num-envs", "1",
-               "--set", "eval.max_steps=8", "--latency-chunks", "1", "--latency-batches", "1",
+               "--set", "eval.max_steps=8", "--set", "state-mlp.hidden=16", "--latency-chunks", "1",
+               "--latency-batches", "1",
                "--only", "data/,train/phone/state-mlp,eval/phone/state-mlp", "--plugin", "state_mlp_method",
                cwd=tmp_path)
     assert ran.returncode == 0, ran.stderr[-2000:]
     row = json.loads((out / "summary.json").read_text())["tasks"]["phone"]["methods"]["state-mlp"]
     assert row["episodes"] == 1 and row["trainable_parameters"] > 0
+    run = json.loads((out / "runs" / "phone" / "state-mlp" / "run.json").read_text())
+    assert run["method_config"] == {"hidden": 16}
 
 
 def test_a_plugin_task_is_listed_collected_and_evaluated_in_subprocess_environments(tiny_base, tmp_path):

@@ -144,7 +144,7 @@ def test_several_rollouts_per_frame_use_fresh_noise(setup, tmp_path):
 def test_all_states_batch_equals_the_base_state_by_state(setup, tmp_path):
     """The all-visited-states distillation batch: each (observation, state) pair is regressed onto exactly what the
     base returns for that observation at that state; k = 1 is left out when asked."""
-    from ppsmm.training import DistillConfig
+    from ppsmm.methods.pps.config import DistillConfig
 
     base, data, _ = setup
     traj = base_trajectories(base, data, tmp_path / "traj3.safetensors", seed=0, rollouts=2)
@@ -188,7 +188,7 @@ def test_all_states_batch_equals_the_base_state_by_state(setup, tmp_path):
 
 @pytest.mark.parametrize("bad", [dict(rollouts=0), dict(rollouts=True), dict(all_states="yes")])
 def test_bad_distill_config_names_the_key(bad):
-    from ppsmm.training import DistillConfig
+    from ppsmm.methods.pps.config import DistillConfig
 
     with pytest.raises(ValueError, match=f"distill.{next(iter(bad))}"):
         DistillConfig(**bad)

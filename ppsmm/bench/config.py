@@ -98,6 +98,9 @@ class BenchConfig:
         num_envs: environments stepped in lockstep during evaluation.
         precision: `--precision` of the base and every method's networks at inference (`ppsmm.precision`; the
             training precision is `train.bf16`, which `--precision` sets too).
+        method_configs: method -> its own config (`Method.Config`) where it is not the default (`--set
+            <method>.<field>=...`); a method's run and its stages' keys carry it only then, so the keys of default
+            configurations are those of benches from before methods had configs.
         task_overrides: options of the evaluation tasks (e.g. {"max_steps": 10} in tests); demos are always
             collected on the task's defaults.
     """
@@ -124,6 +127,12 @@ class BenchConfig:
     budget_steps: tuple[int, ...] = BUDGET_STEPS
     budget_methods: tuple[str, ...] = BUDGET_METHODS
     precision: str = DEFAULT_PRECISION
+    method_configs: Mapping[str, Any] = field(default_factory=dict)
+
+    def method_config(self, method: str) -> Any:
+        """The config of `method`'s run: what `method_configs` sets for its owner, else its `Config()` default."""
+        owner = run_owner(method)
+        return self.method_configs.get(owner) or METHODS.get(owner).Config()
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))

@@ -59,8 +59,10 @@ class Bench:
         # The augmentation enters the key only when it is not the default, so the keys of runs trained before the
         # bench could change it stay valid.
         augment = {} if self.cfg.augment == DEFAULT_AUGMENTATION else {"augment": self.cfg.augment}
+        own = self.cfg.method_configs.get(method)  # a method's own config, keyed only where it is not the default
         return stage_key(data=self.data_key(task), method=method, train=self.cfg.run_train(method),
-                         proxy=self.cfg.proxy, base=self.base_sha, **augment)
+                         proxy=self.cfg.proxy, base=self.base_sha, **augment,
+                         **({"method_config": own} if own is not None else {}))
 
     def run_dir(self, task: str, method: str) -> Path:
         return self.out / "runs" / task / run_owner(method)
@@ -199,7 +201,7 @@ class Bench:
                 self.train(task, owner)
         train_run(method, ctx, {"instruction": data.instruction, "data": str(self.out / "data" / task),
                                 "base": self.base.source, "command": self.command, "commit": commit_at_start()},
-                  donors=donors)
+                  donors=donors, method=METHODS.get(method)(self.cfg.method_config(method)))
 
     def pps_reference(self, task: str) -> FlowPolicy:
         """The trained reference proxy of the bench's PPS run (trained first if it is not)."""

@@ -19,7 +19,7 @@ from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_
 from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
-from ppsmm.registry import TASKS
+from ppsmm.registry import METHODS, TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
 
 
@@ -129,10 +129,13 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     other = {k: v for k, v in sets.items() if not k.startswith("eval.")}
     bf16 = resolve_precision(args.precision, resolve_device(args.device))  # `--set train.bf16` may override it
     train = cfg.train.__class__(**{**cfg.train.__dict__, "steps": args.steps, "bf16": bf16})
-    sections = overrides.apply_all({"proxy": cfg.proxy, "train": train, "augment": cfg.augment}, other)
+    # Each trained method's own config is the section named after it (`--set pps.distill.rollouts=4`).
+    own = {m: METHODS.get(m).Config() for m in cfg.methods_to_train()}
+    sections = overrides.apply_all({"proxy": cfg.proxy, "train": train, "augment": cfg.augment, **own}, other)
+    changed = {m: sections[m] for m in own if sections[m] != own[m]}
     cfg = cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
                            "augment": sections["augment"], "task_overrides": task_sets,
-                           "precision": args.precision})
+                           "precision": args.precision, "method_configs": changed})
     cfg.budget_labels()  # every budget-axis method must load snapshots: refused here, not after training
     return cfg
 

@@ -18,13 +18,13 @@ from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
 from ppsmm.commands.errors import CommandError
 from ppsmm.data import load_dataset
-from ppsmm.methods import RunContext, train_run
+from ppsmm.methods import Method, RunContext, train_run
 from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.commands.options import add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
-from ppsmm.training import MAX_SEED, DistillConfig, TrainConfig
+from ppsmm.training import MAX_SEED, TrainConfig
 from ppsmm.versioning import commit_at_start
 
 
@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seeds weights, batches and augmentation")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="config override, e.g. proxy.encoders.pointcloud=my_sensor, train.lr=1e-3, "
-                             "augment.enabled=true")
+                             "augment.enabled=true, or the method's own (e.g. pps.distill.rollouts=4, lora-mm.rank=8)")
     add_device_argument(parser)
     add_precision_argument(parser)
     parser.add_argument("--ddp", action="store_true",
@@ -51,20 +51,22 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 def _configs(args: argparse.Namespace, device: torch.device | str = "cpu") -> dict:
     """The train and proxy configs from the arguments, every value checked (nothing is read or written yet)."""
     TASKS.get(args.task)  # an unknown task fails here, with suggestions
-    METHODS.get(args.method)
+    method = METHODS.get(args.method)
     if args.steps is not None and args.steps < 1:
         raise CommandError(f"--steps: expected an integer >= 1, got {args.steps}")
     if not 0 <= args.seed <= MAX_SEED:
         raise CommandError(f"--seed: expected an integer from 0 to {MAX_SEED}, got {args.seed}")
     bf16 = resolve_precision(getattr(args, "precision", None), device)  # `train.bf16` may still override it
     train_cfg = TrainConfig(seed=args.seed, bf16=bf16, **({"steps": args.steps} if args.steps is not None else {}))
+    # The method's own config is the section named after it: `--set pps.distill.rollouts=4`.
     return overrides.apply_all({"proxy": DEFAULT_PROXY, "train": train_cfg, "augment": DEFAULT_AUGMENTATION,
-                                "distill": DistillConfig()},
+                                args.method: method.Config()},
                                overrides.parse_sets(args.sets))
 
 
-def build_context(args: argparse.Namespace, world: distributed.World | None = None) -> RunContext:
-    """The run context of the arguments: the base and the proxies on `--device` (under torchrun: the rank's)."""
+def build_context(args: argparse.Namespace, world: distributed.World | None = None) -> tuple[RunContext, Method]:
+    """The run context of the arguments, the base and the proxies on `--device` (under torchrun: the rank's), and
+    the method with its config."""
     device = resolve_device(args.device) if world is None else world.device  # fails before anything is loaded
     sections = _configs(args, device)
     data = load_dataset(args.data)
@@ -74,8 +76,9 @@ def build_context(args: argparse.Namespace, world: distributed.World | None = No
     if proxy.keys is not None:
         data.require_keys(proxy.keys)
     base = make_base(args.base, getattr(args, "precision", None) or "fp32", device)  # placed on device if movable
-    return RunContext(task=args.task, data=data, base=base, run_dir=args.out, train=sections["train"], proxy=proxy,
-                      augment=sections["augment"], distill=sections["distill"], device=device)
+    ctx = RunContext(task=args.task, data=data, base=base, run_dir=args.out, train=sections["train"], proxy=proxy,
+                     augment=sections["augment"], device=device)
+    return ctx, METHODS.get(args.method)(sections[args.method])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,13 +96,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace, world: distributed.World | None) -> int:
-    ctx = build_context(args, world)
+    ctx, method = build_context(args, world)
     record = {"instruction": ctx.data.instruction, "data": str(args.data), "base": getattr(ctx.base, "source", None),
               "overrides": overrides.parse_sets(args.sets), "command": shlex.join(["ppsmm", *sys.argv[1:]]),
               "commit": commit_at_start()}
     if world is not None:
         record["ranks"] = world.size
-    train_run(args.method, ctx, record, restart=args.restart)
+    train_run(args.method, ctx, record, restart=args.restart, method=method)
     info = json.loads((args.out / "run.json").read_text())
     if world is None or world.is_writer:
         ranks = f" on {world.size} ranks" if world is not None else ""

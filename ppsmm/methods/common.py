@@ -3,12 +3,14 @@ record of its method. The bench and the CLI reach methods only through `METHODS`
 from __future__ import annotations
 
 import abc
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
 
+from ppsmm import overrides as overrides_module
 from ppsmm.methods import run_record
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import read_json, read_timings
@@ -21,11 +23,21 @@ from ppsmm.training import seed_everything
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
+@dataclass(frozen=True)
+class NoConfig:
+    """The config of a method without options of its own."""
+
+
 class Method(abc.ABC):
     """A registered method: `train(ctx)` writes its stages into `ctx.run_dir`; `load(run_dir, base, instruction)`
     gives its ChunkPolicy. Class attributes declare what the bench and the CLI need to know about it:
 
+    A method owns its config: `Config`, a frozen dataclass (`NoConfig` for none), given to the constructor and
+    created by `create_method(name, overrides)`; the commands reach its fields as `--set <method>.<field>=...`, and
+    it is recorded in `run.json` and part of the run's key (`run_record.train_key`).
+
     Attributes:
+        Config: the method's config dataclass; `self.config` is an instance of it.
         needs_training: False for a method that only loads (the base alone).
         shares_run_with: the registered method whose run this one loads (same training, other inference), or None.
         uses_steering_strength: `load` takes `steering_strength` (gamma, `--gamma`).
@@ -44,6 +56,7 @@ class Method(abc.ABC):
             keys agree apart from the method and the snapshot steps (`run_record.adoptable`).
     """
 
+    Config: type = NoConfig
     needs_training: bool = True
     shares_run_with: str | None = None
     uses_steering_strength: bool = False
@@ -52,6 +65,13 @@ class Method(abc.ABC):
     loads_snapshots: bool = False
     stages: tuple[str, ...] = ()
     adopts_stages: Mapping[str, str] = {}
+
+    def __init__(self, config: Any | None = None):
+        config = type(self).Config() if config is None else config
+        if not isinstance(config, type(self).Config):
+            raise SpecError(f"{type(self).__name__}: expected a config of type {type(self).Config.__name__}, got "
+                            f"{type(config).__name__}")
+        self.config = config
 
     @abc.abstractmethod
     def train(self, ctx: RunContext) -> None: ...
@@ -84,6 +104,31 @@ class Method(abc.ABC):
     @classmethod
     def describe(cls) -> str:
         return (cls.__doc__ or "").strip().splitlines()[0]
+
+
+def create_method(name: str, overrides: Mapping[str, Any] | None = None) -> Method:
+    """The registered method `name` with its `Config` and `overrides` on it (`{"distill.rollouts": 4}`, dotted
+    paths inside the config, as `--set <name>.<path>=value` gives them; unknown keys name the close matches)."""
+    cls = METHODS.get(name)
+    config = cls.Config()
+    for path, value in (overrides or {}).items():
+        config = overrides_module.apply(config, path, value, name)
+    return cls(config)
+
+
+def config_from_record(name: str, recorded: Mapping[str, Any] | None) -> Method:
+    """The method of a run as `run.json` recorded its config (`method_config`; the default for a run from before
+    configs were recorded)."""
+    return create_method(name, dict(_leaves(recorded or {})))
+
+
+def _leaves(tree: Mapping[str, Any], prefix: str = ""):
+    """`("a.b", v)` for every leaf of a nested mapping, so a recorded config replays through `create_method`."""
+    for key, value in tree.items():
+        if isinstance(value, Mapping) and value:
+            yield from _leaves(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
 
 
 def load_method_policy(method: Method, run_dir: Path, base: BasePolicy, instruction: str,
@@ -135,16 +180,17 @@ def stage_seconds(run_dir: Path) -> float:
 
 
 def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart: bool = False,
-              donors: Mapping[str, Path] | None = None) -> None:
+              donors: Mapping[str, Path] | None = None, method: Method | None = None) -> None:
     """Train the method's stages into `ctx.run_dir`, resuming a run of the same key; `run.json` records the key.
 
     A run dir of another key is refused (naming what differs) before anything is written, unless `restart`
     discards it. `ctx.train.seed` seeds everything the run creates, so the same key gives the same weights.
     `donors` (method -> run dir): finished runs whose stages named in `Method.adopts_stages` are copied instead
     of trained, where `run_record.adoptable` finds the keys in agreement; `run.json` records what was adopted.
+    `method`: the method instance with its config (`create_method`); None: the method's default config.
     """
-    method = METHODS.get(method_name)()
-    key = run_record.train_key(method_name, ctx)
+    method = METHODS.get(method_name)() if method is None else method  # `create_method` with its config
+    key = run_record.train_key(method_name, ctx, method.config)
     if restart:
         run_record.discard_run(ctx.run_dir)
     run_record.check_run_dir(ctx.run_dir, key)
@@ -176,7 +222,7 @@ def load_run(run_dir: Path, base: BasePolicy, gamma: float, task: str | None = N
     final weights; `diagnostic`: one of the method's `diagnostics` (e.g. PPS's "task-proxy") instead of the method."""
     info = read_json(Path(run_dir) / "run.json")
     run_record.check_loadable(Path(run_dir), info, base, task, allow_other_base)
-    method = METHODS.get(info["method"])()
+    method = config_from_record(info["method"], info.get("method_config"))
     if diagnostic is None:
         policy = load_method_policy(method, Path(run_dir), base, info["instruction"], gamma, checkpoint, device)
     else:

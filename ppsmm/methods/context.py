@@ -13,7 +13,7 @@ from ppsmm.data import DemoData
 from ppsmm.fusion import DEFAULT_ENCODERS
 from ppsmm.models.action_expert import ExpertConfig
 from ppsmm.models.flow_policy import ActionNormalizer, PolicyConfig
-from ppsmm.training import DistillConfig, TrainConfig
+from ppsmm.training import TrainConfig
 
 # The proxy architecture (paper App. "Network Details": the same for reference and task proxy).
 # The RGB encoders start from the shipped suite-pretrained backbones (the role DINOv3 plays for the authors) and keep
@@ -41,10 +41,7 @@ class RunContext:
     run_dir: Path
     train: TrainConfig = TrainConfig()
     proxy: PolicyConfig = DEFAULT_PROXY
-    extra_keys: tuple[str, ...] = ()
     augment: AugmentConfig = DEFAULT_AUGMENTATION
-    distill: DistillConfig = DistillConfig()
-    """how stage 1 of PPS uses the base's trajectories."""
     """student augmentation of the proxy-architecture methods' observations (never the base's)."""
     stage_seconds: dict[str, float] = field(default_factory=dict)
     device: torch.device = torch.device("cpu")

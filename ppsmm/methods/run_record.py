@@ -67,12 +67,13 @@ def finished_stage(model_dir: Path) -> bool:
     return True
 
 
-def train_key(method_name: str, ctx: "RunContext") -> dict[str, Any]:
-    """Everything the trained weights depend on."""
+def train_key(method_name: str, ctx: "RunContext", method_config: Any = None) -> dict[str, Any]:
+    """Everything the trained weights depend on: the method and its own config (`Method.Config`), the data, the
+    training, proxy and augmentation configs every method shares, and the base."""
     train = {k: v for k, v in config_key(ctx.train).items() if k not in UNKEYED_TRAIN}
     return {"method": method_name, "task": ctx.task, "data": data_fingerprint(ctx.data), "train": train,
-            "proxy": ctx.proxy.to_dict(), "extra_keys": list(ctx.extra_keys), "base": base_fingerprint(ctx.base),
-            "augment": config_key(ctx.augment), "distill": config_key(ctx.distill)}
+            "proxy": ctx.proxy.to_dict(), "base": base_fingerprint(ctx.base), "augment": config_key(ctx.augment),
+            "method_config": config_key(method_config) if method_config is not None else {}}
 
 
 def _legacy_key(old: Mapping[str, Any]) -> dict[str, Any]:
@@ -185,6 +186,7 @@ def start_run(ctx: "RunContext", key: Mapping[str, Any], record: Mapping[str, An
         ctx.run_dir.mkdir(parents=True, exist_ok=True)
         write_json(ctx.run_dir / RUN_JSON, {**record, "method": key["method"], "task": ctx.task,
                                             "train": dataclasses.asdict(ctx.train), "proxy": ctx.proxy.to_dict(),
+                                            "method_config": key.get("method_config", {}),
                                             "key": dict(key), "key_id": key_id(key), "plugins": loaded_plugins(),
                                             "status": "training"})
     distributed.barrier()

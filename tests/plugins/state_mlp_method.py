@@ -2,6 +2,7 @@
 chunk from the robot state by an MLP. `ppsmm train --method state-mlp --plugin state_mlp_method ...`."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,9 +31,18 @@ class StateMLPPolicy(ChunkPolicy):
         return self.normalizer.unnormalize(x).numpy()
 
 
+@dataclass(frozen=True)
+class StateMLPConfig:
+    """The method's own options: `--set state-mlp.hidden=128`, recorded in the run and part of its key."""
+
+    hidden: int = 64
+
+
 @METHODS.register("state-mlp")
 class StateMLP(Method):
     """State MLP: behaviour cloning of the action chunk from the robot state alone (a plugin example)."""
+
+    Config = StateMLPConfig
 
     def train(self, ctx: RunContext) -> None:
         spec, inputs = ctx.base.action_spec, ctx.data.sensor_specs[KEY].shape[0]
@@ -47,15 +57,17 @@ class StateMLP(Method):
 
         def save(model_dir: Path, net: torch.nn.Module) -> dict:
             save_tensors(model_dir / "mlp.safetensors", net.state_dict())
-            return {"inputs": inputs, "parameters": sum(p.numel() for p in net.parameters()),
+            return {"inputs": inputs, "hidden": self.config.hidden,
+                    "parameters": sum(p.numel() for p in net.parameters()),
                     "action_mean": ctx.normalizer.mean.tolist(), "action_std": ctx.normalizer.std.tolist()}
 
-        train_stage(ctx, STAGE, lambda: mlp(inputs, 64, 2, spec.horizon * spec.dim), loss, save)
+        build = lambda: mlp(inputs, self.config.hidden, 2, spec.horizon * spec.dim)  # noqa: E731
+        train_stage(ctx, STAGE, build, loss, save)
 
     def load(self, run_dir: Path, base, instruction: str) -> ChunkPolicy:
         model_dir = Path(run_dir) / STAGE / "model"
         cfg, spec = read_json(model_dir / "config.json"), base.action_spec
-        net = mlp(cfg["inputs"], 64, 2, spec.horizon * spec.dim)
+        net = mlp(cfg["inputs"], cfg["hidden"], 2, spec.horizon * spec.dim)
         load_state(net, model_dir / "mlp.safetensors")
         normalizer = ActionNormalizer(torch.tensor(cfg["action_mean"]), torch.tensor(cfg["action_std"]))
         return StateMLPPolicy(net, normalizer, spec)

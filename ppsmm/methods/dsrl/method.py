@@ -83,8 +83,7 @@ class DSRL(Method):
 
     stages = (STAGE,)
 
-    def __init__(self, config: DSRLConfig = DSRLConfig()):
-        self.config = config
+    Config = DSRLConfig
 
     def train(self, ctx: RunContext) -> None:
         model_dir = ctx.run_dir / STAGE / "model"

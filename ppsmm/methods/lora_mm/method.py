@@ -37,11 +37,13 @@ READS = ("ppsmm.lora_mm.v1", FORMAT)  # v1: the encoders' conv adapters saved by
 @dataclass(frozen=True)
 class LoRAMMConfig:
     """Attributes: rank (None: matched to the budget), alpha (None: = rank, scale 1), encoder_width (None: the
-    proxy's token_dim)."""
+    proxy's token_dim), new_keys (observation keys wired into the base; empty: every task sensor the base does not
+    read and the proxy config can encode)."""
 
     rank: int | None = None
     alpha: float | None = None
     encoder_width: int | None = None
+    new_keys: tuple[str, ...] = ()
 
 
 def base_path(base: BasePolicy) -> Path:
@@ -52,10 +54,10 @@ def base_path(base: BasePolicy) -> Path:
     return Path(path).resolve()
 
 
-def new_modality_specs(ctx: RunContext) -> dict[str, SensorSpec]:
-    """The task's sensors the base does not read and the proxy config can encode (`ctx.extra_keys` if set)."""
+def new_modality_specs(ctx: RunContext, new_keys: tuple[str, ...] = ()) -> dict[str, SensorSpec]:
+    """The task's sensors the base does not read and the proxy config can encode (`new_keys` if given)."""
     specs = ctx.proxy_specs()
-    keys = list(ctx.extra_keys) or [k for k in sorted(specs) if k not in ctx.base.sensor_specs
+    keys = list(new_keys) or [k for k in sorted(specs) if k not in ctx.base.sensor_specs
                                     and resolve_encoder_name(k, ctx.proxy.encoders) is not None]
     if not keys:
         raise SpecError(f"lora-mm: expected an extra sensor beyond the base's {sorted(ctx.base.sensor_specs)}, "
@@ -85,11 +87,10 @@ class LoRAMM(Method):
     loads_snapshots = True
     stages = (STAGE,)
 
-    def __init__(self, config: LoRAMMConfig = LoRAMMConfig()):
-        self.config = config
+    Config = LoRAMMConfig
 
     def new_specs(self, ctx: RunContext) -> dict[str, SensorSpec]:
-        return new_modality_specs(ctx)
+        return new_modality_specs(ctx, tuple(self.config.new_keys))
 
     def builder(self, ctx: RunContext) -> _Builder:
         return _Builder(base_path(ctx.base), self.new_specs(ctx), dict(ctx.proxy.encoders),

@@ -1,4 +1,4 @@
-"""Stage-1 observations from the base's own closed loop (`DistillConfig.closed_loop_episodes`).
+"""Stage-1 observations from the base's own closed loop (`pps.distill.closed_loop_episodes`, `ppsmm.methods.pps.config`).
 
 The reference must match the base wherever steering will query both, and at inference that is where the steered
 base goes, not only where the expert's demos went. So, optionally, the base is rolled out alone on the task and the

@@ -14,6 +14,7 @@ from ppsmm.distributed import writer_first
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.common import Method, RunContext, VelocityFn
 from ppsmm.data import DemoData
+from ppsmm.methods.pps.config import PPSConfig
 from ppsmm.methods.pps.closed_loop import base_observations, with_observations
 from ppsmm.methods.pps.policy import Steered
 from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
@@ -38,6 +39,7 @@ def proxy_fn(policy: FlowPolicy, obs: Mapping[str, np.ndarray]) -> VelocityFn:
 class _PPSFamily(Method):
     """Shared training: stage 1 (reference) then stage 2 (task proxy); subclasses change one piece."""
 
+    Config = PPSConfig
     reference_stage = "reference"
     uses_steering_strength = True
     # A snapshot step is one of stage 2: stage 2 starts from the *final* reference, so PPS at step s is the final
@@ -50,17 +52,17 @@ class _PPSFamily(Method):
 
     def _distill_data(self, ctx: RunContext) -> DemoData:
         """Stage 1's observations: the demo frames, plus the base's own closed-loop frames when asked for."""
-        if not ctx.distill.closed_loop_episodes:
+        if not self.config.distill.closed_loop_episodes:
             return ctx.data
         extra = writer_first(lambda: base_observations(
-            ctx.base, ctx.task, ctx.data.instruction, list(ctx.data.obs), ctx.distill.closed_loop_episodes,
+            ctx.base, ctx.task, ctx.data.instruction, list(ctx.data.obs), self.config.distill.closed_loop_episodes,
             ctx.run_dir / "closed_loop_observations.safetensors"))
         return with_observations(ctx.data, extra)
 
     def _trajectories(self, ctx: RunContext, data: DemoData) -> dict:
         # Under torchrun rank 0 rolls the base out and caches the trajectories; the other ranks read them.
         return writer_first(lambda: base_trajectories(ctx.base, data, ctx.run_dir / "base_trajectories.safetensors",
-                                                      ctx.train.seed, rollouts=ctx.distill.rollouts))
+                                                      ctx.train.seed, rollouts=self.config.distill.rollouts))
 
     def _build_reference(self, ctx: RunContext) -> FlowPolicy:
         return build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy, "reference_proxy")
@@ -71,7 +73,7 @@ class _PPSFamily(Method):
         def loss(p: FlowPolicy):
             data = self._distill_data(ctx)
             return distillation_loss(p, data, self._trajectories(ctx, data), ctx.train.batch_size, ctx.augment,
-                                     ctx.distill)
+                                     self.config.distill)
 
         return train_policy_stage(ctx, self.reference_stage, lambda: self._build_reference(ctx), loss)
 

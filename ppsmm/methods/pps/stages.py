@@ -19,7 +19,8 @@ from ppsmm.distributed import shard
 from ppsmm.feature_cache import frozen_features
 from ppsmm.methods.shared import masked_mse, student_observations
 from ppsmm.models.flow_policy import FlowPolicy
-from ppsmm.training import DistillConfig, LossFn
+from ppsmm.methods.pps.config import DistillConfig
+from ppsmm.training import LossFn
 
 
 def base_trajectories(base: BasePolicy, data: DemoData, cache: Path, seed: int = 0, batch: int = 100,

@@ -1,0 +1,85 @@
+"""Each method owns its config (`Method.Config`): created with overrides, settable as `--set <method>.<field>`,
+recorded in `run.json` and part of the run's key; the bench's keys of default configurations do not move."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from ppsmm.checkpoint import read_json
+from ppsmm.cli import main
+from ppsmm.methods.common import create_method
+from ppsmm.registry import METHODS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", METHODS.names())
+def test_every_registered_method_has_a_frozen_config_dataclass_it_is_created_with(name):
+    cls = METHODS.get(name)
+    assert dataclasses.is_dataclass(cls.Config), f"{name}: Config must be a dataclass"
+    assert cls.Config.__dataclass_params__.frozen, f"{name}: Config must be frozen"
+    assert create_method(name).config == cls.Config()
+
+
+def test_overrides_reach_nested_fields_and_unknown_keys_name_close_matches():
+    assert create_method("pps", {"distill.rollouts": 3}).config.distill.rollouts == 3
+    assert create_method("dsrl", {"rl.max_steps": 5}).config.rl.max_steps == 5
+    assert create_method("lora-mm", {"rank": 4}).config.rank == 4
+    with pytest.raises(ValueError, match=r"rankk"):
+        create_method("lora-mm", {"rankk": 4})
+    with pytest.raises(ValueError, match=r"pps.distill.rollouts: expected an integer from 1 to 64"):
+        create_method("pps", {"distill.rollouts": 0})
+
+
+def test_a_method_refuses_a_config_of_another_method():
+    from ppsmm.specs import SpecError
+
+    with pytest.raises(SpecError, match="expected a config of type PPSConfig, got LoRAMMConfig"):
+        METHODS.get("pps")(METHODS.get("lora-mm").Config())
+
+
+def _train(tiny_base, phone_demos, out, *extra):
+    return main(["train", "--task", "phone", "--method", "pps", "--data", str(phone_demos), "--out", str(out),
+                 "--base", str(tiny_base), "--steps", "1", "--set", "train.batch_size=4", "--set", "train.warmup=1",
+                 *extra])
+
+
+def test_a_method_config_set_on_the_command_line_is_recorded_and_keyed(tiny_base, phone_demos, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert _train(tiny_base, phone_demos, run, "--set", "pps.distill.rollouts=2") == 0
+    info = read_json(run / "run.json")
+    assert info["method_config"]["distill"]["rollouts"] == 2 and info["key"]["method_config"] == info["method_config"]
+    assert _train(tiny_base, phone_demos, run, "--set", "pps.distill.rollouts=3") == 2
+    assert "method_config.distill.rollouts: 2 -> 3" in capsys.readouterr().err
+    assert _train(tiny_base, phone_demos, tmp_path / "bad", "--set", "distill.rollouts=2") == 2
+    assert "section in" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_the_bench_keys_of_default_configurations_are_the_recorded_benchs():
+    """The 136-stage bench in results/bench was keyed before methods had configs: the same configuration must
+    give the same train keys, or a resumed bench would retrain everything."""
+    from ppsmm.bench import BenchConfig
+    from ppsmm.bench.runner import Bench
+
+    bench = Bench(BenchConfig(), Path(tempfile.mkdtemp()), None)
+    for task in ("phone", "marble"):
+        for method in ("pps", "specialist", "lora-mm", "dsrl", "residual", "pps-no-vel", "pps-no-tune"):
+            record = json.loads((ROOT / "results" / "bench" / "stages" / f"train__{task}__{method}.json").read_text())
+            assert bench.train_key(task, method) == record["key"], f"train/{task}/{method}"
+
+
+def test_a_bench_method_config_changes_only_that_methods_keys(tmp_path):
+    from ppsmm.bench import BenchConfig
+    from ppsmm.bench.runner import Bench
+
+    default = Bench(BenchConfig(), tmp_path / "a", None)
+    pps_config = create_method("pps", {"distill.rollouts": 2}).config
+    changed = Bench(BenchConfig(method_configs={"pps": pps_config}), tmp_path / "b", None)
+    assert changed.train_key("phone", "pps") != default.train_key("phone", "pps")
+    assert changed.train_key("phone", "pps-no-ref") == changed.train_key("phone", "pps")  # its run is PPS's
+    assert changed.train_key("phone", "specialist") == default.train_key("phone", "specialist")
+    assert changed.cfg.method_config("pps-no-ref") == pps_config
