@@ -4,11 +4,13 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib
+import json
 import os
 import re
 import sys
 import warnings
 import traceback
+from pathlib import Path
 from typing import NoReturn
 
 from ppsmm.commands.errors import CommandError
@@ -78,6 +80,42 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _layer_config(parser: argparse.ArgumentParser, argv: list[str]) -> None:
+    """`--preset` and `--config FILE` of a configurable command (`ppsmm.config_files`): their options become the
+    subcommand's defaults (so flags on the command line still win, and a required flag may come from the file),
+    their config sections `--set` items placed before the command line's (which then win)."""
+    from ppsmm.config_files import CONFIGURABLE, preset, read_config_file, split_layers
+
+    if not argv or argv[0] not in CONFIGURABLE:
+        return
+    early = argparse.ArgumentParser(add_help=False)
+    early.add_argument("--config", type=Path, default=None)
+    early.add_argument("--preset", default=None)
+    known, _ = early.parse_known_args(argv[1:])
+    layers: dict = {}
+    if known.preset is not None:
+        layers.update(preset(argv[0], known.preset))
+    if known.config is not None:
+        layers.update(read_config_file(known.config))
+    if not layers:
+        return
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[argv[0]]
+    actions = {a.dest: a for a in sub._actions if a.option_strings and a.dest not in ("help", "config", "preset")}
+    where = f"--config {known.config}" if known.config is not None else f"--preset {known.preset}"
+    options, sets = split_layers(layers, actions, None, where)
+    for dest in options:
+        actions[dest].required = False  # given by the file; the command line may still override it
+    for group in sub._mutually_exclusive_groups:  # e.g. eval's --run | --method, one of them given by the file
+        if any(a.dest in options for a in group._group_actions):
+            group.required = False
+    sub.set_defaults(**options)
+    if sets:
+        if "sets" not in actions:
+            raise ValueError(f"{where}: ppsmm {argv[0]} takes no config sections, got {sorted(sets)}")
+        sub.set_defaults(sets=[f"{k}={json.dumps(v)}" for k, v in sets.items()])
+        actions["sets"].default = sub.get_default("sets")
+
+
 def _module(module: str):
     return importlib.import_module(f"ppsmm.commands.{module}")
 
@@ -92,6 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     commit_at_start()  # before any result is written: the commit of the code this process loads
     _quiet_dependencies()
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        _layer_config(parser, argv)
+    except (ValueError, OSError) as err:
+        print(f"ppsmm {argv[0]}: error: {err}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

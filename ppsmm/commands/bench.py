@@ -17,7 +17,7 @@ from ppsmm.output_lock import output_lock
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.commands.errors import CommandError
-from ppsmm.commands.options import add_device_argument, add_precision_argument
+from ppsmm.commands.options import add_device_argument, add_config_arguments, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
@@ -98,6 +98,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="with --executor ray: CPUs (and torch threads) of each stage task")
     add_device_argument(parser)
     add_precision_argument(parser)
+    add_config_arguments(parser, "bench")
 
 
 def build_config(args: argparse.Namespace) -> BenchConfig:

@@ -10,7 +10,7 @@ import argparse
 import time
 from pathlib import Path
 
-from ppsmm.commands.options import add_precision_argument
+from ppsmm.commands.options import add_config_arguments, add_precision_argument
 from ppsmm.precision import resolve_precision
 from ppsmm.methods import run_record
 from ppsmm.bases import make_base
@@ -35,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH, help="steering strength")
     add_precision_argument(parser)
+    add_config_arguments(parser, "demo")
 
 
 def run(args: argparse.Namespace) -> int:

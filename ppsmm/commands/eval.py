@@ -8,7 +8,7 @@ from pathlib import Path
 from ppsmm.output_lock import output_lock
 from ppsmm.bases import make_base
 from ppsmm.commands.errors import CommandError
-from ppsmm.commands.options import add_device_argument, add_precision_argument
+from ppsmm.commands.options import add_device_argument, add_config_arguments, add_precision_argument
 from ppsmm.envs import make_task
 from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
@@ -48,6 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="task option, e.g. --set num_phones=2")
     add_device_argument(parser)
     add_precision_argument(parser)
+    add_config_arguments(parser, "eval")
 
 
 def _check_args(args: argparse.Namespace) -> float:

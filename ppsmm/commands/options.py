@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from ppsmm.precision import DEFAULT_PRECISION, DEVICE_CHOICES, PRECISIONS
 
@@ -20,3 +21,14 @@ def add_precision_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS,
                         help=f"what the networks compute in: fp32, bf16, or auto (bf16 only where the hardware "
                              f"has it natively); default {DEFAULT_PRECISION}, the same results on any CPU")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, command: str) -> None:
+    """`--config FILE` and `--preset NAME` (`ppsmm.config_files`, read by `ppsmm.cli` before the flags)."""
+    from ppsmm.config_files import PRESETS
+
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE",
+                        help="options and config sections from a JSON or YAML file; the command line wins")
+    parser.add_argument("--preset", default=None, choices=sorted(PRESETS[command]),
+                        help="a named set of options: paper (the paper's budget), demo, smoke (seconds, "
+                             "measures nothing); a --config file and the command line win")

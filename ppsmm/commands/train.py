@@ -20,7 +20,7 @@ from ppsmm.commands.errors import CommandError
 from ppsmm.data import load_dataset
 from ppsmm.methods import Method, RunContext, train_run
 from ppsmm.methods.context import DEFAULT_PROXY
-from ppsmm.commands.options import add_device_argument, add_precision_argument
+from ppsmm.commands.options import add_device_argument, add_config_arguments, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
@@ -43,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                              "augment.enabled=true, or the method's own (e.g. pps.distill.rollouts=4, lora-mm.rank=8)")
     add_device_argument(parser)
     add_precision_argument(parser)
+    add_config_arguments(parser, "train")
     parser.add_argument("--ddp", action="store_true",
                         help="join the data-parallel process group torchrun set up (automatic under torchrun)")
 
