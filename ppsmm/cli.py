@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "encoders": ("listing", "list registered sensor encoders"),
     "methods": ("listing", "list registered methods"),
     "suites": ("listing", "list registered pretraining suites (ordered task lists)"),
+    "studies": ("listing", "list registered studies: diagnostics, micro-benchmarks, figures (`ppsmm study NAME`)"),
+    "study": ("study", "run a registered study: `ppsmm study NAME [its flags]`, `ppsmm study NAME --help`"),
     "collect": ("collect", "run a task's scripted expert and write a LeRobotDataset"),
     "convert": ("convert", "rewrite a dataset of the previous layout with lerobot's feature names"),
     "train": ("train", "train a method (PPS, ablations, baselines) on demos; resumable"),

@@ -101,6 +101,7 @@ ENCODERS = Registry("encoder", builtins=("encoders",))
 TASKS = Registry("task", builtins=("tasks",))
 METHODS = Registry("method", builtins=("ppsmm.methods",))
 BASES = Registry("base", builtins=("ppsmm.bases",))
+STUDIES = Registry("study", builtins=("ppsmm.studies",))
 # Named, ordered task lists a base is pretrained on (`ppsmm pretrain-base --suite`): the order matters, a task's
 # place in it sets its collection seeds.
 SUITES = Registry("suite", builtins=("tasks",))

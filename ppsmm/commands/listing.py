@@ -1,11 +1,11 @@
-"""`ppsmm tasks | encoders | methods | suites`: list what is registered."""
+"""`ppsmm tasks | encoders | methods | suites | studies`: list what is registered."""
 from __future__ import annotations
 
 import argparse
 
-from ppsmm.registry import ENCODERS, METHODS, SUITES, TASKS
+from ppsmm.registry import ENCODERS, METHODS, STUDIES, SUITES, TASKS
 
-REGISTRIES = {"tasks": TASKS, "encoders": ENCODERS, "methods": METHODS, "suites": SUITES}
+REGISTRIES = {"tasks": TASKS, "encoders": ENCODERS, "methods": METHODS, "suites": SUITES, "studies": STUDIES}
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
