@@ -76,6 +76,11 @@ class Registry:
         self.load_builtins()
         return sorted(n for n in self._entries if fnmatch.fnmatchcase(n, pattern))
 
+    def items(self) -> list[tuple[str, Any]]:
+        """`(name, entry)` in registration order (where order matters, e.g. the bench's studies)."""
+        self.load_builtins()
+        return list(self._entries.items())
+
     @contextlib.contextmanager
     def temporary(self, name: str, obj: Any) -> Iterator[Any]:
         """Register `obj` for the duration of a `with` block (tests), then remove it again."""

@@ -9,6 +9,7 @@ from ppsmm.bench.config import BUDGET_METHODS, BenchConfig
 from ppsmm.checkpoint import CheckpointError
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, load_method_policy, train_run
+from ppsmm.methods.pps.config import PPSConfig
 from ppsmm.registry import METHODS
 from ppsmm.specs import SpecError
 from ppsmm.training import TrainConfig
@@ -111,10 +112,10 @@ def test_the_run_key_holds_stage_lr(tiny, tmp_path):
         return RunContext("phone", data, base, tmp_path, TrainConfig(steps=2, stage_lr=stage_lr))
 
     first = ctx({"task": 9e-4})
-    start_run(first, train_key("pps", first), {})
-    check_run_dir(tmp_path, train_key("pps", ctx({"task": 9e-4})))
+    start_run(first, train_key("pps", first, PPSConfig()), {})
+    check_run_dir(tmp_path, train_key("pps", ctx({"task": 9e-4}), PPSConfig()))
     with pytest.raises(KeyMismatch, match=r"train\.stage_lr\.task: 0\.0009 -> 0\.001"):
-        check_run_dir(tmp_path, train_key("pps", ctx({"task": 1e-3})))
+        check_run_dir(tmp_path, train_key("pps", ctx({"task": 1e-3}), PPSConfig()))
 
 
 def test_pps_no_tune_adopts_the_pps_reference_only_under_the_same_key(tiny, tmp_path, capsys):
@@ -143,8 +144,8 @@ def test_pps_no_tune_adopts_the_pps_reference_only_under_the_same_key(tiny, tmp_
     assert "pps-no-tune/reference: adopted from pps's run" in capsys.readouterr().out
 
     other = RunContext("phone", data, base, tmp_path / "other", dataclasses.replace(plain, lr=1e-3))
-    assert not adoptable(donor, "reference", train_key("pps-no-tune", other))  # another lr: its own stage 1
-    assert not adoptable(donor, "task_missing", train_key("pps-no-tune", other))
+    assert not adoptable(donor, "reference", train_key("pps-no-tune", other, PPSConfig()))  # another lr: its own stage 1
+    assert not adoptable(donor, "task_missing", train_key("pps-no-tune", other, PPSConfig()))
     train_run("pps-no-tune", other, record, donors={"pps": donor})
     assert (tmp_path / "other" / "reference" / "progress.json").exists()
     assert "adopted_stages" not in read_json(tmp_path / "other" / "run.json")

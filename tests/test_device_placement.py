@@ -17,6 +17,7 @@ from ppsmm.methods import RunContext, load_method_policy, train_run
 from ppsmm.methods import shared
 from ppsmm.methods.dsrl import method as dsrl_method
 from ppsmm.registry import METHODS
+from ppsmm.methods.pps.config import PPSConfig
 from ppsmm.methods.run_record import train_key
 from ppsmm.training import TrainConfig
 
@@ -83,7 +84,7 @@ def test_the_device_is_not_part_of_the_run_key(tiny_base, demos, tmp_path):
     base = LocalBase(tiny_base, bf16=False)
     on = {d: RunContext("phone", demos, base, tmp_path, TINY, device=torch.device(d)) for d in ("cpu", "cuda:1")}
     assert RunContext("phone", demos, base, tmp_path, TINY).device == torch.device("cpu")  # the default
-    assert train_key("pps", on["cpu"]) == train_key("pps", on["cuda:1"])
+    assert train_key("pps", on["cpu"], PPSConfig()) == train_key("pps", on["cuda:1"], PPSConfig())
 
 
 def test_a_gpu_feature_cache_is_kept_apart_from_the_cpu_one(tmp_path):

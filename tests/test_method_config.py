@@ -83,3 +83,28 @@ def test_a_bench_method_config_changes_only_that_methods_keys(tmp_path):
     assert changed.train_key("phone", "pps-no-ref") == changed.train_key("phone", "pps")  # its run is PPS's
     assert changed.train_key("phone", "specialist") == default.train_key("phone", "specialist")
     assert changed.cfg.method_config("pps-no-ref") == pps_config
+
+
+def test_the_generic_plan_of_the_default_bench_names_the_recorded_benchs_stages():
+    """The plan is built over TASKS x METHODS plus the methods' registered studies; for the default comparison it
+    must name exactly the 136 stages recorded in results/bench, or a resumed bench would redo or lose some."""
+    from ppsmm.bench import BenchConfig
+    from ppsmm.bench.plan import bench_plan
+    from ppsmm.bench.runner import Bench
+
+    names = [n for n, _ in bench_plan(Bench(BenchConfig(), Path(tempfile.mkdtemp()), None))]
+    recorded = {p.stem.replace("__", "/") for p in (ROOT / "results" / "bench" / "stages").glob("*.json")}
+    assert len(names) == len(set(names)) and set(names) == recorded
+
+
+def test_a_bench_of_the_base_and_another_method_plans_no_pps_stage(tmp_path):
+    from ppsmm.bench.plan import bench_plan
+    from ppsmm.bench.runner import Bench
+    from ppsmm.cli import build_parser
+    from ppsmm.commands.bench import build_config
+
+    args = build_parser().parse_args(["bench", "--tasks", "phone", "--methods", "base,specialist",
+                                      "--out", str(tmp_path)])
+    names = [n for n, _ in bench_plan(Bench(build_config(args), tmp_path, None))]
+    assert names and not [n for n in names if "pps" in n or "lora" in n], names
+    assert "train/phone/specialist" in names and "eval/phone/base-perturbed" in names

@@ -29,14 +29,9 @@ BUDGET_STEPS = (1000, 5000, 20000)
 # First seed of the held-out expert episodes of the alignment study: apart from the demos (0..), the evaluation
 # seeds (1000..) and the base's closed-loop stage-1 episodes (500,000..), so no method has trained on its frames.
 HELD_OUT_SEED = 200_000
-# Methods whose training step the cost study counts in FLOPs (the paper compares PPS's training cost with LoRA-MM's).
-FLOP_METHODS = ("pps", "lora-mm")
 # A rebuilt run whose weights cannot be shown to be the recorded ones is evaluated again under this suffix on the
 # recorded evaluation's seeds (`Bench._replay`): the spread of one retraining under the same key.
 REBUILT_SUFFIX = "-rebuilt"
-# Closed-loop rows of the steering upper bound (`Bench.upper_bound`): the privileged task proxy with PPS's trained
-# reference, and with the base as a perfect reference.
-UPPER_BOUND_ROWS = ("pps-privileged", "pps-privileged-ref-base")
 
 
 def diagnostic_owner(label: str) -> str | None:
@@ -59,6 +54,11 @@ def velocity_field_owner(field_name: str) -> str:
     if not owners:
         raise RegistryError(f"velocity field: expected a registered method offering {field_name!r}, got none")
     return owners[0]
+
+
+def flop_methods(cfg: "BenchConfig") -> list[str]:
+    """The trained methods whose training step the cost study counts in FLOPs (`Method.reports_flops`)."""
+    return [m for m in cfg.methods_to_train() if METHODS.get(m).reports_flops]
 
 
 def budget_label(label: str, step: int) -> str:
@@ -128,6 +128,11 @@ class BenchConfig:
     budget_methods: tuple[str, ...] = BUDGET_METHODS
     precision: str = DEFAULT_PRECISION
     method_configs: Mapping[str, Any] = field(default_factory=dict)
+
+    def primary_method(self) -> str | None:
+        """The method the comparison is about: the first trained method of the main table (PPS in the default
+        comparison); the summary pairs it seed by seed with every other row."""
+        return next((m for m in self.methods if needs_training(m)), None)
 
     def method_config(self, method: str) -> Any:
         """The config of `method`'s run: what `method_configs` sets for its owner, else its `Config()` default."""

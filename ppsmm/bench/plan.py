@@ -1,67 +1,45 @@
-"""The bench's stages in order: `[(name, run)]`, each `run()` one of `Bench`'s stage methods or a study of
-`ppsmm.bench.studies`. The order makes a partial run most useful: what needs no baseline training (the base, PPS,
-its reference-free ablation, the gamma sweep, their robustness) comes before the baselines, and the budget axis and
-the grasp studies come last. The names are the ledger's (`stages/*.json`) and `--only`'s, so a change here renames
-recorded stages: keep them stable."""
+"""The bench's stages in order: `[(name, run)]`, a plan over TASKS x METHODS. For every method of the main table
+(in `cfg.methods` order, and the owners of the robustness rows): its training, main evaluation and latency on every
+task, then the studies it registered for right after (`ppsmm.bench.contrib`, phase `main`); then the robustness
+evaluations, the methods' `late` studies, the training cost, the budget axis and the grasp studies. The names are
+the ledger's (`stages/*.json`) and `--only`'s, so a change here renames recorded stages: keep them stable."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING
 
 from ppsmm.bench import studies
-from ppsmm.bench.config import FLOP_METHODS, UPPER_BOUND_ROWS, budget_label, needs_training, run_owner, \
-    velocity_field_owner
-from ppsmm.registry import METHODS
+from ppsmm.bench.config import budget_label, flop_methods, needs_training, run_owner
+from ppsmm.bench.contrib import Stage, studies_of
 
 if TYPE_CHECKING:
     from ppsmm.bench.runner import Bench
-
-Stage = tuple[str, Callable[[], Any]]
 
 
 def bench_plan(bench: Bench) -> list[Stage]:
     """Every stage of `bench`'s configuration, in run order."""
     cfg, tasks = bench.cfg, bench.cfg.tasks
-    stages: list[Stage] = []
-    add = lambda name, fn: stages.append((name, fn))  # noqa: E731
-
-    for t in tasks:
-        add(f"data/{t}", lambda t=t: bench.data(t))
-    first = [m for m in ("base", "pps", "pps-no-ref") if m in cfg.methods or m in cfg.robustness]
-    for m in first:
+    stages: list[Stage] = [(f"data/{t}", lambda t=t: bench.data(t)) for t in tasks]
+    # Runs a row needs but the main table does not list (PPS's for pps-no-ref alone, a robustness row's) train first.
+    owners = [run_owner(m) for m in (*cfg.methods, *cfg.robustness) if needs_training(m)]
+    for m in dict.fromkeys([*(o for o in owners if o not in cfg.methods), *cfg.methods]):
         _method_stages(bench, m, stages)
-    if "pps" in cfg.methods:
-        for t in tasks:
-            for g in cfg.gammas:
-                if g not in (0.0, cfg.gamma):  # 0 is the base bit for bit; cfg.gamma is the main row
-                    add(f"eval/{t}/pps-g{g:g}", lambda t=t, g=g: bench.evaluate(t, "pps", g, label=f"pps-g{g:g}"))
-        for t in tasks:
-            for d in METHODS.get("pps").diagnostics:
-                add(f"eval/{t}/{d}", lambda t=t, d=d: bench.evaluate(t, d))
-        for t in tasks:
-            add(f"alignment/{t}", lambda t=t: studies.alignment(bench, t))
-    _robustness_stages(bench, [m for m in cfg.robustness if m in first], stages)
-    rest = [m for m in cfg.methods_to_train() if m not in first]
-    for m in rest[:2]:  # the two strongest baselines in the paper (Specialist, LoRA-MM) before the analysis
-        _method_stages(bench, m, stages)
-    if "pps" in cfg.methods:
-        tuned = velocity_field_owner("tuned")
-        for t in tasks:
-            add(f"train/{t}/{tuned}", lambda t=t: bench.train(t, tuned))
-            add(f"alignment/{t}/tuned", lambda t=t: studies.alignment(bench, t, tuned=True))
-    for m in rest[2:]:
-        _method_stages(bench, m, stages)
-    _robustness_stages(bench, [m for m in cfg.robustness if m not in first], stages)
-    if "pps" in cfg.methods_to_train():  # the upper bound of steering and the first-chunk picks
-        for t in tasks:
-            for row in UPPER_BOUND_ROWS:
-                add(f"upper-bound/{t}/{row}", lambda t=t, row=row: studies.upper_bound(bench, t, row))
-            add(f"first-chunk/{t}", lambda t=t: studies.first_chunk(bench, t))
-    if any(m in cfg.methods_to_train() for m in FLOP_METHODS):
-        for t in tasks:
-            add(f"cost/{t}", lambda t=t: studies.cost(bench, t))
+        if m in cfg.methods:
+            _study_stages(bench, m, "main", stages)
+    _robustness_stages(bench, list(cfg.robustness), stages)
+    for m in cfg.methods:
+        _study_stages(bench, m, "late", stages)
+    if flop_methods(cfg):
+        stages += [(f"cost/{t}", lambda t=t: studies.cost(bench, t)) for t in tasks]
     _budget_stages(bench, stages)
     _grasp_stages(bench, stages)
     return stages
+
+
+def _study_stages(bench: Bench, method: str, phase: str, stages: list[Stage]) -> None:
+    """`method`'s registered studies at `phase`, each over every task."""
+    for study in studies_of(method, phase):
+        for t in bench.cfg.tasks:
+            stages.extend(study.stages(bench, t))
 
 
 def _method_stages(bench: Bench, method: str, stages: list[Stage]) -> None:

@@ -23,7 +23,6 @@ from ppsmm.data import DemoData, load_dataset
 from ppsmm.dataset_files import SIDECAR
 from ppsmm.methods import RunContext, load_method_policy, run_record, train_run
 from ppsmm.methods.common import snapshot_option, stage_budgets
-from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import ChunkPolicy, base_device
 from ppsmm.precision import precision_name
 from ppsmm.provenance import KeyMismatch, data_fingerprint, weights_fingerprint
@@ -203,16 +202,11 @@ class Bench:
                                 "base": self.base.source, "command": self.command, "commit": commit_at_start()},
                   donors=donors, method=METHODS.get(method)(self.cfg.method_config(method)))
 
-    def pps_reference(self, task: str) -> FlowPolicy:
-        """The trained reference proxy of the bench's PPS run (trained first if it is not)."""
-        self.train(task, "pps")
-        return METHODS.get("pps")().proxies(self.run_dir(task, "pps"), self.base)[1]
-
     def _adopt_or_set_aside(self, ctx: RunContext, method: str) -> None:
         """An unfinished run in the bench's place (a killed stage, or `ppsmm train` into the same layout) is
         resumed when its recorded key is this bench's (`ppsmm.methods.run_record.key_differences`: a config field added at
         its unkeyed default is no difference); another configuration's run is moved aside, never deleted."""
-        diff = run_record.key_differences(ctx.run_dir, run_record.train_key(method, ctx))
+        diff = run_record.key_differences(ctx.run_dir, run_record.train_key(method, ctx, self.cfg.method_config(method)))
         if diff:
             moved = run_record.set_aside(ctx.run_dir)
             print(f"[bench] {ctx.run_dir}: configured differently ({'; '.join(diff)}); moved to {moved.name}, "

@@ -1,5 +1,5 @@
-"""The bench's studies: the stages that measure its trained runs beyond their closed-loop evaluations (steering's
-upper bound, first-chunk picks, grasp by grasp outcomes, chunk latency, training FLOPs, velocity alignment).
+"""The bench's own studies, for every method alike: grasp by grasp outcomes, chunk latency, training FLOPs (a
+method's own studies are in its folder, registered in `ppsmm.bench.contrib.BENCH_STUDIES`).
 Each is a function of a `ppsmm.bench.runner.Bench`: it uses the bench's configuration, ledger, keys and runs (`cfg`,
 `ledger`, `train_key`, `policy`, `train`, `episode_stage`, ...) and records its study in the ledger under a key over
 everything its result depends on. `ppsmm.bench.plan` calls them as stages."""
@@ -9,64 +9,17 @@ import dataclasses
 import shutil
 from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
 
-from ppsmm.bench.config import FLOP_METHODS, HELD_OUT_SEED, budget_label, needs_training, stage_key, \
-    velocity_field_owner
+from ppsmm.bench.config import budget_label, flop_methods, needs_training, stage_key
 from ppsmm.checkpoint import read_json
-from ppsmm.measure import alignment as velocity_alignment, frame_sample, steered_path, time_policies
+from ppsmm.measure import time_policies
 from ppsmm.methods.common import stage_budgets
-from ppsmm.policies import BaseAlone, ChunkPolicy
-from ppsmm.registry import METHODS
+from ppsmm.policies import BaseAlone
 from ppsmm.versioning import commit_at_start
 
 if TYPE_CHECKING:
     from ppsmm.bench.runner import Bench
-
-
-def upper_bound(bench: Bench, task: str, row: str) -> dict:
-    """PPS with the privileged task proxy (`ppsmm.diagnostics.privileged`: the scripted expert's next chunk,
-    given the simulator state) at `cfg.gamma`: `row` "pps-privileged" with the PPS run's trained reference,
-    "pps-privileged-ref-base" with the base as a perfect reference. How far steering this base can go."""
-    from ppsmm.diagnostics.privileged import PrivilegedSteered
-
-    learned = row == "pps-privileged"
-
-    def make_policy() -> ChunkPolicy:
-        reference = bench.pps_reference(task) if learned else None
-        return PrivilegedSteered(bench.base, bench.dataset(task).instruction, reference, bench.cfg.gamma)
-
-    parts = {"row": row, "reference": bench.train_key(task, "pps") if learned else None, "base": bench.base_sha}
-    return bench.episode_stage(f"upper-bound/{task}/{row}", task, row, make_policy, bench.cfg.gamma, parts)
-
-
-def first_chunk(bench: Bench, task: str) -> dict:
-    """Which object each policy's first clean chunk heads for (`ppsmm.diagnostics.first_chunk`), open loop on
-    the evaluation seeds: the base, PPS's task proxy alone, the Specialist (if trained), PPS at every gamma,
-    and the privileged rows at `cfg.gamma`. `{"candidates", "rows": {name: pick shares}}`."""
-    from ppsmm.diagnostics.first_chunk import first_chunk_set, pick_share
-    from ppsmm.diagnostics.privileged import privileged_policies
-
-    owners = [m for m in ("pps", "specialist") if m in bench.cfg.methods_to_train()]
-    parts = {m: bench.train_key(task, m) for m in owners}
-    key = stage_key(**parts, gammas=bench.cfg.gammas, gamma=bench.cfg.gamma, episodes=bench.cfg.episodes,
-                    seed_start=bench.cfg.seed_start, base=bench.base_sha, precision=bench.precision, version=1)
-
-    def work() -> dict:
-        seeds = range(bench.cfg.seed_start, bench.cfg.seed_start + bench.cfg.episodes)
-        picks = first_chunk_set(task, seeds, bench.base.normalizer)
-        instruction = bench.dataset(task).instruction
-        rows: dict[str, ChunkPolicy] = {"base": BaseAlone(bench.base, instruction),
-                                        "task-proxy": bench.policy(task, "task-proxy", bench.cfg.gamma)}
-        if "specialist" in owners:
-            rows["specialist"] = bench.policy(task, "specialist", bench.cfg.gamma)
-        rows.update({f"pps@{g:g}": bench.policy(task, "pps", g) for g in bench.cfg.gammas})
-        rows.update(privileged_policies(bench.base, instruction, [bench.cfg.gamma], bench.pps_reference(task)))
-        return {"candidates": picks.names, "right": picks.right.tolist(),
-                "rows": {name: pick_share(policy, picks, bench.base.normalizer) for name, policy in rows.items()}}
-
-    return bench.ledger.run(f"first-chunk/{task}", key, work)
 
 
 def grasps(bench: Bench, task: str, label: str, step: int | None = None) -> dict:
@@ -116,10 +69,11 @@ def latency(bench: Bench, task: str, method: str) -> dict:
 
 
 def cost(bench: Bench, task: str) -> dict:
-    """FLOPs of one training step of each stage of `FLOP_METHODS` (those this bench trains), counted by a
+    """FLOPs of one training step of each stage of the methods that report them (`Method.reports_flops`, those
+    this bench trains), counted by a
     one-step training of the same configuration in a scratch folder (so stages trained before steps were
     counted get a figure too): `{method: {stage: flops}}`."""
-    methods = [m for m in FLOP_METHODS if m in bench.cfg.methods_to_train()]
+    methods = flop_methods(bench.cfg)
     key = stage_key(**{m: bench.train_key(task, m) for m in methods}, version=1)
 
     def work() -> dict:
@@ -136,37 +90,3 @@ def cost(bench: Bench, task: str) -> dict:
     return bench.ledger.run(f"cost/{task}", key, work)
 
 
-def alignment(bench: Bench, task: str, tuned: bool = False) -> dict:
-    """Velocity alignment along PPS's steered denoising paths (and the steering figure). `tuned=True` adds
-    the LoRA-tuned base's velocity (tuned-base) as a separate stage, so the PPS-only part need not wait for
-    that extra training."""
-    from ppsmm.plots.steering import steering_figure
-
-    parts = {"pps": bench.train_key(task, "pps"), "gamma": bench.cfg.gamma, "frames": bench.cfg.alignment_frames,
-             "shown": bench.cfg.steering_frames, "held_out": [HELD_OUT_SEED, bench.cfg.held_out_demos],
-             "precision": bench.precision, "version": 3}
-    if tuned:
-        parts["tuned"] = bench.train_key(task, velocity_field_owner("tuned"))
-    figure = bench.out / "figures" / f"steering-{task}.png"
-
-    def work() -> dict:
-        data = bench.held_out(task)  # frames of episodes no method trained on
-        idx = frame_sample(data, bench.cfg.alignment_frames)
-        obs = data.observation(idx)
-        owners = ["pps", velocity_field_owner("tuned")] if tuned else ["pps"]
-        fields = {}
-        for owner in owners:
-            bench.train(task, owner)
-            fields.update(METHODS.get(owner)().load_velocity_fields(bench.run_dir(task, owner), bench.base,
-                                                                    data.instruction, obs))
-        with torch.no_grad():
-            path = steered_path(bench.base, data.instruction, fields, obs, bench.cfg.gamma)
-        result = {"frames": idx.tolist(), "held_out_seeds": data.meta.get("attempted_seeds"),
-                  "gamma": bench.cfg.gamma, "cosine": velocity_alignment(path)}
-        if not tuned:
-            shown = np.arange(min(bench.cfg.steering_frames, len(idx)))
-            steering_figure(path, shown, bench.base, f"{task}: steered denoising (gamma {bench.cfg.gamma})", figure)
-            result["figure"] = str(figure.relative_to(bench.out))
-        return result
-
-    return bench.ledger.run(f"alignment/{task}" + ("/tuned" if tuned else ""), stage_key(**parts), work)

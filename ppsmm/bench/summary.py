@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ppsmm.bench.config import ALL_METHODS, UPPER_BOUND_ROWS, budget_label, diagnostic_owner, run_owner
+from ppsmm.bench.config import ALL_METHODS, budget_label, diagnostic_owner, run_owner
 from ppsmm.bench.lineage import weights_differ
 from ppsmm.bench.machines import replay_machine_note, stage_machines, train_machines
 from ppsmm.bench.plan import bench_plan
@@ -80,8 +80,8 @@ def summarize(bench) -> dict[str, Any]:
             row["train_seconds"] = train["train_seconds"] if train else (0.0 if m == "base" else None)
             row["trainable_parameters"] = sum(train["parameters"].values()) if train else 0
             lat = results.get(f"latency/{task}/{m}")
-            if m == "base":  # the base is timed beside every method; its row shows the time beside PPS (or any)
-                lat = results.get(f"latency/{task}/pps") or next(
+            if m == "base":  # the base is timed beside every method; its row shows it beside the primary (or any)
+                lat = results.get(f"latency/{task}/{cfg.primary_method()}") or next(
                     (v for k, v in results.items() if k.startswith(f"latency/{task}/")), None)
             row["chunk_latency_ms"] = ({b: v["p50_ms"] for b, v in lat[m].items()} if lat and m in lat else None)
             row["base_chunk_latency_ms_same_run"] = ({b: v["p50_ms"] for b, v in lat["base"].items()} if lat else None)
@@ -103,12 +103,13 @@ def summarize(bench) -> dict[str, Any]:
             entry["alignment"] = {pair: v["mean"] for pair, v in cosine.items()}
             entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in cosine.items()}
         rows = _episode_rows(bench, task, list(entry["methods"]))
-        entry["paired"] = _paired(rows, "pps")
+        entry["paired"] = _paired(rows, cfg.primary_method())
         entry["against_base"] = _paired(rows, "base", reverse=True)
         entry["budget"] = _budget(bench, results, task)
         entry["flops_per_step"] = results.get(f"cost/{task}")  # {method: {stage: FLOPs of one training step}}
-        entry["upper_bound"] = {row: {k: r[k] for k in ("success_rate", "ci95", "episodes")}
-                                for row in UPPER_BOUND_ROWS if (r := results.get(f"upper-bound/{task}/{row}"))}
+        entry["upper_bound"] = {name.split("/", 2)[2]: {k: r[k] for k in ("success_rate", "ci95", "episodes")}
+                                for name in plan if name.startswith(f"upper-bound/{task}/")
+                                and (r := results.get(name))}  # a method's upper-bound rows, in plan order
         picks = results.get(f"first-chunk/{task}")
         entry["first_chunk"] = None if picks is None else {
             "candidates": picks["candidates"],

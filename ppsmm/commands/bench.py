@@ -54,8 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--tasks", default="marble,phone", help="comma-separated tasks")
     parser.add_argument("--out", type=Path, required=True, help="benchmark directory (resumed if it exists)")
     parser.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated methods of the main table")
-    parser.add_argument("--robustness", default=",".join(ROBUSTNESS_METHODS),
-                        help="methods evaluated under perturbation ('' for none)")
+    parser.add_argument("--robustness", default=None,
+                        help=f"methods evaluated under perturbation ('' for none; default: those of "
+                             f"{','.join(ROBUSTNESS_METHODS)} whose method is in --methods)")
     parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
     parser.add_argument("--demos", type=int, default=50, help="scripted demos per task (seeds 0..N-1)")
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per method and task")
@@ -101,8 +102,16 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     add_config_arguments(parser, "bench")
 
 
+def default_robustness(methods: tuple[str, ...]) -> tuple[str, ...]:
+    """The default robustness rows whose run a method of the main table trains or is (the base's always): a bench
+    of `base,<a plugin method>` evaluates no other method under perturbation."""
+    wanted = {run_owner(m) for m in methods}  # a row is a method of the table, or a diagnostic of one's run
+    return tuple(m for m in ROBUSTNESS_METHODS if m in methods or (m not in METHODS and run_owner(m) in wanted))
+
+
 def build_config(args: argparse.Namespace) -> BenchConfig:
-    tasks, methods, robust = _names(args.tasks), _names(args.methods), _names(args.robustness)
+    tasks, methods = _names(args.tasks), _names(args.methods)
+    robust = _names(args.robustness) if args.robustness is not None else default_robustness(methods)
     budget_methods = _names(args.budget_methods)
     if not tasks:
         raise CommandError("--tasks: expected at least one task, got none")

@@ -48,6 +48,8 @@ class Method(abc.ABC):
             snapshot (`TrainConfig.snapshot_steps`) to load instead of the final weights (the bench's budget
             axis); `snapshot_steps(run_dir)` lists the steps a run holds. For a method of several stages the step
             is one of its last stage; the earlier stages are their final weights.
+        reports_flops: the bench's cost study counts the FLOPs of one training step of each of its stages (the
+            paper compares PPS's training cost with LoRA-MM's).
         stages: the run's training stages in order (each a folder of the run, `<stage>/model` once finished);
             `ppsmm bench --status` lists those not begun yet beside the running one.
         adopts_stages: stage name -> the registered method whose run trains that stage with the same code and
@@ -58,6 +60,7 @@ class Method(abc.ABC):
 
     Config: type = NoConfig
     needs_training: bool = True
+    reports_flops: bool = False
     shares_run_with: str | None = None
     uses_steering_strength: bool = False
     diagnostics: tuple[str, ...] = ()

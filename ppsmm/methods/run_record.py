@@ -67,13 +67,13 @@ def finished_stage(model_dir: Path) -> bool:
     return True
 
 
-def train_key(method_name: str, ctx: "RunContext", method_config: Any = None) -> dict[str, Any]:
+def train_key(method_name: str, ctx: "RunContext", method_config: Any) -> dict[str, Any]:
     """Everything the trained weights depend on: the method and its own config (`Method.Config`), the data, the
     training, proxy and augmentation configs every method shares, and the base."""
     train = {k: v for k, v in config_key(ctx.train).items() if k not in UNKEYED_TRAIN}
     return {"method": method_name, "task": ctx.task, "data": data_fingerprint(ctx.data), "train": train,
             "proxy": ctx.proxy.to_dict(), "base": base_fingerprint(ctx.base), "augment": config_key(ctx.augment),
-            "method_config": config_key(method_config) if method_config is not None else {}}
+            "method_config": config_key(method_config)}
 
 
 def _legacy_key(old: Mapping[str, Any]) -> dict[str, Any]:

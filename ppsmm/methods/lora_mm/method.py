@@ -85,6 +85,7 @@ class LoRAMM(Method):
     """LoRA-MM: LoRA in the base's encoders and transformer + a new-modality encoder, end to end, on a proxy's budget."""
 
     loads_snapshots = True
+    reports_flops = True
     stages = (STAGE,)
 
     Config = LoRAMMConfig
@@ -139,6 +140,7 @@ class LoRATuned(LoRAMM):
     """LoRA fine-tuning of the base on the demos with its own sensors only (the "tuned" base of the alignment study)."""
 
     velocity_fields = ("tuned",)
+    reports_flops = False  # an analysis baseline of the alignment study, not a method of the comparison
 
     def new_specs(self, ctx: RunContext) -> dict[str, SensorSpec]:
         return {}

@@ -113,6 +113,7 @@ class PPS(_PPSFamily):
 
     diagnostics = (TASK_PROXY,)
     velocity_fields = ("task", "ref")
+    reports_flops = True
 
     def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str,
                         checkpoint: int | None = None, device: torch.device | str | None = None) -> ChunkPolicy:
