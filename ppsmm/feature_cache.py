@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
@@ -124,8 +125,6 @@ def _stale_caches(path: Path, key: str, tag: str) -> list[Path]:
 
 def _load_or_build(encoder: nn.Module, frames: np.ndarray, root: Path | None, key: str, data_sha: str,
                    augmentation: AugmentConfig = NO_AUGMENTATION, views: int = 0) -> torch.Tensor:
-    from safetensors.torch import load_file, save_file
-
     def build() -> torch.Tensor:
         if views:
             return compute_view_features(encoder, frames, key, augmentation, views)
@@ -135,20 +134,78 @@ def _load_or_build(encoder: nn.Module, frames: np.ndarray, root: Path | None, ke
     tag = "-".join(t for t in (device_tag(encoder), f"v{views}" if views else "") if t)
     if root is None:
         return build()
-    path = _cache_file(root, key, digest, tag)
     expected = (views, len(frames)) if views else (len(frames),)
-    if path.is_file():
-        cached = load_file(str(path)).get("features")
-        if cached is not None and tuple(cached.shape[:len(expected)]) == expected:
+    for folder in (root, fallback_root(data_sha)):
+        cached = _read_verified(_cache_file(folder, key, digest, tag), expected)
+        if cached is not None:
             return cached
-    features = build()
+    features = build().contiguous()
+    folders = (root, fallback_root(data_sha)) if _writable(root) else (fallback_root(data_sha),)
+    for i, folder in enumerate(folders):
+        try:
+            _write(_cache_file(folder, key, digest, tag), features, key, digest, tag)
+            return features
+        except OSError:  # a read-only dataset (a read-only mount, say): the user's cache folder instead
+            if i + 1 == len(folders):
+                raise
+    return features
+
+
+def _write(path: Path, features: torch.Tensor, key: str, digest: str, tag: str) -> None:
+    """Write a cache atomically with the checksum of its bytes, removing this camera's stale caches there."""
+    from safetensors.torch import save_file
+
     path.parent.mkdir(parents=True, exist_ok=True)
     for stale in _stale_caches(path, key, tag):
         stale.unlink()  # another backbone's or dataset's cache for this camera: never reused
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    save_file({"features": features.contiguous()}, str(tmp), metadata={"key": key, "digest": digest})
+    save_file({"features": features}, str(tmp), metadata={"key": key, "digest": digest,
+                                                         "sha256": tensor_sha256(features)})
     os.replace(tmp, path)
-    return features
+
+
+def tensor_sha256(tensor: torch.Tensor) -> str:
+    """sha256 of a tensor's bytes (its dtype and shape are the file's own)."""
+    return hashlib.sha256(tensor.contiguous().view(torch.uint8).numpy().tobytes()).hexdigest()
+
+
+def _read_verified(path: Path, expected: tuple[int, ...]) -> torch.Tensor | None:
+    """The features of the cache at `path` if it holds `expected` leading dims and its bytes are those it was
+    saved with (`sha256` in its metadata); None if it is absent. A truncated, corrupted or unchecked cache (made
+    before caches carried a checksum) is reported and None returned, so it is built again under the same key:
+    training never reads features other than the backbone's."""
+    from safetensors import safe_open
+
+    if not path.is_file():
+        return None
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            recorded, cached = (f.metadata() or {}).get("sha256"), f.get_tensor("features")
+    except Exception as err:  # safetensors raises its own error type for a truncated or damaged file
+        problem = f"unreadable ({type(err).__name__})"
+    else:
+        if tuple(cached.shape[:len(expected)]) != expected:
+            problem = f"of another shape ({tuple(cached.shape)})"
+        elif recorded is None:
+            problem = "without a checksum (made by an earlier ppsmm)"
+        elif tensor_sha256(cached) != recorded:
+            problem = "corrupted (its checksum does not match)"
+        else:
+            return cached
+    warnings.warn(f"feature cache {path} is {problem}; building it again", stacklevel=3)
+    return None
+
+
+def fallback_root(data_sha: str) -> Path:
+    """Where the caches of a dataset whose folder cannot be written (read-only) go: `$PPSMM_CACHE_DIR` or
+    `~/.cache/ppsmm`, in a folder of the data's fingerprint."""
+    base = Path(os.environ.get("PPSMM_CACHE_DIR") or Path.home() / ".cache" / "ppsmm")
+    return base / "datasets" / data_sha[:16]
+
+
+def _writable(root: Path) -> bool:
+    folder = root / CACHE_DIR
+    return os.access(folder if folder.is_dir() else root, os.W_OK)
 
 
 def frozen_features(policy: nn.Module, data, augmentation: AugmentConfig = NO_AUGMENTATION

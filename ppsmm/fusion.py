@@ -153,7 +153,11 @@ class ObservationEncoder(nn.Module):
         if "." in key:
             raise SpecError(f"sensor key {key!r}: expected no '.' (it names a submodule), got one")
         name = self.encoder_names[key]
-        encoder = ENCODERS.get(name)(self.specs[key].shape, **{"out_dim": self.token_dim, **kwargs})
+        try:
+            encoder = ENCODERS.get(name)(self.specs[key].shape, **{"out_dim": self.token_dim, **kwargs})
+        except TypeError as err:  # an option the encoder does not take: named, not a traceback from its __init__
+            raise SpecError(f"encoder {name!r} for {key!r}: {err} (options given: {sorted(kwargs)}; set them with "
+                            f"--set proxy.encoder_kwargs.<modality or key>.<option>=...)") from err
         out_shape = tuple(encoder.output_shape(self.specs[key].shape))
         if len(out_shape) not in (1, 2):
             raise SpecError(f"encoder {name!r} for {key!r}: expected output shape (D,) or (T, D), got {out_shape}")

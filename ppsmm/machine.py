@@ -85,6 +85,17 @@ def host() -> dict[str, Any]:
     return {**_software(), "cores": os.cpu_count()}
 
 
+def available_memory() -> int | None:
+    """Bytes of memory a new allocation can take now (`MemAvailable` of `/proc/meminfo`), None where unknown."""
+    meminfo = Path("/proc/meminfo")
+    if not meminfo.is_file():
+        return None
+    for line in meminfo.read_text().splitlines():
+        if line.startswith("MemAvailable:"):
+            return int(line.split()[1]) * 1024
+    return None
+
+
 def describe(machine: dict[str, Any] | None) -> str:
     """One line for a report: `"AMD EPYC (AVX2, flags e9d920466de2), 2 cores, torch 2.10.0"`; "not recorded" for
     None."""

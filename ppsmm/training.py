@@ -236,6 +236,17 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
     return progress
 
 
+def check_batch_fits(batch_size: int, frame_bytes: int, available: int | None) -> None:
+    """Refuse, before any folder is written, a batch whose observations alone (float32, one copy) exceed the
+    memory available: a step needs several times that, so such a run would fail minutes in with a MemoryError (a
+    batch of 1e8 asked for 2.3 TiB). `frame_bytes`: one frame's observations as float32."""
+    need = batch_size * frame_bytes
+    if available is not None and need > available:
+        raise ValueError(f"train.batch_size: {batch_size} frames of {frame_bytes:,} bytes need {need / 2**30:,.1f} "
+                         f"GiB for one batch of observations alone; this machine has {available / 2**30:,.1f} GiB "
+                         f"available (expected a batch of at most {max(available // max(frame_bytes, 1), 1):,})")
+
+
 class NonFiniteLoss(ValueError):
     """A training step whose loss or gradient is not finite: the stage stops before the optimiser applies it."""
 

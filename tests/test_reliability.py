@@ -149,3 +149,79 @@ def test_an_out_under_an_existing_file_names_the_file(tmp_path, capsys):
     assert main(["eval", "--task", "phone", "--method", "base", "--episodes", "1",
                  "--out", str(tmp_path / "file" / "eval.json")]) == 2
     assert f"{tmp_path / 'file'} is an existing file" in capsys.readouterr().err
+
+
+def _cache_setup(tmp_path):
+    from tests.test_feature_cache import _data, _policy
+
+    data, policy = _data(), _policy()
+    data.root = tmp_path
+    return data, policy
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_a_damaged_feature_cache_is_rebuilt_with_a_warning_never_trained_on(tmp_path, damage):
+    from ppsmm.feature_cache import CACHE_DIR, frozen_features
+
+    data, policy = _cache_setup(tmp_path)
+    clean = frozen_features(policy, data)["rgb/front"].clone()
+    path = next((tmp_path / CACHE_DIR).glob("*.safetensors"))
+    if damage == "flip":
+        _flip_byte(path, offset=-7)
+    else:
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.warns(UserWarning, match=r"feature cache .* is (corrupted|unreadable)"):
+        again = frozen_features(policy, data)["rgb/front"]
+    assert torch.equal(again, clean)
+    assert torch.equal(frozen_features(policy, data)["rgb/front"], clean)  # the rebuilt cache reads back clean
+
+
+def test_the_cache_of_a_read_only_dataset_goes_to_the_users_cache_folder(tmp_path, monkeypatch):
+    from ppsmm import feature_cache
+
+    data, policy = _cache_setup(tmp_path / "data")
+    (tmp_path / "data").mkdir()
+    monkeypatch.setenv("PPSMM_CACHE_DIR", str(tmp_path / "user-cache"))
+    monkeypatch.setattr(feature_cache, "_writable", lambda root: False)
+    first = feature_cache.frozen_features(policy, data)["rgb/front"]
+    assert not (tmp_path / "data" / feature_cache.CACHE_DIR).exists()
+    written = list((tmp_path / "user-cache").rglob("*.safetensors"))
+    assert len(written) == 1
+    before = written[0].stat().st_mtime_ns
+    assert torch.equal(feature_cache.frozen_features(policy, data)["rgb/front"], first)
+    assert written[0].stat().st_mtime_ns == before  # read back from there, not rebuilt
+
+
+@pytest.mark.parametrize("bad, message", [
+    ("proxy.expert.depth=0", "expert.depth: expected an integer from 1 to 64, got 0"),
+    ("proxy.expert.heads=7", "expert.heads must divide token_dim (128), got 7"),
+    ("proxy.token_dim=1000000", "token_dim: expected an integer from 1 to 8192, got 1000000"),
+    ("train.batch_size=100000000", "train.batch_size: 100000000 frames of"),
+    ("proxy.encoder_kwargs.rgb.bogus_kw=1", "bogus_kw"),
+], ids=["depth-0", "heads-7", "token-dim", "batch-size", "encoder-kwarg"])
+def test_a_bad_config_is_one_line_and_leaves_no_run_that_refuses_the_corrected_command(
+        tiny_base, phone_demos, tmp_path, capsys, bad, message):
+    run = tmp_path / "run"
+    assert _train(tiny_base, phone_demos, run, "--set", bad) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err, err
+    assert not run.exists()
+    assert _train(tiny_base, phone_demos, run) == 0  # the corrected command is not refused
+
+
+def test_a_run_json_without_its_task_is_a_clear_error(finished, tiny_base, capsys):
+    info = read_json(finished / "run.json")
+    del info["task"]
+    (finished / "run.json").write_text(json.dumps(info))
+    assert main(["eval", "--task", "phone", "--run", str(finished), "--base", str(tiny_base), "--episodes", "1",
+                 "--out", str(finished.parent / "e.json")]) == 2
+    assert "lacks ['task']" in capsys.readouterr().err
+
+
+def test_a_no_op_rerun_with_another_plugin_keeps_the_runs_plugin_list(finished, tiny_base, phone_demos, tmp_path,
+                                                                       monkeypatch):
+    (tmp_path / "harmless_plugin.py").write_text('"""A plugin that registers nothing."""\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = read_json(finished / "run.json")["plugins"]
+    assert _train(tiny_base, phone_demos, finished, "--plugin", "harmless_plugin") == 0
+    assert read_json(finished / "run.json")["plugins"] == before  # eval of the run needs no extra plugin

@@ -12,6 +12,8 @@ import shlex
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from ppsmm import distributed, overrides
 from ppsmm.output_lock import output_lock
 from ppsmm.augment import DEFAULT_AUGMENTATION
@@ -24,7 +26,8 @@ from ppsmm.commands.options import add_device_argument, add_config_arguments, ad
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
-from ppsmm.training import MAX_SEED, TrainConfig
+from ppsmm.machine import available_memory
+from ppsmm.training import MAX_SEED, TrainConfig, check_batch_fits
 from ppsmm.versioning import commit_at_start
 
 
@@ -73,9 +76,11 @@ def build_context(args: argparse.Namespace, world: distributed.World | None = No
     data = load_dataset(args.data)
     if data.meta.get("task") not in (None, args.task):
         raise SpecError(f"--data {args.data}: collected for task {data.meta['task']!r}, got --task {args.task!r}")
-    proxy = sections["proxy"]
+    proxy = sections["proxy"].check()  # before anything is written
     if proxy.keys is not None:
         data.require_keys(proxy.keys)
+    frame_bytes = sum(4 * int(np.prod(spec.shape)) for spec in data.sensor_specs.values())
+    check_batch_fits(sections["train"].batch_size, frame_bytes, available_memory())
     base = make_base(args.base, getattr(args, "precision", None) or "fp32", device)  # placed on device if movable
     ctx = RunContext(task=args.task, data=data, base=base, run_dir=args.out, train=sections["train"], proxy=proxy,
                      augment=sections["augment"], device=device)

@@ -197,6 +197,7 @@ def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart
     if restart:
         run_record.discard_run(ctx.run_dir)
     run_record.check_run_dir(ctx.run_dir, key)
+    new_run = not (ctx.run_dir / run_record.RUN_JSON).is_file()
     if run_record.is_done(ctx.run_dir):  # the same key, finished: verified, and its record left as it is
         run_record.verify_done(ctx.run_dir, key)
         return
@@ -211,7 +212,7 @@ def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart
     try:
         method.train(ctx)
     except Exception:
-        run_record.remove_if_untrained(ctx.run_dir)
+        run_record.remove_if_untrained(ctx.run_dir, new_run)
         raise
     run_record.finish_run(ctx.run_dir, stage_seconds(ctx.run_dir))
 

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 from ppsmm import distributed
 from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.plugins import load_plugins, loaded_plugins
+from ppsmm.train_checkpoint import MANIFEST
 from ppsmm.provenance import (base_fingerprint, file_sha256, config_key, data_fingerprint, differences, key_id,
                               require_same_key, run_fingerprint, short)
 from ppsmm.specs import SpecError
@@ -166,14 +167,18 @@ def discard_run(run_dir: Path) -> None:
         shutil.rmtree(run_dir)
 
 
-def remove_if_untrained(run_dir: Path) -> None:
-    """After a failed start: a run dir holding only run.json (and empty folders) is removed, so a bad
-    configuration that fails when the first model is built leaves no run behind; any trained work is kept.
+def remove_if_untrained(run_dir: Path, new_run: bool = False) -> None:
+    """After a failed start: a run dir holding only run.json (and empty folders) is removed, and so is a run this
+    command began (`new_run`) that holds no training checkpoint and no finished stage yet (only what a rerun
+    computes again, e.g. the base's cached trajectories), so a bad configuration that fails when a model is built
+    or its first step runs leaves no run behind to refuse the corrected command. Trained work is always kept.
     Rank 0 only (no barrier: a rank that failed cannot count on the others reaching one)."""
-    if not distributed.is_writer():
+    if not distributed.is_writer() or not Path(run_dir).is_dir():
         return
-    files = [p for p in Path(run_dir).rglob("*") if p.is_file()]
-    if [p.name for p in files] == [RUN_JSON]:
+    run_dir = Path(run_dir)
+    files = [p for p in run_dir.rglob("*") if p.is_file()]
+    trained = any(p.name in (MANIFEST, STAGE_CONFIG) and p.parent != run_dir for p in files)
+    if [p.name for p in files] == [RUN_JSON] or (new_run and not trained):
         shutil.rmtree(run_dir)
 
 
@@ -237,6 +242,10 @@ def check_loadable(run_dir: Path, info: dict[str, Any], base: Any, task: str | N
     files as training left them. Sets `info["fingerprint"]` (computed for a run from before fingerprints)."""
     if info.get("status") != "done":
         raise CheckpointError(f"run {run_dir}: training has not finished (status {info.get('status')!r})")
+    missing = [k for k in ("method", "task", "instruction") if k not in info]
+    if missing:
+        raise CheckpointError(f"run {run_dir}: {run_dir / RUN_JSON} lacks {missing} (damaged, or not written by "
+                              "ppsmm train); retrain it")
     if task is not None and info["task"] != task:
         raise SpecError(f"run {run_dir}: trained for task {info['task']!r}, got --task {task!r}")
     load_plugins(info.get("plugins", []), needed_by=f"run {run_dir}")

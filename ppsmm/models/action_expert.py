@@ -29,6 +29,10 @@ def attention_kernel(x: torch.Tensor, training: bool) -> contextlib.AbstractCont
     return sdpa_kernel([SDPBackend.MATH]) if bf16 else contextlib.nullcontext()
 
 
+MAX_WIDTH = 8192
+"""The widest token a config may ask for: a 4-layer expert of this width already holds ~3e9 parameters (12 GB)."""
+
+
 @dataclass(frozen=True)
 class ExpertConfig:
     """Attributes:
@@ -44,6 +48,14 @@ class ExpertConfig:
     heads: int = 4
     mlp_ratio: int = 4
     dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name, top in (("width", MAX_WIDTH), ("depth", 64), ("heads", 64), ("mlp_ratio", 64)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= top:
+                raise ValueError(f"expert.{name}: expected an integer from 1 to {top}, got {value!r}")
+        if isinstance(self.dropout, bool) or not isinstance(self.dropout, (int, float)) or not 0 <= self.dropout < 1:
+            raise ValueError(f"expert.dropout: expected a number in [0, 1), got {self.dropout!r}")
 
 
 def time_embedding(k: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:

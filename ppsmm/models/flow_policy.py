@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from ppsmm.fusion import DEFAULT_ENCODERS, ObservationEncoder, to_tensors
-from ppsmm.models.action_expert import ActionExpert, ExpertConfig
+from ppsmm.models.action_expert import MAX_WIDTH, ActionExpert, ExpertConfig
 from ppsmm.registry import ENCODERS
 from ppsmm.specs import ActionSpec, FlowSchedule, SensorSpec, SpecError
 
@@ -38,6 +38,21 @@ class PolicyConfig:
     expert: ExpertConfig = ExpertConfig()
     use_instruction: bool = False
     encoder_kwargs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.token_dim, bool) or not isinstance(self.token_dim, int) or not 1 <= self.token_dim <= MAX_WIDTH:
+            raise ValueError(f"token_dim: expected an integer from 1 to {MAX_WIDTH}, got {self.token_dim!r}")
+
+    def check(self) -> "PolicyConfig":
+        """The checks across fields (each field checks its own range when set, so `--set` may change width and
+        heads in either order): the expert's width is the token width, and its heads divide it."""
+        if self.expert.width != self.token_dim:
+            raise SpecError(f"policy config: expert.width must equal token_dim, got {self.expert.width} vs "
+                            f"{self.token_dim}")
+        if self.token_dim % self.expert.heads:
+            raise SpecError(f"policy config: expert.heads must divide token_dim ({self.token_dim}), got "
+                            f"{self.expert.heads}")
+        return self
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -76,9 +91,7 @@ class FlowPolicy(nn.Module):
     def __init__(self, specs: Mapping[str, SensorSpec], action_spec: ActionSpec, config: PolicyConfig,
                  schedule: FlowSchedule = FlowSchedule()):
         super().__init__()
-        if config.expert.width != config.token_dim:
-            raise SpecError(f"policy config: expert.width must equal token_dim, got {config.expert.width} vs "
-                            f"{config.token_dim}")
+        config.check()
         self.config, self.action_spec, self.schedule = config, action_spec, schedule
         self.obs_encoder = ObservationEncoder(specs, config.encoders, config.keys, config.token_dim,
                                               config.encoder_kwargs)
