@@ -97,6 +97,8 @@ def write_dataset(root: Path, repo_id: str, fps: int, sensor_specs: dict[str, Se
         `root`.
     """
     root = Path(root)
+    if root.is_symlink():  # replace the dataset the link points to, never the link itself
+        root = root.resolve()
     clean_staging(root)
     if root.exists():
         if not overwrite:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import math
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -257,6 +258,19 @@ def check_request(episodes: int, seed_start: int, out: Path, num_envs: int = 1, 
     for path in (Path(out), Path(out).with_suffix(".jsonl")):
         if path.is_dir():
             raise ValueError(f"--out {out}: expected a result file, got an existing directory {path}")
+    check_writable(Path(out))
+
+
+def check_writable(out: Path) -> None:
+    """Create `out`'s folder and write a probe file in it, so an unwritable `--out` fails before any episode runs
+    (a permission, a read-only mount or a full disk), naming the folder."""
+    folder = Path(out).parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{Path(out).name}.probe-"):
+            pass
+    except OSError as err:
+        raise ValueError(f"--out {out}: its folder {folder} cannot be written ({err.strerror or err})") from None
 
 
 REPLAYED = ("success", "steps", "outcome")

@@ -104,10 +104,14 @@ def _check_file(out_dir: Path, entry: dict, step: int, manifest: str = MANIFEST,
         raise CheckpointError(f"{out_dir}: {what} of step {step} lacks {entry['name']}; delete {out_dir} to "
                               "retrain this stage")
     held = tensor_metadata(path).get("step")
-    if entry.get("step") != step or held != str(step) or file_sha256(path) != entry.get("sha256"):
+    if entry.get("step") != step or held != str(step):
         raise CheckpointError(f"{out_dir}: inconsistent {what}: {manifest} is of step {step} but {entry['name']} "
-                              f"holds step {held} (files of different checkpoints, or a changed file); delete "
-                              f"{out_dir} to retrain this stage")
+                              f"holds step {held} (files of different checkpoints); delete {out_dir} to retrain "
+                              "this stage")
+    if file_sha256(path) != entry.get("sha256"):
+        raise CheckpointError(f"{out_dir}: {what} file {entry['name']} of step {step} changed after it was saved "
+                              f"(its sha256 is not the one {manifest} records); delete {out_dir} to retrain this "
+                              "stage")
 
 
 # ----- snapshots: the weights at chosen steps (the bench's budget axis)

@@ -382,6 +382,33 @@ def test_extra_client_over_the_cap_is_refused(local, no_token_env):
         capped.stop()
 
 
+def test_an_idle_client_gives_its_slot_back_and_reconnects_on_its_next_request(local, no_token_env):
+    """Idle authenticated clients once held their slots forever; now the server closes a silent connection after
+    `idle_seconds`, another client gets the slot, and the idle one reconnects transparently when it asks again."""
+    import numpy as np
+
+    capped = ServerThread(local, limits=ServerLimits.for_base(local, max_connections=1, idle_seconds=1))
+    try:
+        idle = RemoteBase(capped.url, timeout=5.0)
+        deadline = time.monotonic() + 10.0
+        while True:  # the slot frees once the idle connection is closed (after ~1 s)
+            try:
+                other = RemoteBase(capped.url, timeout=5.0)
+                break
+            except RefusedError:
+                assert time.monotonic() < deadline, "an idle connection kept its slot"
+                time.sleep(0.2)
+        obs = {k: np.zeros((1, *s.shape), dtype=s.dtype) for k, s in local.sensor_specs.items()}
+        x, k = torch.zeros(1, local.action_spec.horizon, local.action_spec.dim), torch.full((1,), 0.5)
+        expected = local.velocity(x, k, obs, ["pick"])
+        other.close()
+        time.sleep(0.3)
+        torch.testing.assert_close(idle.velocity(x, k, obs, ["pick"]), expected)  # reconnected, same answer
+        idle.close()
+    finally:
+        capped.stop()
+
+
 def test_non_loopback_host_needs_allow_remote(local):
     with pytest.raises(ValueError, match=r"--host: expected a loopback address .* got '0.0.0.0'; pass --allow-remote"):
         ServerThread(local, host="0.0.0.0")

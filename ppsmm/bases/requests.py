@@ -28,6 +28,8 @@ class ServerLimits:
         max_contexts: encoded contexts kept per connection (least recently used is dropped first).
         max_instruction_chars: longest instruction string accepted.
         max_connections: clients served at once; one more is refused in the handshake (HTTP 503).
+        idle_seconds: a connection that sends no request for this long is closed, so idle clients (authenticated
+            or not) cannot hold every slot; the client reconnects on its next request.
     """
 
     max_batch: int
@@ -35,6 +37,7 @@ class ServerLimits:
     max_contexts: int = 16
     max_instruction_chars: int = MAX_INSTRUCTION_CHARS
     max_connections: int = 8
+    idle_seconds: int = 300
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
@@ -43,14 +46,16 @@ class ServerLimits:
 
     @classmethod
     def for_base(cls, base: BasePolicy, max_batch: int = 256, max_contexts: int = 16,
-                 max_message_bytes: int | None = None, max_connections: int = 8) -> "ServerLimits":
+                 max_message_bytes: int | None = None, max_connections: int = 8,
+                 idle_seconds: int = 300) -> "ServerLimits":
         """Derive the message limit from the base's sensor specs, so a full batch always fits (and no more)."""
         if max_message_bytes is None:
             obs = sum(math.prod(s.shape) * np.dtype(s.dtype).itemsize for s in base.sensor_specs.values())
             chunk = base.action_spec.horizon * base.action_spec.dim * 4 + 4
             text = 4 * MAX_INSTRUCTION_CHARS  # utf-8: at most 4 bytes a character
             max_message_bytes = max_batch * (obs + chunk + text) + ENVELOPE_BYTES
-        return cls(max_batch, max_message_bytes, max_contexts, max_connections=max_connections)
+        return cls(max_batch, max_message_bytes, max_contexts, max_connections=max_connections,
+                   idle_seconds=idle_seconds)
 
 
 class RequestError(ValueError):

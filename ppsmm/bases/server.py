@@ -83,7 +83,12 @@ class BaseServer:
         loop = asyncio.get_running_loop()
         try:
             await connection.send(self._metadata)
-            async for message in connection:
+            while True:
+                try:
+                    message = await asyncio.wait_for(connection.recv(), self.limits.idle_seconds)
+                except asyncio.TimeoutError:  # an idle client gives its slot back; it reconnects when it needs one
+                    await connection.close(1000, f"idle for {self.limits.idle_seconds} s")
+                    break
                 # Requests of one connection are answered in order, so `contexts` is never touched concurrently.
                 reply = await loop.run_in_executor(self._executor, self.answer, message, contexts)
                 await connection.send(reply)

@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help=f"file holding the token clients must present (default: ${TOKEN_ENV} if set)")
     parser.add_argument("--max-batch", type=int, default=256, help="largest batch one request may carry")
     parser.add_argument("--max-connections", type=int, default=8, help="clients served at once; more are refused")
+    parser.add_argument("--idle-timeout", type=int, default=300, metavar="SECONDS",
+                        help="close a connection that sends nothing for this long (its client reconnects when it "
+                             "next asks), so idle clients cannot hold every slot")
     add_device_argument(parser)
     add_precision_argument(parser)
 
@@ -40,7 +43,8 @@ def check_args(args: argparse.Namespace) -> str | None:
     """Validate everything before the base is loaded or a socket is opened; returns the token (None: none)."""
     if not 0 <= args.port <= MAX_PORT:
         raise CommandError(f"--port: expected an integer in 0..{MAX_PORT} (0: any free port), got {args.port}")
-    for option, value in (("--max-batch", args.max_batch), ("--max-connections", args.max_connections)):
+    for option, value in (("--max-batch", args.max_batch), ("--max-connections", args.max_connections),
+                          ("--idle-timeout", args.idle_timeout)):
         if value < 1:
             raise CommandError(f"{option}: expected an integer >= 1, got {value}")
     check_bind(args.host, args.allow_remote)
@@ -60,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     token = check_args(args)
     device = resolve_device(args.device)
     base = make_base(args.base, args.precision, device)  # a movable base is placed on --device
-    limits = ServerLimits.for_base(base, max_batch=args.max_batch, max_connections=args.max_connections)
+    limits = ServerLimits.for_base(base, max_batch=args.max_batch, max_connections=args.max_connections,
+                                   idle_seconds=args.idle_timeout)
     server = BaseServer(base, limits, token=token)
     warn_if_exposed(args.host, token)
 
