@@ -225,3 +225,27 @@ def test_a_no_op_rerun_with_another_plugin_keeps_the_runs_plugin_list(finished, 
     before = read_json(finished / "run.json")["plugins"]
     assert _train(tiny_base, phone_demos, finished, "--plugin", "harmless_plugin") == 0
     assert read_json(finished / "run.json")["plugins"] == before  # eval of the run needs no extra plugin
+
+
+def test_collect_overwrite_through_a_symlink_replaces_its_target_not_the_link(tmp_path):
+    real, link = tmp_path / "real", tmp_path / "link"
+    args = ["collect", "--task", "marble", "--episodes", "1", "--set", "image_size=16"]
+    assert main([*args, "--out", str(real)]) == 0
+    link.symlink_to(real, target_is_directory=True)
+    assert main([*args, "--out", str(link), "--overwrite", "--seed", "5"]) == 0
+    assert link.is_symlink() and link.resolve() == real.resolve()
+    assert read_json(real / "ppsmm.json")["attempted_seeds"][0] == 5  # the target holds the new dataset
+
+
+def test_an_unwritable_eval_out_fails_before_any_episode(tmp_path, monkeypatch, capsys):
+    from ppsmm import evaluation
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(evaluation.tempfile, "NamedTemporaryFile", refuse)
+    ran = []
+    monkeypatch.setattr(evaluation, "episodes_of", lambda *a, **k: ran.append(1) or [])
+    assert main(["eval", "--task", "phone", "--method", "base", "--episodes", "1",
+                 "--out", str(tmp_path / "e.json")]) == 2
+    assert "cannot be written (Permission denied)" in capsys.readouterr().err and not ran
