@@ -284,12 +284,15 @@ def identical_to(rows: Sequence[dict], recorded: Sequence[dict]) -> int:
 
 
 def eval_key(task: str, method: str, gamma: float, task_overrides: dict | None = None, perturb_at: int | None = None,
-             run: str | None = None, base: str | None = None, machine: dict | None = None) -> dict[str, Any]:
+             run: str | None = None, base: str | None = None, machine: dict | None = None,
+             steering_schedule: str = "constant") -> dict[str, Any]:
     """Everything an episode's outcome depends on besides its seed. The seeds themselves are not part of it: a
     row stands for its seed, so a longer evaluation into the same file reuses the episodes already run.
     `machine` (`ppsmm.machine.float_path`): episodes resumed on another CPU, torch or precision are not mixed in."""
+    # The schedule is keyed only when it is not the paper's constant one, so earlier evaluations' keys hold.
+    schedule = {} if steering_schedule == "constant" else {"steering_schedule": steering_schedule}
     return {"format": EVAL_FORMAT, "task": task, "method": method, "gamma": float(gamma), "run": run, "base": base,
-            "task_overrides": dict(task_overrides or {}), "perturb_at": perturb_at, "machine": machine}
+            "task_overrides": dict(task_overrides or {}), "perturb_at": perturb_at, "machine": machine, **schedule}
 
 
 def machine_of(policy: ChunkPolicy, device: torch.device | str) -> dict[str, Any]:
@@ -307,7 +310,8 @@ def machine_of(policy: ChunkPolicy, device: torch.device | str) -> dict[str, Any
 def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_start: int, out: Path, gamma: float,
              num_envs: int = 4, task_overrides: dict | None = None, perturb_at: int | None = None,
              on_frame: Callable[[int, int, dict], None] | None = None, *, run_fingerprint: str | None = None,
-             base_fingerprint: str | None = None, restart: bool = False, rerun_seeds: Sequence[int] = ()) -> dict:
+             base_fingerprint: str | None = None, restart: bool = False, rerun_seeds: Sequence[int] = (),
+             steering_schedule: str = "constant") -> dict:
     """Run and write one evaluation of seeds `seed_start .. seed_start + episodes - 1`, resuming from `out` with
     `.jsonl` when it holds episodes of the same key; returns the result dict (docs/design.md section 4).
 
@@ -321,7 +325,7 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
         base_fingerprint = provenance.base_fingerprint(getattr(policy, "base", None))
     device = getattr(policy, "device", "cpu")
     key = eval_key(task, method, gamma, task_overrides, perturb_at, run_fingerprint, base_fingerprint,
-                   machine_of(policy, device))
+                   machine_of(policy, device), steering_schedule)
     log = EpisodeLog(out.with_suffix(".jsonl"), key)
     if restart:
         discard(out)
@@ -330,7 +334,8 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     log.forget(rerun_seeds)
     seeds = list(range(seed_start, seed_start + episodes))
     rows = episodes_of(task, policy, seeds, num_envs, task_overrides or {}, log, EpisodeHooks(perturb_at, on_frame))
-    result = summarize(rows, task=task, method=method, gamma=gamma, seed_start=seed_start,
+    result = summarize(rows, task=task, method=method, gamma=gamma, steering_schedule=steering_schedule,
+                       seed_start=seed_start,
                        task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=commit_at_start(), key=key,
                        key_id=log.id, rows_ignored=log.ignored, precision=precision_name(enabled=policy.bf16),
                        machine=key["machine"])

@@ -8,7 +8,7 @@ from ppsmm.bases import LocalBase
 from ppsmm.bench.config import BUDGET_METHODS, BenchConfig
 from ppsmm.checkpoint import CheckpointError
 from ppsmm.data import load_dataset
-from ppsmm.methods import RunContext, load_method_policy, train_run
+from ppsmm.methods import LoadOptions, RunContext, load_method_policy, train_run
 from ppsmm.methods.pps.config import PPSConfig
 from ppsmm.registry import METHODS
 from ppsmm.specs import SpecError
@@ -84,14 +84,14 @@ def test_pps_at_a_snapshot_is_the_final_reference_plus_the_task_proxy_then(tiny,
     base, data = tiny
     train_run("pps", RunContext("phone", data, base, tmp_path, SNAPSHOT), {"instruction": data.instruction})
     pps = METHODS.get("pps")()
-    early = pps.load(tmp_path, base, data.instruction, checkpoint=1)
+    early = pps.load(tmp_path, base, data.instruction, LoadOptions(checkpoint=1))
     final = pps.load(tmp_path, base, data.instruction)
     reference_final = final.reference.state_dict()
     assert all(torch.equal(v, reference_final[k]) for k, v in early.reference.state_dict().items())
     task_at_1 = load_snapshot(load_proxy(tmp_path / TASK_STAGE / "model", base, "t"), tmp_path / TASK_STAGE, 1)
     assert all(torch.equal(v, task_at_1.state_dict()[k]) for k, v in early.task_proxy.state_dict().items())
     assert any(not torch.equal(v, final.task_proxy.state_dict()[k]) for k, v in early.task_proxy.state_dict().items())
-    alone = pps.load_diagnostic(TASK_PROXY, tmp_path, base, data.instruction, checkpoint=1)
+    alone = pps.load_diagnostic(TASK_PROXY, tmp_path, base, data.instruction, LoadOptions(checkpoint=1))
     assert all(torch.equal(v, task_at_1.state_dict()[k]) for k, v in alone.policy.state_dict().items())
 
 

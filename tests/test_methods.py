@@ -95,7 +95,7 @@ class _Toy(Method):
 
     def train(self, ctx: RunContext) -> None: ...
 
-    def load(self, run_dir, base, instruction):
+    def load(self, run_dir, base, instruction, options=None):
         return BaseAlone(base, instruction)
 
 

@@ -22,7 +22,7 @@ from ppsmm.checkpoint import read_json
 from ppsmm.data import DemoData, load_dataset
 from ppsmm.dataset_files import SIDECAR
 from ppsmm.methods import RunContext, load_method_policy, run_record, train_run
-from ppsmm.methods.common import snapshot_option, stage_budgets
+from ppsmm.methods.common import LoadOptions, stage_budgets
 from ppsmm.policies import ChunkPolicy, base_device
 from ppsmm.precision import precision_name
 from ppsmm.provenance import KeyMismatch, data_fingerprint, weights_fingerprint
@@ -221,7 +221,8 @@ class Bench:
         run = self.run_dir(task, method)
         if diagnostic_owner(method) is not None and method not in METHODS:
             owner = METHODS.get(run_owner(method))()
-            return owner.load_diagnostic(method, run, self.base, data.instruction, **snapshot_option(owner, checkpoint))
+            options = LoadOptions(gamma, checkpoint=checkpoint).check_for(owner)
+            return owner.load_diagnostic(method, run, self.base, data.instruction, options)
         return load_method_policy(METHODS.get(method)(), run, self.base, data.instruction, gamma, checkpoint)
 
     def evaluate(self, task: str, method: str, gamma: float | None = None, perturb_at: int | None = None,

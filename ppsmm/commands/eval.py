@@ -19,7 +19,7 @@ from ppsmm.policies import BaseAlone, base_device
 from ppsmm.precision import resolve_device
 from ppsmm.provenance import base_fingerprint
 from ppsmm.registry import METHODS, TASKS
-from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
+from ppsmm.steering import parse_schedule, DEFAULT_STEERING_STRENGTH, check_strength
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--out", type=Path, required=True, help="result JSON; episodes stream to OUT.jsonl")
     parser.add_argument("--restart", action="store_true", help="discard an earlier evaluation in --out")
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH, help="steering strength (PPS)")
+    parser.add_argument("--steering-schedule", default="constant", metavar="SPEC",
+                        help="gamma over denoising time: constant (the paper), interval:LOW,HIGH (steer only while "
+                             "LOW <= k <= HIGH, k = 1 noise), ramp:LOW,HIGH")
     parser.add_argument("--num-envs", type=int, default=4, help="environments stepped in lockstep")
     parser.add_argument("--perturb-at", type=int, default=None, help="apply the task's perturbation at this step")
     parser.add_argument("--checkpoint", type=int, default=None, metavar="STEP",
@@ -58,6 +61,12 @@ def _check_args(args: argparse.Namespace) -> float:
         gamma = check_strength(args.gamma)
     except ValueError as err:
         raise CommandError(f"--gamma: {err}") from err
+    try:
+        parse_schedule(args.steering_schedule)
+    except (ValueError, KeyError) as err:
+        raise CommandError(f"--steering-schedule: {str(err).strip(chr(39))}") from err
+    if args.steering_schedule != "constant" and args.run is None:
+        raise CommandError(f"--steering-schedule: needs --run (a steering method's run), got --method base")
     check_request(args.episodes, args.seed_start, args.out, args.num_envs, args.perturb_at)
     resolve_device(args.device)
     if args.videos < 0:
@@ -87,6 +96,7 @@ def _run(args: argparse.Namespace, gamma: float) -> int:
         # only where that is not the default, so a plugin method without a `device` option still loads).
         explicit = None if movable or device == base_device(base) else device
         policy, info = load_run(args.run, base, gamma, task=args.task, allow_other_base=args.allow_other_base,
+                                steering_schedule=args.steering_schedule,
                                 device=explicit, checkpoint=args.checkpoint, diagnostic=args.diagnostic)
         method, run_fingerprint = info["method"], info["fingerprint"]
     else:
@@ -96,7 +106,8 @@ def _run(args: argparse.Namespace, gamma: float) -> int:
     result = evaluate(args.task, policy, label, args.episodes, args.seed_start, args.out, gamma, args.num_envs,
                       overrides, args.perturb_at, on_frame=videos if args.videos else None,
                       run_fingerprint=run_fingerprint, base_fingerprint=base_fingerprint(base), restart=args.restart,
-                      rerun_seeds=list(videos.frames))  # recorded episodes must actually run
+                      rerun_seeds=list(videos.frames),  # recorded episodes must actually run
+                      steering_schedule=args.steering_schedule)
     for path in videos.write(lambda seed: args.out.with_name(f"{args.out.stem}-seed{seed}.mp4")):
         print(f"video: {path}")
     _print(args, method, gamma, result)

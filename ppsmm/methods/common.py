@@ -18,6 +18,7 @@ from ppsmm.methods.context import RunContext
 from ppsmm.policies import ChunkPolicy
 from ppsmm.registry import METHODS
 from ppsmm.specs import SpecError
+from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength, parse_schedule
 from ppsmm.training import seed_everything
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -26,6 +27,43 @@ VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 @dataclass(frozen=True)
 class NoConfig:
     """The config of a method without options of its own."""
+
+
+@dataclass(frozen=True)
+class LoadOptions:
+    """How a trained run is loaded as a policy (`Method.load`), checked once by `load_method_policy`.
+
+    Attributes:
+        steering_strength: gamma, for a method that `uses_steering_strength`.
+        steering_schedule: gamma over denoising time (`ppsmm.steering.STEERING_SCHEDULES`, e.g. `interval:0.5,1`),
+            for a method that `uses_steering_strength`; `constant` is the paper's rule.
+        checkpoint: a training step whose snapshot to load instead of the final weights (`loads_snapshots`).
+        device: where the method's own networks run (None: where the base runs).
+    """
+
+    steering_strength: float = DEFAULT_STEERING_STRENGTH
+    steering_schedule: str = "constant"
+    checkpoint: int | None = None
+    device: torch.device | str | None = None
+
+    def __post_init__(self) -> None:
+        check_strength(self.steering_strength)
+        parse_schedule(self.steering_schedule)  # an unknown schedule names the registered ones
+        if self.checkpoint is not None and (isinstance(self.checkpoint, bool) or not isinstance(self.checkpoint, int)
+                                            or self.checkpoint < 1):
+            raise SpecError(f"checkpoint: expected a training step >= 1, got {self.checkpoint!r}")
+
+    def check_for(self, method: "Method") -> "LoadOptions":
+        """This, if `method` can load it: a snapshot only from one that `loads_snapshots`, a schedule only for one
+        that `uses_steering_strength`; a SpecError naming the option otherwise."""
+        name = type(method).__name__
+        if self.checkpoint is not None and not method.loads_snapshots:
+            raise SpecError(f"checkpoint: {name} loads only its final weights (loads_snapshots is False), got "
+                            f"checkpoint={self.checkpoint!r}")
+        if self.steering_schedule != "constant" and not method.uses_steering_strength:
+            raise SpecError(f"steering_schedule: {name} does not steer (uses_steering_strength is False), got "
+                            f"{self.steering_schedule!r}")
+        return self
 
 
 class Method(abc.ABC):
@@ -80,10 +118,11 @@ class Method(abc.ABC):
     def train(self, ctx: RunContext) -> None: ...
 
     @abc.abstractmethod
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, **options: Any) -> ChunkPolicy:
-        """The trained policy; a method with `uses_steering_strength` takes `steering_strength: float`. The
-        shipped methods also take `device`, where their own networks run (None, the default: where the base runs;
-        actions come back as CPU numpy either way)."""
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str,
+             options: "LoadOptions" = None) -> ChunkPolicy:  # type: ignore[assignment]
+        """The trained policy, loaded as `options` say (`LoadOptions`, checked by `load_method_policy` against
+        what the method declares it can do: `uses_steering_strength`, `loads_snapshots`). A method's networks run
+        on `options.device` (None: where the base runs); actions come back as CPU numpy either way."""
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         """Trainable parameters of each trained stage of a run (`stage -> count`); the base alone has none."""
@@ -94,8 +133,8 @@ class Method(abc.ABC):
         return []
 
     def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str,
-                        **options: Any) -> ChunkPolicy:
-        """The diagnostic policy `name`; a method with `loads_snapshots` takes `checkpoint` as in `load`."""
+                        options: "LoadOptions" = None) -> ChunkPolicy:  # type: ignore[assignment]
+        """The diagnostic policy `name`, loaded as `options` say (a snapshot, a device)."""
         raise SpecError(f"diagnostic: expected one of {list(self.diagnostics)} for {type(self).__name__}, "
                         f"got {name!r}")
 
@@ -135,27 +174,11 @@ def _leaves(tree: Mapping[str, Any], prefix: str = ""):
 
 
 def load_method_policy(method: Method, run_dir: Path, base: BasePolicy, instruction: str,
-                       steering_strength: float, checkpoint: int | None = None,
-                       device: torch.device | None = None) -> ChunkPolicy:
-    """`method.load(...)`, passing the steering strength only to a method that uses it, and `checkpoint` (a
-    training step's snapshot, None for the final weights) and `device` (None: where the base runs) only when
-    given."""
-    options: dict[str, Any] = snapshot_option(method, checkpoint)
-    if method.uses_steering_strength:
-        options["steering_strength"] = steering_strength
-    if device is not None:
-        options["device"] = device
-    return method.load(Path(run_dir), base, instruction, **options)
-
-
-def snapshot_option(method: Method, checkpoint: int | None) -> dict[str, Any]:
-    """`{"checkpoint": step}` for a method that loads snapshots, `{}` for None; a clear error otherwise."""
-    if checkpoint is None:
-        return {}
-    if not method.loads_snapshots:
-        raise SpecError(f"checkpoint: {type(method).__name__} loads only its final weights (loads_snapshots is "
-                        f"False), got checkpoint={checkpoint!r}")
-    return {"checkpoint": int(checkpoint)}
+                       steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None,
+                       device: torch.device | None = None, steering_schedule: str = "constant") -> ChunkPolicy:
+    """`method.load(...)` with these options, checked against what the method can load (`LoadOptions`)."""
+    options = LoadOptions(steering_strength, steering_schedule, checkpoint, device).check_for(method)
+    return method.load(Path(run_dir), base, instruction, options)
 
 
 def stage_budgets(run_dir: Path) -> dict[str, dict[str, Any]]:
@@ -219,19 +242,21 @@ def train_run(method_name: str, ctx: RunContext, record: dict[str, Any], restart
 
 def load_run(run_dir: Path, base: BasePolicy, gamma: float, task: str | None = None,
              allow_other_base: bool = False, device: torch.device | None = None, checkpoint: int | None = None,
-             diagnostic: str | None = None) -> tuple[ChunkPolicy, dict]:
+             diagnostic: str | None = None, steering_schedule: str = "constant") -> tuple[ChunkPolicy, dict]:
     """The trained method of `run_dir` as a ChunkPolicy, and its record (with `fingerprint`). `task` (if given)
     must match the run's task; a base other than the run's is refused unless `allow_other_base`. The method's
     networks run on `device` (None: where the base runs). `checkpoint`: a training step's snapshot instead of the
-    final weights; `diagnostic`: one of the method's `diagnostics` (e.g. PPS's "task-proxy") instead of the method."""
+    final weights; `diagnostic`: one of the method's `diagnostics` (e.g. PPS's "task-proxy") instead of the method;
+    `steering_schedule`: gamma over denoising time for a steering method (`ppsmm.steering`)."""
     info = read_json(Path(run_dir) / "run.json")
     run_record.check_loadable(Path(run_dir), info, base, task, allow_other_base)
     method = config_from_record(info["method"], info.get("method_config"))
     if diagnostic is None:
-        policy = load_method_policy(method, Path(run_dir), base, info["instruction"], gamma, checkpoint, device)
+        policy = load_method_policy(method, Path(run_dir), base, info["instruction"], gamma, checkpoint, device,
+                                    steering_schedule)
     else:
-        options = snapshot_option(method, checkpoint) | ({} if device is None else {"device": device})
-        policy = method.load_diagnostic(diagnostic, Path(run_dir), base, info["instruction"], **options)
+        options = LoadOptions(gamma, checkpoint=checkpoint, device=device).check_for(method)
+        policy = method.load_diagnostic(diagnostic, Path(run_dir), base, info["instruction"], options)
     return policy, info
 
 

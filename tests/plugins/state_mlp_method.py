@@ -11,7 +11,7 @@ import torch
 from ppsmm import METHODS
 from ppsmm.checkpoint import load_state, read_json, save_tensors
 from ppsmm.layers import mlp
-from ppsmm.methods import Method, RunContext
+from ppsmm.methods import LoadOptions, Method, RunContext
 from ppsmm.methods.shared import action_batch, masked_mse, observation_batch, random_frames, train_stage
 from ppsmm.models.flow_policy import ActionNormalizer
 from ppsmm.policies import ChunkPolicy
@@ -64,7 +64,7 @@ class StateMLP(Method):
         build = lambda: mlp(inputs, self.config.hidden, 2, spec.horizon * spec.dim)  # noqa: E731
         train_stage(ctx, STAGE, build, loss, save)
 
-    def load(self, run_dir: Path, base, instruction: str) -> ChunkPolicy:
+    def load(self, run_dir: Path, base, instruction: str, options: LoadOptions = LoadOptions()) -> ChunkPolicy:
         model_dir = Path(run_dir) / STAGE / "model"
         cfg, spec = read_json(model_dir / "config.json"), base.action_spec
         net = mlp(cfg["inputs"], cfg["hidden"], 2, spec.horizon * spec.dim)

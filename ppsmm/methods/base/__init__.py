@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.methods.common import Method, RunContext
+from ppsmm.methods.common import LoadOptions, Method, RunContext
 from ppsmm.policies import BaseAlone, ChunkPolicy
 from ppsmm.registry import METHODS
 
@@ -18,5 +18,6 @@ class Base(Method):
     def train(self, ctx: RunContext) -> None:
         return None
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, device: object = None) -> ChunkPolicy:
-        return BaseAlone(base, instruction)  # no network of its own: `device` is the base's business
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str,
+             options: LoadOptions = LoadOptions()) -> ChunkPolicy:
+        return BaseAlone(base, instruction)  # no network of its own: `options.device` is the base's business

@@ -25,7 +25,7 @@ from ppsmm.methods.run_record import finished_stage, weight_digests
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_state, read_json, record_timing, save_tensors, write_json
 from ppsmm.fusion import to_tensors
-from ppsmm.methods.common import Method, RunContext
+from ppsmm.methods.common import LoadOptions, Method, RunContext
 from ppsmm.methods.dsrl.data import (ROLLOUT_SEED_START, Transitions, concat, demo_transitions, load_transitions,
                                      rollout_transitions, save_transitions)
 from ppsmm.methods.dsrl.nets import DSRLAgent, NetConfig
@@ -119,8 +119,8 @@ class DSRL(Method):
                      "paused_seconds": result.get("paused_seconds"), "weights": weight_digests(model_dir)}})
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
-             device: torch.device | str | None = None) -> ChunkPolicy:
-        return NoiseSteered(base, instruction, load_agent(Path(run_dir) / STAGE / "model"), device=device)
+             options: LoadOptions = LoadOptions()) -> ChunkPolicy:
+        return NoiseSteered(base, instruction, load_agent(Path(run_dir) / STAGE / "model"), device=options.device)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         """Encoder, both critics, actor and temperature, as recorded when the agent was saved (not the targets)."""

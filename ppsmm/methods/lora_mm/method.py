@@ -19,7 +19,7 @@ from ppsmm.provenance import file_sha256
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import CheckpointError, load_state, read_json, save_tensors
 from ppsmm.fusion import resolve_encoder_name, to_tensors
-from ppsmm.methods.common import Method, RunContext, VelocityFn
+from ppsmm.methods.common import LoadOptions, Method, RunContext, VelocityFn
 from ppsmm.methods.lora_mm.policy import LoRAMMAlone, LoRAMMPolicy, lora_mm_loss
 from ppsmm.methods.shared import build_proxy, train_stage
 from ppsmm.methods.run_record import STAGE_CONFIG, finished_stage, stage_done
@@ -118,13 +118,13 @@ class LoRAMM(Method):
         train_stage(ctx, STAGE, lambda: build(rank, self.config.alpha),
                     lambda p: lora_mm_loss(p, ctx.data, ctx.train.batch_size, normalizer, ctx.augment), save)
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None,
-             device: torch.device | str | None = None) -> ChunkPolicy:
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str,
+             options: LoadOptions = LoadOptions()) -> ChunkPolicy:
         policy, cfg = load_lora_mm(Path(run_dir) / STAGE / "model")
-        if checkpoint is not None:  # a snapshot holds what the stage saves: the adapters and the new encoder
-            load_snapshot(policy, Path(run_dir) / STAGE, checkpoint)
+        if options.checkpoint is not None:  # a snapshot holds what the stage saves: the adapters and the encoder
+            load_snapshot(policy, Path(run_dir) / STAGE, options.checkpoint)
         return LoRAMMAlone(policy, instruction, saved_normalizer(cfg), bf16=base.bf16,
-                           device=policy_device(base, device))
+                           device=policy_device(base, options.device))
 
     def snapshot_steps(self, run_dir: Path) -> list[int]:
         return snapshot_steps(Path(run_dir) / STAGE)

@@ -12,7 +12,7 @@ import torch
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.distributed import writer_first
 from ppsmm.fusion import to_tensors
-from ppsmm.methods.common import Method, RunContext, VelocityFn
+from ppsmm.methods.common import LoadOptions, Method, RunContext, VelocityFn
 from ppsmm.data import DemoData
 from ppsmm.methods.pps.config import PPSConfig
 from ppsmm.methods.pps.closed_loop import base_observations, with_observations
@@ -99,9 +99,9 @@ class _PPSFamily(Method):
         return snapshot_steps(Path(run_dir) / TASK_STAGE)
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
-             steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None,
-             device: torch.device | str | None = None) -> ChunkPolicy:
-        return Steered(base, instruction, *self.proxies(run_dir, base, checkpoint), steering_strength, device=device)
+             options: LoadOptions = LoadOptions()) -> ChunkPolicy:
+        return Steered(base, instruction, *self.proxies(run_dir, base, options.checkpoint), options.steering_strength,
+                       device=options.device, schedule=options.steering_schedule)
 
     def trainable_parameters(self, run_dir: Path) -> dict[str, int]:
         return flow_policy_parameters(run_dir, self.stages)
@@ -116,12 +116,12 @@ class PPS(_PPSFamily):
     reports_flops = True
 
     def load_diagnostic(self, name: str, run_dir: Path, base: BasePolicy, instruction: str,
-                        checkpoint: int | None = None, device: torch.device | str | None = None) -> ChunkPolicy:
+                        options: LoadOptions = LoadOptions()) -> ChunkPolicy:
         if name != TASK_PROXY:
-            return super().load_diagnostic(name, run_dir, base, instruction)
-        alone = ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model", policy_device(base, device), base.bf16)
-        if checkpoint is not None:
-            load_snapshot(alone.policy, Path(run_dir) / TASK_STAGE, checkpoint)
+            return super().load_diagnostic(name, run_dir, base, instruction, options)
+        alone = ProxyAlone.load(Path(run_dir) / TASK_STAGE / "model", policy_device(base, options.device), base.bf16)
+        if options.checkpoint is not None:
+            load_snapshot(alone.policy, Path(run_dir) / TASK_STAGE, options.checkpoint)
         return alone
 
     @torch.no_grad()
@@ -138,10 +138,9 @@ class PPSNoRef(_PPSFamily):
     shares_run_with = "pps"  # PPS's training; only the inference differs
 
     def load(self, run_dir: Path, base: BasePolicy, instruction: str,
-             steering_strength: float = DEFAULT_STEERING_STRENGTH, checkpoint: int | None = None,
-             device: torch.device | str | None = None) -> ChunkPolicy:
-        return Steered(base, instruction, self.proxies(run_dir, base, checkpoint)[0], None, steering_strength,
-                       device=device)
+             options: LoadOptions = LoadOptions()) -> ChunkPolicy:
+        return Steered(base, instruction, self.proxies(run_dir, base, options.checkpoint)[0], None,
+                       options.steering_strength, device=options.device, schedule=options.steering_schedule)
 
 
 @METHODS.register("pps-no-vel")

@@ -13,7 +13,7 @@ from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import ChunkPolicy, Obs, policy_device
 from ppsmm.precision import autocast, runs_bf16
 from ppsmm.specs import SpecError, check_compatible
-from ppsmm.steering import check_strength, steer_pair
+from ppsmm.steering import check_strength, parse_schedule, steer_pair
 
 
 def _reuse_last_call(fn: flow.VelocityFn) -> flow.VelocityFn:
@@ -30,10 +30,12 @@ def _reuse_last_call(fn: flow.VelocityFn) -> flow.VelocityFn:
 
 
 class Steered(ChunkPolicy):
-    """PPS: `v_base + steering_strength (v_task - v_ref)` at every denoising step.
+    """PPS: `v_base + steering_strength * w(k) (v_task - v_ref)` at every denoising step, `w` the steering
+    `schedule` (`ppsmm.steering.STEERING_SCHEDULES`; `constant`, w = 1, is the paper's rule).
 
     `reference=None` uses the base itself as the reference (the `pps-no-ref` ablation). Observations are encoded
-    once per chunk; the proxies' encoders run under bf16 autocast, and their two action experts run as one
+    once per chunk; the proxies' encoders run under bf16 autocast (where bf16 was asked for), and their two
+    action experts run as one
     batched call per denoising step (`PairedExpert`), in bf16 from `PAIRED_BF16_MIN_BATCH` up and in float32
     below it, where bf16's casts cost more than they save (measured on CPU, 2 threads). Velocities are returned
     as float32.
@@ -50,7 +52,7 @@ class Steered(ChunkPolicy):
 
     def __init__(self, base: BasePolicy, instruction: str, task_proxy: FlowPolicy, reference: FlowPolicy | None,
                  steering_strength: float, bf16: bool | None = None, paired: bool = True,
-                 device: torch.device | str | None = None):
+                 device: torch.device | str | None = None, schedule: str = "constant"):
         for name, proxy in (("task_proxy", task_proxy), ("reference_proxy", reference)):
             if proxy is not None:  # assumption (A1): velocities are only addable in a shared representation
                 check_compatible("base", base.action_spec, base.schedule, name, proxy.action_spec, proxy.schedule)
@@ -60,6 +62,8 @@ class Steered(ChunkPolicy):
         self.reference = reference.to(self.device).eval() if reference is not None else None
         bf16 = base.bf16 if bf16 is None else bf16  # the base's precision unless asked otherwise
         self.gamma, self.bf16, self.action_spec = check_strength(steering_strength), bf16, base.action_spec
+        parse_schedule(schedule)  # an unknown or malformed schedule fails here, not at the first chunk
+        self.schedule = schedule
         # Cameras whose frozen backbone both proxies share: encoded once per chunk for both.
         self._shared = shared_frozen_keys(self.task_proxy, self.reference) if self.reference is not None else ()
         self._paired: dict[torch.dtype, PairedExpert] = {}
@@ -108,7 +112,7 @@ class Steered(ChunkPolicy):
             return base_fn
         if self.reference is None:  # pps-no-ref: v_ref is v_base, so query the base once per denoising step
             base_fn = _reuse_last_call(base_fn)
-        return steer_pair(base_fn, self._pair_fn(obs, base_fn), self.gamma)
+        return steer_pair(base_fn, self._pair_fn(obs, base_fn), self.gamma, self.schedule)
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:

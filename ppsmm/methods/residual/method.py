@@ -8,7 +8,7 @@ import torch
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_state, save_tensors
 from ppsmm.distributed import writer_first
-from ppsmm.methods.common import Method, RunContext
+from ppsmm.methods.common import LoadOptions, Method, RunContext
 from ppsmm.methods.residual.base_chunks import base_chunks
 from ppsmm.methods.residual.policy import ResidualOnBase, ResidualPolicy, residual_loss
 from ppsmm.methods.shared import build_proxy, load_proxy, train_stage
@@ -59,12 +59,12 @@ class Residual(Method):
                     lambda p: residual_loss(p, ctx.data, chunks, ctx.train.batch_size, ctx.normalizer, ctx.augment),
                     lambda d, p: save_residual(d, p, ctx))
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None,
-             device: torch.device | str | None = None) -> ChunkPolicy:
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str,
+             options: LoadOptions = LoadOptions()) -> ChunkPolicy:
         policy = load_residual(Path(run_dir) / STAGE / "model", base)
-        if checkpoint is not None:  # the snapshot holds the whole module trained: proxy and chunk encoder
-            load_snapshot(policy, Path(run_dir) / STAGE, checkpoint)
-        return ResidualOnBase(base, instruction, policy, device=device)
+        if options.checkpoint is not None:  # the snapshot holds the whole module trained: proxy and chunk encoder
+            load_snapshot(policy, Path(run_dir) / STAGE, options.checkpoint)
+        return ResidualOnBase(base, instruction, policy, device=options.device)
 
     def snapshot_steps(self, run_dir: Path) -> list[int]:
         return snapshot_steps(Path(run_dir) / STAGE)

@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.methods.common import Method, RunContext
+from ppsmm.methods.common import LoadOptions, Method, RunContext
 from ppsmm.methods.shared import (ProxyAlone, build_proxy, flow_matching_loss, flow_policy_parameters,
                                   train_policy_stage)
 from ppsmm.policies import ChunkPolicy, policy_device
@@ -29,11 +29,11 @@ class Specialist(Method):
                            lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
                                                         augmentation=ctx.augment))
 
-    def load(self, run_dir: Path, base: BasePolicy, instruction: str, checkpoint: int | None = None,
-             device: torch.device | str | None = None) -> ChunkPolicy:
-        policy = ProxyAlone.load(Path(run_dir) / STAGE / "model", policy_device(base, device), base.bf16)
-        if checkpoint is not None:
-            load_snapshot(policy.policy, Path(run_dir) / STAGE, checkpoint)
+    def load(self, run_dir: Path, base: BasePolicy, instruction: str,
+             options: LoadOptions = LoadOptions()) -> ChunkPolicy:
+        policy = ProxyAlone.load(Path(run_dir) / STAGE / "model", policy_device(base, options.device), base.bf16)
+        if options.checkpoint is not None:
+            load_snapshot(policy.policy, Path(run_dir) / STAGE, options.checkpoint)
         return policy
 
     def snapshot_steps(self, run_dir: Path) -> list[int]:
