@@ -48,6 +48,7 @@ _BUILTIN = {
     "probe": Study("ppsmm.diagnostics.probe", "a probe of a proxy's tokens for where the ringing phone is"),
     "sensitivity": Study("ppsmm.diagnostics.sensitivity", "how much a Phone run's networks follow the audio"),
     "stage2": Study("ppsmm.diagnostics.stage2", "stage-2 recipes from one reference, on validation seeds", "pps"),
+    "schedules": Study("ppsmm.diagnostics.schedules", "steering schedules x gammas on validation seeds", "pps"),
     "train-step": Study("ppsmm.benchmarks.train_step", "where a proxy training step spends its time"),
     "lora-step": Study("ppsmm.benchmarks.lora_step", "the cost of one LoRA-MM training step", "lora-mm"),
     "encoder-cost": Study("encoders.benchmark", "CPU cost of every registered encoder"),
