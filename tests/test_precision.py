@@ -114,3 +114,12 @@ def test_the_steered_policy_pairs_large_batches_in_bf16_and_small_ones_in_fp32(n
     large = max(Steered.PAIRED_BF16_MIN_BATCH, Steered.PAIRED_FP32_MAX_BATCH)
     assert chunk(1) == {torch.float32}  # small batches pair in fp32 everywhere
     assert chunk(large) == {torch.bfloat16}  # large ones pair in bf16 where bf16 was asked for
+
+
+def test_the_local_base_computes_in_fp32_by_default_even_where_bf16_is_native(tiny_base, monkeypatch):
+    """The failure a new user met on an AVX512-BF16 CPU, reproduced on any CPU: with bf16 native, the default base
+    ran bf16 while `ppsmm serve-base` ran fp32, so a served and a local base gave other episodes."""
+    from ppsmm.bases import make_base
+
+    monkeypatch.setattr(precision, "native_bf16", lambda device="cpu": True)
+    assert make_base(str(tiny_base)).machine()["precision"] == "fp32"

@@ -1,0 +1,24 @@
+"""The tests that touch precision, machines and bases, run again as on a CPU with native bf16
+(`PPSMM_NATIVE_BF16=1`): no test may assume the CPU it runs on (the default run covers the other float path; the
+whole suite on this one is `PPSMM_NATIVE_BF16=1 .venv/bin/python -m pytest -q`)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULES = ("tests/test_machine.py", "tests/test_precision.py", "tests/test_bases.py", "tests/test_evaluation.py")
+
+
+@pytest.mark.parametrize("native", ["1"])
+def test_the_precision_and_machine_tests_pass_as_on_a_cpu_with_native_bf16(native, tmp_path):
+    env = {**os.environ, "PPSMM_NATIVE_BF16": native, "OPENBLAS_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "not slow",
+                           "--basetemp", str(tmp_path / "t"), *MODULES], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+    assert " passed" in done.stdout.splitlines()[-1]
