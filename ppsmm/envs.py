@@ -8,8 +8,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-import numpy as np
-
 from ppsmm.registry import TASKS
 from ppsmm.specs import SpecError
 
@@ -27,19 +25,3 @@ def make_task(name: str, **overrides: Any) -> Any:
     if unknown:
         raise SpecError(f"unknown config key(s) {unknown} for task {cls.__name__}; valid keys: {valid}")
     return cls(cls.Config(**overrides))
-
-
-def ringing_variants(seed: int, task: str = "phone") -> list[tuple[dict[str, Any], Any]]:
-    """Seed `seed`'s first observation with each phone in turn made the ringing one (`ringing_index`), the layout
-    otherwise the seed's: `[(obs, phone positions (P, 2) in the task's order)]`, one entry per phone."""
-    count = TASKS.get(task).Config().num_phones
-    variants = []
-    for ring in range(count):
-        env = make_task(task, ringing_index=ring)
-        try:
-            obs, _ = env.reset(seed=int(seed))
-            where = np.array([env.objects[f"phone{i}"].pos(env.data)[:2] for i in range(count)], np.float64)
-        finally:
-            env.close()
-        variants.append((obs, where))
-    return variants

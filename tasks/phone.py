@@ -68,6 +68,23 @@ class PhoneTask(ObjectTask):
         self.audio = AudioSimulator(self.config.audio, np.random.default_rng([self.seed, 4]))
         self.silent_lifted = False
 
+    @classmethod
+    def ringing_variants(cls, seed: int, **overrides) -> list[tuple[dict[str, np.ndarray], np.ndarray]]:
+        """Seed `seed`'s first observation with each phone in turn made the ringing one (`ringing_index`), the
+        layout otherwise the seed's: `[(obs, phone positions (P, 2) in the task's order)]`, one entry per phone.
+        The audio studies reach it through the registry (`TASKS.get("phone").ringing_variants`)."""
+        count = cls.Config(**overrides).num_phones
+        variants = []
+        for ring in range(count):
+            env = cls(cls.Config(**{**overrides, "ringing_index": ring}))
+            try:
+                obs, _ = env.reset(seed=int(seed))
+                where = np.array([env.objects[f"phone{i}"].pos(env.data)[:2] for i in range(count)], np.float64)
+            finally:
+                env.close()
+            variants.append((obs, where))
+        return variants
+
     def ringing_phone(self) -> ObjectHandle:
         return self.objects[f"phone{self.ringing}"]
 

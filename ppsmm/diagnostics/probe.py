@@ -33,8 +33,8 @@ from typing import Any, Callable, Mapping, NamedTuple, Sequence
 import numpy as np
 import torch
 
+from ppsmm.registry import TASKS
 from ppsmm.checkpoint import write_json
-from ppsmm.envs import ringing_variants
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.versioning import commit_at_start
 
@@ -64,7 +64,7 @@ def encode_variants(policies: Mapping[str, FlowPolicy], seeds: Sequence[int], ta
     tokens: dict[str, list[np.ndarray]] = {n: [] for n in [*policies, *([SPECTROGRAM] if spectrogram else [])]}
     target, phones, ringing, seed_of = [], [], [], []
     for seed in seeds:
-        for ring, (obs, where) in enumerate(ringing_variants(seed, task)):
+        for ring, (obs, where) in enumerate(TASKS.get(task).ringing_variants(seed)):
             with torch.no_grad():
                 for name, policy in policies.items():
                     batch = {k: torch.as_tensor(v[None]) for k, v in obs.items() if k in policy.obs_encoder.keys}

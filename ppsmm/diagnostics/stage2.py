@@ -25,7 +25,6 @@ import torch
 from ppsmm import flow
 from ppsmm.augment import DEFAULT_AUGMENTATION, NO_AUGMENTATION, AugmentConfig
 from ppsmm.checkpoint import read_json, write_json
-from ppsmm.envs import ringing_variants
 from ppsmm.episode_log import EpisodeLog
 from ppsmm.evaluation import chunk_noise, count_outcomes, run_episodes
 from ppsmm.methods.context import DEFAULT_PROXY
@@ -36,6 +35,7 @@ from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
 from ppsmm.overrides import apply_all, parse_sets
 from ppsmm.policies import ChunkPolicy
 from ppsmm.policy_io import load_policy, save_policy
+from ppsmm.registry import TASKS
 from ppsmm.specs import SpecError
 from ppsmm.training import TrainConfig, train
 from ppsmm.vector_env import VectorTask
@@ -77,7 +77,7 @@ def audio_sensitivity_parts(policy: FlowPolicy, seeds=SENSITIVITY_SEEDS, noises:
     follows the ringing phone more from one whose chunks merely stopped depending on the noise."""
     ratios, between, within = [], [], []
     for seed in seeds:
-        chunks, variants = [], ringing_variants(seed)
+        chunks, variants = [], TASKS.get("phone").ringing_variants(seed)
         if phones > len(variants):
             raise SpecError(f"phones: expected at most the task's {len(variants)}, got {phones}")
         for obs, _ in variants[:phones]:
