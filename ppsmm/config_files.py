@@ -15,7 +15,9 @@ from __future__ import annotations
 import difflib
 import json
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Mapping
+
+from ppsmm.overrides import leaves
 
 # Named presets per command: what a paper reproduction, the demo and a seconds-long smoke run set. The paper's
 # budget is 20,000 steps of batch 64 per stage (paper App. training details); `ppsmm demo` fits 10 minutes on a
@@ -83,7 +85,7 @@ def split_layers(layers: Mapping[str, Any], options: Mapping[str, Any], sections
         elif dest in options and not isinstance(value, Mapping):
             found[dest] = value
         elif "." in key or isinstance(value, Mapping):
-            for path, leaf in _leaves({key: value}):
+            for path, leaf in leaves({key: value}):
                 head = path.split(".", 1)[0]
                 if sections is not None and head not in sections:
                     raise ValueError(f"{where}: unknown section {head!r}{_close(head, sections)}")
@@ -91,14 +93,6 @@ def split_layers(layers: Mapping[str, Any], options: Mapping[str, Any], sections
         else:
             raise ValueError(f"{where}: unknown option {key!r}{_close(dest, tuple(options))}")
     return found, sets
-
-
-def _leaves(tree: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
-    for key, value in tree.items():
-        if isinstance(value, Mapping) and value:
-            yield from _leaves(value, f"{prefix}{key}.")
-        else:
-            yield f"{prefix}{key}", value
 
 
 def _close(name: str, choices: tuple[str, ...]) -> str:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 
 def parse_sets(items: list[str]) -> dict[str, Any]:
@@ -49,6 +49,16 @@ def _coerce(value: Any, current: Any, where: str) -> Any:
     if current is not None and not isinstance(current, (dict, Mapping)) and not isinstance(value, type(current)):
         raise ValueError(f"--set {where}: expected {type(current).__name__}, got {value!r}")
     return value
+
+
+def leaves(tree: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """`("a.b", v)` for every leaf of a nested mapping (an empty mapping is a leaf): the dotted `--set` paths a
+    config file or a recorded config holds."""
+    for key, value in tree.items():
+        if isinstance(value, Mapping) and value:
+            yield from leaves(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
 
 
 def apply_all(sections: dict[str, Any], sets: Mapping[str, Any]) -> dict[str, Any]:

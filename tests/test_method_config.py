@@ -108,3 +108,22 @@ def test_a_bench_of_the_base_and_another_method_plans_no_pps_stage(tmp_path):
     names = [n for n, _ in bench_plan(Bench(build_config(args), tmp_path, None))]
     assert names and not [n for n in names if "pps" in n or "lora" in n], names
     assert "train/phone/specialist" in names and "eval/phone/base-perturbed" in names
+
+
+@pytest.mark.parametrize("name", METHODS.names())
+def test_a_recorded_method_config_replays_to_the_same_config(name):
+    """`run.json` records `method_config` as JSON; loading the run rebuilds the method from it."""
+    from ppsmm.methods.common import config_from_record
+    from ppsmm.provenance import config_key
+
+    config = create_method(name).config
+    assert config_from_record(name, json.loads(json.dumps(config_key(config)))).config == config
+
+
+def test_a_recorded_tuple_field_replays_as_a_tuple():
+    from ppsmm.methods.common import config_from_record
+    from ppsmm.provenance import config_key
+
+    config = create_method("lora-mm", {"new_keys": ["audio/mics"]}).config
+    replayed = config_from_record("lora-mm", json.loads(json.dumps(config_key(config)))).config
+    assert replayed == config and replayed.new_keys == ("audio/mics",)

@@ -161,16 +161,7 @@ def create_method(name: str, overrides: Mapping[str, Any] | None = None) -> Meth
 def config_from_record(name: str, recorded: Mapping[str, Any] | None) -> Method:
     """The method of a run as `run.json` recorded its config (`method_config`; the default for a run from before
     configs were recorded)."""
-    return create_method(name, dict(_leaves(recorded or {})))
-
-
-def _leaves(tree: Mapping[str, Any], prefix: str = ""):
-    """`("a.b", v)` for every leaf of a nested mapping, so a recorded config replays through `create_method`."""
-    for key, value in tree.items():
-        if isinstance(value, Mapping) and value:
-            yield from _leaves(value, f"{prefix}{key}.")
-        else:
-            yield f"{prefix}{key}", value
+    return create_method(name, dict(overrides_module.leaves(recorded or {})))
 
 
 def load_method_policy(method: Method, run_dir: Path, base: BasePolicy, instruction: str,
