@@ -29,6 +29,7 @@ from ppsmm.episode_log import EpisodeLog
 from ppsmm.evaluation import chunk_noise, count_outcomes, run_episodes
 from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.methods.pps.policy import Steered
+from ppsmm.methods.pps.recipes import TaskStageConfig, anchored, apply_recipe
 from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
 from ppsmm.methods.shared import ProxyAlone, build_proxy, copy_proxy, flow_matching_loss
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
@@ -47,18 +48,25 @@ SENSITIVITY_SEEDS = range(2000, 2012)
 
 @dataclass(frozen=True)
 class Variant:
-    """A stage-2 recipe: start from the reference (`copy`) or from scratch, learning-rate factor, augmentation."""
+    """A stage-2 recipe: start from the reference (`copy`) or from scratch, learning-rate factor, augmentation, and
+    PPS's own recipe switches (`pps.task.recipe`, `pps.task.anchor`: `ppsmm.methods.pps.recipes`)."""
 
     init: str = "copy"
     lr_factor: float = 1.0
     augment: AugmentConfig = NO_AUGMENTATION
+    recipe: str = "full"
+    anchor: float = 0.0
 
 
 VARIANTS = {
-    "copy": Variant(),                                            # stage 2 as the bench ran it
+    "copy": Variant(),  # the reference's learning rate (lr3-aug is stage 2 as the 20k bench ran it)
     "copy-aug": Variant(augment=DEFAULT_AUGMENTATION),
     "lr3": Variant(lr_factor=3.0),
     "lr3-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION),
+    # The task proxy kept near the reference (issue: the residual must carry only what the new sensor adds).
+    "pathway-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION, recipe="pathway"),
+    "anchor0.01-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION, anchor=0.01),
+    "anchor0.1-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION, anchor=0.1),
     "specialist": Variant(init="scratch"),
     "specialist-aug": Variant(init="scratch", augment=DEFAULT_AUGMENTATION),
     "specialist-lr3": Variant(init="scratch", lr_factor=3.0),
@@ -125,7 +133,10 @@ def _variant_policy(name: str, reference: FlowPolicy, ctx: dict) -> FlowPolicy:
     torch.manual_seed(1)
     start = build_proxy(ctx["specs"], ctx["base"], ctx["proxy"], name) if v.init == "scratch" \
         else copy_proxy(reference)
-    loss = flow_matching_loss(start, ctx["data"], cfg.batch_size, ctx["normalizer"], augmentation=v.augment)
+    new_keys = [k for k in ctx["specs"] if k not in ctx["base"].sensor_specs]
+    start = apply_recipe(start, TaskStageConfig(recipe=v.recipe, anchor=v.anchor), new_keys)
+    loss = anchored(flow_matching_loss(start, ctx["data"], cfg.batch_size, ctx["normalizer"], augmentation=v.augment),
+                    start, reference, v.anchor)
     stage_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, seed=cfg.seed, lr=cfg.lr * v.lr_factor)
     return _train_stage(start, loss, stage_cfg, ctx["out"] / name, ctx["normalizer"])
 

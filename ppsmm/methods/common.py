@@ -161,7 +161,8 @@ def create_method(name: str, overrides: Mapping[str, Any] | None = None) -> Meth
 def config_from_record(name: str, recorded: Mapping[str, Any] | None) -> Method:
     """The method of a run as `run.json` recorded its config (`method_config`; the default for a run from before
     configs were recorded)."""
-    return create_method(name, dict(overrides_module.leaves(recorded or {})))
+    # An empty section is a config whose fields are all at their (unkeyed) defaults: nothing to set.
+    return create_method(name, {k: v for k, v in overrides_module.leaves(recorded or {}) if v != {}})
 
 
 def load_method_policy(method: Method, run_dir: Path, base: BasePolicy, instruction: str,

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from ppsmm.methods.pps.recipes import TaskStageConfig
 from ppsmm.provenance import KEYED_WHEN_SET
 
 
@@ -46,8 +47,11 @@ class DistillConfig:
 class PPSConfig:
     """Attributes:
         distill: how stage 1 (reference distillation) uses the base's trajectories (`--set pps.distill.rollouts=4`).
+        task: stage 2's recipe, how far the task proxy may move from the reference (`--set pps.task.recipe=pathway`,
+            `--set pps.task.anchor=0.1`; `ppsmm.methods.pps.recipes`).
 
     Stage 2's peak learning rate is still `train.stage_lr.task` (9e-4 by default) beside the other stages' rates.
     """
 
     distill: DistillConfig = DistillConfig()
+    task: TaskStageConfig = TaskStageConfig()

@@ -14,6 +14,7 @@ from ppsmm.distributed import writer_first
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.common import LoadOptions, Method, RunContext, VelocityFn
 from ppsmm.data import DemoData
+from ppsmm.methods.pps.recipes import anchored, apply_recipe
 from ppsmm.methods.pps.config import PPSConfig
 from ppsmm.methods.pps.closed_loop import base_observations, with_observations
 from ppsmm.methods.pps.policy import Steered
@@ -81,10 +82,12 @@ class _PPSFamily(Method):
         return copy_proxy(reference)
 
     def train(self, ctx: RunContext) -> None:
-        reference = self._reference(ctx)
-        train_policy_stage(ctx, TASK_STAGE, lambda: self._task_init(ctx, reference),
-                           lambda p: flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
-                                                        augmentation=ctx.augment))
+        reference, recipe = self._reference(ctx), self.config.task
+        new_keys = [k for k in ctx.proxy_specs() if k not in ctx.base.sensor_specs]  # what the base cannot see
+        train_policy_stage(ctx, TASK_STAGE, lambda: apply_recipe(self._task_init(ctx, reference), recipe, new_keys),
+                           lambda p: anchored(flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
+                                                                 augmentation=ctx.augment), p, reference,
+                                              recipe.anchor))
 
     def proxies(self, run_dir: Path, base: BasePolicy, checkpoint: int | None = None
                 ) -> tuple[FlowPolicy, FlowPolicy]:
