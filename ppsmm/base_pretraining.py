@@ -5,7 +5,10 @@
 """
 from __future__ import annotations
 
+import concurrent.futures as cf
 import dataclasses
+import multiprocessing
+import os
 import time
 from pathlib import Path
 from typing import Sequence
@@ -118,3 +121,27 @@ def train_base(data: SuiteData, out_dir: Path, cfg: TrainConfig, config: PolicyC
     progress = train(policy, suite_loss(policy, data, cfg.batch_size, normalizer), cfg, out_dir, desc="pretrain base")
     progress["session_seconds"] = time.time() - start
     return policy, normalizer, progress
+
+
+SUITE_SEED = 100_000  # pretraining seeds never overlap the evaluation seeds (1000+) or demo seeds (0+)
+
+
+def _collect_one(task: str, episodes: int, out: Path, seed: int) -> str:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    from ppsmm.collection import collect
+    tally = collect(task, episodes, out, seed=seed, progress=False,
+                    command=f"ppsmm collect --task {task} --episodes {episodes} --out {out} --seed {seed}")
+    return f"{task}: {tally.line()}"
+
+
+def collect_suite(data_dir: Path, names: list[str], episodes: int, workers: int) -> None:
+    """Each task's dataset is written atomically, so a killed collection redoes only unfinished tasks."""
+    todo = [(t, i) for i, t in enumerate(names) if not (data_dir / t).exists()]
+    if not todo:
+        return
+    ctx = multiprocessing.get_context("spawn")  # EGL contexts must be created inside each worker
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = [pool.submit(_collect_one, t, episodes, data_dir / t, SUITE_SEED + 10_000 * i) for t, i in todo]
+        for future in cf.as_completed(futures):
+            print(future.result(), flush=True)

@@ -2,9 +2,7 @@
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import json
-import multiprocessing
 import os
 import shlex
 import shutil
@@ -17,11 +15,10 @@ from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.policy_io import save_policy
 from ppsmm.registry import SUITES, TASKS
-from ppsmm.base_pretraining import BASE_POLICY, base_config, load_suite, train_base
+from ppsmm.base_pretraining import BASE_POLICY, base_config, collect_suite, load_suite, train_base
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
 
-SUITE_SEED = 100_000  # pretraining seeds never overlap the evaluation seeds (1000+) or demo seeds (0+)
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -40,28 +37,6 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="torch threads for training (default: every core; 1 beside other runs)")
     parser.add_argument("--eval-episodes", type=int, default=0,
                         help="then evaluate the base on every suite task, Marble and Phone and write MODEL_CARD.md")
-
-
-def _collect_one(task: str, episodes: int, out: Path, seed: int) -> str:
-    import os
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    torch.set_num_threads(1)
-    from ppsmm.collection import collect
-    tally = collect(task, episodes, out, seed=seed, progress=False,
-                    command=f"ppsmm collect --task {task} --episodes {episodes} --out {out} --seed {seed}")
-    return f"{task}: {tally.line()}"
-
-
-def collect_suite(data_dir: Path, names: list[str], episodes: int, workers: int) -> None:
-    """Each task's dataset is written atomically, so a killed collection redoes only unfinished tasks."""
-    todo = [(t, i) for i, t in enumerate(names) if not (data_dir / t).exists()]
-    if not todo:
-        return
-    ctx = multiprocessing.get_context("spawn")  # EGL contexts must be created inside each worker
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = [pool.submit(_collect_one, t, episodes, data_dir / t, SUITE_SEED + 10_000 * i) for t, i in todo]
-        for future in cf.as_completed(futures):
-            print(future.result(), flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
