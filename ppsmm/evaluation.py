@@ -20,6 +20,7 @@ from ppsmm.envs import make_task
 from ppsmm.episode_log import HOW, EpisodeLog
 from ppsmm.machine import float_path
 from ppsmm.policies import ChunkPolicy
+from ppsmm.output_lock import make_folder
 from ppsmm.precision import precision_name
 from ppsmm.steering import check_strength
 from ppsmm.vector_env import VectorTask
@@ -265,8 +266,8 @@ def check_writable(out: Path) -> None:
     """Create `out`'s folder and write a probe file in it, so an unwritable `--out` fails before any episode runs
     (a permission, a read-only mount or a full disk), naming the folder."""
     folder = Path(out).parent
+    make_folder(folder, f"--out {out}")
     try:
-        folder.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{Path(out).name}.probe-"):
             pass
     except OSError as err:

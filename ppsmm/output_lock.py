@@ -37,17 +37,23 @@ def _holder(path: Path) -> str:
         return "another process"
 
 
+def make_folder(folder: Path, what: str) -> None:
+    """`folder` and its parents created; a file where a folder must be is an OSError naming that file (not
+    `[Errno 17] File exists`)."""
+    try:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocker = next(p for p in (Path(folder), *Path(folder).parents) if p.exists() and not p.is_dir())
+        raise OSError(f"{what}: expected a path inside folders, but {blocker} is an existing file; choose "
+                      "another path") from None
+
+
 @contextlib.contextmanager
 def output_lock(output: Path, what: str = "--out") -> Iterator[None]:
     """Hold `output`'s lock for the block, or raise OutputBusy at once naming the holder (commands take it, once,
     around all they write to `output`)."""
     path = lock_path(output)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        blocker = next(p for p in (path.parent, *path.parent.parents) if p.exists() and not p.is_dir())
-        raise OutputBusy(f"{what} {output}: expected a path inside folders, but {blocker} is an existing file; "
-                         f"choose another {what}") from None
+    make_folder(path.parent, f"{what} {output}")
     lock = FileLock(str(path), timeout=0)
     try:
         lock.acquire()
