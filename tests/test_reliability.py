@@ -249,3 +249,26 @@ def test_an_unwritable_eval_out_fails_before_any_episode(tmp_path, monkeypatch, 
     assert main(["eval", "--task", "phone", "--method", "base", "--episodes", "1",
                  "--out", str(tmp_path / "e.json")]) == 2
     assert "cannot be written (Permission denied)" in capsys.readouterr().err and not ran
+
+
+def test_eval_of_a_run_uses_the_base_it_recorded_and_a_lerobot_folder_is_named(finished, tiny_base, tmp_path,
+                                                                                capsys):
+    out = tmp_path / "e.json"
+    assert main(["eval", "--task", "phone", "--run", str(finished), "--episodes", "1", "--num-envs", "1",
+                 "--set", "max_steps=4", "--out", str(out)]) == 0  # no --base: the run's own tiny base
+    assert json.loads(out.read_text())["key"]["base"] == read_json(finished / "run.json")["key"]["base"]
+    lerobot = tmp_path / "act"
+    lerobot.mkdir()
+    (lerobot / "config.json").write_text(json.dumps({"type": "act"}))
+    assert main(["eval", "--task", "phone", "--method", "base", "--base", str(lerobot), "--episodes", "1",
+                 "--out", str(tmp_path / "b.json")]) == 2
+    assert f"pass it as --base lerobot:{lerobot}" in capsys.readouterr().err
+
+
+def test_a_torchrun_run_records_the_train_command(monkeypatch):
+    from ppsmm.commands.train import command_line
+
+    monkeypatch.setattr(sys, "argv", ["/x/ppsmm/commands/train.py", "--task", "phone"])
+    assert command_line() == "ppsmm train --task phone"
+    monkeypatch.setattr(sys, "argv", ["ppsmm", "train", "--task", "phone"])
+    assert command_line() == "ppsmm train --task phone"

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -29,10 +30,23 @@ def check_checkpoint_folder(path: Path) -> None:
     if not path.is_dir():
         raise FileNotFoundError(f"base {str(path)!r}: expected a checkpoint folder or ws://HOST:PORT, got no such "
                                 "folder (make one with `ppsmm pretrain-base`)")
+    config = path / "config.json"
+    if config.is_file() and _is_lerobot_config(config):
+        raise FileNotFoundError(f"base {str(path)!r}: a lerobot policy checkpoint, not a ppsmm one; pass it as "
+                                f"--base lerobot:{path}")
     missing = [name for name in CHECKPOINT_FILES if not (path / name).is_file()]
     if missing:
         raise FileNotFoundError(f"base {str(path)!r}: expected a checkpoint folder with {' and '.join(CHECKPOINT_FILES)}, "
                                 f"{', '.join(missing)} missing")
+
+
+def _is_lerobot_config(path: Path) -> bool:
+    """Whether a `config.json` is a lerobot policy's (it names a policy `type` and no ppsmm `format`)."""
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(cfg, dict) and "format" not in cfg and "type" in cfg
 
 
 @functools.lru_cache(maxsize=16)

@@ -17,7 +17,7 @@ from ppsmm.output_lock import output_lock
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.commands.errors import CommandError
-from ppsmm.commands.options import add_device_argument, add_config_arguments, add_precision_argument
+from ppsmm.commands.options import add_base_argument, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--robustness", default=None,
                         help=f"methods evaluated under perturbation ('' for none; default: those of "
                              f"{','.join(ROBUSTNESS_METHODS)} whose method is in --methods)")
-    parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
+    add_base_argument(parser)
     parser.add_argument("--demos", type=int, default=50, help="scripted demos per task (seeds 0..N-1)")
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per method and task")
     parser.add_argument("--seed-start", type=int, default=1000, help="episode i uses seed S+i (every method)")

@@ -10,7 +10,7 @@ import argparse
 import time
 from pathlib import Path
 
-from ppsmm.commands.options import add_config_arguments, add_precision_argument
+from ppsmm.commands.options import add_base_argument, add_config_arguments, add_precision_argument
 from ppsmm.precision import resolve_precision
 from ppsmm.methods import run_record
 from ppsmm.bases import make_base
@@ -29,7 +29,7 @@ from ppsmm.versioning import commit_at_start
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="work directory (resumable)")
     parser.add_argument("--task", default="phone", help="cross-modality task (phone or marble)")
-    parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
+    add_base_argument(parser)
     parser.add_argument("--demos", type=int, default=50, help="scripted Phone demos to collect")
     parser.add_argument("--steps", type=int, default=600, help="gradient steps per PPS stage")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")

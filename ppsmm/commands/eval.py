@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from ppsmm.output_lock import output_lock
 from ppsmm.bases import make_base
+from ppsmm.bases.factory import scheme_of
 from ppsmm.commands.errors import CommandError
-from ppsmm.commands.options import add_device_argument, add_config_arguments, add_precision_argument
+from ppsmm.commands.options import add_base_argument, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.envs import make_task
 from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
@@ -27,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     who = parser.add_mutually_exclusive_group(required=True)
     who.add_argument("--run", type=Path, help="run directory written by `ppsmm train`")
     who.add_argument("--method", choices=["base"], help="evaluate the base alone")
-    parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
+    add_base_argument(parser, '; with --run: the base the run recorded')
     parser.add_argument("--allow-other-base", action="store_true",
                         help="steer a base other than the one the run was trained against")
     parser.add_argument("--episodes", type=int, required=True, help="episodes to run, seeds S..S+N-1")
@@ -52,6 +54,18 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     add_device_argument(parser)
     add_precision_argument(parser)
     add_config_arguments(parser, "eval")
+
+
+def _base_spec(args: argparse.Namespace) -> str | None:
+    """`--base`, else the base a `--run` recorded (`run.json`'s `base`: a folder still there, or a served or
+    lerobot base), else the shipped one. Whichever it is, loading the run checks its fingerprint against the one
+    the run was trained with (`run_record.check_loadable`), so another base is refused, never used silently."""
+    if args.base is not None or args.run is None or not (args.run / "run.json").is_file():
+        return args.base
+    recorded = json.loads((args.run / "run.json").read_text()).get("base")
+    if recorded is None or scheme_of(recorded) is not None or Path(recorded).is_dir():
+        return recorded
+    return None
 
 
 def _check_args(args: argparse.Namespace) -> float:
@@ -88,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, gamma: float) -> int:
     overrides = parse_sets(args.sets)
     device = resolve_device(args.device)
-    base = make_base(args.base, args.precision, device)
+    base = make_base(_base_spec(args), args.precision, device)
     movable = base.movable  # placed on --device by make_base; a served base runs where its server put it
     run_fingerprint = None
     if args.run is not None:

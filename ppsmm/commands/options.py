@@ -32,3 +32,12 @@ def add_config_arguments(parser: argparse.ArgumentParser, command: str) -> None:
     parser.add_argument("--preset", default=None, choices=sorted(PRESETS[command]),
                         help="a named set of options: paper (the paper's budget), demo, smoke (seconds, "
                              "measures nothing); a --config file and the command line win")
+
+
+BASE_HELP = ("base: a checkpoint folder, ws://HOST:PORT (a base served by `ppsmm serve-base`) or lerobot:PATH (a "
+             "lerobot flow-matching VLA); default: the shipped base")
+
+
+def add_base_argument(parser: argparse.ArgumentParser, extra: str = "") -> None:
+    """`--base SPEC` (`ppsmm.bases.make_base`), with every kind of base named in its help."""
+    parser.add_argument("--base", default=None, help=BASE_HELP + extra)

@@ -22,7 +22,7 @@ from ppsmm.commands.errors import CommandError
 from ppsmm.data import load_dataset
 from ppsmm.methods import Method, RunContext, train_run
 from ppsmm.methods.context import DEFAULT_PROXY
-from ppsmm.commands.options import add_device_argument, add_config_arguments, add_precision_argument
+from ppsmm.commands.options import add_base_argument, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--data", required=True, type=Path, help="dataset written by `ppsmm collect`")
     parser.add_argument("--out", required=True, type=Path, help="run directory (resumed if it exists)")
     parser.add_argument("--restart", action="store_true", help="discard an earlier run in --out and train anew")
-    parser.add_argument("--base", default=None, help="base: checkpoint folder or ws://HOST:PORT (default: shipped)")
+    add_base_argument(parser)
     parser.add_argument("--steps", type=int, default=None,
                         help=f"gradient steps per stage, >= 1 (default {TrainConfig.steps})")
     parser.add_argument("--seed", type=int, default=0, help="seeds weights, batches and augmentation")
@@ -87,6 +87,12 @@ def build_context(args: argparse.Namespace, world: distributed.World | None = No
     return ctx, METHODS.get(args.method)(sections[args.method])
 
 
+def command_line() -> str:
+    """The command as a user would type it: `ppsmm train ...`, also under torchrun (whose argv lacks `train`)."""
+    args = sys.argv[1:]
+    return shlex.join(["ppsmm", *([] if args[:1] == ["train"] else ["train"]), *args])
+
+
 def run(args: argparse.Namespace) -> int:
     if not (args.ddp or distributed.launched_by_torchrun()):
         with output_lock(args.out):
@@ -104,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace, world: distributed.World | None) -> int:
     ctx, method = build_context(args, world)
     record = {"instruction": ctx.data.instruction, "data": str(args.data), "base": getattr(ctx.base, "source", None),
-              "overrides": overrides.parse_sets(args.sets), "command": shlex.join(["ppsmm", *sys.argv[1:]]),
+              "overrides": overrides.parse_sets(args.sets), "command": command_line(),
               "commit": commit_at_start()}
     if world is not None:
         record["ranks"] = world.size
