@@ -20,21 +20,22 @@ from typing import Any, Mapping
 from ppsmm.overrides import leaves
 
 # Named presets per command: what a paper reproduction, the demo and a seconds-long smoke run set. The paper's
-# budget is 20,000 steps of batch 64 per stage (paper App. training details); `ppsmm demo` fits 10 minutes on a
-# laptop CPU with 600 steps per stage; `smoke` exercises the whole path in seconds and measures nothing.
+# budget is 20,000 steps of batch 64 per stage and gamma 0.4 at every step (paper App. training details); the demo's
+# 1,000 steps per stage validated best on held-out layouts (results/recipe-validation) and fit a laptop CPU's
+# minutes; `smoke` exercises the whole path in seconds and measures nothing.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "train": {"paper": {"steps": 20000, "train.batch_size": 64},
-              "demo": {"steps": 600},
+              "demo": {"steps": 1000},
               "smoke": {"steps": 2, "train.batch_size": 4, "train.warmup": 1}},
     "eval": {"paper": {"episodes": 100, "seed_start": 1000},
              "demo": {"episodes": 50, "seed_start": 1000},
              "smoke": {"episodes": 1, "num_envs": 1}},
     "bench": {"paper": {"steps": 20000, "demos": 50, "episodes": 100},
-              "demo": {"steps": 600, "demos": 50, "episodes": 50, "robustness": "", "budget_steps": ""},
+              "demo": {"steps": 1000, "demos": 50, "episodes": 50, "robustness": "", "budget_steps": ""},
               "smoke": {"steps": 2, "demos": 2, "episodes": 1, "num_envs": 1, "robustness": "", "budget_steps": "",
                         "latency_chunks": 1, "latency_batches": "1", "held_out_demos": 1, "alignment_frames": 1,
                         "train.batch_size": 4, "train.warmup": 1}},
-    "demo": {"paper": {"steps": 20000, "episodes": 100},
+    "demo": {"paper": {"steps": 20000, "episodes": 100, "gamma": 0.4, "steering_schedule": "constant"},
              "demo": {},
              "smoke": {"steps": 2, "demos": 2, "episodes": 2}},
 }

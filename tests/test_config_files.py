@@ -79,3 +79,12 @@ def test_an_unknown_preset_and_a_missing_file_are_named(tmp_path, capsys):
     assert "--preset: expected one of paper, demo, smoke for ppsmm eval, got 'huge'" in capsys.readouterr().err
     assert main(["demo", "--config", str(tmp_path / "missing.yaml")]) == 2
     assert "expected a JSON or YAML file, got none" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # the demo end to end on its smoke preset: 2 demos, 2 steps, 2 full-length episodes each
+def test_the_demo_runs_end_to_end_on_its_smoke_preset(tiny_base, tmp_path, capsys):
+    assert main(["demo", "--preset", "smoke", "--base", str(tiny_base), "--out", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    assert "phone    base" in out and "phone    pps" in out and (tmp_path / "demo" / "demo.png").is_file()
+    pps = json.loads((tmp_path / "demo" / "eval" / "pps.json").read_text())
+    assert pps["steering_schedule"] == "interval:0.5,1" and pps["gamma"] == 2.0 and pps["episodes"] == 2

@@ -21,9 +21,17 @@ from ppsmm.methods import RunContext, load_run, train_run
 from ppsmm.policies import BaseAlone
 from ppsmm.plots.figures import success_bars
 from ppsmm.plots.frames import EpisodeVideos
-from ppsmm.steering import DEFAULT_STEERING_STRENGTH
+from ppsmm.steering import check_strength, parse_schedule
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
+
+
+# The demo's recipe, chosen on the validation seeds 3000-3099 by the one rule (the best success; ties: the cheaper)
+# among what was measured there (results/recipe-validation): 1,000 steps per stage beat 5,000 for every variant,
+# and steering with gamma 2 during the high-noise half of the denoising steps (`interval:0.5,1`) 68% beat gamma 1
+# at every step (66%), gamma 0.4 (49%) and the base (38%). The paper's fixed gamma 0.4 is `--gamma 0.4
+# --steering-schedule constant`.
+DEMO_STEPS, DEMO_GAMMA, DEMO_SCHEDULE = 1000, 2.0, "interval:0.5,1"
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -31,15 +39,19 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--task", default="phone", help="cross-modality task (phone or marble)")
     add_base_argument(parser)
     parser.add_argument("--demos", type=int, default=50, help="scripted Phone demos to collect")
-    parser.add_argument("--steps", type=int, default=600, help="gradient steps per PPS stage")
+    parser.add_argument("--steps", type=int, default=DEMO_STEPS, help="gradient steps per PPS stage")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")
-    parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH, help="steering strength")
+    parser.add_argument("--gamma", type=float, default=DEMO_GAMMA, help="steering strength")
+    parser.add_argument("--steering-schedule", default=DEMO_SCHEDULE, metavar="SPEC",
+                        help="gamma over denoising time (`ppsmm eval --help`; constant is the paper's rule)")
     add_precision_argument(parser)
     add_config_arguments(parser, "demo")
 
 
 def run(args: argparse.Namespace) -> int:
     start = time.time()
+    check_strength(args.gamma)
+    parse_schedule(args.steering_schedule)  # a bad schedule fails here, not after training
     base = make_base(args.base, args.precision)  # before any work: a missing base or server is a one-line error
     out = args.out
     data_dir, run_dir = out / "data" / args.task, out / "runs" / f"{args.task}-pps"
@@ -51,15 +63,17 @@ def run(args: argparse.Namespace) -> int:
                          bf16=resolve_precision(args.precision)))
         train_run("pps", ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
                                "command": "ppsmm demo", "commit": commit_at_start()})
-    pps, _ = load_run(run_dir, base, args.gamma, task=args.task)
+    pps, _ = load_run(run_dir, base, args.gamma, task=args.task, steering_schedule=args.steering_schedule)
     seeds_from = 1000
     results = []
     for method, policy in (("base", BaseAlone(base, data.instruction)), ("pps", pps)):
         video = EpisodeVideos([seeds_from] if method == "pps" else [])
         results.append(evaluate(args.task, policy, method, args.episodes, seeds_from, out / "eval" / f"{method}.json",
-                                args.gamma, num_envs=8, on_frame=video))
+                                args.gamma, num_envs=8, on_frame=video,
+                                steering_schedule=args.steering_schedule if method == "pps" else "constant"))
         video.write(lambda seed: out / f"{args.task}-pps-episode.mp4")
-    success_bars(results, f"{args.task}: base vs PPS (gamma {args.gamma}), seeds {seeds_from}+", out / "demo.png")
+    steering = f"gamma {args.gamma:g}" + ("" if args.steering_schedule == "constant" else f", {args.steering_schedule}")
+    success_bars(results, f"{args.task}: base vs PPS ({steering}), seeds {seeds_from}+", out / "demo.png")
     _print_table(args.task, results)
     print(f"figure: {out / 'demo.png'}  video: {out / f'{args.task}-pps-episode.mp4'}  "
           f"total {time.time() - start:.0f} s")
