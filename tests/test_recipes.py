@@ -47,6 +47,7 @@ def test_the_pathway_recipe_trains_only_the_new_sensor_and_the_token_fusion(tiny
     assert any(n.startswith("expert.") for n in full)  # the paper's recipe moves the expert too
 
 
+@pytest.mark.slow  # two more tiny PPS trainings; the anchor's term itself is checked by hand below
 def test_an_anchor_keeps_the_task_proxy_nearer_the_reference(tiny, tmp_path):
     def distance(weights):
         return sum(float(((weights["task"][n] - weights["reference"][n]) ** 2).sum()) for n in weights["task"])
