@@ -65,7 +65,7 @@ def test_the_anchor_term_is_half_its_weight_times_the_squared_distance_by_hand(t
         next(policy.expert.parameters()).add_(1.0)  # one tensor moved by exactly 1 per element
     moved = next(policy.expert.parameters()).numel()
     loss, info = anchored(lambda step, g: (torch.zeros(()), {}), policy, reference, 0.2)(0, torch.Generator())
-    assert info["anchor"] == pytest.approx(0.5 * 0.2 * moved) and float(loss) == pytest.approx(info["anchor"])
+    assert info["anchor"] == pytest.approx(0.5 * 0.2 * moved) and float(loss.detach()) == pytest.approx(info["anchor"])
 
 
 def test_pathway_parameters_name_the_new_encoder_and_fusion_only(tiny):
