@@ -103,3 +103,14 @@ def test_a_steered_policy_with_a_schedule_acts_as_its_field_and_eval_records_it(
     assert main(["eval", "--task", "phone", "--method", "base", "--episodes", "1", "--steering-schedule", "ramp",
                  "--out", str(tmp_path / "b.json")]) == 2
     assert "needs --run" in capsys.readouterr().err
+
+
+def test_the_bench_keys_a_schedule_only_when_it_is_not_constant_and_only_for_steering_rows(tmp_path):
+    from ppsmm.bench import BenchConfig
+    from ppsmm.bench.runner import Bench
+
+    plain = Bench(BenchConfig(), tmp_path / "a", None)
+    scheduled = Bench(BenchConfig(steering_schedule="interval:0.5,1"), tmp_path / "b", None)
+    assert plain.schedule_of("pps") == "constant" and scheduled.schedule_of("pps") == "interval:0.5,1"
+    assert scheduled.schedule_of("pps-no-ref") == "interval:0.5,1"
+    assert scheduled.schedule_of("specialist") == "constant" and scheduled.schedule_of("task-proxy") == "constant"

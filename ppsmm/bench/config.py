@@ -98,6 +98,8 @@ class BenchConfig:
         num_envs: environments stepped in lockstep during evaluation.
         precision: `--precision` of the base and every method's networks at inference (`ppsmm.precision`; the
             training precision is `train.bf16`, which `--precision` sets too).
+        steering_schedule: gamma over denoising time for the steering methods' rows (`ppsmm.steering`;
+            constant is the paper's rule; the upper bound's privileged rows always steer every step).
         method_configs: method -> its own config (`Method.Config`) where it is not the default (`--set
             <method>.<field>=...`); a method's run and its stages' keys carry it only then, so the keys of default
             configurations are those of benches from before methods had configs.
@@ -127,6 +129,7 @@ class BenchConfig:
     budget_steps: tuple[int, ...] = BUDGET_STEPS
     budget_methods: tuple[str, ...] = BUDGET_METHODS
     precision: str = DEFAULT_PRECISION
+    steering_schedule: str = "constant"
     method_configs: Mapping[str, Any] = field(default_factory=dict)
 
     def primary_method(self) -> str | None:

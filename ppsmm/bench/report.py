@@ -37,7 +37,8 @@ def render(bench, summary: dict, figs: list[str]) -> str:
              f"- Budget per trained stage: {cfg.train.steps} steps, batch {cfg.train.batch_size}, peak lr "
              f"{cfg.train.lr}{stage_lr_text(cfg.train.stage_lr)} (DSRL caps its own steps; each run's stages as "
              f"trained are under \"Training budget\"); proxy {cfg.proxy.expert.width} wide x "
-             f"{cfg.proxy.expert.depth} layers; gamma {cfg.gamma}; training in {'bf16' if cfg.train.bf16 else 'fp32'}, "
+             f"{cfg.proxy.expert.depth} layers; gamma {cfg.gamma}"
+             f"{'' if cfg.steering_schedule == 'constant' else ' (schedule ' + cfg.steering_schedule + ')'}; training in {'bf16' if cfg.train.bf16 else 'fp32'}, "
              f"inference in {bench.precision} (`--precision`, fp32 by default).",
              f"- Stages finished: {done} of {planned}."
              + (f" Pending: {', '.join(pending[:12])}{more}." if pending else ""), ""]

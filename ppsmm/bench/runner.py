@@ -223,7 +223,14 @@ class Bench:
             owner = METHODS.get(run_owner(method))()
             options = LoadOptions(gamma, checkpoint=checkpoint).check_for(owner)
             return owner.load_diagnostic(method, run, self.base, data.instruction, options)
-        return load_method_policy(METHODS.get(method)(), run, self.base, data.instruction, gamma, checkpoint)
+        return load_method_policy(METHODS.get(method)(), run, self.base, data.instruction, gamma, checkpoint,
+                                  steering_schedule=self.schedule_of(method))
+
+    def schedule_of(self, method: str) -> str:
+        """The steering schedule `method`'s rows run with: the bench's for a steering method, else constant (the
+        base, a diagnostic such as the task proxy alone, a study's row such as the privileged upper bound)."""
+        steers = method in METHODS and METHODS.get(method).uses_steering_strength  # a study's row is not a method
+        return self.cfg.steering_schedule if steers else "constant"
 
     def evaluate(self, task: str, method: str, gamma: float | None = None, perturb_at: int | None = None,
                  label: str | None = None, checkpoint: int | None = None) -> dict:
@@ -242,8 +249,10 @@ class Bench:
         from ppsmm.evaluation import evaluate
 
         path = self.out / "evals" / task / f"{stage.split('/', 2)[2]}.json"
+        schedule = self.schedule_of(method)  # keyed only when not the paper's constant: earlier keys hold
         key = stage_key(**parts, gamma=gamma, episodes=self.cfg.episodes, seed_start=self.cfg.seed_start,
-                        perturb_at=perturb_at, overrides=dict(self.cfg.task_overrides), precision=self.precision)
+                        perturb_at=perturb_at, overrides=dict(self.cfg.task_overrides), precision=self.precision,
+                        **({} if schedule == "constant" else {"steering_schedule": schedule}))
 
         def clear() -> None:  # an evaluation of another key: kept beside (`.superseded-<time>`), never deleted
             for done in (path, path.with_suffix(".jsonl")):
@@ -253,7 +262,8 @@ class Bench:
         def work() -> dict:
             policy = make_policy()
             run = lambda: evaluate(task, policy, method, self.cfg.episodes, self.cfg.seed_start, path, gamma,
-                                   self.cfg.num_envs, dict(self.cfg.task_overrides), perturb_at)
+                                   self.cfg.num_envs, dict(self.cfg.task_overrides), perturb_at,
+                                   steering_schedule=schedule)
             try:
                 result = run()
             except KeyMismatch as err:  # this stage never finished: its partial episodes are another key's

@@ -20,7 +20,7 @@ from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_base_argument, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
-from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
+from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength, parse_schedule
 
 
 EXECUTORS = ("inprocess", "ray")
@@ -71,6 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH,
                         help="steering strength of the main PPS rows (the sweep covers the others)")
     parser.add_argument("--gammas", default=",".join(f"{g:g}" for g in GAMMAS), help="PPS sweep")
+    parser.add_argument("--steering-schedule", default="constant", metavar="SPEC",
+                        help="gamma over denoising time for every steering row (`ppsmm eval --help`)")
     parser.add_argument("--num-envs", type=int, default=4, help="environments stepped in lockstep per evaluation")
     parser.add_argument("--alignment-frames", type=int, default=32,
                         help="frames of the velocity-alignment measurement, drawn from the held-out episodes")
@@ -100,6 +102,14 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     add_device_argument(parser)
     add_precision_argument(parser)
     add_config_arguments(parser, "bench")
+
+
+def _schedule(spec: str) -> str:
+    try:
+        parse_schedule(spec)
+    except (ValueError, KeyError) as err:
+        raise CommandError(f"--steering-schedule: {str(err).strip(chr(39))}") from err
+    return spec
 
 
 def default_robustness(methods: tuple[str, ...]) -> tuple[str, ...]:
@@ -145,7 +155,8 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     changed = {m: sections[m] for m in own if sections[m] != own[m]}
     cfg = cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
                            "augment": sections["augment"], "task_overrides": task_sets,
-                           "precision": args.precision, "method_configs": changed})
+                           "precision": args.precision, "method_configs": changed,
+                           "steering_schedule": _schedule(args.steering_schedule)})
     cfg.proxy.check()  # the proxy's widths agree: refused here, not when the first stage builds it
     cfg.budget_labels()  # every budget-axis method must load snapshots: refused here, not after training
     return cfg
