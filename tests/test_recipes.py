@@ -85,3 +85,11 @@ def test_a_recipe_from_the_command_line_is_recorded_and_a_bad_one_is_named(tiny_
     assert json.loads((tmp_path / "r" / "run.json").read_text())["method_config"]["task"] == {"recipe": "pathway"}
     assert main([*args, "--out", str(tmp_path / "bad"), "--set", "pps.task.recipe=partial"]) == 2
     assert "pps.task.recipe: expected one of full, pathway, got 'partial'" in capsys.readouterr().err
+
+
+def test_the_anchor_leaves_a_frozen_backbone_untouched(tiny, tmp_path):
+    """Its features are cached: an anchored stage that moved it (weight decay on a zero gradient) would train on
+    features of other weights than it saves."""
+    weights = _run(tiny, tmp_path / "held", {"task.anchor": 1.0})
+    backbone = [n for n in weights["task"] if ".backbone." in n]
+    assert backbone and all(torch.equal(weights["task"][n], weights["reference"][n]) for n in backbone)

@@ -19,6 +19,7 @@ from typing import Callable, Iterable
 
 import torch
 
+from ppsmm.feature_cache import frozen_encoders
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.provenance import KEYED_WHEN_SET
 
@@ -73,16 +74,21 @@ def apply_recipe(policy: FlowPolicy, config: TaskStageConfig, new_keys: Iterable
 
 
 def anchored(loss_fn: LossFn, policy: FlowPolicy, reference: FlowPolicy, weight: float) -> LossFn:
-    """`loss_fn` plus `weight / 2 * ||theta - theta_ref||^2` over `policy`'s trained parameters (L2-SP towards
-    `reference`, whose weights are copied once here); the term is logged as `anchor`. `weight` 0: `loss_fn`."""
+    """`loss_fn` plus `weight / 2 * ||theta - theta_ref||^2` over `policy`'s trained parameters, frozen backbones
+    left out (L2-SP towards `reference`, whose weights are copied once here); the term is logged as `anchor`.
+    `weight` 0: `loss_fn`."""
     if weight == 0:
         return loss_fn
     start = {name: p.detach().clone() for name, p in reference.named_parameters()}
+    # A frozen backbone is never anchored: its features are cached, so it gets no gradient from the task loss, and a
+    # zero gradient from the anchor would let the optimiser's weight decay move it away from the cached features.
+    frozen = {id(p) for e in frozen_encoders(policy).values() for p in e.backbone.parameters()}
+    anchored_params = [(name, p) for name, p in policy.named_parameters() if p.requires_grad and id(p) not in frozen]
 
     def with_anchor(step: int, generator: torch.Generator) -> tuple[torch.Tensor, dict]:
         loss, info = loss_fn(step, generator)
-        pull = sum((((p - start[name].to(p.device)) ** 2).sum() for name, p in policy.named_parameters()
-                    if p.requires_grad), torch.zeros((), device=policy.device))
+        pull = sum((((p - start[name].to(p.device)) ** 2).sum() for name, p in anchored_params),
+                   torch.zeros((), device=policy.device))
         term = 0.5 * weight * pull
         return loss + term, {**info, "anchor": float(term.detach())}
 
