@@ -104,7 +104,7 @@ def _layer_config(parser: argparse.ArgumentParser, argv: list[str]) -> None:
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[argv[0]]
     actions = {a.dest: a for a in sub._actions if a.option_strings and a.dest not in ("help", "config", "preset")}
     where = f"--config {known.config}" if known.config is not None else f"--preset {known.preset}"
-    options, sets = split_layers(layers, actions, None, where)
+    options, sets = split_layers(layers, actions, where)
     for dest in options:
         actions[dest].required = False  # given by the file; the command line may still override it
     for group in sub._mutually_exclusive_groups:  # e.g. eval's --run | --method, one of them given by the file

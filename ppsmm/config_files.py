@@ -74,10 +74,10 @@ def preset(command: str, name: str) -> dict[str, Any]:
     return dict(presets[name])
 
 
-def split_layers(layers: Mapping[str, Any], options: Mapping[str, Any], sections: tuple[str, ...] | None,
+def split_layers(layers: Mapping[str, Any], options: Mapping[str, Any],
                  where: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """`(options, sets)`: the keys of `layers` that are the command's options (`options`: dest -> action) and the
-    dotted `--set` keys of its config sections. `sections` None: any section is passed on for the command to check."""
+    dotted `--set` keys of its config sections, which the command checks as it checks `--set`."""
     found, sets = {}, {}
     for key, value in layers.items():
         dest = key.replace("-", "_")
@@ -86,11 +86,7 @@ def split_layers(layers: Mapping[str, Any], options: Mapping[str, Any], sections
         elif dest in options and not isinstance(value, Mapping):
             found[dest] = value
         elif "." in key or isinstance(value, Mapping):
-            for path, leaf in leaves({key: value}):
-                head = path.split(".", 1)[0]
-                if sections is not None and head not in sections:
-                    raise ValueError(f"{where}: unknown section {head!r}{_close(head, sections)}")
-                sets[path] = leaf
+            sets.update(leaves({key: value}))
         else:
             raise ValueError(f"{where}: unknown option {key!r}{_close(dest, tuple(options))}")
     return found, sets

@@ -62,12 +62,6 @@ def resolve_precision(choice: str | None, device: torch.device | str = "cpu") ->
     return choice == "bf16" or (choice == "auto" and native_bf16(device))
 
 
-def runs_bf16(enabled: bool, device: torch.device | str | None = None) -> bool:
-    """Whether a forward asked for bf16 (`enabled`, resolved by `resolve_precision`) runs in it: always, so what
-    a run or an evaluation records is what ran, on any machine. `device` is accepted for older callers."""
-    return bool(enabled)
-
-
 def autocast(device: torch.device | str, enabled: bool = True) -> ContextManager:
     """bf16 autocast on `device` (a tensor's device, or "cpu" / "cuda"), or a no-op when `enabled` is False.
 

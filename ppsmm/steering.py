@@ -113,13 +113,21 @@ def steer(base_fn: VelocityFn, task_fn: VelocityFn, ref_fn: VelocityFn, gamma: f
     return steer_pair(base_fn, lambda x, k: (task_fn(x, k), ref_fn(x, k)), gamma, schedule)
 
 
-def steer_pair(base_fn: VelocityFn, pair_fn: PairFn, gamma: float, schedule: str = "constant") -> VelocityFn:
-    """As `steer`, with both proxies evaluated by one `pair_fn(x, k) -> (v_task, v_ref)` call. With a schedule,
-    step k is steered with `gamma * w(k)`; a step where `w(k) = 0` is the base's own velocity, bit for bit, and
-    calls no proxy (the sampler's k is one value for the whole batch)."""
-    gamma, weight = check_strength(gamma), parse_schedule(schedule)
+def steer_pair(base_fn: VelocityFn, pair_fn: PairFn, gamma: float,
+               schedule: str | Callable[[float], float] = "constant") -> VelocityFn:
+    """As `steer`, with both proxies evaluated by one `pair_fn(x, k) -> (v_task, v_ref)` call. With a schedule (a
+    spec, or one `parse_schedule` made), step k is steered with `gamma * w(k)`; a step where `w(k) = 0` is the
+    base's own velocity, bit for bit, and calls no proxy (the sampler's k is one value for the whole batch)."""
+    gamma = check_strength(gamma)
+    weight = parse_schedule(schedule) if isinstance(schedule, str) else schedule
     if gamma == 0:
         return base_fn  # the base sampler itself: no proxy calls, bit for bit
+    if isinstance(weight, Constant):  # the paper's rule: k is never read back (no device sync per step)
+        def constant(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+            v_task, v_ref = pair_fn(x, k)
+            return steered_velocity(base_fn(x, k), v_task, v_ref, gamma)
+
+        return constant
 
     def velocity(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         w = weight(float(k.reshape(-1)[0]))

@@ -70,6 +70,8 @@ class LocalBase(BasePolicy):
     the same floats on every CPU of a kind. Outputs are returned as float32.
     """
 
+    movable = True
+
     def __init__(self, path: Path | str | None = None, bf16: bool = False):
         self.path = Path(path) if path is not None else default_base_path()
         self.source = str(self.path)
@@ -95,8 +97,6 @@ class LocalBase(BasePolicy):
     @property
     def device(self) -> torch.device:
         return module_device(self.policy)
-
-    movable = True
 
     def to(self, device: torch.device | str) -> "LocalBase":
         """Run the network on `device` (`--device`); callers keep passing and receiving tensors where they are:

@@ -17,10 +17,10 @@ from ppsmm.output_lock import output_lock
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.commands.errors import CommandError
-from ppsmm.commands.options import add_base_argument, add_config_arguments, add_device_argument, add_precision_argument
+from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
-from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength, parse_schedule
+from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
 
 
 EXECUTORS = ("inprocess", "ray")
@@ -104,14 +104,6 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     add_config_arguments(parser, "bench")
 
 
-def _schedule(spec: str) -> str:
-    try:
-        parse_schedule(spec)
-    except (ValueError, KeyError) as err:
-        raise CommandError(f"--steering-schedule: {str(err).strip(chr(39))}") from err
-    return spec
-
-
 def default_robustness(methods: tuple[str, ...]) -> tuple[str, ...]:
     """The default robustness rows whose run a method of the main table trains or is (the base's always): a bench
     of `base,<a plugin method>` evaluates no other method under perturbation."""
@@ -156,7 +148,7 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     cfg = cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
                            "augment": sections["augment"], "task_overrides": task_sets,
                            "precision": args.precision, "method_configs": changed,
-                           "steering_schedule": _schedule(args.steering_schedule)})
+                           "steering_schedule": check_schedule(args.steering_schedule)})
     cfg.proxy.check()  # the proxy's widths agree: refused here, not when the first stage builds it
     cfg.budget_labels()  # every budget-axis method must load snapshots: refused here, not after training
     return cfg

@@ -10,7 +10,7 @@ import argparse
 import time
 from pathlib import Path
 
-from ppsmm.commands.options import add_base_argument, add_config_arguments, add_precision_argument
+from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_precision_argument
 from ppsmm.precision import resolve_precision
 from ppsmm.methods import run_record
 from ppsmm.bases import make_base
@@ -21,7 +21,7 @@ from ppsmm.methods import RunContext, load_run, train_run
 from ppsmm.policies import BaseAlone
 from ppsmm.plots.figures import success_bars
 from ppsmm.plots.frames import EpisodeVideos
-from ppsmm.steering import check_strength, parse_schedule
+from ppsmm.steering import check_strength
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
 
@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 def run(args: argparse.Namespace) -> int:
     start = time.time()
     check_strength(args.gamma)
-    parse_schedule(args.steering_schedule)  # a bad schedule fails here, not after training
+    check_schedule(args.steering_schedule)  # a bad schedule fails here, not after training
     base = make_base(args.base, args.precision)  # before any work: a missing base or server is a one-line error
     out = args.out
     data_dir, run_dir = out / "data" / args.task, out / "runs" / f"{args.task}-pps"

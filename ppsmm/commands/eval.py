@@ -10,7 +10,7 @@ from ppsmm.output_lock import output_lock
 from ppsmm.bases import make_base
 from ppsmm.bases.factory import scheme_of
 from ppsmm.commands.errors import CommandError
-from ppsmm.commands.options import add_base_argument, add_config_arguments, add_device_argument, add_precision_argument
+from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.envs import make_task
 from ppsmm.evaluation import check_request, evaluate
 from ppsmm.methods import load_run
@@ -21,7 +21,7 @@ from ppsmm.policies import BaseAlone, base_device
 from ppsmm.precision import resolve_device
 from ppsmm.provenance import base_fingerprint
 from ppsmm.registry import METHODS, TASKS
-from ppsmm.steering import parse_schedule, DEFAULT_STEERING_STRENGTH, check_strength
+from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -75,12 +75,8 @@ def _check_args(args: argparse.Namespace) -> float:
         gamma = check_strength(args.gamma)
     except ValueError as err:
         raise CommandError(f"--gamma: {err}") from err
-    try:
-        parse_schedule(args.steering_schedule)
-    except (ValueError, KeyError) as err:
-        raise CommandError(f"--steering-schedule: {str(err).strip(chr(39))}") from err
-    if args.steering_schedule != "constant" and args.run is None:
-        raise CommandError(f"--steering-schedule: needs --run (a steering method's run), got --method base")
+    if check_schedule(args.steering_schedule) != "constant" and args.run is None:
+        raise CommandError("--steering-schedule: needs --run (a steering method's run), got --method base")
     check_request(args.episodes, args.seed_start, args.out, args.num_envs, args.perturb_at)
     resolve_device(args.device)
     if args.videos < 0:

@@ -41,3 +41,16 @@ BASE_HELP = ("base: a checkpoint folder, ws://HOST:PORT (a base served by `ppsmm
 def add_base_argument(parser: argparse.ArgumentParser, extra: str = "") -> None:
     """`--base SPEC` (`ppsmm.bases.make_base`), with every kind of base named in its help."""
     parser.add_argument("--base", default=None, help=BASE_HELP + extra)
+
+
+def check_schedule(spec: str) -> str:
+    """`--steering-schedule SPEC` checked (`ppsmm.steering.parse_schedule`): `spec`, or a CommandError naming the
+    flag and what is wrong."""
+    from ppsmm.commands.errors import CommandError
+    from ppsmm.steering import parse_schedule
+
+    try:
+        parse_schedule(spec)
+    except (ValueError, KeyError) as err:
+        raise CommandError(f"--steering-schedule: {str(err).strip(chr(39))}") from err
+    return spec

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ppsmm import distributed, overrides
 from ppsmm.output_lock import output_lock

@@ -29,7 +29,7 @@ from ppsmm.episode_log import EpisodeLog
 from ppsmm.evaluation import chunk_noise, count_outcomes, run_episodes
 from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.methods.pps.policy import Steered
-from ppsmm.methods.pps.recipes import TaskStageConfig, anchored, apply_recipe
+from ppsmm.methods.pps.recipes import TaskStageConfig, anchored, apply_recipe, new_sensor_keys
 from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
 from ppsmm.methods.shared import ProxyAlone, build_proxy, copy_proxy, flow_matching_loss
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
@@ -133,7 +133,7 @@ def _variant_policy(name: str, reference: FlowPolicy, ctx: dict) -> FlowPolicy:
     torch.manual_seed(1)
     start = build_proxy(ctx["specs"], ctx["base"], ctx["proxy"], name) if v.init == "scratch" \
         else copy_proxy(reference)
-    new_keys = [k for k in ctx["specs"] if k not in ctx["base"].sensor_specs]
+    new_keys = new_sensor_keys(ctx["specs"], ctx["base"].sensor_specs)
     start = apply_recipe(start, TaskStageConfig(recipe=v.recipe, anchor=v.anchor), new_keys)
     loss = anchored(flow_matching_loss(start, ctx["data"], cfg.batch_size, ctx["normalizer"], augmentation=v.augment),
                     start, reference, v.anchor)

@@ -22,7 +22,7 @@ from ppsmm.fusion import resolve_encoder_name, to_tensors
 from ppsmm.methods.common import LoadOptions, Method, RunContext, VelocityFn
 from ppsmm.methods.lora_mm.policy import LoRAMMAlone, LoRAMMPolicy, lora_mm_loss
 from ppsmm.methods.shared import build_proxy, train_stage
-from ppsmm.methods.run_record import STAGE_CONFIG, finished_stage, stage_done
+from ppsmm.methods.run_record import STAGE_CONFIG, finished_stage
 from ppsmm.models.flow_policy import ActionNormalizer
 from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.policy_io import load_policy

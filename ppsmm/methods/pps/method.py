@@ -14,7 +14,7 @@ from ppsmm.distributed import writer_first
 from ppsmm.fusion import to_tensors
 from ppsmm.methods.common import LoadOptions, Method, RunContext, VelocityFn
 from ppsmm.data import DemoData
-from ppsmm.methods.pps.recipes import anchored, apply_recipe
+from ppsmm.methods.pps.recipes import anchored, apply_recipe, new_sensor_keys
 from ppsmm.methods.pps.config import PPSConfig
 from ppsmm.methods.pps.closed_loop import base_observations, with_observations
 from ppsmm.methods.pps.policy import Steered
@@ -24,7 +24,6 @@ from ppsmm.methods.shared import (ProxyAlone, build_proxy, copy_proxy, flow_matc
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.registry import METHODS
-from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.train_checkpoint import load_snapshot, snapshot_steps
 
 TASK_STAGE = "task"
@@ -83,7 +82,7 @@ class _PPSFamily(Method):
 
     def train(self, ctx: RunContext) -> None:
         reference, recipe = self._reference(ctx), self.config.task
-        new_keys = [k for k in ctx.proxy_specs() if k not in ctx.base.sensor_specs]  # what the base cannot see
+        new_keys = new_sensor_keys(ctx.proxy_specs(), ctx.base.sensor_specs)
         train_policy_stage(ctx, TASK_STAGE, lambda: apply_recipe(self._task_init(ctx, reference), recipe, new_keys),
                            lambda p: anchored(flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
                                                                  augmentation=ctx.augment), p, reference,

@@ -11,7 +11,7 @@ from ppsmm.fusion import to_tensors
 from ppsmm.methods.pps.paired import PairedExpert, can_pair
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.policies import ChunkPolicy, Obs, policy_device
-from ppsmm.precision import autocast, runs_bf16
+from ppsmm.precision import autocast
 from ppsmm.specs import SpecError, check_compatible
 from ppsmm.steering import check_strength, parse_schedule, steer_pair
 
@@ -62,14 +62,14 @@ class Steered(ChunkPolicy):
         self.reference = reference.to(self.device).eval() if reference is not None else None
         bf16 = base.bf16 if bf16 is None else bf16  # the base's precision unless asked otherwise
         self.gamma, self.bf16, self.action_spec = check_strength(steering_strength), bf16, base.action_spec
-        parse_schedule(schedule)  # an unknown or malformed schedule fails here, not at the first chunk
         self.schedule = schedule
+        self._weight = parse_schedule(schedule)  # parsed once: a malformed schedule fails here, not at a chunk
         # Cameras whose frozen backbone both proxies share: encoded once per chunk for both.
         self._shared = shared_frozen_keys(self.task_proxy, self.reference) if self.reference is not None else ()
         self._paired: dict[torch.dtype, PairedExpert] = {}
         if paired and self.reference is not None and can_pair(self.task_proxy.expert, self.reference.expert):
-            # A bf16 copy only where bf16 runs (`runs_bf16`); elsewhere it would never be called.
-            dtypes = (torch.float32, torch.bfloat16) if runs_bf16(bf16, self.device) else (torch.float32,)
+            # A bf16 copy only where bf16 runs; elsewhere it would never be called.
+            dtypes = (torch.float32, torch.bfloat16) if bf16 else (torch.float32,)
             for dtype in dtypes:
                 self._paired[dtype] = PairedExpert(self.task_proxy.expert, self.reference.expert, dtype)
 
@@ -81,7 +81,7 @@ class Steered(ChunkPolicy):
             cond_task = self.task_proxy.condition(tensors)
             cond_ref = self.reference.condition(tensors) if self.reference is not None else None
         batch = cond_task.shape[0]
-        dtype = (torch.bfloat16 if runs_bf16(self.bf16, device) and batch >= self.PAIRED_BF16_MIN_BATCH
+        dtype = (torch.bfloat16 if self.bf16 and batch >= self.PAIRED_BF16_MIN_BATCH
                  else torch.float32)
         if dtype in self._paired and (dtype == torch.bfloat16 or batch < self.PAIRED_FP32_MAX_BATCH):
             expert, conds = self._paired[dtype], torch.stack([cond_task.float(), cond_ref.float()])
@@ -112,7 +112,7 @@ class Steered(ChunkPolicy):
             return base_fn
         if self.reference is None:  # pps-no-ref: v_ref is v_base, so query the base once per denoising step
             base_fn = _reuse_last_call(base_fn)
-        return steer_pair(base_fn, self._pair_fn(obs, base_fn), self.gamma, self.schedule)
+        return steer_pair(base_fn, self._pair_fn(obs, base_fn), self.gamma, self._weight)
 
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:

@@ -44,6 +44,12 @@ class TaskStageConfig:
             raise ValueError(f"pps.task.anchor: expected a number >= 0, got {self.anchor!r}")
 
 
+def new_sensor_keys(specs: Iterable[str], base_specs: Iterable[str]) -> list[str]:
+    """The sensor keys of `specs` the base does not read: what the task proxy sees beyond the base."""
+    seen = set(base_specs)
+    return [k for k in specs if k not in seen]
+
+
 def pathway_parameters(policy: FlowPolicy, new_keys: Iterable[str]) -> list[str]:
     """Names of the parameters of the new sensors' encoders and of the token fusion (projections, key
     embeddings): what the `pathway` recipe trains."""

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
 
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_state, save_tensors

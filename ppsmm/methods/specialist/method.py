@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
 
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.methods.common import LoadOptions, Method, RunContext
