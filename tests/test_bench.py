@@ -17,7 +17,10 @@ def bench_args(out, base, episodes="2"):
             "--robustness", "base,pps,task-proxy", "--demos", "2", "--episodes", episodes, "--steps", "2",
             "--gammas", "0,0.4,1", "--set", "train.batch_size=8", "--set", "train.checkpoint_every=1",
             "--set", "eval.max_steps=10", "--alignment-frames", "4", "--held-out-demos", "1", "--latency-chunks", "1",
-            "--latency-batches", "1,2", "--num-envs", "2", "--budget-steps", "1,5"]  # 5: clipped to --steps
+            "--latency-batches", "1,2", "--num-envs", "1", "--budget-steps", "1,5"]  # 5: clipped to --steps
+# One inline environment: subprocess pools cost ~3 s to start per evaluation stage (the fixture took 51 s with two,
+# 21 s with one); that subprocess environments give the inline episodes is tests/test_evaluation.py's, and the
+# smoke test runs them end to end.
 
 
 def stage_mtimes(out):

@@ -285,8 +285,10 @@ def test_reconnect_to_a_different_base_is_refused(local):
     changed = wire.metadata_of(local, vars(ServerLimits.for_base(local)))
     changed["action_mean"] = changed["action_mean"] + 1.0
     with SilentServer(greeting=wire.pack(changed), port=first.port):
+        start = time.monotonic()
         with pytest.raises(ConnectionError, match="now serves a different base"):
             remote.encode(fake_obs(local.sensor_specs, 1), [INSTRUCTION])
+        assert time.monotonic() - start < 5.0  # said at once: another base is not retried for the whole timeout
     remote.close()
 
 

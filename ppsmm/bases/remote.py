@@ -38,6 +38,10 @@ class RefusedError(ConnectionError):
         self.status = status
 
 
+class BaseChanged(ConnectionError):
+    """The server behind the address answers as another base than the one this client first connected to."""
+
+
 def check_url(spec: str) -> str:
     """`ws://HOST:PORT` (an optional trailing `/`), or a one-line ValueError naming what is wrong."""
     expected = f"base {spec!r}: expected ws://HOST:PORT (a server started by `ppsmm serve-base`)"
@@ -164,7 +168,7 @@ class RemoteBase(BasePolicy):
         identity = wire.pack({key: value for key, value in meta.items() if key != "limits"})
         if self._identity is not None and identity != self._identity:
             connection.close()
-            raise ConnectionError(f"base server {self.url} now serves a different base than when this client "
+            raise BaseChanged(f"base server {self.url} now serves a different base than when this client "
                                   "connected (weights, specs, action normaliser or the machine it runs on changed)")
         if self._identity is None:
             self.action_spec, self.schedule, self.sensor_specs = wire.specs_from_metadata(meta)
@@ -181,8 +185,8 @@ class RemoteBase(BasePolicy):
             try:
                 return self._connect(deadline)
             except ConnectionError as err:
-                if isinstance(err, RefusedError) and err.status != BUSY:
-                    raise  # a token problem does not go away by waiting
+                if isinstance(err, BaseChanged) or (isinstance(err, RefusedError) and err.status != BUSY):
+                    raise  # another base, or a token problem, does not go away by waiting
                 if time.monotonic() + RETRY_SECONDS >= deadline:
                     raise
                 time.sleep(RETRY_SECONDS)
