@@ -37,9 +37,11 @@ def optimizer_tensors(opt: torch.optim.Optimizer, params: list[torch.nn.Paramete
 def restore_optimizer(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], tensors: dict) -> None:
     for key, value in tensors.items():
         i, name = key.split(".", 1)
-        # Moments live beside their parameter (a resumed GPU run); AdamW keeps its `step` count on the CPU.
+        # Moments live beside their parameter (a resumed GPU run); AdamW keeps its `step` count on the CPU, the
+        # fused AdamW beside the parameter too.
         param = params[int(i)]
-        opt.state[param][name] = value if name == "step" else value.to(param.device)
+        on_cpu = name == "step" and not opt.defaults.get("fused")
+        opt.state[param][name] = value if on_cpu else value.to(param.device)
 
 
 def checkpoint_training(model: torch.nn.Module, opt: torch.optim.Optimizer, params: list[torch.nn.Parameter],

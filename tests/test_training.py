@@ -321,3 +321,24 @@ def test_a_run_resumed_on_another_machine_counts_its_steps_per_machine(tmp_path,
     assert list(machines) == ["the first machine", describe(host())]
     assert machines["the first machine"]["steps"] == 10 and machines[describe(host())]["steps"] == 20
     assert all(entry["seconds"] >= 0 for entry in machines.values())
+
+
+def test_the_fused_optimizer_takes_the_parameter_by_parameter_step_up_to_rounding():
+    """`make_optimizer` fuses AdamW on float32 CPU parameters (a measured speed-up); its update is AdamW's."""
+    from ppsmm.training import make_optimizer
+
+    runs = []
+    for fused in (True, False):
+        model, loss_fn = _problem()
+        params = list(model.parameters())
+        opt = make_optimizer(params, 1e-2, 1e-4) if fused else torch.optim.AdamW(params, lr=1e-2,
+                                                                                  weight_decay=1e-4)
+        assert bool(opt.defaults.get("fused")) == fused
+        for step in range(20):
+            loss, _ = loss_fn(step, torch.Generator().manual_seed(step))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        runs.append(torch.cat([p.detach().flatten() for p in params]))
+    assert torch.allclose(runs[0], runs[1], rtol=1e-5, atol=1e-6)
+    assert not make_optimizer([torch.nn.Parameter(torch.ones(2, dtype=torch.float64))], 1e-3, 0.0).defaults.get("fused")
