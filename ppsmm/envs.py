@@ -11,6 +11,10 @@ from typing import Any
 from ppsmm.registry import TASKS
 from ppsmm.specs import SpecError
 
+MAX_SEED = 2**32 - 1
+"""the largest episode seed (`ppsmm eval --seed-start`, a gymnasium env's `reset(seed=)`): environments are seeded
+through numpy, which takes 32-bit seeds."""
+
 
 def make_task(name: str, **overrides: Any) -> Any:
     """The registered task `name`, built from its `Config` with `overrides`; an unknown key raises SpecError naming

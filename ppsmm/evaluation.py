@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from ppsmm import provenance
 from ppsmm.checkpoint import read_json, write_json
-from ppsmm.envs import make_task
+from ppsmm.envs import MAX_SEED, make_task
 from ppsmm.episode_log import HOW, EpisodeLog
 from ppsmm.machine import float_path
 from ppsmm.policies import ChunkPolicy
@@ -28,7 +28,6 @@ from ppsmm.versioning import commit_at_start
 
 EVAL_FORMAT = 1  # the episode protocol (seeding, chunk noise, execution); bump it and older logs are refused
 MAX_EPISODES = 100_000  # beyond this the per-episode rows alone outgrow memory; split over --seed-start ranges
-MAX_SEED = 2**32 - 1  # environments are seeded through numpy, which takes 32-bit seeds
 PRIVILEGED = "privileged/"
 """Prefix of the simulator-state entries (the env's `privileged()` dict) that `run_episodes` adds to a chunk's
 observations only for a policy whose `reads_privileged` is True: the oracle task proxy of

@@ -20,6 +20,7 @@ from tasks import scene
 from tasks.layout import PERTURB_HI, PERTURB_LO, sample_xy, yaw_quat
 from tasks.render import CameraRig, Frame
 from tasks.robot import CONTROL_HZ, GRIPPER_HOME, MAX_STEP, Gripper
+from tasks.spaces import sensor_space
 
 ACTION_SPEC = ActionSpec(dim=4, horizon=15, execute_steps=8, control_hz=CONTROL_HZ)
 
@@ -78,7 +79,7 @@ class TableTopTask(gym.Env):
             raise SpecError(f"{type(self).__name__} needs a {self.Config.__name__}, got {type(self.config).__name__}")
         self.sensor_specs: dict[str, SensorSpec] = self.specs_for(self.config)
         self.max_steps = int(self.config.max_steps) if self.config.max_steps else self.default_max_steps()
-        self.observation_space = gym.spaces.Dict({k: _space(s) for k, s in self.sensor_specs.items()})
+        self.observation_space = gym.spaces.Dict({k: sensor_space(s) for k, s in self.sensor_specs.items()})
         self.action_space = gym.spaces.Box(np.array([-MAX_STEP] * 3 + [-1.0], np.float32),
                                            np.array([MAX_STEP] * 3 + [1.0], np.float32), dtype=np.float32)
         bodies, materials = self.build_bodies()
@@ -310,10 +311,4 @@ class TableTopTask(gym.Env):
         if not np.all(np.isfinite(action)):
             raise SpecError(f"action must be finite, got {action.tolist()}")
         return action
-
-
-def _space(spec: SensorSpec) -> gym.spaces.Box:
-    if spec.dtype == "uint8":
-        return gym.spaces.Box(0, 255, spec.shape, np.uint8)
-    return gym.spaces.Box(-np.inf, np.inf, spec.shape, np.dtype(spec.dtype))
 
