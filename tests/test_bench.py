@@ -337,7 +337,7 @@ def test_verdict_says_whether_pps_wins_and_whether_the_intervals_separate():
 
 
 def test_limits_section_sets_steering_the_task_proxy_and_the_best_baseline_side_by_side():
-    from ppsmm.bench.report_limits import limits_section
+    from ppsmm.methods.pps.report_limits import limits_section
 
     def row(rate, lo, hi):
         return {"success_rate": rate, "ci95": [lo, hi]}
@@ -366,7 +366,7 @@ def test_limits_section_sets_steering_the_task_proxy_and_the_best_baseline_side_
     assert "p = 0.01): mixing in the base's field keeps part of the base's choice." in text
     assert "below residual, the best baseline (56% [46, 65]), with overlapping intervals." in text
     assert "the task proxy alone falls: 56% / 46% at 1,000 / 20,000 steps (first and last intervals overlap)." in text
-    from ppsmm.bench.report_limits import limit_rows
+    from ppsmm.methods.pps.report_limits import limit_rows
 
     bars = limit_rows(entry(row(0.98, 0.93, 0.99), 0.46), 0.4)
     assert [(b["method"], b["success_rate"]) for b in bars] == [

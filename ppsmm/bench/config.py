@@ -12,19 +12,16 @@ from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.provenance import config_key
 from ppsmm.models.flow_policy import PolicyConfig
 from ppsmm.registry import METHODS, RegistryError
+from ppsmm.methods import comparison
 from ppsmm.specs import SpecError
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH
 from ppsmm.precision import DEFAULT_PRECISION
 from ppsmm.training import TrainConfig
 
-# The default comparison (a preset: `--methods` takes any registered method, a plugin's included).
-ALL_METHODS = ("base", "pps", "specialist", "lora-mm", "dsrl", "residual", "pps-no-ref", "pps-no-vel", "pps-no-tune")
-# Methods evaluated again under the task's perturbation, plus PPS's task proxy alone (a diagnostic): it separates
-# "the proxy breaks under the perturbation" from "the combination breaks" when a steered variant collapses.
-ROBUSTNESS_METHODS = ("base", "pps", "lora-mm", "pps-no-ref", "task-proxy")
+# The default comparison, the paper's (a preset: `--methods` takes any registered method, a plugin's included);
+# the robustness rows are evaluated again under the task's perturbation, the budget rows at earlier steps.
+ALL_METHODS, ROBUSTNESS_METHODS, BUDGET_METHODS = comparison.METHODS, comparison.ROBUSTNESS, comparison.BUDGET
 GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
-# The budget axis: these are evaluated again at earlier training steps (their runs keep snapshots there).
-BUDGET_METHODS = ("pps", "task-proxy", "specialist", "lora-mm", "residual")
 BUDGET_STEPS = (1000, 5000, 20000)
 # First seed of the held-out expert episodes of the alignment study: apart from the demos (0..), the evaluation
 # seeds (1000..) and the base's closed-loop stage-1 episodes (500,000..), so no method has trained on its frames.

@@ -5,18 +5,17 @@ from __future__ import annotations
 import time
 
 from ppsmm.bench.machines import machines_section
+from ppsmm.bench.contrib import sections_of
 from ppsmm.bench.report_glance import glance_table
-from ppsmm.bench.report_limits import limit_rows, limits_section
 from ppsmm.bench.plan import bench_plan
-from ppsmm.bench.report_sections import (ablation_section, alignment_section, budget_section, cost_section,
-                                         gamma_section, grasp_section, robustness_section, stage_lr_text,
-                                         upper_bound_section)
+from ppsmm.bench.report_sections import (budget_section, cost_section, grasp_section, robustness_section,
+                                         stage_lr_text)
 from ppsmm.bench.report_tables import (against_base_table, budget_outcomes, grasp_rows, main_table, outcome_table,
                                        rebuilt_lines, verdict)
 from ppsmm.bench.summary import summarize
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.plots.budget import budget_curves, outcome_bars
-from ppsmm.plots.figures import curve, success_bars
+from ppsmm.plots.figures import success_bars
 
 
 def render(bench, summary: dict, figs: list[str]) -> str:
@@ -47,7 +46,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
         lines += [f"- `{name}`: {msg}" for name, msg in summary["errors"].items()] + [""]
     lines += ["## At a glance", "", f"Success with Wilson 95% intervals, {cfg.episodes} episodes per method (the "
               "best trained method of each task in bold; the rows' details below).", "",
-              *glance_table(summary, cfg.gamma), ""]
+              *glance_table(summary, cfg.gamma, cfg.primary_method()), ""]
     lines += ["## Main comparison", "", "Success with Wilson 95% intervals; training wall time of all of a method's "
               "stages; chunk latency p50 (10 denoising steps, 2 threads) measured beside the base in the same "
               "process. `pps-no-ref` uses PPS's trained proxies (its training is identical); `pps-no-tune` adopts PPS's "
@@ -55,18 +54,17 @@ def render(bench, summary: dict, figs: list[str]) -> str:
               "not a method: PPS's task proxy sampled on its own, which tells a proxy that cannot do the task from "
               "steering that does not transfer what it can do.", ""]
     for task, entry in summary["tasks"].items():
-        lines += main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"], entry.get("paired"))
+        lines += main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"], entry.get("paired"),
+                                                                         cfg.primary_method())
         if f"success-{task}" in figs:
             lines += [f"![{task} success](figures/success-{task}.png)", ""]
         outcomes = {m: r.get("outcomes") for m, r in entry["methods"].items()}
         lines += (rebuilt_lines(entry) + outcome_table(f"How {task} episodes ended:", outcomes)
                   + against_base_table(task, entry))
-    lines += ["Paper reference (authors, their tasks): PPS about 82% on Marble and 86% on Phone.", ""]
-    lines += limits_section(cfg.gamma, summary, tuple(figs))
-    lines += gamma_section(summary, figs) + ablation_section(summary) + budget_section(bench, summary, figs)
+    lines += _method_sections(bench, summary, "results") + budget_section(bench, summary, figs)
     lines += grasp_section(summary, figs) + robustness_section(summary, figs)
-    lines += upper_bound_section(bench, summary)
-    lines += alignment_section(bench, summary) + cost_section(summary, cfg.latency_batches)
+    lines += _method_sections(bench, summary, "studies")
+    lines += cost_section(summary, cfg.latency_batches, cfg.primary_method() or "base")
     lines += machines_section(summary.get("machines", {}))
     lines += ["## Reproduce", "", "```", info.get("command", "ppsmm bench"), "```",
               "Rerunning the same command continues where it stopped; finished stages (datasets, trained runs, "
@@ -79,6 +77,14 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _method_sections(bench, summary: dict, position: str) -> list[str]:
+    """The report sections the main table's methods contribute at `position` (`ppsmm.bench.contrib`)."""
+    figures = bench.out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    return [line for section in sections_of(tuple(bench.cfg.methods), position)
+            for line in section.render(bench, summary, figures)]
+
+
 def _figures(bench, summary: dict) -> list[str]:
     figs, out = [], bench.out / "figures"
     out.mkdir(parents=True, exist_ok=True)
@@ -88,16 +94,6 @@ def _figures(bench, summary: dict) -> list[str]:
             success_bars(rows, f"{task}: success, {bench.cfg.episodes} episodes, seeds {bench.cfg.seed_start}+",
                          out / f"success-{task}.png")
             figs.append(f"success-{task}")
-        factors = limit_rows(entry, bench.cfg.gamma)
-        if len(factors) >= 3:
-            success_bars(factors, f"{task}: what limits PPS, {bench.cfg.episodes} episodes, seeds "
-                         f"{bench.cfg.seed_start}+", out / f"limits-{task}.png")
-            figs.append(f"limits-{task}")
-        if len(entry["gamma"]) >= 2:
-            gs = sorted(entry["gamma"], key=float)
-            curve([float(g) for g in gs], [entry["gamma"][g] for g in gs], "steering strength gamma",
-                  f"{task}: PPS over gamma", out / f"gamma-{task}.png")
-            figs.append(f"gamma-{task}")
         series = {m: [(int(s), r) for s, r in points.items()] for m, points in entry["budget"].items()}
         if any(len(points) >= 2 for points in series.values()):
             budget_curves(series, f"{task}: success over training steps, {bench.cfg.episodes} episodes, "

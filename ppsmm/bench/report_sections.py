@@ -1,42 +1,13 @@
-"""The bench report's sections after the main comparison, each a list of markdown lines read off the summary:
-steering strength, ablations, the training budget and its axis, grasps, robustness, the upper bound and first-chunk
-picks, velocity alignment, cost."""
+"""The bench report's generic sections after the main comparison, each a list of markdown lines read off the
+summary: the training budget and its axis, grasps, robustness, cost. A method's own sections (PPS: what limits it,
+steering strength, ablations, the upper bound and first-chunk picks, velocity alignment) are its
+`ppsmm.bench.contrib.REPORT_SECTIONS`."""
 from __future__ import annotations
 
 from ppsmm.bench.machines import UNRECORDED
 from ppsmm.bench.report_tables import budget_outcomes, ci, grasp_rows, outcome_table, pct, rate
 from ppsmm.flops import gflops
-
-# Authors' reference values (docs/design.md section 1, from the paper's project page and analysis section).
-PAPER = {"success": {"marble": 0.82, "phone": 0.86},
-         "cosine": {"ref-base": 0.946, "task-ref": 0.865, "task-base": 0.767, "tuned-base": 0.890}}
-
-
-ABLATIONS = ("pps", "pps-no-ref", "pps-no-vel", "pps-no-tune")
-
-
-def gamma_section(summary: dict, figs: list[str]) -> list[str]:
-    lines = ["## Steering strength", "", "gamma = 0 is the base sampler bit for bit (tests/test_pps.py), so its "
-             "row is the base's evaluation.", "", "| task | " + " | ".join(["gamma"]) + " | success | 95% CI |",
-             "|---|---|---|---|"]
-    for task, entry in summary["tasks"].items():
-        for g, r in sorted(entry["gamma"].items(), key=lambda kv: float(kv[0])):
-            lines.append(f"| {task} | {g} | {pct(r['success_rate'])} | {ci(r)} |")
-    lines.append("")
-    for task in summary["tasks"]:
-        if f"gamma-{task}" in figs:
-            lines += [f"![{task} gamma](figures/gamma-{task}.png)", ""]
-    return lines
-
-
-def ablation_section(summary: dict) -> list[str]:
-    lines = ["## Ablations", "", "Paper (their sim tasks): PPS 64%, without ref 55%, without vel 50%, without tune 48%.",
-             "", "| task | " + " | ".join(ABLATIONS) + " |", "|---|" + "---|" * len(ABLATIONS)]
-    for task, entry in summary["tasks"].items():
-        cells = [rate(entry["methods"].get(m)) for m in ABLATIONS]
-        lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    return lines + [""]
-
+from ppsmm.methods.comparison import display_name
 
 def stage_lr_text(stage_lr) -> str:
     return "".join(f", {stage} stage {lr:g}" for stage, lr in sorted(stage_lr.items()))
@@ -142,91 +113,45 @@ def robustness_section(summary: dict, figs: list[str]) -> list[str]:
     return lines
 
 
-def _closed_loop_of(entry: dict, row: str, gamma: float) -> dict | None:
-    """The closed-loop evaluation behind a first-chunk row, if the bench ran one."""
-    if row.startswith("pps@"):
-        return entry["gamma"].get(row[4:])
-    if row.startswith("pps-privileged"):
-        return entry["upper_bound"].get(row.rsplit("@", 1)[0]) if row.endswith(f"@{gamma}") else None
-    return entry["methods"].get(row)
+def _cost_rows(entry: dict, primary: str) -> list[str]:
+    """The methods of a task's cost table: the primary first, then every other trained method in table order."""
+    flops = entry.get("flops_per_step") or {}
+    trained = [m for m, r in entry["methods"].items() if r.get("train_seconds") or m in flops]
+    return [m for m in dict.fromkeys([primary, *trained]) if m in entry["methods"] or m in flops]
 
 
-def upper_bound_section(bench, summary: dict) -> list[str]:
-    lines = ["## Upper bound and first-chunk picks", "",
-             "`privileged` is an oracle task proxy: the flow toward the scripted expert's next chunk given the "
-             "simulator state (`ppsmm.diagnostics.privileged`); `pps-privileged` steers the base with it and PPS's "
-             "trained reference, `pps-privileged-ref-base` with the base as a perfect reference, both at gamma "
-             f"{bench.cfg.gamma}. First chunk: on each evaluation seed, the object the policy's first clean chunk "
-             "heads for (nearest expert chunk toward each object, `ppsmm.diagnostics.first_chunk`), open loop.", "",
-             "| task | policy | first chunk heads for the right object | closed-loop success |", "|---|---|---|---|"]
-    for task, entry in summary["tasks"].items():
-        picks = entry.get("first_chunk")
-        rows = list(picks["rows"]) if picks else [f"{r}@{bench.cfg.gamma}" for r in entry["upper_bound"]]
-        for row in rows:
-            share = pct(picks["rows"][row]["right_share"]) if picks else "pending"
-            loop = _closed_loop_of(entry, row, bench.cfg.gamma)
-            lines.append(f"| {task} | {row} | {share} | "
-                         + (rate(loop) if loop else "n/a") + " |")
-    lines.append("")
-    for task, entry in summary["tasks"].items():
-        split = (entry.get("first_chunk") or {}).get("outcomes") or {}
-        rows = {f"{row}, first chunk {'right' if side == 'right' else 'elsewhere'} ({sum(c.values())})": c
-                for row, sides in split.items() for side, c in sides.items() if c}
-        lines += outcome_table(f"How {task}'s episodes ended, by where the first chunk headed (seeds in brackets):",
-                                rows, head="policy")
-    return lines
-
-
-def alignment_section(bench, summary: dict) -> list[str]:
-    pairs = list(PAPER["cosine"])
-    lines = ["## Velocity alignment", "", "Mean cosine similarity of chunk velocities at the states the steered "
-             f"sampler visits (gamma {bench.cfg.gamma}, {bench.cfg.alignment_frames} frames of "
-             f"{bench.cfg.held_out_demos} held-out expert episodes no method trained on, 10 steps); tuned = "
-             "the base LoRA-fine-tuned on the demos without the new modality (the `lora` method, same budget).", "",
-             "| task | " + " | ".join(pairs) + " |", "|---|" + "---|" * len(pairs),
-             "| paper | " + " | ".join(f"{PAPER['cosine'][p]:.3f}" for p in pairs) + " |"]
-    for task, entry in summary["tasks"].items():
-        if entry["alignment"]:
-            lines.append(f"| {task} | " + " | ".join(f"{entry['alignment'][p]:.3f}" if p in entry["alignment"]
-                                                      else "pending" for p in pairs) + " |")
-    lines.append("")
-    for task in summary["tasks"]:
-        if (bench.out / "figures" / f"steering-{task}.png").exists():
-            lines += [f"![{task} steering](figures/steering-{task}.png)", ""]
-    return lines
-
-
-def cost_section(summary: dict, batches: tuple[int, ...]) -> list[str]:
+def cost_section(summary: dict, batches: tuple[int, ...], primary: str) -> list[str]:
+    """Training wall time and FLOPs per step of every trained method against the primary's, and each method's
+    chunk latency over the base's (measured side by side)."""
     lines = ["## Cost", "", "Training wall time of all stages (on the machines named under the table: wall times "
-             "compare only within one machine, FLOPs everywhere), FLOPs of one training "
-             "step of each stage (forward and backward, matrix products, convolutions and attention, counted by "
-             "PyTorch's `FlopCounterMode`; the same batch for every method), and PPS's chunk latency over the "
-             "base's, measured side by side.", "",
-             "| task | PPS train (s) | LoRA-MM train (s) | LoRA-MM / PPS | PPS step (per stage) | LoRA-MM step | "
-             + " | ".join(f"PPS / base chunk, batch {b}" for b in batches) + " |",
-             "|---|---|---|---|---|---|" + "---|" * len(batches)]
+             "compare only within one machine, FLOPs everywhere), against the primary method's "
+             f"({display_name(primary)}); FLOPs of one training step of each stage (forward and backward, matrix "
+             "products, convolutions and attention, counted by PyTorch's `FlopCounterMode`; the same batch for every "
+             "method, for the methods that count them); and each method's chunk latency over the base's, measured "
+             "side by side.", "",
+             f"| task | method | train (s) | / {display_name(primary)} | step FLOPs (per stage) | "
+             + " | ".join(f"chunk / base, batch {b}" for b in batches) + " |",
+             "|---|---|---|---|---|" + "---|" * len(batches)]
     for task, entry in summary["tasks"].items():
-        pps, lora = entry["methods"].get("pps"), entry["methods"].get("lora-mm")
-        cells = [f"{pps['train_seconds']:.0f}" if pps and pps["train_seconds"] else "pending",
-                 f"{lora['train_seconds']:.0f}" if lora and lora["train_seconds"] else "pending",
-                 f"{lora['train_seconds'] / pps['train_seconds']:.2f}x" if pps and lora and pps["train_seconds"]
-                 and lora["train_seconds"] else "pending"]
-        flops = entry.get("flops_per_step") or {}
-        for method in ("pps", "lora-mm"):
-            stages = flops.get(method)
+        flops, mine = entry.get("flops_per_step") or {}, entry["methods"].get(primary) or {}
+        for m in _cost_rows(entry, primary):
+            row = entry["methods"].get(m) or {}
+            seconds = row.get("train_seconds")
+            cells = [f"{seconds:.0f}" if seconds else "pending",
+                     f"{seconds / mine['train_seconds']:.2f}x" if seconds and mine.get("train_seconds") else "pending"]
+            stages = flops.get(m)
             cells.append(", ".join(f"{stage} {gflops(n)}" for stage, n in stages.items()) if stages else "pending")
-        for b in batches:
-            mine, base = (pps or {}).get("chunk_latency_ms") or {}, (pps or {}).get("base_chunk_latency_ms_same_run") or {}
-            key = f"batch_{b}"
-            cells.append(f"{mine[key] / base[key]:.2f}x" if key in mine and key in base else "pending")
-        lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    return lines + [""] + _trained_on(summary)
+            ours, base = row.get("chunk_latency_ms") or {}, row.get("base_chunk_latency_ms_same_run") or {}
+            cells += [f"{ours[k] / base[k]:.2f}x" if (k := f"batch_{b}") in ours and k in base else "pending"
+                      for b in batches]
+            lines.append(f"| {task} | {m} | " + " | ".join(cells) + " |")
+    return lines + [""] + _trained_on(summary, primary)
 
 
-def _trained_on(summary: dict) -> list[str]:
-    """Where PPS's and LoRA-MM's training steps ran, per task: the table's wall times belong to those machines."""
-    where = [f"{task}: {label} " + ("(machine not recorded)" if names == [UNRECORDED] else f"on {' + '.join(names)}")
-             for task, entry in summary["tasks"].items()
-             for m, label in (("pps", "PPS"), ("lora-mm", "LoRA-MM"))
+def _trained_on(summary: dict, primary: str) -> list[str]:
+    """Where the cost table's methods trained, per task: the table's wall times belong to those machines."""
+    where = [f"{task}: {display_name(m)} " + ("(machine not recorded)" if names == [UNRECORDED]
+                                              else f"on {' + '.join(names)}")
+             for task, entry in summary["tasks"].items() for m in _cost_rows(entry, primary)
              if (names := entry.get("train_machines", {}).get(m))]
     return ["Trained on: " + "; ".join(where) + ".", ""] if where else []

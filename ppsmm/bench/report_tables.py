@@ -5,6 +5,7 @@ from __future__ import annotations
 from ppsmm.bench.machines import ELSEWHERE, UNKNOWN
 from ppsmm.bench.summary import is_diagnostic, owner_of
 from ppsmm.grasp_stages import outcome_order
+from ppsmm.methods.comparison import PRIMARY, display_name
 
 
 def pct(x: float) -> str:
@@ -31,35 +32,36 @@ def best_gamma(entry: dict) -> tuple[str, dict] | None:
     return max(steered.items(), key=lambda kv: kv[1]["success_rate"]) if steered else None
 
 
-def verdict(task: str, methods: dict[str, dict], paired: dict[str, dict] | None = None) -> list[str]:
-    """One computed sentence per task: does PPS beat every other trained method, and do the Wilson intervals
-    separate it from the best of them? (The issue's target; the report must say so when it is missed.) With
-    `paired` ({method: `paired_comparison(pps, method)`}), a second sentence: the same-seed test against the best
-    rival and the base."""
-    pps = methods.get("pps")
-    rivals = {m: r for m, r in methods.items() if m not in ("pps", "base") and not is_diagnostic(m)}
+def verdict(task: str, methods: dict[str, dict], paired: dict[str, dict] | None = None,
+            primary: str = PRIMARY) -> list[str]:
+    """One computed sentence per task: does the primary method (PPS by default) beat every other trained method,
+    and do the Wilson intervals separate it from the best of them? (The issue's target; the report must say so when
+    it is missed.) With `paired` ({method: `paired_comparison(primary, method)`}), a second sentence: the same-seed
+    test against the best rival and the base."""
+    pps, name = methods.get(primary), display_name(primary)
+    rivals = {m: r for m, r in methods.items() if m not in (primary, "base") and not is_diagnostic(m)}
     if pps is None:
         return []
-    if not rivals:  # nothing to rank PPS against; the same-seed test against the base still says something
-        paired_base = _paired_sentence(paired or {}, ["base"])
+    if not rivals:  # nothing to rank it against; the same-seed test against the base still says something
+        paired_base = _paired_sentence(paired or {}, ["base"], name)
         return [*paired_base[1:], ""] if paired_base else []
     best = max(rivals, key=lambda m: rivals[m]["success_rate"])
     b = rivals[best]
     if pps["success_rate"] > b["success_rate"]:
         relation = "is separated from" if separated(b, pps) else "overlaps"
-        text = (f"PPS leads every other method on {task}; its interval {relation} the next best, "
+        text = (f"{name} leads every other method on {task}; its interval {relation} the next best, "
                 f"{best} {rate(b)}.")
     else:
         ahead = sorted((m for m, r in rivals.items() if r["success_rate"] > pps["success_rate"]),
                        key=lambda m: -rivals[m]["success_rate"])
         others = ", ".join(f"{m} {rate(rivals[m])}" for m in ahead)
-        text = (f"**PPS does not win on {task}**: {rate(pps)}, "
+        text = (f"**{name} does not win on {task}**: {rate(pps)}, "
                 + (f"behind {others}." if ahead else f"tied with {best}."))
-    return [text, *_paired_sentence(paired or {}, [best, "base"]), ""]
+    return [text, *_paired_sentence(paired or {}, [best, "base"], name), ""]
 
 
-def _paired_sentence(paired: dict[str, dict], against: list[str]) -> list[str]:
-    parts = [f"against {m}, PPS alone succeeds on {c['only_a']} seeds and {m} alone on {c['only_b']} "
+def _paired_sentence(paired: dict[str, dict], against: list[str], name: str) -> list[str]:
+    parts = [f"against {m}, {name} alone succeeds on {c['only_a']} seeds and {m} alone on {c['only_b']} "
              f"(p = {c['p_value']:.3g})" for m in against if (c := paired.get(m))]
     if not parts:
         return []

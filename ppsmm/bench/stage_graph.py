@@ -6,11 +6,12 @@ from __future__ import annotations
 import re
 from typing import Sequence
 
-from ppsmm.bench.config import needs_training, run_owner, velocity_field_owner
+from ppsmm.bench.config import needs_training, run_owner
+from ppsmm.bench.contrib import study_needs
 from ppsmm.registry import METHODS, RegistryError
 
 # Row labels the plan derives from a method's label: `<m>-perturbed` (robustness), `<m>@<step>` (budget axis),
-# `pps-g<gamma>` (the steering-strength sweep); each evaluates the run of `<m>`.
+# `<m>-g<gamma>` (a steering-strength sweep); each evaluates the run of `<m>`.
 _DERIVED = (re.compile(r"@\d+$"), re.compile(r"-perturbed$"), re.compile(r"-g[0-9.eE+-]+$"))
 
 
@@ -54,18 +55,14 @@ def _needs(name: str) -> list[str] | None:
         return data
     if kind == "train":  # and the runs it adopts a stage from (`Method.adopts_stages`), when they are planned
         return data + [f"train/{task}/{owner}" for owner in _adopted_from(label)]
-    if kind in ("upper-bound", "first-chunk"):  # PPS's reference; the pick study also loads the Specialist
-        return data + [f"train/{task}/pps"] + ([f"train/{task}/specialist"] if kind == "first-chunk" else [])
-    if kind == "alignment":
-        owners = ["pps"] + ([velocity_field_owner("tuned")] if label == "tuned" else [])
-        return data + [f"train/{task}/{run_owner(o)}" for o in owners]
     if kind in ("eval", "latency", "grasps"):  # a grasp study compares with its row's evaluation
         owner = label_owner(label)
         if owner is None:
             return None
         return (data + ([f"train/{task}/{owner}"] if needs_training(owner) else [])
                 + ([f"eval/{task}/{label}"] if kind == "grasps" else []))
-    return None
+    owned = study_needs(kind, task, label)  # a method's own study (`ppsmm.bench.contrib.BenchStudy.needs`)
+    return None if owned is None else data + owned
 
 
 def _adopted_from(method: str) -> list[str]:

@@ -86,8 +86,9 @@ def summarize(bench) -> dict[str, Any]:
             row["chunk_latency_ms"] = ({b: v["p50_ms"] for b, v in lat[m].items()} if lat and m in lat else None)
             row["base_chunk_latency_ms_same_run"] = ({b: v["p50_ms"] for b, v in lat["base"].items()} if lat else None)
             entry["methods"][m] = row
-        sweep = {cfg.gamma: results.get(f"eval/{task}/pps"), 0.0: results.get(f"eval/{task}/base")}
-        sweep.update({g: results.get(f"eval/{task}/pps-g{g:g}") for g in cfg.gammas if g not in sweep})
+        primary = cfg.primary_method()  # its gamma sweep, where it steers: `<primary>-g<g>` beside its main row
+        sweep = {cfg.gamma: results.get(f"eval/{task}/{primary}"), 0.0: results.get(f"eval/{task}/base")}
+        sweep.update({g: results.get(f"eval/{task}/{primary}-g{g:g}") for g in cfg.gammas if g not in sweep})
         entry["gamma"] = {f"{g:g}": {"success_rate": r["success_rate"], "ci95": r["ci95"], "episodes": r["episodes"]}
                           for g, r in sorted(sweep.items()) if r is not None and g in cfg.gammas}
         for m in cfg.robustness:
@@ -149,15 +150,16 @@ def _grasp_entry(results: dict, name: str) -> dict:
     return entry
 
 
-def _evaluation_of(row: str, gamma: float) -> str:
-    """The evaluation label behind a first-chunk row: `pps@<g>` is `pps` at the bench's gamma, `base` at 0 and
-    `pps-g<g>` otherwise; a privileged row at the bench's gamma is its upper-bound evaluation; others are their own."""
+def _evaluation_of(row: str, gamma: float, primary: str) -> str:
+    """The evaluation label behind a first-chunk row: `<primary>@<g>` is the primary's own at the bench's gamma,
+    `base` at 0 and `<primary>-g<g>` otherwise; another row at the bench's gamma (a privileged one) is its
+    upper-bound evaluation; others are their own."""
     name, _, at = row.partition("@")
     if not at:
         return row
     g = float(at)
-    if name == "pps":
-        return "pps" if g == gamma else "base" if g == 0 else f"pps-g{g:g}"
+    if name == primary:
+        return primary if g == gamma else "base" if g == 0 else f"{primary}-g{g:g}"
     return name if g == gamma else row
 
 
@@ -168,7 +170,8 @@ def _first_chunk_outcomes(bench, task: str, picks: dict,
     away from a wrong first choice or a miss of the right one. `episodes`: the per-episode rows already read
     (`_episode_rows`); the other evaluations are read here. Rows without a per-episode evaluation are left out."""
     right = [picks["candidates"][i] for i in picks["right"]]
-    wanted = {row: _evaluation_of(row, bench.cfg.gamma) for row, r in picks["rows"].items() if "per_seed" in r}
+    primary = bench.cfg.primary_method()
+    wanted = {row: _evaluation_of(row, bench.cfg.gamma, primary) for row, r in picks["rows"].items() if "per_seed" in r}
     episodes = {**_episode_rows(bench, task, [e for e in set(wanted.values()) if e not in episodes]), **episodes}
     out: dict[str, dict[str, dict[str, int]]] = {}
     for row, r in picks["rows"].items():

@@ -18,6 +18,7 @@ from ppsmm.collection import collect
 from ppsmm.evaluation import evaluate
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, load_run, train_run
+from ppsmm.methods.comparison import PRIMARY as METHOD  # the demo: the comparison's method against the base
 from ppsmm.policies import BaseAlone
 from ppsmm.plots.figures import success_bars
 from ppsmm.plots.frames import EpisodeVideos
@@ -61,16 +62,16 @@ def run(args: argparse.Namespace) -> int:
     if not run_record.is_done(run_dir):
         ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, train=TrainConfig(steps=args.steps,
                          bf16=resolve_precision(args.precision)))
-        train_run("pps", ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
+        train_run(METHOD, ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
                                "command": "ppsmm demo", "commit": commit_at_start()})
     pps, _ = load_run(run_dir, base, args.gamma, task=args.task, steering_schedule=args.steering_schedule)
     seeds_from = 1000
     results = []
-    for method, policy in (("base", BaseAlone(base, data.instruction)), ("pps", pps)):
-        video = EpisodeVideos([seeds_from] if method == "pps" else [])
+    for method, policy in (("base", BaseAlone(base, data.instruction)), (METHOD, pps)):
+        video = EpisodeVideos([seeds_from] if method == METHOD else [])
         results.append(evaluate(args.task, policy, method, args.episodes, seeds_from, out / "eval" / f"{method}.json",
                                 args.gamma, num_envs=8, on_frame=video,
-                                steering_schedule=args.steering_schedule if method == "pps" else "constant"))
+                                steering_schedule=args.steering_schedule if method == METHOD else "constant"))
         video.write(lambda seed: out / f"{args.task}-pps-episode.mp4")
     steering = f"gamma {args.gamma:g}" + ("" if args.steering_schedule == "constant" else f", {args.steering_schedule}")
     success_bars(results, f"{args.task}: base vs PPS ({steering}), seeds {seeds_from}+", out / "demo.png")

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from ppsmm.bench.config import HELD_OUT_SEED, stage_key, velocity_field_owner
+from ppsmm.bench.config import HELD_OUT_SEED, run_owner, stage_key, velocity_field_owner
 from ppsmm.bench.contrib import BENCH_STUDIES, BenchStudy, Stage
 from ppsmm.measure import alignment as velocity_alignment, frame_sample, steered_path
 from ppsmm.policies import BaseAlone, ChunkPolicy
@@ -138,9 +138,20 @@ def _upper_bound_and_first_chunk(bench: Bench, task: str) -> list[Stage]:
     return [*bounds, (f"first-chunk/{task}", lambda: first_chunk(bench, task))]
 
 
+def _needs(kind: str, task: str, label: str) -> list[str] | None:
+    """The runs the stages of PPS's own kinds read: the upper bound PPS's reference, the first-chunk picks the
+    Specialist's too, the alignment PPS's proxies (and the LoRA-tuned base for its `tuned` pair)."""
+    if kind in ("upper-bound", "first-chunk"):
+        return [f"train/{task}/{METHOD}"] + ([f"train/{task}/specialist"] if kind == "first-chunk" else [])
+    if kind == "alignment":
+        owners = [METHOD] + ([velocity_field_owner("tuned")] if label == "tuned" else [])
+        return [f"train/{task}/{run_owner(o)}" for o in owners]
+    return None
+
+
 for _name, _study in {"pps-gamma-sweep": BenchStudy(METHOD, "main", _sweep),
                       "pps-diagnostics": BenchStudy(METHOD, "main", _diagnostics),
-                      "pps-alignment": BenchStudy(METHOD, "main", _alignment),
+                      "pps-alignment": BenchStudy(METHOD, "main", _alignment, _needs),
                       "pps-tuned-alignment": BenchStudy(METHOD, "late", _tuned_alignment),
                       "pps-upper-bound": BenchStudy(METHOD, "late", _upper_bound_and_first_chunk)}.items():
     BENCH_STUDIES.register(_name)(_study)

@@ -7,9 +7,9 @@ sampled alone, PPS steered by a privileged task proxy (the upper bound), the gam
 trained on the same demos. Nothing here is measured anew; a factor not yet measured is "pending"."""
 from __future__ import annotations
 
-from ppsmm.bench.report_sections import ABLATIONS
 from ppsmm.bench.report_tables import best_gamma, pct, rate, separated
 from ppsmm.bench.summary import is_diagnostic
+from ppsmm.methods.comparison import ABLATIONS
 
 SIGNIFICANT = 0.05  # the exact McNemar p below which the report reads a same-seed difference as one
 
