@@ -62,7 +62,9 @@ class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors and 'did you mean' for a mistyped command."""
 
     def error(self, message: str) -> "NoReturn":
-        match = re.search(r"invalid choice: '([^']*)'", message)
+        # Only the command's own choice is a command: another flag's bad choice keeps argparse's message, which
+        # names the flag, the value and the choices.
+        match = re.search(r"argument COMMAND: invalid choice: '([^']*)'", message)
         if match:
             close = difflib.get_close_matches(match.group(1), list(COMMANDS), n=3, cutoff=0.5)
             hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""

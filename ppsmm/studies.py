@@ -54,6 +54,8 @@ _BUILTIN = {
     "encoder-cost": Study("encoders.benchmark", "CPU cost of every registered encoder"),
     "base-latency": Study("ppsmm.bases.latency", "base chunk latency, local against served"),
     "steered-latency": Study("ppsmm.methods.pps.latency", "steered chunk latency against the base alone", "pps"),
+    "curves": Study("ppsmm.plots.curves", "a run's training curves (loss, learning rate, gradient norm per stage) "
+                    "from its losses.jsonl as a PNG"),
     "plot-bases": Study("ppsmm.plots.bases", "compare base checkpoints task by task from their evaluations"),
     "plot-probe": Study("ppsmm.plots.probe", "the probe's curve over training layouts as a figure"),
     "export-backbone": Study("ppsmm.pretrained_backbone", "export a suite-trained policy's RGB backbones for "

@@ -22,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from ppsmm import distributed
+from ppsmm.curves import Curves, OpenCurves
 from ppsmm.flops import StepFlops
 from ppsmm.machine import describe, host
 from ppsmm.precision import autocast, module_device
@@ -152,11 +153,15 @@ def _lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
-def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Path, desc: str = "train") -> dict:
+def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Path, desc: str = "train",
+          curves: OpenCurves | None = None) -> dict:
     """Run (or resume) `cfg.steps` AdamW steps on the trainable parameters of `model`.
 
     Writes `out_dir/{weights,optimizer}-<step>.safetensors`, `progress.json`, the snapshots of
-    `cfg.snapshot_steps` under `out_dir/snapshots/`, and appends to `losses.jsonl`. Returns
+    `cfg.snapshot_steps` under `out_dir/snapshots/`, and appends to `losses.jsonl` a row every `cfg.log_every`
+    steps and at the last: `{"step", "loss", "lr", "grad_norm", **info}` (loss and gradient norm, before clipping,
+    averaged over the steps since the previous row; lr of the row's step; `info`: the loss function's extras).
+    `curves` (`ppsmm.curves`): opened at the step training starts from, it gets the same rows. Returns
     `{"step", "steps", "seconds", "paused_seconds", "final_loss", "machines"}` (`seconds`: wall time of the steps,
     stretches the process was stopped left out and counted in `paused_seconds`, `ppsmm.train_clock`; `machines`:
     `{machine line: {"steps", "seconds"}}`, where the steps ran: a run resumed elsewhere has wall time from two
@@ -187,6 +192,8 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
     clock, running = TrainClock(progress["seconds"], progress.get("paused_seconds", 0.0)), []
     here = _MachineShare(progress)
     log = (out_dir / "losses.jsonl").open("a") if writer else None
+    sink = curves(progress["step"]) if curves is not None and writer and progress["step"] < cfg.steps else None
+    norms: list[float] = []
     device, counter = module_device(model), StepFlops()
     for step in bar:
         for group in opt.param_groups:
@@ -208,16 +215,17 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
             if step == progress["step"]:
                 distributed.check_sharded(world)
             running.append(distributed.average_gradients(params, loss))
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        check_finite_step(running[-1], float(grad_norm), step + 1, progress["step"], out_dir)
+        norms.append(float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)))  # the norm before clipping
+        check_finite_step(running[-1], norms[-1], step + 1, progress["step"], out_dir)
         opt.step()
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             mean = sum(running) / len(running)
-            running = []
+            row = {"step": step + 1, "loss": mean, "lr": _lr_at(step, cfg), "grad_norm": sum(norms) / len(norms),
+                   **info}
+            running, norms = [], []
             bar.set_postfix(loss=f"{mean:.4f}")
             if log is not None:
-                log.write(json.dumps({"step": step + 1, "loss": mean, "lr": _lr_at(step, cfg), **info}) + "\n")
-                log.flush()
+                _log_row(log, sink, row)
             progress["final_loss"] = mean
         if step + 1 in snapshots and writer:  # before the checkpoint of the same step: a kill redoes both
             write_snapshot(model, step + 1, out_dir)
@@ -231,9 +239,19 @@ def train(model: torch.nn.Module, loss_fn: LossFn, cfg: TrainConfig, out_dir: Pa
                 checkpoint_training(model, opt, params, progress, out_dir)
     if log is not None:
         log.close()
+    if sink is not None:
+        sink.close()
     distributed.barrier()  # the final checkpoint exists before any rank moves on
     model.eval()
     return progress
+
+
+def _log_row(log: Any, sink: Curves | None, row: dict[str, Any]) -> None:
+    """One logged row into `losses.jsonl` (flushed: a killed stage keeps every row it logged) and the curves."""
+    log.write(json.dumps(row) + "\n")
+    log.flush()
+    if sink is not None:
+        sink.write(row)
 
 
 def check_batch_fits(batch_size: int, frame_bytes: int, available: int | None) -> None:

@@ -218,7 +218,8 @@ def test_train_stage_trains_each_stage_at_its_own_peak_lr(tmp_path):
     from ppsmm.methods.shared import train_stage
 
     cfg = TrainConfig(steps=2, warmup=1, log_every=1, checkpoint_every=1, bf16=False, stage_lr={"task": 9e-4})
-    ctx = SimpleNamespace(run_dir=tmp_path, task="t", train=cfg, stage_seconds={}, device=torch.device("cpu"))
+    ctx = SimpleNamespace(run_dir=tmp_path, task="t", train=cfg, stage_seconds={}, device=torch.device("cpu"),
+                          curves=lambda stage: None)  # `RunContext.curves` of `--log none`
     for stage, expected in (("task", 9e-4), ("specialist", 3e-4)):
         model, loss_fn = _problem()
         train_stage(ctx, stage, lambda m=model: m, lambda m, f=loss_fn: f, lambda d, m: {})

@@ -19,11 +19,13 @@ from ppsmm import distributed, overrides
 from ppsmm.output_lock import output_lock
 from ppsmm.augment import DEFAULT_AUGMENTATION
 from ppsmm.bases import make_base
+from ppsmm.curves import check_log
 from ppsmm.commands.errors import CommandError
 from ppsmm.data import load_dataset
 from ppsmm.methods import Method, RunContext, train_run
 from ppsmm.methods.context import DEFAULT_PROXY
-from ppsmm.commands.options import add_base_argument, add_config_arguments, add_device_argument, add_precision_argument
+from ppsmm.commands.options import (add_base_argument, add_config_arguments, add_device_argument, add_log_argument,
+                                    add_precision_argument)
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
@@ -47,6 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                              "augment.enabled=true, or the method's own (e.g. pps.distill.rollouts=4, lora-mm.rank=8)")
     add_device_argument(parser)
     add_precision_argument(parser)
+    add_log_argument(parser)
     add_config_arguments(parser, "train")
     parser.add_argument("--ddp", action="store_true",
                         help="join the data-parallel process group torchrun set up (automatic under torchrun)")
@@ -57,6 +60,7 @@ def _configs(args: argparse.Namespace, device: torch.device | str = "cpu") -> di
     """The train and proxy configs from the arguments, every value checked (nothing is read or written yet)."""
     TASKS.get(args.task)  # an unknown task fails here, with suggestions
     method = METHODS.get(args.method)
+    check_log(args.log)  # a missing tensorboard package fails here, not after the first stage
     if args.steps is not None and args.steps < 1:
         raise CommandError(f"--steps: expected an integer >= 1, got {args.steps}")
     if not 0 <= args.seed <= MAX_SEED:
@@ -84,7 +88,7 @@ def build_context(args: argparse.Namespace, world: distributed.World | None = No
     check_batch_fits(sections["train"].batch_size, frame_bytes, available_memory())
     base = make_base(args.base, getattr(args, "precision", None) or "fp32", device)  # placed on device if movable
     ctx = RunContext(task=args.task, data=data, base=base, run_dir=args.out, train=sections["train"], proxy=proxy,
-                     augment=sections["augment"], device=device)
+                     augment=sections["augment"], device=device, log=args.log)
     return ctx, METHODS.get(args.method)(sections[args.method])
 
 

@@ -9,6 +9,7 @@ import torch
 
 from ppsmm.augment import DEFAULT_AUGMENTATION, AugmentConfig
 from ppsmm.bases.interface import BasePolicy
+from ppsmm.curves import TENSORBOARD_FOLDER, OpenCurves, curve_opener
 from ppsmm.data import DemoData
 from ppsmm.fusion import DEFAULT_ENCODERS
 from ppsmm.models.action_expert import ExpertConfig
@@ -47,12 +48,19 @@ class RunContext:
     device: torch.device = torch.device("cpu")
     """where the trainable networks are trained (`--device`; under torchrun the rank's device). Not part of the
     run's key: the same run trained on another device is the same run (`ppsmm.methods.run_record.train_key`)."""
+    log: str = "none"
+    """where the stages' training curves go besides each stage's `losses.jsonl` (`--log`, `ppsmm.curves`: none, or
+    tensorboard into `run_dir/tensorboard/<stage>/`). Not part of the run's key: logging changes no weight."""
 
     @property
     def normalizer(self) -> ActionNormalizer:
         """The base's action normaliser: every method trains and acts in the base's normalised action space, and
         saves this normaliser with what it trains."""
         return self.base.normalizer
+
+    def curves(self, stage: str) -> OpenCurves | None:
+        """The opener of stage `stage`'s curves (`ppsmm.training.train`'s `curves`); None with `log` none."""
+        return curve_opener(self.log, self.run_dir / TENSORBOARD_FOLDER / stage)
 
     def proxy_specs(self) -> dict:
         """The task's sensors the proxy reads: everything the dataset has (RGB, state and the extra sensor)."""

@@ -152,7 +152,8 @@ def train_stage(ctx: RunContext, name: str, build: Callable[[], M], loss: Callab
     seed_everything(cfg.seed, stage=name)  # same initial weights whether resumed or not
     module, start = build().to(ctx.device), time.time()
     # The bar names the run too: plain LoRA and LoRA-MM share the stage name "lora_mm".
-    progress = train(module, loss(module), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{ctx.run_dir.name}/{name}")
+    progress = train(module, loss(module), cfg, ctx.run_dir / name, desc=f"{ctx.task}/{ctx.run_dir.name}/{name}",
+                     curves=ctx.curves(name))
     if distributed.is_writer():  # under torchrun rank 0 saves; every rank holds the same weights
         config = save(model_dir, module)
         config["meta"] = {**config.get("meta", {}), "stage": name, "task": ctx.task, "steps": cfg.steps,

@@ -98,7 +98,8 @@ class DSRL(Method):
         lr = ctx.train.lr_for(STAGE)
         result = train_dsrl(agent, decode, data, steps, ctx.train.batch_size, lr, self.config.rl,
                             ctx.run_dir / STAGE / "losses.jsonl", ctx.train.seed, ctx.train.bf16,
-                            augmentation=ctx.augment)  # resumes from its last checkpoint in run_dir/dsrl
+                            augmentation=ctx.augment,  # resumes from its last checkpoint in run_dir/dsrl
+                            curves=ctx.curves(STAGE))
         seconds = result.pop("seconds")  # the RL loop's own time, over every resumed part
         ctx.stage_seconds[STAGE] = seconds
         if distributed.is_writer():

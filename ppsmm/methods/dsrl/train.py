@@ -34,6 +34,7 @@ from ppsmm import distributed, flow
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.bases.interface import BasePolicy
 from ppsmm.checkpoint import load_state, load_tensors
+from ppsmm.curves import OpenCurves
 from ppsmm.methods.dsrl.data import Transitions, batch
 from ppsmm.methods.dsrl.nets import DSRLAgent
 from ppsmm.precision import autocast
@@ -250,9 +251,10 @@ def _params(opt: torch.optim.Optimizer) -> list[torch.nn.Parameter]:
 def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: int, batch_size: int, lr: float,
                cfg: RLConfig, log_path: Path, seed: int = 0, bf16: bool = True, grad_clip: float = 1.0,
                on_step: Callable[[int, dict], None] | None = None,
-               augmentation: AugmentConfig = NO_AUGMENTATION) -> dict[str, Any]:
+               augmentation: AugmentConfig = NO_AUGMENTATION, curves: OpenCurves | None = None) -> dict[str, Any]:
     """Run up to `steps` updates; keep the weights of the last healthy checkpoint (every `checkpoint_every` steps,
     and step 0) before the critic loss diverges. `augmentation`: of the networks' observations (`augmented`).
+    `curves` (`ppsmm.curves`): opened at the step training starts from, it gets the rows of `log_path` too.
 
     Each checkpoint is also written to `log_path.parent` (`ppsmm.train_checkpoint.write_checkpoint`: agent, optimizers,
     monitor, generator), so a killed run resumes from its last checkpoint, drawing what an uninterrupted run
@@ -271,7 +273,9 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
     if writer:
         out_dir.mkdir(parents=True, exist_ok=True)
         truncate_log(log_path, done)  # a fresh run (done = 0) empties it
-    with (log_path.open("a") if writer else contextlib.nullcontext()) as log:
+    sink = curves(done) if curves is not None and writer and done < steps else None
+    with (log_path.open("a") if writer else contextlib.nullcontext()) as log, \
+            (contextlib.closing(sink) if sink is not None else contextlib.nullcontext()):
         for step in tqdm(range(done, steps), desc="dsrl", initial=done, total=steps, dynamic_ncols=True,
                          leave=False, disable=not writer):
             g = torch.Generator().manual_seed(seed * 1_000_003 + step)
@@ -289,6 +293,8 @@ def train_dsrl(agent: DSRLAgent, decode: BaseDecoder, tr: Transitions, steps: in
             if log is not None:
                 log.write(json.dumps({"step": step + 1, **stats}) + "\n")
                 log.flush()
+                if sink is not None:
+                    sink.write({"step": step + 1, **stats})
             if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == steps:
                 kept, kept_step = snapshot(agent), step + 1
                 if writer:
