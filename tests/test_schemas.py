@@ -71,7 +71,8 @@ def test_every_field_of_the_schema_is_described(validator):
     (lambda r: r["machine"].update(precision="fp16"), "'fp16' is not one of ['fp32', 'bf16']"),
     (lambda r: r.update(ci95=[0.1]), "[0.1] is too short"),
     (lambda r: r.update(unrecorded=True), "Additional properties are not allowed ('unrecorded' was unexpected)"),
-])
+], ids=["no-success_rate", "row-without-outcome", "key-without-machine", "episodes-a-string", "success-an-int",
+        "unknown-precision", "short-ci95", "undescribed-field"])
 def test_a_result_missing_a_required_field_or_with_a_wrong_type_fails(validator, evaluation, edit, field):
     result = copy.deepcopy(json.loads(evaluation.read_text()))
     edit(result)
