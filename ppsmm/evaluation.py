@@ -52,9 +52,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 def paired_comparison(a: list[dict], b: list[dict]) -> dict[str, float | int]:
     """Two methods evaluated on the same seeds, episode by episode (`per_episode` rows with `seed`, `success`).
 
-    Returns `{episodes, both, only_a, only_b, neither, p_value}`, where `p_value` is the exact two-sided McNemar
-    test: under "neither method is better" each discordant seed is a fair coin. Paired on seeds it separates two
-    methods that independent Wilson intervals cannot (both rates share each seed's layout luck).
+    Returns `{episodes, both, only_a, only_b, neither, p_value, p_a_better}`, where `p_value` is the exact
+    two-sided McNemar test: under "neither method is better" each discordant seed is a fair coin; `p_a_better` is
+    its one-sided form, the chance of `only_a` or more of the discordant seeds going to `a` by that coin. Paired on
+    seeds it separates two methods that independent Wilson intervals cannot (both rates share each seed's layout
+    luck).
     """
     wins_a = {r["seed"]: bool(r["success"]) for r in a}
     wins_b = {r["seed"]: bool(r["success"]) for r in b}
@@ -67,8 +69,9 @@ def paired_comparison(a: list[dict], b: list[dict]) -> dict[str, float | int]:
     both = sum(wins_a[s] and wins_b[s] for s in wins_a)
     discordant, fewer = only_a + only_b, min(only_a, only_b)
     tail = sum(math.comb(discordant, i) for i in range(fewer + 1)) / 2 ** discordant
+    a_better = sum(math.comb(discordant, i) for i in range(only_a, discordant + 1)) / 2 ** discordant
     return {"episodes": len(wins_a), "both": both, "only_a": only_a, "only_b": only_b,
-            "neither": len(wins_a) - both - only_a - only_b, "p_value": min(1.0, 2 * tail)}
+            "neither": len(wins_a) - both - only_a - only_b, "p_value": min(1.0, 2 * tail), "p_a_better": a_better}
 
 
 def chunk_noise(seed: int, chunk: int, horizon: int, dim: int) -> torch.Tensor:

@@ -7,7 +7,7 @@ import pytest
 
 from ppsmm.cli import main
 
-SECTIONS = ("## At a glance", "## Main comparison", "## What limits PPS", "## Steering strength", "## Ablations",
+SECTIONS = ("## At a glance", "## Validated comparison", "## Main comparison", "## What limits PPS", "## Steering strength", "## Ablations",
             "## Training budget", "## Robustness", "## How the grasps went", "## Upper bound and first-chunk picks",
             "## Velocity alignment", "## Cost", "## Machines", "## Reproduce")
 
@@ -17,7 +17,8 @@ def bench_args(out, base, episodes="2"):
             "--robustness", "base,pps,task-proxy", "--demos", "2", "--episodes", episodes, "--steps", "2",
             "--gammas", "0,0.4,1", "--set", "train.batch_size=8", "--set", "train.checkpoint_every=1",
             "--set", "eval.max_steps=10", "--alignment-frames", "4", "--held-out-demos", "1", "--latency-chunks", "1",
-            "--latency-batches", "1,2", "--num-envs", "1", "--budget-steps", "1,5"]  # 5: clipped to --steps
+            "--latency-batches", "1,2", "--num-envs", "1", "--budget-steps", "1,5",  # 5: clipped to --steps
+            "--validation-episodes", "2"]
 # One inline environment: subprocess pools cost ~3 s to start per evaluation stage (the fixture took 51 s with two,
 # 21 s with one); that subprocess environments give the inline episodes is tests/test_evaluation.py's, and the
 # smoke test runs them end to end.
@@ -69,6 +70,16 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
         assert c["both"] + c["only_b"] == base_wins and c["both"] + c["only_a"] == phone["methods"][m]["successes"]
     pps = phone["against_base"]["pps"]
     assert f"| pps | {pps['both']} | {pps['only_a']} | {pps['p_value']:.3g} |" in report
+    validated = phone["validated"]  # the validation protocol: chosen on seeds 3000.., measured on the main seeds
+    assert (validated["validation_seed_start"], validated["validation_episodes"]) == (3000, 2)
+    assert set(validated["methods"]) == {"base", "pps"} and set(validated["paired"]) == {"base"}
+    chosen = json.loads((out / "stages" / "eval__phone__pps-validated.json").read_text())["result"]["validated"]
+    order = ["pps-g0.4@1", "pps-g1@1", "pps-g0.4@2", "pps-g1@2"]  # --steps 2, budget 1 and 5 (clipped), gammas > 0
+    assert list(chosen["candidates"]) == order
+    best = max(order, key=lambda c: (chosen["candidates"][c], -order.index(c)))
+    row = validated["methods"]["pps"]
+    assert f"pps-g{row['gamma']:g}@{row['steps']}" == best and len(row["episode_successes"]) == 2
+    assert sum(row["episode_successes"]) == round(row["success_rate"] * 2)
     assert set(phone["alignment"]) == {"ref-base", "task-ref", "task-base", "tuned-base"}
     assert all(-1 <= v <= 1 for v in phone["alignment"].values())
     aligned = json.loads((out / "stages" / "alignment__phone.json").read_text())["result"]

@@ -95,6 +95,8 @@ def test_the_paired_comparison_counts_discordant_seeds_and_gives_the_exact_mcnem
     assert (out["episodes"], out["both"], out["only_a"], out["only_b"], out["neither"]) == (10, 3, 1, 4, 2)
     assert abs(out["p_value"] - 2 * (1 + 5) / 32) < 1e-12  # 2 * P(X <= 1), X ~ Binomial(5, 1/2)
     assert paired_comparison(b, a)["p_value"] == out["p_value"]
+    assert abs(out["p_a_better"] - 31 / 32) < 1e-12  # one-sided, a better: P(X >= 1)
+    assert abs(paired_comparison(b, a)["p_a_better"] - 6 / 32) < 1e-12  # b better: P(X >= 4) = (5 + 1) / 32
     assert paired_comparison(a, a)["p_value"] == 1.0  # no discordant seed: nothing to tell them apart
     with pytest.raises(ValueError, match="same seeds; 1 differ"):
         paired_comparison(a, b[:-1])

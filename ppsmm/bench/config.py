@@ -26,6 +26,9 @@ BUDGET_STEPS = (1000, 5000, 20000)
 # First seed of the held-out expert episodes of the alignment study: apart from the demos (0..), the evaluation
 # seeds (1000..) and the base's closed-loop stage-1 episodes (500,000..), so no method has trained on its frames.
 HELD_OUT_SEED = 200_000
+# First seed of the validation layouts (`ppsmm.bench.validation`): after the evaluation seeds 1000.., before the
+# held-out alignment episodes; the recipe studies used the same (results/recipe-validation).
+VALIDATION_SEED = 3000
 # A rebuilt run whose weights cannot be shown to be the recorded ones is evaluated again under this suffix on the
 # recorded evaluation's seeds (`Bench._replay`): the spread of one retraining under the same key.
 REBUILT_SUFFIX = "-rebuilt"
@@ -100,6 +103,11 @@ class BenchConfig:
         method_configs: method -> its own config (`Method.Config`) where it is not the default (`--set
             <method>.<field>=...`); a method's run and its stages' keys carry it only then, so the keys of default
             configurations are those of benches from before methods had configs.
+        validation_episodes: validation layouts of the validation protocol (`ppsmm.bench.validation`: every trained
+            method's snapshots and gammas evaluated there, the best chosen, that choice evaluated on the
+            evaluation seeds); 0 turns it off.
+        validation_seed_start: their first seed; the range must miss the demos, the evaluation seeds and the
+            held-out alignment episodes.
         task_overrides: options of the evaluation tasks (e.g. {"max_steps": 10} in tests); demos are always
             collected on the task's defaults.
     """
@@ -128,6 +136,24 @@ class BenchConfig:
     precision: str = DEFAULT_PRECISION
     steering_schedule: str = "constant"
     method_configs: Mapping[str, Any] = field(default_factory=dict)
+    validation_episodes: int = 100
+    validation_seed_start: int = VALIDATION_SEED
+
+    def __post_init__(self) -> None:
+        self.check_validation_seeds()
+
+    def check_validation_seeds(self) -> None:
+        """The validation layouts are none of the demos', the evaluation's or the alignment study's."""
+        n, start = self.validation_episodes, self.validation_seed_start
+        if type(n) is not int or n < 0 or type(start) is not int or start < 0:
+            raise SpecError(f"validation_episodes / validation_seed_start: expected integers >= 0, got {n!r} and "
+                            f"{start!r}")
+        taken = {"the demos": (0, self.demos), "the evaluation seeds": (self.seed_start, self.episodes),
+                 "the held-out alignment episodes": (HELD_OUT_SEED, self.held_out_demos)}
+        for name, (first, count) in taken.items():
+            if n and start < first + count and first < start + n:
+                raise SpecError(f"validation seeds {start}..{start + n - 1}: expected a range apart from {name} "
+                                f"({first}..{first + count - 1})")
 
     def primary_method(self) -> str | None:
         """The method the comparison is about: the first trained method of the main table (PPS in the default
@@ -173,9 +199,12 @@ class BenchConfig:
 
     def run_train(self, method: str) -> TrainConfig:
         """The training config of `method`'s run: `train`, plus snapshots at the budget steps before the last for
-        a run the budget axis evaluates (the last is the final model itself)."""
+        a run the budget axis or the validation protocol evaluates (the last is the final model itself)."""
         owner = run_owner(method)
-        if owner not in {run_owner(m) for m in self.budget_labels()}:
+        validated = self.methods if self.validation_episodes else ()
+        snapshotted = {run_owner(m) for m in (*self.budget_labels(), *validated)
+                       if m in METHODS and METHODS.get(m).loads_snapshots} | {run_owner(m) for m in self.budget_labels()}
+        if owner not in snapshotted:
             return self.train
         return dataclasses.replace(self.train, snapshot_steps=tuple(s for s in self.budget_points()
                                                                     if s < self.train.steps))

@@ -1,7 +1,8 @@
 """The bench's stages in order: `[(name, run)]`, a plan over TASKS x METHODS. For every method of the main table
 (in `cfg.methods` order, and the owners of the robustness rows): its training, main evaluation and latency on every
 task, then the studies it registered for right after (`ppsmm.bench.contrib`, phase `main`); then the robustness
-evaluations, the methods' `late` studies, the training cost, the budget axis and the grasp studies. The names are
+evaluations, the methods' `late` studies, the training cost, the budget axis, the validation protocol
+(`ppsmm.bench.validation`) and the grasp studies. The names are
 the ledger's (`stages/*.json`) and `--only`'s, so a change here renames recorded stages: keep them stable."""
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from typing import TYPE_CHECKING
 from ppsmm.bench import studies
 from ppsmm.bench.config import budget_label, flop_methods, needs_training, run_owner
 from ppsmm.bench.contrib import Stage, studies_of
+from ppsmm.bench.validation import validation_stages
 
 if TYPE_CHECKING:
     from ppsmm.bench.runner import Bench
@@ -31,6 +33,8 @@ def bench_plan(bench: Bench) -> list[Stage]:
     if flop_methods(cfg):
         stages += [(f"cost/{t}", lambda t=t: studies.cost(bench, t)) for t in tasks]
     _budget_stages(bench, stages)
+    for t in tasks:
+        stages += validation_stages(bench, t)
     _grasp_stages(bench, stages)
     return stages
 

@@ -9,7 +9,7 @@ from ppsmm.bench.contrib import sections_of
 from ppsmm.bench.report_glance import glance_table
 from ppsmm.bench.plan import bench_plan
 from ppsmm.bench.report_sections import (budget_section, cost_section, grasp_section, robustness_section,
-                                         stage_lr_text)
+                                         stage_lr_text, validated_section)
 from ppsmm.bench.report_tables import (against_base_table, budget_outcomes, grasp_rows, main_table, outcome_table,
                                        rebuilt_lines, verdict)
 from ppsmm.bench.summary import summarize
@@ -47,7 +47,9 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     lines += ["## At a glance", "", f"Success with Wilson 95% intervals, {cfg.episodes} episodes per method (the "
               "best trained method of each task in bold; the rows' details below).", "",
               *glance_table(summary, cfg.gamma, cfg.primary_method()), ""]
-    lines += ["## Main comparison", "", "Success with Wilson 95% intervals; training wall time of all of a method's "
+    lines += validated_section(summary, cfg.primary_method() or "base")
+    lines += ["## Main comparison", "", "The paper's fixed protocol (the last training step, the bench's gamma). "
+              "Success with Wilson 95% intervals; training wall time of all of a method's "
               "stages; chunk latency p50 (10 denoising steps, 2 threads) measured beside the base in the same "
               "process. `pps-no-ref` uses PPS's trained proxies (its training is identical); `pps-no-tune` adopts PPS's "
               "reference (the same stage 1) and counts its training time as its own; `task-proxy` is a diagnostic, "

@@ -155,3 +155,35 @@ def _trained_on(summary: dict, primary: str) -> list[str]:
              for task, entry in summary["tasks"].items() for m in _cost_rows(entry, primary)
              if (names := entry.get("train_machines", {}).get(m))]
     return ["Trained on: " + "; ".join(where) + ".", ""] if where else []
+
+
+def validated_section(summary: dict, primary: str) -> list[str]:
+    """The validation protocol's table (`ppsmm.bench.validation`): each trained method at the training step and
+    gamma its validation layouts chose, evaluated once on the evaluation seeds, and the primary method's same-seed
+    tests against every other row. Empty with validation off."""
+    blocks = {t: e["validated"] for t, e in summary["tasks"].items() if e.get("validated")}
+    if not blocks:
+        return []
+    first = next(iter(blocks.values()))
+    lines = ["## Validated comparison", "", f"Each trained method at the training step (and, for a steering method, "
+             f"the gamma > 0) that did best on {first['validation_episodes']} validation layouts (seeds "
+             f"{first['validation_seed_start']}+, none a demo's or an evaluation seed; ties go to fewer steps, "
+             "then the smaller gamma), then evaluated once on the evaluation seeds: one rule for every method, "
+             "nothing chosen on the evaluation seeds (`ppsmm.bench.validation`). The paper's fixed protocol "
+             "(the last step, the bench's gamma) is the main comparison below.", "",
+             "| task | method | success | steps | gamma | validation success |", "|---|---|---|---|---|---|"]
+    for task, block in blocks.items():
+        for m, r in block["methods"].items():
+            steps = "-" if r["steps"] is None else f"{r['steps']:,}"
+            gamma = "-" if r["gamma"] is None else f"{r['gamma']:g}"
+            valid = "-" if r["validation_success_rate"] is None else pct(r["validation_success_rate"])
+            lines.append(f"| {task} | {m} | {rate(r)} | {steps} | {gamma} | {valid} |")
+    lines.append("")
+    for task, block in blocks.items():
+        pairs = block.get("paired") or {}
+        if pairs:
+            said = [f"{m}: {c['only_a']} seeds to {display_name(primary)} alone, {c['only_b']} to {m} alone "
+                    f"(one-sided p = {c['p_a_better']:.3g})" for m, c in pairs.items()]
+            lines += [f"{task}, {display_name(primary)} seed by seed against each (exact McNemar): "
+                      + "; ".join(said) + ".", ""]
+    return lines

@@ -233,24 +233,34 @@ class Bench:
         return self.cfg.steering_schedule if steers else "constant"
 
     def evaluate(self, task: str, method: str, gamma: float | None = None, perturb_at: int | None = None,
-                 label: str | None = None, checkpoint: int | None = None) -> dict:
+                 label: str | None = None, checkpoint: int | None = None, kind: str = "eval",
+                 seeds: tuple[int, int] | None = None, extra: dict | None = None) -> dict:
+        """`method` at `gamma` (the bench's by default), from its snapshot `checkpoint` if given, as the stage
+        `<kind>/<task>/<label>` on `seeds` = (first seed, episodes) (the evaluation seeds by default); `extra`
+        is recorded with the result (and keyed)."""
         gamma = self.cfg.gamma if gamma is None else gamma
         label = label or method
         parts = {} if checkpoint is None else {"checkpoint": checkpoint}
         make_policy = lambda: self.policy(task, method, gamma, checkpoint)  # noqa: E731
-        return self.episode_stage(f"eval/{task}/{label}", task, method, make_policy, gamma,
-                                  dict(train=self.train_key(task, method), **parts), perturb_at, checkpoint)
+        return self.episode_stage(f"{kind}/{task}/{label}", task, method, make_policy, gamma,
+                                  dict(train=self.train_key(task, method), **parts, **(extra or {})), perturb_at,
+                                  checkpoint, seeds, extra)
 
     def episode_stage(self, stage: str, task: str, method: str, make_policy: Callable[[], ChunkPolicy],
                       gamma: float, parts: dict, perturb_at: int | None = None,
-                      checkpoint: int | None = None) -> dict:
+                      checkpoint: int | None = None, seeds: tuple[int, int] | None = None,
+                      extra: dict | None = None) -> dict:
         """The closed-loop evaluation stage `stage` (`<kind>/<task>/<label>`) of the policy `make_policy()` builds:
-        `cfg.episodes` episodes from `cfg.seed_start`, resumable in `evals/<task>/<label>.jsonl`."""
+        `cfg.episodes` episodes from `cfg.seed_start` (or `seeds` = (first seed, episodes)), resumable in
+        `evals/<task>/<label>.jsonl` (a validation stage's in `evals/<task>/validate/`)."""
         from ppsmm.evaluation import evaluate
 
-        path = self.out / "evals" / task / f"{stage.split('/', 2)[2]}.json"
+        kind, _, label = stage.split("/", 2)
+        folder = self.out / "evals" / task / ("validate" if kind == "validate" else "")
+        path = folder / f"{label}.json"
+        seed_start, episodes = seeds or (self.cfg.seed_start, self.cfg.episodes)
         schedule = self.schedule_of(method)  # keyed only when not the paper's constant: earlier keys hold
-        key = stage_key(**parts, gamma=gamma, episodes=self.cfg.episodes, seed_start=self.cfg.seed_start,
+        key = stage_key(**parts, gamma=gamma, episodes=episodes, seed_start=seed_start,
                         perturb_at=perturb_at, overrides=dict(self.cfg.task_overrides), precision=self.precision,
                         **({} if schedule == "constant" else {"steering_schedule": schedule}))
 
@@ -261,7 +271,7 @@ class Bench:
 
         def work() -> dict:
             policy = make_policy()
-            run = lambda: evaluate(task, policy, method, self.cfg.episodes, self.cfg.seed_start, path, gamma,
+            run = lambda: evaluate(task, policy, method, episodes, seed_start, path, gamma,
                                    self.cfg.num_envs, dict(self.cfg.task_overrides), perturb_at,
                                    steering_schedule=schedule)
             try:
@@ -272,7 +282,7 @@ class Bench:
                 result = run()
             return {k: result[k] for k in ("task", "method", "gamma", "episodes", "successes", "success_rate",
                                            "ci95", "perturb_at", "seed_start", "commit", "outcomes", "machine")} | {
-                "file": path.name, "checkpoint": checkpoint}
+                "file": str(path.relative_to(self.out / "evals" / task)), "checkpoint": checkpoint, **(extra or {})}
 
         return self.ledger.run(stage, key, work, on_stale=clear)
 

@@ -8,11 +8,13 @@ from typing import Sequence
 
 from ppsmm.bench.config import needs_training, run_owner
 from ppsmm.bench.contrib import study_needs
+from ppsmm.bench.validation import SUFFIX as VALIDATED
 from ppsmm.registry import METHODS, RegistryError
 
 # Row labels the plan derives from a method's label: `<m>-perturbed` (robustness), `<m>@<step>` (budget axis),
 # `<m>-g<gamma>` (a steering-strength sweep); each evaluates the run of `<m>`.
-_DERIVED = (re.compile(r"@\d+$"), re.compile(r"-perturbed$"), re.compile(r"-g[0-9.eE+-]+$"))
+# `<m>-validated` (the validation protocol's choice, `ppsmm.bench.validation`).
+_DERIVED = (re.compile(r"@\d+$"), re.compile(r"-perturbed$"), re.compile(r"-validated$"), re.compile(r"-g[0-9.eE+-]+$"))
 
 
 def label_owner(label: str) -> str | None:
@@ -41,6 +43,10 @@ def dependencies(names: Sequence[str]) -> dict[str, list[str]]:
     out = {}
     for i, name in enumerate(names):
         needs = _needs(name)
+        if needs is not None and name.startswith("eval/") and name.endswith(VALIDATED):  # its candidates first
+            _, task, label = name.split("/", 2)
+            method = label[:-len(VALIDATED)]
+            needs += [n for n in names if n.startswith((f"validate/{task}/{method}@", f"validate/{task}/{method}-g"))]
         out[name] = list(names[:i]) if needs is None else [n for n in needs if n in planned and n != name]
     return out
 
@@ -55,7 +61,7 @@ def _needs(name: str) -> list[str] | None:
         return data
     if kind == "train":  # and the runs it adopts a stage from (`Method.adopts_stages`), when they are planned
         return data + [f"train/{task}/{owner}" for owner in _adopted_from(label)]
-    if kind in ("eval", "latency", "grasps"):  # a grasp study compares with its row's evaluation
+    if kind in ("eval", "latency", "grasps", "validate"):  # a grasp study compares with its row's evaluation
         owner = label_owner(label)
         if owner is None:
             return None

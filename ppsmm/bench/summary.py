@@ -9,6 +9,7 @@ from ppsmm.bench.config import ALL_METHODS, budget_label, diagnostic_owner, run_
 from ppsmm.bench.lineage import weights_differ
 from ppsmm.bench.machines import replay_machine_note, stage_machines, train_machines
 from ppsmm.bench.plan import bench_plan
+from ppsmm.bench.validation import SUFFIX as VALIDATED, validated_block, validated_methods
 from ppsmm.checkpoint import read_json
 from ppsmm.evaluation import paired_comparison
 
@@ -106,6 +107,7 @@ def summarize(bench) -> dict[str, Any]:
         rows = _episode_rows(bench, task, list(entry["methods"]))
         entry["paired"] = _paired(rows, cfg.primary_method())
         entry["against_base"] = _paired(rows, "base", reverse=True)
+        entry["validated"] = _validated(bench, results, task, rows)
         entry["budget"] = _budget(bench, results, task)
         entry["flops_per_step"] = results.get(f"cost/{task}")  # {method: {stage: FLOPs of one training step}}
         entry["upper_bound"] = {name.split("/", 2)[2]: {k: r[k] for k in ("success_rate", "ci95", "episodes")}
@@ -127,6 +129,30 @@ def summarize(bench) -> dict[str, Any]:
         summary["tasks"][task] = entry
     summary["machines"] = stage_machines(records)
     return summary
+
+
+def _validated(bench, results: dict, task: str, rows: dict[str, list[dict]]) -> dict | None:
+    """The validation protocol's block (`ppsmm.bench.validation.validated_block`) with the primary method's
+    validated choice paired seed by seed against every other validated row (`paired`: two-sided exact McNemar
+    `p_value` and the one-sided `p_a_better`, the primary better)."""
+    labels = [f"{m}{VALIDATED}" for m in validated_methods(bench.cfg)]
+    rows = {**rows, **_episode_rows(bench, task, labels)}
+    block = validated_block(bench, results, task, rows)
+    if block is None:
+        return None
+    primary = bench.cfg.primary_method()
+    mine = rows.get(f"{primary}{VALIDATED}")
+    block["paired"] = {} if mine is None else {
+        m: pair for m in block["methods"] if m != primary
+        for pair in [_pair_or_none(mine, rows.get(m if m == "base" else f"{m}{VALIDATED}"))] if pair}
+    return block
+
+
+def _pair_or_none(a: list[dict], b: list[dict] | None) -> dict | None:
+    try:
+        return None if b is None else paired_comparison(a, b)
+    except ValueError:  # different seeds: not yet comparable
+        return None
 
 
 def _rebuilt_entry(record: dict) -> dict:

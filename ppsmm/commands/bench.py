@@ -20,6 +20,7 @@ from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
+from ppsmm.specs import SpecError
 from ppsmm.steering import DEFAULT_STEERING_STRENGTH, check_strength
 
 
@@ -66,6 +67,13 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--budget-steps", default=",".join(map(str, BUDGET_STEPS)),
                         help="steps of each stage at which the budget-axis methods are evaluated again, clipped to "
                         "--steps ('' for none)")
+    parser.add_argument("--validation-episodes", type=int, default=BenchConfig.validation_episodes,
+                        help="validation layouts of the validation protocol: every trained method's snapshots and "
+                        "gammas evaluated there, the best evaluated on the evaluation seeds (0: off; default "
+                        "%(default)s)")
+    parser.add_argument("--validation-seed-start", type=int, default=BenchConfig.validation_seed_start,
+                        help="first validation seed (default %(default)s; apart from the demos, the evaluation seeds "
+                        "and the held-out episodes)")
     parser.add_argument("--budget-methods", default=",".join(BUDGET_METHODS),
                         help="methods (or diagnostics) of the budget axis; those the bench trains anyway are evaluated")
     parser.add_argument("--gamma", type=float, default=DEFAULT_STEERING_STRENGTH,
@@ -130,12 +138,17 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
         gammas = tuple(check_strength(float(g)) for g in _names(args.gammas))
     except ValueError as err:
         raise CommandError(f"--gammas: {err}") from err
-    cfg = BenchConfig(tasks=tasks, methods=methods, robustness=robust, demos=args.demos, episodes=args.episodes,
-                      seed_start=args.seed_start, gamma=check_strength(args.gamma), gammas=gammas,
-                      num_envs=args.num_envs, alignment_frames=args.alignment_frames,
-                      held_out_demos=args.held_out_demos,
-                      latency_chunks=args.latency_chunks, latency_batches=_batches(args.latency_batches),
-                      budget_steps=_steps(args.budget_steps), budget_methods=budget_methods)
+    try:
+        cfg = BenchConfig(tasks=tasks, methods=methods, robustness=robust, demos=args.demos, episodes=args.episodes,
+                          seed_start=args.seed_start, gamma=check_strength(args.gamma), gammas=gammas,
+                          num_envs=args.num_envs, alignment_frames=args.alignment_frames,
+                          held_out_demos=args.held_out_demos,
+                          latency_chunks=args.latency_chunks, latency_batches=_batches(args.latency_batches),
+                          budget_steps=_steps(args.budget_steps), budget_methods=budget_methods,
+                          validation_episodes=args.validation_episodes,
+                          validation_seed_start=args.validation_seed_start)
+    except SpecError as err:
+        raise CommandError(f"--validation-episodes / --validation-seed-start: {err}") from None
     sets = overrides.parse_sets(args.sets)
     task_sets = {k.split(".", 1)[1]: v for k, v in sets.items() if k.startswith("eval.")}
     other = {k: v for k, v in sets.items() if not k.startswith("eval.")}
