@@ -27,11 +27,14 @@ def test_bench_defaults_are_the_papers_protocol():
     assert cfg.budget_labels() == list(BUDGET_METHODS)
     for method in ("pps", "pps-no-ref", "specialist", "lora-mm", "residual"):  # pps-no-ref: PPS's run
         assert cfg.run_train(method).snapshot_steps == (1000, 5000), method
-    for method in ("dsrl", "pps-no-vel", "pps-no-tune"):
-        assert cfg.run_train(method) == cfg.train, method
+    assert cfg.run_train("dsrl") == cfg.train  # keeps no snapshots
+    for method in ("pps-no-vel", "pps-no-tune"):  # off the budget axis: snapshots for the validation protocol only
+        assert cfg.run_train(method).snapshot_steps == (1000, 5000), method
+        assert BenchConfig(validation_episodes=0).run_train(method) == cfg.train, method
     short = BenchConfig(train=TrainConfig(steps=3000))
     assert short.budget_points() == (1000, 3000) and short.run_train("pps").snapshot_steps == (1000,)
-    assert BenchConfig(budget_steps=()).budget_labels() == [] and BenchConfig(budget_steps=()).run_train("pps") == cfg.train
+    unbudgeted = BenchConfig(budget_steps=(), validation_episodes=0)
+    assert unbudgeted.budget_labels() == [] and unbudgeted.run_train("pps") == cfg.train
     with pytest.raises(SpecError, match=r"budget_methods: expected methods that load training snapshots .*'dsrl'"):
         BenchConfig(budget_methods=("dsrl",)).budget_labels()
     with pytest.raises(SpecError, match=r"budget_steps: expected integers >= 1, got \(0,\)"):

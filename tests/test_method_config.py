@@ -60,16 +60,21 @@ def test_a_method_config_set_on_the_command_line_is_recorded_and_keyed(tiny_base
 
 
 def test_the_bench_keys_of_default_configurations_are_the_recorded_benchs():
-    """The 136-stage bench in results/bench was keyed before methods had configs: the same configuration must
-    give the same train keys, or a resumed bench would retrain everything."""
+    """The 136-stage bench in results/bench was keyed before methods had configs and before the validation
+    protocol: the same configuration must give the same train keys, or a resumed bench would retrain everything.
+    With the protocol (the default now) only the two ablations that keep no budget snapshots otherwise change:
+    they keep snapshots to be validated at."""
     from ppsmm.bench import BenchConfig
     from ppsmm.bench.runner import Bench
 
-    bench = Bench(BenchConfig(), Path(tempfile.mkdtemp()), None)
+    bench = Bench(BenchConfig(validation_episodes=0), Path(tempfile.mkdtemp()), None)
+    validated = Bench(BenchConfig(), Path(tempfile.mkdtemp()), None)
     for task in ("phone", "marble"):
         for method in ("pps", "specialist", "lora-mm", "dsrl", "residual", "pps-no-vel", "pps-no-tune"):
             record = json.loads((ROOT / "results" / "bench" / "stages" / f"train__{task}__{method}.json").read_text())
             assert bench.train_key(task, method) == record["key"], f"train/{task}/{method}"
+            same = method not in ("pps-no-vel", "pps-no-tune")
+            assert (validated.train_key(task, method) == record["key"]) == same, f"train/{task}/{method}"
 
 
 def test_a_bench_method_config_changes_only_that_methods_keys(tmp_path):
@@ -87,14 +92,20 @@ def test_a_bench_method_config_changes_only_that_methods_keys(tmp_path):
 
 def test_the_generic_plan_of_the_default_bench_names_the_recorded_benchs_stages():
     """The plan is built over TASKS x METHODS plus the methods' registered studies; for the default comparison it
-    must name exactly the 136 stages recorded in results/bench, or a resumed bench would redo or lose some."""
+    must name exactly the 136 stages recorded in results/bench (run without the validation protocol), or a resumed
+    bench would redo or lose some; the protocol adds its own stages and nothing else."""
     from ppsmm.bench import BenchConfig
     from ppsmm.bench.plan import bench_plan
     from ppsmm.bench.runner import Bench
 
-    names = [n for n, _ in bench_plan(Bench(BenchConfig(), Path(tempfile.mkdtemp()), None))]
+    names = [n for n, _ in bench_plan(Bench(BenchConfig(validation_episodes=0), Path(tempfile.mkdtemp()), None))]
     recorded = {p.stem.replace("__", "/") for p in (ROOT / "results" / "bench" / "stages").glob("*.json")}
     assert len(names) == len(set(names)) and set(names) == recorded
+    validated = [n for n, _ in bench_plan(Bench(BenchConfig(), Path(tempfile.mkdtemp()), None))]
+    added = set(validated) - recorded
+    assert set(validated) >= recorded and all(n.startswith("validate/") or n.endswith("-validated") for n in added)
+    # 8 trained methods a task: 4 steering ones x 3 steps x 5 gammas, 3 others x 3 steps, DSRL 1; and 8 choices
+    assert len(added) == 2 * (4 * 15 + 3 * 3 + 1 + 8)
 
 
 def test_a_bench_of_the_base_and_another_method_plans_no_pps_stage(tmp_path):
