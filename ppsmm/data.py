@@ -29,8 +29,9 @@ import numpy as np
 
 from ppsmm.dataset_files import (SIDECAR, check_replaceable, clean_staging, hub_offline, quiet_datasets,
                                  read_columns, read_json, staging_prefix)
-from ppsmm.dataset_layout import (ACTION, LAYOUT_VERSION, PREVIOUS_LAYOUTS, check_sidecar_names, feature_name,
-                                  lerobot_features)
+from ppsmm.dataset_layout import (ACTION, BASE_MODALITIES, LAYOUT_VERSION, PREVIOUS_LAYOUTS, beyond_base,
+                                  check_sidecar_names, feature_name, lerobot_features)
+from ppsmm.provenance import data_fingerprint
 from ppsmm.specs import SensorSpec, SpecError
 
 SIDECAR_VERSION = LAYOUT_VERSION
@@ -250,8 +251,41 @@ def convert_dataset(root: Path, out: Path | None = None) -> Path:
                          _episodes_of(data), overwrite=out is None, meta={**meta, "converted_from_layout": version})
 
 
-def _episodes_of(data: "DemoData") -> Iterator[Episode]:
-    keys = list(data.sensor_specs)
+def base_view_dataset(root: Path, out: Path) -> tuple[Path, list[str]]:
+    """Write at `out` the dataset a base should be trained on: `root`'s episodes with its cameras and robot state
+    only (`dataset_layout.BASE_MODALITIES`), every other sensor left out, as a LeRobotDataset of the current layout
+    (a previous layout is converted on the way). The sidecar records `base_view` and the sensors left out.
+
+    Raises:
+        ValueError: `root` is damaged, or holds no camera or state sensor to keep.
+        FileExistsError: `out` exists.
+    Returns:
+        `out` and the sensor keys left out.
+    """
+    target = Path(out)
+    clean_staging(target)
+    if target.exists():
+        raise FileExistsError(f"--out {target} already exists; choose a new directory")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", OldLayoutWarning)
+        data = load_dataset(root)
+    dropped = beyond_base(data.sensor_specs)
+    kept = {k: s for k, s in data.sensor_specs.items() if k not in dropped}
+    if not kept:
+        raise ValueError(f"--data {root}: no sensor of modality {' or '.join(BASE_MODALITIES)} to keep; it has "
+                         f"{sorted(data.sensor_specs)}")
+    meta = {k: v for k, v in data.meta.items() if k not in _DERIVED}
+    # The source's content fingerprint, not its path: a moved copy of the same demos gives the same dataset.
+    meta.update(base_view="rgb", base_view_dropped=dropped, base_view_of=data_fingerprint(data))
+    if data.meta["version"] != SIDECAR_VERSION:
+        meta["converted_from_layout"] = data.meta["version"]
+    written = write_dataset(target, data.meta["repo_id"], data.fps, kept, data.action_dim,
+                            _episodes_of(data, list(kept)), meta=meta)
+    return written, dropped
+
+
+def _episodes_of(data: "DemoData", keys: list[str] | None = None) -> Iterator[Episode]:
+    keys = list(data.sensor_specs) if keys is None else keys
     for number, (start, stop) in enumerate(data.episode_bounds):
         seed = data.meta["episodes"][number]["seed"]
         yield Episode([{k: data.obs[k][t] for k in keys} for t in range(start, stop)], data.actions[start:stop],

@@ -35,6 +35,14 @@ ROBOT_STATE_KEY = "state/ee"
 ROBOT_STATE = "observation.state"
 RESERVED_MODALITIES = ("images", "environment_state")
 """modalities whose plain `observation.<modality>.<name>` would collide with lerobot's image or env-state keys."""
+BASE_MODALITIES = ("rgb", "state")
+"""what a base may read: cameras and robot state. Every other sensor (audio, point cloud, a plugin's) is one the
+proxies are meant to add (paper Sec. 3: the base is RGB-only), so a base trained on it could already see it."""
+
+
+def beyond_base(keys) -> list[str]:
+    """The sensor keys among `keys` that a base must not read (modality not in `BASE_MODALITIES`), in order."""
+    return [key for key in keys if _split(key)[0] not in BASE_MODALITIES]
 
 
 def _split(key: str) -> tuple[str, str]:

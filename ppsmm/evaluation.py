@@ -285,14 +285,17 @@ def identical_to(rows: Sequence[dict], recorded: Sequence[dict]) -> int:
 
 def eval_key(task: str, method: str, gamma: float, task_overrides: dict | None = None, perturb_at: int | None = None,
              run: str | None = None, base: str | None = None, machine: dict | None = None,
-             steering_schedule: str = "constant") -> dict[str, Any]:
+             steering_schedule: str = "constant", sighted_base: Sequence[str] = ()) -> dict[str, Any]:
     """Everything an episode's outcome depends on besides its seed. The seeds themselves are not part of it: a
     row stands for its seed, so a longer evaluation into the same file reuses the episodes already run.
-    `machine` (`ppsmm.machine.float_path`): episodes resumed on another CPU, torch or precision are not mixed in."""
-    # The schedule is keyed only when it is not the paper's constant one, so earlier evaluations' keys hold.
-    schedule = {} if steering_schedule == "constant" else {"steering_schedule": steering_schedule}
+    `machine` (`ppsmm.machine.float_path`): episodes resumed on another CPU, torch or precision are not mixed in.
+    `sighted_base`: the features a base let through by `--allow-sighted-base` reads (`provenance.sighted_base`)."""
+    # The schedule and a sighted base are keyed only when set, so earlier evaluations' keys hold.
+    optional = {} if steering_schedule == "constant" else {"steering_schedule": steering_schedule}
+    if sighted_base:
+        optional["sighted_base"] = list(sighted_base)
     return {"format": EVAL_FORMAT, "task": task, "method": method, "gamma": float(gamma), "run": run, "base": base,
-            "task_overrides": dict(task_overrides or {}), "perturb_at": perturb_at, "machine": machine, **schedule}
+            "task_overrides": dict(task_overrides or {}), "perturb_at": perturb_at, "machine": machine, **optional}
 
 
 def machine_of(policy: ChunkPolicy, device: torch.device | str) -> dict[str, Any]:
@@ -311,12 +314,14 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
              num_envs: int = 4, task_overrides: dict | None = None, perturb_at: int | None = None,
              on_frame: Callable[[int, int, dict], None] | None = None, *, run_fingerprint: str | None = None,
              base_fingerprint: str | None = None, restart: bool = False, rerun_seeds: Sequence[int] = (),
-             steering_schedule: str = "constant") -> dict:
+             steering_schedule: str = "constant", record: dict[str, Any] | None = None) -> dict:
     """Run and write one evaluation of seeds `seed_start .. seed_start + episodes - 1`, resuming from `out` with
     `.jsonl` when it holds episodes of the same key; returns the result dict (docs/design.md section 4).
 
     `restart` discards an earlier evaluation in `out`; `rerun_seeds` (e.g. recorded on video) are run again.
-    Another key's episodes in `out` raise KeyMismatch, a bad request ValueError, both before any work.
+    `record`: more entries for the result JSON, outside the key (e.g. the checkpoint folder of `--policy`, whose
+    fingerprint is the key's `run`). Another key's episodes in `out` raise KeyMismatch, a bad request ValueError,
+    both before any work.
     """
     out = Path(out)
     check_request(episodes, seed_start, out, num_envs, perturb_at)
@@ -324,8 +329,9 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     if base_fingerprint is None:
         base_fingerprint = provenance.base_fingerprint(getattr(policy, "base", None))
     device = getattr(policy, "device", "cpu")
+    sighted = provenance.sighted_base(getattr(policy, "base", None))
     key = eval_key(task, method, gamma, task_overrides, perturb_at, run_fingerprint, base_fingerprint,
-                   machine_of(policy, device), steering_schedule)
+                   machine_of(policy, device), steering_schedule, sighted)
     log = EpisodeLog(out.with_suffix(".jsonl"), key)
     if restart:
         discard(out)
@@ -338,7 +344,7 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
                        seed_start=seed_start,
                        task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=commit_at_start(), key=key,
                        key_id=log.id, rows_ignored=log.ignored, precision=precision_name(enabled=policy.bf16),
-                       machine=key["machine"])
+                       machine=key["machine"], **(record or {}))
     write_result(out, result)
     return result
 

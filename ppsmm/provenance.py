@@ -75,6 +75,16 @@ def base_fingerprint(base: Any) -> str | None:
     return None if base is None else base.fingerprint()
 
 
+def sighted_base(base: Any) -> list[str]:
+    """The lerobot names of the sensors `base` reads beyond cameras and robot state (`dataset_layout.beyond_base`):
+    [] for a blind base (or none). Such a base is used only with `--allow-sighted-base`
+    (`ppsmm.bases.make_base`), and run and evaluation keys carry the list whenever it is not empty."""
+    from ppsmm.dataset_layout import beyond_base, feature_name
+
+    specs = getattr(base, "sensor_specs", None) or {}
+    return [feature_name(key) for key in beyond_base(specs)]
+
+
 MADE_BY = ("collect_command",)
 """metadata that says how a dataset was made, not what it holds (the command names its --out folder)."""
 

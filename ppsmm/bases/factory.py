@@ -18,6 +18,7 @@ from ppsmm.bases.lerobot_vla import LerobotBase  # noqa: F401  (registers the "l
 from ppsmm.bases.local import LocalBase, default_base_path
 from ppsmm.bases.remote import RemoteBase  # noqa: F401  (registers the "ws" scheme)
 from ppsmm.precision import DEFAULT_PRECISION, precision_name, resolve_precision
+from ppsmm.provenance import sighted_base
 from ppsmm.registry import BASES
 from ppsmm.specs import SpecError
 
@@ -39,15 +40,24 @@ def known_schemes() -> dict[str, str]:
 
 
 def make_base(spec: str | os.PathLike | None = None, precision: str = DEFAULT_PRECISION,
-              device: torch.device | str = "cpu") -> BasePolicy:
+              device: torch.device | str = "cpu", allow_sighted_base: bool = False) -> BasePolicy:
     """The base a spec names: a checkpoint folder (None or "": the shipped base) or `ws://HOST:PORT`.
 
     `precision` (`--precision fp32|bf16|auto`, `ppsmm.precision`) is what the base computes in on `device`, where
     a movable base (`BasePolicy.movable`) is placed. A
     served base computes as its server was started: it must be the precision asked for (`auto` follows the
     server), else a SpecError names both, so a served and a local base never give other episodes unnoticed. A spec
-    that names nothing usable raises a one-line FileNotFoundError or ValueError that quotes it.
+    that names nothing usable raises a one-line FileNotFoundError or ValueError that quotes it. A base that reads a
+    sensor beyond cameras and robot state (`ppsmm.provenance.sighted_base`: e.g. a lerobot policy trained on a
+    dataset with `observation.audio.mics`) is refused with a SpecError naming the feature, unless
+    `allow_sighted_base` (`--allow-sighted-base`).
     """
+    base = _build(spec, precision, device)
+    check_blind(base, allow_sighted_base)
+    return base
+
+
+def _build(spec: str | os.PathLike | None, precision: str, device: torch.device | str) -> BasePolicy:
     bf16 = resolve_precision(precision, device)
     if spec is None or str(spec) == "":
         return LocalBase.from_spec(str(default_base_path()), bf16=bf16).to(device)
@@ -63,6 +73,16 @@ def make_base(spec: str | os.PathLike | None = None, precision: str = DEFAULT_PR
     base = BASES.get(schemes[scheme]).from_spec(text, bf16=bf16)
     check_served_precision(base, precision, bf16)
     return base.to(device) if base.movable else base
+
+
+def check_blind(base: BasePolicy, allow_sighted_base: bool) -> None:
+    """A base that could already see a sensor the proxies are meant to add is no base to steer with it (paper
+    Sec. 3); a one-line SpecError naming the feature unless `allow_sighted_base`."""
+    sighted = sighted_base(base)
+    if sighted and not allow_sighted_base:
+        raise SpecError(f"--base {base.source}: the base reads {', '.join(map(repr, sighted))}, a sensor the "
+                        "proxies are meant to add (expected only cameras and observation.state); train it on "
+                        "`ppsmm convert --base-view rgb` data, or pass --allow-sighted-base to use it anyway")
 
 
 def check_served_precision(base: BasePolicy, precision: str, bf16: bool) -> None:

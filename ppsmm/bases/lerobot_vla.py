@@ -47,32 +47,40 @@ AFFINE_MODES = ("IDENTITY", "MEAN_STD", "MIN_MAX", "QUANTILES", "QUANTILE10")
 """lerobot's action (un)normalisations; each is `x * scale + offset` per dimension (its normalize_processor.py)."""
 
 
-def parse_spec(spec: str) -> tuple[Path, dict[str, str]]:
-    """`"lerobot:PATH?vlm=DIR" -> (PATH, {"vlm": DIR})`; unknown options raise naming the known ones."""
+def parse_spec(spec: str, options_known: Sequence[str] = OPTIONS, what: str = "base") -> tuple[Path, dict[str, str]]:
+    """`"lerobot:PATH?vlm=DIR" -> (PATH, {"vlm": DIR})`; unknown options raise naming the known ones. `what` names
+    the spec in messages (`base`, or `policy` for `ppsmm eval --policy`)."""
     if not spec.startswith(SCHEME + ":"):
-        raise ValueError(f"base {spec!r}: expected {SCHEME}:PATH")
+        raise ValueError(f"{what} {spec!r}: expected {SCHEME}:PATH")
     path, _, query = spec[len(SCHEME) + 1:].partition("?")
     options = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
-    unknown = sorted(set(options) - set(OPTIONS))
+    unknown = sorted(set(options) - set(options_known))
     if unknown:
-        raise ValueError(f"base {spec!r}: unknown option(s) {unknown}; expected some of {list(OPTIONS)}")
+        raise ValueError(f"{what} {spec!r}: unknown option(s) {unknown}; expected some of {list(options_known)}")
     if not path:
-        raise ValueError(f"base {spec!r}: expected {SCHEME}:PATH, a folder saved by lerobot, got no PATH")
+        raise ValueError(f"{what} {spec!r}: expected {SCHEME}:PATH, a folder saved by lerobot, got no PATH")
     return Path(path), options
 
 
-def check_folder(spec: str, path: Path) -> None:
-    """A one-line FileNotFoundError naming every file lerobot's loaders will need that PATH lacks."""
-    if not path.is_dir():
-        raise FileNotFoundError(f"base {spec!r}: expected a folder saved by lerobot, got no such folder {str(path)!r}")
+def saved_files(path: Path) -> list[str]:
+    """The files of a folder lerobot saved that its loaders read: config, weights, processors and the state files
+    the processors name (those that exist, in that order)."""
     needed = list(MODEL_FILES + PROCESSOR_FILES)
     for name in PROCESSOR_FILES:
         if (path / name).is_file():
             needed += [s["state_file"] for s in json.loads((path / name).read_text())["steps"] if "state_file" in s]
-    missing = [name for name in needed if not (path / name).is_file()]
+    return needed
+
+
+def check_folder(spec: str, path: Path, what: str = "base") -> None:
+    """A one-line FileNotFoundError naming every file lerobot's loaders will need that PATH lacks."""
+    if not path.is_dir():
+        raise FileNotFoundError(f"{what} {spec!r}: expected a folder saved by lerobot, got no such folder "
+                                f"{str(path)!r}")
+    missing = [name for name in saved_files(path) if not (path / name).is_file()]
     if missing:
-        raise FileNotFoundError(f"base {spec!r}: {str(path)!r} lacks {', '.join(missing)} (lerobot writes them with "
-                                "the policy's and its processors' save_pretrained)")
+        raise FileNotFoundError(f"{what} {spec!r}: {str(path)!r} lacks {', '.join(missing)} (lerobot writes them "
+                                "with the policy's and its processors' save_pretrained)")
 
 
 # ----- per-policy prefix (encode once) and action-expert step (every velocity query)
@@ -250,7 +258,9 @@ def lerobot_batch(obs: Mapping[str, Any], instruction: Sequence[str], specs: Map
         if len(value) != len(instruction):
             raise SpecError(f"lerobot base: {len(instruction)} instructions for {len(value)} observations of {key!r}")
         if spec.modality == "rgb" and value.dtype == torch.uint8:
-            value = value.permute(0, 3, 1, 2) / 255.0  # lerobot's datasets give cameras as (B, 3, H, W) in [0, 1]
+            # (B, 3, H, W) in [0, 1], contiguous, as lerobot's datasets and lerobot-eval's preprocess_observation
+            # give cameras (a strided view takes other convolution kernels: last-bit differences)
+            value = value.permute(0, 3, 1, 2).contiguous() / 255.0
         batch[feature_name(key)] = value.float()
     return batch
 

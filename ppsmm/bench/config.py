@@ -105,6 +105,8 @@ class BenchConfig:
             configurations are those of benches from before methods had configs.
         task_overrides: options of the evaluation tasks (e.g. {"max_steps": 10} in tests); demos are always
             collected on the task's defaults.
+        allow_sighted_base: `--allow-sighted-base`: a base reading a sensor beyond cameras and robot state is used
+            rather than refused (`ppsmm.bases.make_base`); its runs' and evaluations' keys name what it reads.
     """
 
     tasks: tuple[str, ...] = ("marble", "phone")
@@ -131,6 +133,7 @@ class BenchConfig:
     precision: str = DEFAULT_PRECISION
     steering_schedule: str = "constant"
     method_configs: Mapping[str, Any] = field(default_factory=dict)
+    allow_sighted_base: bool = False
 
     def primary_method(self) -> str | None:
         """The method the comparison is about: the first trained method of the main table (PPS in the default

@@ -38,7 +38,7 @@ class Bench:
                  device: torch.device | str | None = None):
         self.cfg, self.out, self.command = cfg, Path(out), command
         # A movable base is placed on `device`; every stage's networks then run there too.
-        self.base = make_base(base_path, cfg.precision, device or "cpu")
+        self.base = make_base(base_path, cfg.precision, device or "cpu", allow_sighted_base=cfg.allow_sighted_base)
         self.base_sha = self.base.fingerprint()
         # What inference runs in (`cfg.precision`, resolved): part of every measured stage's key, so a bench
         # continued with another precision reruns its evaluations instead of mixing them.

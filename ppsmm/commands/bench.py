@@ -148,6 +148,7 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     cfg = cfg.__class__(**{**cfg.__dict__, "proxy": sections["proxy"], "train": sections["train"],
                            "augment": sections["augment"], "task_overrides": task_sets,
                            "precision": args.precision, "method_configs": changed,
+                           "allow_sighted_base": args.allow_sighted_base,
                            "steering_schedule": check_schedule(args.steering_schedule)})
     cfg.proxy.check()  # the proxy's widths agree: refused here, not when the first stage builds it
     cfg.budget_labels()  # every budget-axis method must load snapshots: refused here, not after training

@@ -52,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     start = time.time()
     check_strength(args.gamma)
     check_schedule(args.steering_schedule)  # a bad schedule fails here, not after training
-    base = make_base(args.base, args.precision)  # before any work: a missing base or server is a one-line error
+    # before any work: a missing base or server is a one-line error
+    base = make_base(args.base, args.precision, allow_sighted_base=args.allow_sighted_base)
     out = args.out
     data_dir, run_dir = out / "data" / args.task, out / "runs" / f"{args.task}-pps"
     if not data_dir.exists():

@@ -1,5 +1,5 @@
-"""`ppsmm eval --task T (--run RUN | --method base) --episodes N --seed-start S --out FILE.json [--gamma G]
-[--checkpoint STEP] [--diagnostic NAME]`."""
+"""`ppsmm eval --task T (--run RUN | --method base | --policy lerobot:PATH) --episodes N --seed-start S
+--out FILE.json [--gamma G] [--checkpoint STEP] [--diagnostic NAME]`."""
 from __future__ import annotations
 
 import argparse
@@ -13,6 +13,7 @@ from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.envs import make_task
 from ppsmm.evaluation import check_request, evaluate
+from ppsmm.lerobot_policy import is_lerobot_spec, load_lerobot_policy
 from ppsmm.methods import load_run
 from ppsmm.methods.common import run_label
 from ppsmm.overrides import parse_sets
@@ -29,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     who = parser.add_mutually_exclusive_group(required=True)
     who.add_argument("--run", type=Path, help="run directory written by `ppsmm train`")
     who.add_argument("--method", choices=["base"], help="evaluate the base alone")
+    who.add_argument("--policy", metavar="lerobot:PATH",
+                     help="evaluate a policy lerobot-train saved (its pretrained_model folder; ACT, Diffusion, "
+                          "SmolVLA, pi0, ...) through its own processors: lerobot:PATH[?vlm=DIR&tokenizer=DIR]")
     add_base_argument(parser, '; with --run: the base the run recorded')
     parser.add_argument("--allow-other-base", action="store_true",
                         help="steer a base other than the one the run was trained against")
@@ -75,18 +79,34 @@ def _check_args(args: argparse.Namespace) -> float:
         gamma = check_strength(args.gamma)
     except ValueError as err:
         raise CommandError(f"--gamma: {err}") from err
+    who = "--method base" if args.policy is None else "--policy"
     if check_schedule(args.steering_schedule) != "constant" and args.run is None:
-        raise CommandError("--steering-schedule: needs --run (a steering method's run), got --method base")
+        raise CommandError(f"--steering-schedule: needs --run (a steering method's run), got {who}")
     check_request(args.episodes, args.seed_start, args.out, args.num_envs, args.perturb_at)
     resolve_device(args.device)
     if args.videos < 0:
         raise CommandError(f"--videos: expected an integer >= 0, got {args.videos}")
     for flag, value in (("--checkpoint", args.checkpoint), ("--diagnostic", args.diagnostic)):
         if value is not None and args.run is None:
-            raise CommandError(f"{flag}: needs --run (a trained run's snapshot or diagnostic), got --method base")
+            raise CommandError(f"{flag}: needs --run (a trained run's snapshot or diagnostic), got {who}")
+    if args.policy is not None:
+        _check_policy_args(args)
     if args.checkpoint is not None and args.checkpoint < 1:
         raise CommandError(f"--checkpoint: expected a training step >= 1, got {args.checkpoint}")
     return gamma
+
+
+def _check_policy_args(args: argparse.Namespace) -> None:
+    """`--policy` evaluates a lerobot checkpoint by itself: no base, and the precision is the checkpoint's own."""
+    if not is_lerobot_spec(args.policy):
+        raise CommandError(f"--policy: expected lerobot:PATH (a folder lerobot-train saved), got {args.policy!r}")
+    for flag, given in (("--base", args.base is not None), ("--allow-other-base", args.allow_other_base),
+                        ("--allow-sighted-base", args.allow_sighted_base)):
+        if given:
+            raise CommandError(f"{flag}: a --policy runs without a base; expected no {flag}")
+    if args.precision == "bf16":
+        raise CommandError("--precision bf16: a lerobot --policy computes in its checkpoint's own precision; "
+                           "expected fp32 or auto")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,7 +118,9 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, gamma: float) -> int:
     overrides = parse_sets(args.sets)
     device = resolve_device(args.device)
-    base = make_base(_base_spec(args), args.precision, device)
+    if args.policy is not None:
+        return _run_policy(args, gamma, overrides, device)
+    base = make_base(_base_spec(args), args.precision, device, allow_sighted_base=args.allow_sighted_base)
     movable = base.movable  # placed on --device by make_base; a served base runs where its server put it
     run_fingerprint = None
     if args.run is not None:
@@ -124,13 +146,33 @@ def _run(args: argparse.Namespace, gamma: float) -> int:
     return 0
 
 
+def _run_policy(args: argparse.Namespace, gamma: float, overrides: dict, device) -> int:
+    """`--policy lerobot:PATH`: its method is `lerobot:<type>` and the checkpoint's fingerprint keys the episodes
+    (the key's `run`), so a changed checkpoint never resumes another's evaluation."""
+    task = make_task(args.task, **overrides)
+    try:
+        policy = load_lerobot_policy(args.policy, args.task, task.sensor_specs, task.action_spec, task.instruction,
+                                     device)
+    finally:
+        task.close()
+    videos = EpisodeVideos(range(args.seed_start, args.seed_start + min(args.videos, args.episodes)))
+    result = evaluate(args.task, policy, policy.method, args.episodes, args.seed_start, args.out, gamma,
+                      args.num_envs, overrides, args.perturb_at, on_frame=videos if args.videos else None,
+                      run_fingerprint=policy.fingerprint, restart=args.restart, rerun_seeds=list(videos.frames),
+                      record=policy.record())
+    for path in videos.write(lambda seed: args.out.with_name(f"{args.out.stem}-seed{seed}.mp4")):
+        print(f"video: {path}")
+    _print(args, policy.method, gamma, result)
+    return 0
+
+
 def _print(args: argparse.Namespace, method: str, gamma: float, result: dict) -> None:
     if result["rows_ignored"]:
         print(f"note: {result['rows_ignored']} rows of {args.out.with_suffix('.jsonl')} failed validation "
               "(edited or damaged) and were run again")
     lo, hi = result["ci95"]
-    steered = (f" (gamma {gamma})" if getattr(METHODS.get(method), "uses_steering_strength", False)
-               and args.diagnostic is None else "")
+    steered = (f" (gamma {gamma})" if method in METHODS and args.diagnostic is None
+               and getattr(METHODS.get(method), "uses_steering_strength", False) else "")
     label = run_label(method, args.checkpoint, args.diagnostic)
     print(f"{args.task} {label}{steered}: {result['successes']}/{result['episodes']} = "
           f"{100 * result['success_rate']:.0f}% [95% CI {100 * lo:.0f}-{100 * hi:.0f}%] -> {args.out}")

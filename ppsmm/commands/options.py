@@ -39,8 +39,19 @@ BASE_HELP = ("base: a checkpoint folder, ws://HOST:PORT (a base served by `ppsmm
 
 
 def add_base_argument(parser: argparse.ArgumentParser, extra: str = "") -> None:
-    """`--base SPEC` (`ppsmm.bases.make_base`), with every kind of base named in its help."""
+    """`--base SPEC` (`ppsmm.bases.make_base`), with every kind of base named in its help, and
+    `--allow-sighted-base`."""
     parser.add_argument("--base", default=None, help=BASE_HELP + extra)
+    add_allow_sighted_argument(parser)
+
+
+def add_allow_sighted_argument(parser: argparse.ArgumentParser) -> None:
+    """`--allow-sighted-base`: `make_base(..., allow_sighted_base=True)`; the run and evaluation keys then name what
+    the base sees (`ppsmm.provenance.sighted_base`)."""
+    parser.add_argument("--allow-sighted-base", action="store_true",
+                        help="use a base that reads a sensor beyond cameras and robot state (e.g. a lerobot policy "
+                             "with observation.audio.mics among its inputs), refused by default; the run and "
+                             "evaluation keys record what it reads")
 
 
 def check_schedule(spec: str) -> str:

@@ -14,7 +14,7 @@ from ppsmm.bases.auth import TOKEN_ENV, check_bind, is_loopback, read_token
 from ppsmm.bases.factory import make_base
 from ppsmm.bases.server import BaseServer, ServerLimits, serve_forever, url_of
 from ppsmm.commands.errors import CommandError
-from ppsmm.commands.options import add_device_argument, add_precision_argument
+from ppsmm.commands.options import add_allow_sighted_argument, add_device_argument, add_precision_argument
 from ppsmm.precision import precision_name, resolve_device
 
 MAX_PORT = 65535
@@ -28,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--port", type=int, default=8765, help="TCP port in 1..65535 (0: any free port, printed)")
     parser.add_argument("--base", default=None,
                         help="base to serve: a checkpoint folder (default: the shipped base)")
+    add_allow_sighted_argument(parser)
     parser.add_argument("--token-file", default=None, metavar="FILE",
                         help=f"file holding the token clients must present (default: ${TOKEN_ENV} if set)")
     parser.add_argument("--max-batch", type=int, default=256, help="largest batch one request may carry")
@@ -63,7 +64,8 @@ def warn_if_exposed(host: str, token: str | None) -> None:
 def run(args: argparse.Namespace) -> int:
     token = check_args(args)
     device = resolve_device(args.device)
-    base = make_base(args.base, args.precision, device)  # a movable base is placed on --device
+    # a movable base is placed on --device
+    base = make_base(args.base, args.precision, device, allow_sighted_base=args.allow_sighted_base)
     limits = ServerLimits.for_base(base, max_batch=args.max_batch, max_connections=args.max_connections,
                                    idle_seconds=args.idle_timeout)
     server = BaseServer(base, limits, token=token)

@@ -82,7 +82,8 @@ def build_context(args: argparse.Namespace, world: distributed.World | None = No
         data.require_keys(proxy.keys)
     frame_bytes = sum(4 * int(np.prod(spec.shape)) for spec in data.sensor_specs.values())
     check_batch_fits(sections["train"].batch_size, frame_bytes, available_memory())
-    base = make_base(args.base, getattr(args, "precision", None) or "fp32", device)  # placed on device if movable
+    base = make_base(args.base, getattr(args, "precision", None) or "fp32", device,  # placed on device if movable
+                     allow_sighted_base=getattr(args, "allow_sighted_base", False))
     ctx = RunContext(task=args.task, data=data, base=base, run_dir=args.out, train=sections["train"], proxy=proxy,
                      augment=sections["augment"], device=device)
     return ctx, METHODS.get(args.method)(sections[args.method])

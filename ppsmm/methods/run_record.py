@@ -21,7 +21,7 @@ from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.plugins import load_plugins, loaded_plugins
 from ppsmm.train_checkpoint import MANIFEST
 from ppsmm.provenance import (base_fingerprint, file_sha256, config_key, data_fingerprint, differences, key_id,
-                              require_same_key, run_fingerprint, short)
+                              require_same_key, run_fingerprint, short, sighted_base)
 from ppsmm.specs import SpecError
 
 if TYPE_CHECKING:
@@ -72,9 +72,11 @@ def train_key(method_name: str, ctx: "RunContext", method_config: Any) -> dict[s
     """Everything the trained weights depend on: the method and its own config (`Method.Config`), the data, the
     training, proxy and augmentation configs every method shares, and the base."""
     train = {k: v for k, v in config_key(ctx.train).items() if k not in UNKEYED_TRAIN}
+    # A base let through by --allow-sighted-base is keyed by what it sees (only then, so earlier keys hold).
+    sighted = sighted_base(ctx.base)
     return {"method": method_name, "task": ctx.task, "data": data_fingerprint(ctx.data), "train": train,
             "proxy": ctx.proxy.to_dict(), "base": base_fingerprint(ctx.base), "augment": config_key(ctx.augment),
-            "method_config": config_key(method_config)}
+            "method_config": config_key(method_config), **({"sighted_base": sighted} if sighted else {})}
 
 
 def _legacy_key(old: Mapping[str, Any]) -> dict[str, Any]:
