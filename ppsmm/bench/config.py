@@ -110,6 +110,8 @@ class BenchConfig:
             held-out alignment episodes.
         task_overrides: options of the evaluation tasks (e.g. {"max_steps": 10} in tests); demos are always
             collected on the task's defaults.
+        allow_sighted_base: `--allow-sighted-base`: a base reading a sensor beyond cameras and robot state is used
+            rather than refused (`ppsmm.bases.make_base`); its runs' and evaluations' keys name what it reads.
     """
 
     tasks: tuple[str, ...] = ("marble", "phone")
@@ -138,6 +140,7 @@ class BenchConfig:
     method_configs: Mapping[str, Any] = field(default_factory=dict)
     validation_episodes: int = 100
     validation_seed_start: int = VALIDATION_SEED
+    allow_sighted_base: bool = False
 
     def __post_init__(self) -> None:
         self.check_validation_seeds()
