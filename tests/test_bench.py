@@ -75,8 +75,9 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     assert set(validated["methods"]) == {"base", "pps"} and set(validated["paired"]) == {"base"}
     chosen = json.loads((out / "stages" / "eval__phone__pps-validated.json").read_text())["result"]["validated"]
     order = ["pps-g0.4@1", "pps-g1@1", "pps-g0.4@2", "pps-g1@2"]  # --steps 2, budget 1 and 5 (clipped), gammas > 0
-    assert list(chosen["candidates"]) == order
-    best = max(order, key=lambda c: (chosen["candidates"][c], -order.index(c)))
+    assert [c for c, _ in chosen["candidates"]] == order
+    wins = dict(chosen["candidates"])
+    best = max(order, key=lambda c: (wins[c], -order.index(c)))
     row = validated["methods"]["pps"]
     assert f"pps-g{row['gamma']:g}@{row['steps']}" == best and len(row["episode_successes"]) == 2
     assert sum(row["episode_successes"]) == round(row["success_rate"] * 2)

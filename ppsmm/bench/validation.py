@@ -85,7 +85,8 @@ def evaluate_choice(bench: Bench, task: str, method: str) -> dict:
     extra: dict[str, Any] = {"validated": {
         "steps": step, "gamma": gamma, "validation_success_rate": results[chosen]["success_rate"],
         "validation_seed_start": cfg.validation_seed_start, "validation_episodes": cfg.validation_episodes,
-        "candidates": {label(method, c): r["successes"] for c, r in results.items()}}}
+        # in tie-break order (a list: records are written with sorted keys)
+        "candidates": [[label(method, c), r["successes"]] for c, r in results.items()]}}
     return bench.evaluate(task, method, gamma=cfg.gamma if gamma is None else gamma, label=f"{method}{SUFFIX}",
                           checkpoint=None if step >= cfg.train.steps else step, extra=extra)
 
