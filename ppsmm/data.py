@@ -239,16 +239,22 @@ def convert_dataset(root: Path, out: Path | None = None) -> Path:
     version = read_sidecar(root)["version"]
     if version == SIDECAR_VERSION:
         raise ValueError(f"{root} already uses the current layout ({SIDECAR_VERSION}); nothing to convert")
-    if out is not None:
-        clean_staging(target)
-        if target.exists():
-            raise FileExistsError(f"--out {target} already exists; choose a new directory")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", OldLayoutWarning)
-        data = load_dataset(root)
+    data = _source_for(root, None if out is None else target)
     meta = {k: v for k, v in data.meta.items() if k not in _DERIVED}
     return write_dataset(target, data.meta["repo_id"], data.fps, data.sensor_specs, data.action_dim,
                          _episodes_of(data), overwrite=out is None, meta={**meta, "converted_from_layout": version})
+
+
+def _source_for(root: Path, out: Path | None) -> DemoData:
+    """`root` loaded (an older layout without its warning) for writing a new dataset at `out`, which must not exist
+    (a staging folder a killed write left is cleared first); `out` None: written in place."""
+    if out is not None:
+        clean_staging(out)
+        if out.exists():
+            raise FileExistsError(f"--out {out} already exists; choose a new directory")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", OldLayoutWarning)
+        return load_dataset(root)
 
 
 def base_view_dataset(root: Path, out: Path) -> tuple[Path, list[str]]:
@@ -263,12 +269,7 @@ def base_view_dataset(root: Path, out: Path) -> tuple[Path, list[str]]:
         `out` and the sensor keys left out.
     """
     target = Path(out)
-    clean_staging(target)
-    if target.exists():
-        raise FileExistsError(f"--out {target} already exists; choose a new directory")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", OldLayoutWarning)
-        data = load_dataset(root)
+    data = _source_for(root, target)
     dropped = beyond_base(data.sensor_specs)
     kept = {k: s for k, s in data.sensor_specs.items() if k not in dropped}
     if not kept:
