@@ -46,6 +46,8 @@ _BUILTIN = {
     "privileged": Study("ppsmm.diagnostics.privileged", "PPS steered by a task proxy that knows the answer: the "
                         "upper bound of steering", "pps"),
     "probe": Study("ppsmm.diagnostics.probe", "a probe of a proxy's tokens for where the ringing phone is"),
+    "marble-probe": Study("ppsmm.diagnostics.marble_probe", "a probe of a network's point-cloud tokens for where "
+                          "Marble's marbles are"),
     "sensitivity": Study("ppsmm.diagnostics.sensitivity", "how much a Phone run's networks follow the audio"),
     "stage2": Study("ppsmm.diagnostics.stage2", "stage-2 recipes from one reference, on validation seeds", "pps"),
     "schedules": Study("ppsmm.diagnostics.schedules", "steering schedules x gammas on validation seeds", "pps"),

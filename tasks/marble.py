@@ -8,6 +8,7 @@ back-projected to the world frame, cropped to the workspace box starting `cloud_
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -16,7 +17,8 @@ from ppsmm.specs import SensorSpec, SpecError
 from tasks import scene
 from tasks.tabletop import ObjectHandle, TaskConfig
 from tasks.expert import ScriptedExpert
-from tasks.objects import GRASP_DZ, ObjectTask, PickExpert
+from tasks.marble_cloud import locate_marbles
+from tasks.objects import GRASP_DZ, MARBLE_RADIUS, ObjectTask, PickExpert
 from tasks.pointcloud import crop_points, depth_to_world_points, farthest_point_sample
 from tasks.render import Frame
 
@@ -47,6 +49,10 @@ class MarbleTask(ObjectTask):
     Config = MarbleConfig
     has_cup = True
     instruction = "put the marbles in the cup"
+    marble_radius: ClassVar[float] = MARBLE_RADIUS
+    # The geometric readout of the front cloud (`tasks.marble_cloud`); the point-cloud probe reaches it, and
+    # `first_layouts`, through the registry (`TASKS.get("marble")`), as the audio studies reach Phone's.
+    locate_marbles = staticmethod(locate_marbles)
 
     def __init__(self, config: MarbleConfig | None = None):
         config = config if config is not None else self.Config()
@@ -96,6 +102,20 @@ class MarbleTask(ObjectTask):
         """What the point cloud encodes: the marbles' positions `(num_marbles, 3)` and the cup's floor `(3,)`."""
         marbles = np.stack([m.pos(self.data) for m in self.objects.values()]).astype(np.float32)
         return {"marbles": marbles, "cup": self.cup_center().astype(np.float32)}
+
+    @classmethod
+    def first_layouts(cls, seeds: list[int], **overrides) -> list[tuple[dict[str, np.ndarray], np.ndarray]]:
+        """Each seed's first observation and its marbles' table positions `(num_marbles, 2)` in the task's order:
+        `[(obs, marbles)]`, one entry per seed (the demos' initial states for their seeds), from one environment."""
+        env = cls(cls.Config(**overrides))
+        try:
+            layouts = []
+            for seed in seeds:
+                obs, _ = env.reset(seed=int(seed))
+                layouts.append((obs, env.privileged_state()["marbles"][:, :2].astype(np.float64)))
+            return layouts
+        finally:
+            env.close()
 
     def expert(self, rng: np.random.Generator) -> ScriptedExpert:
         return PickExpert(rng, self.config.perturb_prob, _next_marble, lambda t: t.cup_center(), GRASP_DZ["marble"])

@@ -82,14 +82,15 @@ def _spectrogram_levels(encoder: Any, audio: np.ndarray) -> np.ndarray:
     return encoder.spectrogram_channels(torch.as_tensor(audio[None]))[0].mean(-1).float().numpy()
 
 
-def token_groups(policy: FlowPolicy) -> dict[str, list[int]]:
-    """`{"all", "audio", "no-audio"}` -> token indices, from the encoder's `token_layout` (key -> first, count)."""
+def token_groups(policy: FlowPolicy, modality: str = "audio") -> dict[str, list[int]]:
+    """`{"all", modality, "no-" + modality}` -> token indices, from the encoder's `token_layout` (key -> first,
+    count): every token, the `modality/*` keys' tokens, and the rest."""
     layout = policy.obs_encoder.token_layout
-    audio = [i for k, (first, n) in layout.items() if k.startswith("audio/") for i in range(first, first + n)]
+    own = [i for k, (first, n) in layout.items() if k.startswith(f"{modality}/") for i in range(first, first + n)]
     every = list(range(policy.obs_encoder.token_count))
-    if not audio:
-        raise ValueError(f"probe: the policy has no audio/* tokens (keys {sorted(layout)})")
-    return {"all": every, "audio": audio, "no-audio": [i for i in every if i not in set(audio)]}
+    if not own:
+        raise ValueError(f"probe: the policy has no {modality}/* tokens (keys {sorted(layout)})")
+    return {"all": every, modality: own, f"no-{modality}": [i for i in every if i not in set(own)]}
 
 
 def _standardise(train: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
@@ -170,6 +171,17 @@ def _cv_pick(x: np.ndarray, y: np.ndarray, seeds: np.ndarray, readout: Readout) 
     return readout.grid[int(np.argmin(errors))]
 
 
+def fit_predict(x_train: np.ndarray, y_train: np.ndarray, seeds: np.ndarray, x_new: np.ndarray,
+                readout: str = "linear") -> tuple[np.ndarray, Any]:
+    """Fit `readout` on `(N, F)` -> `(N, K)` rows, its parameters picked by cross-validation over whole `seeds`
+    `(N,)`, and predict `(M, F)` -> `(M, K)`; returns the predictions and the parameters (JSON-ready: `strength`,
+    or `[strength, scale]` for `rbf`). Every probe of frozen features (Phone's, Marble's) fits through here."""
+    chosen = _readout(readout)
+    params = _cv_pick(x_train, y_train, seeds, chosen)
+    pred = chosen.predict(chosen.prepare(*_standardise(x_train, x_new)), y_train, params)
+    return pred, list(params) if isinstance(params, tuple) else params
+
+
 def probe(train: Mapping[str, Any], test: Mapping[str, Any], name: str, indices: Sequence[int],
           readout: str = "linear") -> dict[str, Any]:
     """Fit the probe on `train`'s tokens `indices` of network `name` and read it on `test` (both `encode_variants`).
@@ -177,15 +189,13 @@ def probe(train: Mapping[str, Any], test: Mapping[str, Any], name: str, indices:
     Returns `{"strength", "right", "rows", "accuracy", "rmse_cm"}` (`rmse_cm`: the predicted position's error;
     `strength`: the cross-validated parameters, `[strength, scale]` for `rbf`).
     """
-    chosen = _readout(readout)
     x_tr = train["tokens"][name][:, indices].reshape(len(train["target"]), -1)
     x_te = test["tokens"][name][:, indices].reshape(len(test["target"]), -1)
-    params = _cv_pick(x_tr, train["target"], train["seed"], chosen)
-    pred = chosen.predict(chosen.prepare(*_standardise(x_tr, x_te)), train["target"], params)
+    pred, params = fit_predict(x_tr, train["target"], train["seed"], x_te, readout)
     right = nearest_right(pred, test["phones"], test["ringing"])
     rmse = float(np.sqrt(((pred - test["target"]) ** 2).sum(1).mean()) * 100)
-    return {"strength": list(params) if isinstance(params, tuple) else params, "right": int(right.sum()),
-            "rows": int(len(right)), "accuracy": float(right.mean()), "rmse_cm": rmse}
+    return {"strength": params, "right": int(right.sum()), "rows": int(len(right)), "accuracy": float(right.mean()),
+            "rmse_cm": rmse}
 
 
 def prior_accuracy(train: Mapping[str, Any], test: Mapping[str, Any]) -> dict[str, Any]:

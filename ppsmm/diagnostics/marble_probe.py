@@ -1,0 +1,173 @@
+"""Does the point-cloud pathway localise Marble's camouflaged marbles? A probe of a network's frozen tokens.
+
+Most failures of every learned policy on Marble close the gripper away from every marble. This asks whether the
+features the proxy conditions on know where the marbles are: each layout's first observation is encoded by the
+frozen network (`FlowPolicy.condition`, tokens `(T, D)`), and a ridge regression (or, `--readout rbf`, kernel
+ridge: `ppsmm.diagnostics.probe.fit_predict`, strength picked by 5-fold cross-validation over layouts) from a group
+of tokens to the marbles' table positions is fitted on training layouts and read on held-out ones.
+
+Marbles are interchangeable, so the target is made order-invariant in two steps: the regression is fitted to the
+marbles sorted by x (a canonical order, a function of the set alone: `canonical_order`), and a prediction is scored
+by the best matching of its M predicted positions to the M marbles (the assignment of least total distance over
+all M! of them: `matched_errors`), so a probe is never charged for naming the marbles in another order.
+
+Train rows: the first observations of the demo layouts (seeds 0-49 are the demos' own initial states;
+`--train-seeds` sets the range, e.g. 0:500 for more layouts); test rows: the validation layouts (3000-3099). Per
+token group (`pointcloud`: the `pointcloud/*` key's token; `all`; `no-pointcloud`: what RGB and state alone say)
+the report gives the mean and median error per marble in cm and the share of marbles within one marble radius
+(1.5 cm) and within two. Two controls: `prior`, the training mean of the sorted positions predicted for every layout
+(no features), and `cloud_geometry`, a fixed geometric readout of the raw cloud with no learning (the densest
+marble-tall clusters away from the cup: `tasks.marble_cloud`), which tells whether the cloud holds the answer at all.
+
+    ppsmm study marble-probe --run RUN_OR_MODEL_DIR [--proxy task|reference] [--fresh] --out probe.json
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ppsmm.checkpoint import write_json
+from ppsmm.diagnostics.marble_networks import PROXIES, TASK, load_network, model_dir
+from ppsmm.diagnostics.probe import READOUTS, fit_predict, seed_range, token_groups
+from ppsmm.fusion import to_tensors
+from ppsmm.models.flow_policy import FlowPolicy
+from ppsmm.registry import TASKS
+from ppsmm.versioning import commit_at_start
+
+MODALITY = "pointcloud"
+CLOUD_KEY = "pointcloud/front"
+BATCH = 64
+
+
+def layout_rows(seeds: Sequence[int]) -> dict[str, Any]:
+    """Each seed's first Marble observation: `{"obs": {key: (N, *shape)}, "marbles": (N, M, 2), "seed": (N,)}`,
+    the marbles in the task's order."""
+    layouts = TASKS.get(TASK).first_layouts(list(seeds))
+    obs = {k: np.stack([o[k] for o, _ in layouts]) for k in layouts[0][0]}
+    return {"obs": obs, "marbles": np.stack([m for _, m in layouts]), "seed": np.array([int(s) for s in seeds])}
+
+
+@torch.no_grad()
+def encode(policy: FlowPolicy, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """`{key: (N, *shape)}` -> the frozen conditioning tokens `(N, T, D)` float32, `BATCH` rows at a time."""
+    keys, rows = policy.obs_encoder.keys, len(next(iter(obs.values())))
+    parts = [policy.condition(to_tensors({k: obs[k][i:i + BATCH] for k in keys}, policy.device)).float().cpu()
+             for i in range(0, rows, BATCH)]
+    return torch.cat(parts).numpy()
+
+
+def canonical_order(marbles: np.ndarray) -> np.ndarray:
+    """`(N, M, 2)` -> the same positions with each row's marbles sorted by x (the regression's target order)."""
+    return np.take_along_axis(marbles, np.argsort(marbles[..., 0], axis=1, kind="stable")[..., None], axis=1)
+
+
+def matched_errors(pred: np.ndarray, marbles: np.ndarray) -> np.ndarray:
+    """Per row, the distances `(N, M)` (metres) of the M predictions `(N, M, 2)` to the marbles `(N, M, 2)` under
+    the matching of least total distance (every permutation tried: M is at most 3)."""
+    count = marbles.shape[1]
+    perms = np.array(list(itertools.permutations(range(count))))  # (P, M)
+    dist = np.linalg.norm(pred[:, perms] - marbles[:, None], axis=-1)  # (N, P, M): prediction perm[j] to marble j
+    best = dist.sum(-1).argmin(1)
+    return dist[np.arange(len(pred)), best]
+
+
+def localisation(errors: np.ndarray, radius: float) -> dict[str, Any]:
+    """`{"marbles", "mean_cm", "median_cm", "within_radius", "within_2radius"}` of matched errors (metres)."""
+    flat = errors.ravel()
+    return {"marbles": int(flat.size), "mean_cm": float(flat.mean() * 100), "median_cm": float(np.median(flat) * 100),
+            "within_radius": float((flat <= radius).mean()), "within_2radius": float((flat <= 2 * radius).mean())}
+
+
+def probe_group(train: Mapping[str, Any], test: Mapping[str, Any], indices: Sequence[int], radius: float,
+                readout: str = "linear") -> dict[str, Any]:
+    """Fit on `train`'s tokens `indices` (`{"tokens": (N, T, D), "marbles", "seed"}`), read on `test`'s:
+    `localisation` of the test rows, plus the cross-validated `strength` and the training rows' `train_mean_cm`."""
+    count = train["marbles"].shape[1]
+    x_tr, x_te = (rows["tokens"][:, indices].reshape(len(rows["tokens"]), -1) for rows in (train, test))
+    y_tr = canonical_order(train["marbles"]).reshape(len(x_tr), -1)
+    pred, params = fit_predict(x_tr, y_tr, train["seed"], np.concatenate([x_te, x_tr]), readout)
+    pred = pred.reshape(len(pred), count, 2)
+    fitted = matched_errors(pred[len(x_te):], train["marbles"])
+    return {**localisation(matched_errors(pred[:len(x_te)], test["marbles"]), radius), "strength": params,
+            "train_mean_cm": float(fitted.mean() * 100)}
+
+
+def prior(train: Mapping[str, Any], test: Mapping[str, Any], radius: float) -> dict[str, Any]:
+    """The probe with no features: the training mean of the x-sorted positions, predicted for every test row."""
+    mean = canonical_order(train["marbles"]).mean(0)
+    return localisation(matched_errors(np.broadcast_to(mean, test["marbles"].shape), test["marbles"]), radius)
+
+
+def cloud_geometry(test: Mapping[str, Any], radius: float) -> dict[str, Any]:
+    """The no-learning control: Marble's fixed geometric readout of each test row's raw cloud."""
+    locate, count = TASKS.get(TASK).locate_marbles, test["marbles"].shape[1]
+    pred = np.stack([locate(cloud, count) for cloud in test["obs"][CLOUD_KEY]])
+    return localisation(matched_errors(pred, test["marbles"]), radius)
+
+
+def run_probe(policy: FlowPolicy, train_seeds: Sequence[int], test_seeds: Sequence[int], readout: str = "linear"
+              ) -> dict[str, Any]:
+    """`{"groups": {group: probe_group}, "prior", "cloud_geometry", "readout", "radius_cm", "train_seeds",
+    "test_seeds"}` for `policy`'s `pointcloud`, `all` and `no-pointcloud` token groups."""
+    if readout not in READOUTS:
+        raise ValueError(f"--readout: expected one of {list(READOUTS)}, got {readout!r}")
+    groups = token_groups(policy, MODALITY)
+    radius = float(TASKS.get(TASK).marble_radius)
+    train, test = layout_rows(train_seeds), layout_rows(test_seeds)
+    for rows in (train, test):
+        rows["tokens"] = encode(policy, rows["obs"])
+    return {"task": TASK, "readout": readout, "radius_cm": radius * 100,
+            "train_seeds": [int(s) for s in train_seeds], "test_seeds": [int(s) for s in test_seeds],
+            "order": "regressed on the marbles sorted by x; scored by the best matching of predictions to marbles",
+            "groups": {g: probe_group(train, test, idx, radius, readout) for g, idx in groups.items()},
+            "prior": prior(train, test, radius), "cloud_geometry": cloud_geometry(test, radius)}
+
+
+def _line(name: str, r: Mapping[str, Any]) -> str:
+    return (f"{name:>14}: mean {r['mean_cm']:5.2f} cm, median {r['median_cm']:5.2f} cm, within r "
+            f"{r['within_radius']:.0%}, within 2r {r['within_2radius']:.0%}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, required=True, help="a Marble run folder, a stage folder or a model folder")
+    p.add_argument("--proxy", choices=PROXIES, default="task", help="which proxy of a run folder (PPS: task proxy "
+                   "or reference; other methods: task, their network)")
+    p.add_argument("--fresh", action="store_true", help="probe the config's random initialisation instead")
+    p.add_argument("--fresh-seed", type=int, default=0, help="torch seed of the --fresh initialisation")
+    p.add_argument("--train-seeds", default="0:50", help="START:STOP layouts fitted on (0:50: the demos')")
+    p.add_argument("--test-seeds", default="3000:3100", help="START:STOP layouts read on (the validation ones)")
+    p.add_argument("--readout", choices=READOUTS, default="linear",
+                   help="linear: ridge regression; rbf: Gaussian-kernel ridge (a nonlinear readout)")
+    p.add_argument("--out", type=Path, required=True, help="result JSON")
+    args = p.parse_args(argv)
+    commit = commit_at_start()
+    train, test = seed_range(args.train_seeds, "--train-seeds"), seed_range(args.test_seeds, "--test-seeds")
+    if set(train) & set(test):
+        p.error(f"--train-seeds and --test-seeds overlap ({args.train_seeds} vs {args.test_seeds})")
+    if len(train) < 2:
+        p.error(f"--train-seeds: expected at least 2 layouts to cross-validate, got {args.train_seeds!r}")
+    torch.set_num_threads(1)
+    try:
+        model, name = model_dir(args.run, args.proxy)
+        policy = load_network(model, args.fresh, args.fresh_seed)
+    except ValueError as exc:
+        p.error(str(exc))
+    result = run_probe(policy, train, test, args.readout)
+    result.update(run=str(args.run), model=str(model), network="fresh" if args.fresh else name, of=name,
+                  fresh=args.fresh, fresh_seed=args.fresh_seed if args.fresh else None, commit=commit)
+    write_json(args.out, result)
+    print(f"{result['network']} ({model}), {args.readout} readout, {len(train)} training layouts, {len(test)} test")
+    for group, r in result["groups"].items():
+        print(_line(group, r))
+    print(_line("prior", result["prior"]))
+    print(_line("cloud geometry", result["cloud_geometry"]))
+
+
+if __name__ == "__main__":
+    main()
