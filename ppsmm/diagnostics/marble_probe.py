@@ -18,6 +18,7 @@ the report gives the mean and median error per marble in cm and the share of mar
 (1.5 cm) and within two. Two controls: `prior`, the training mean of the sorted positions predicted for every layout
 (no features), and `cloud_geometry`, a fixed geometric readout of the raw cloud with no learning (the densest
 marble-tall clusters away from the cup: `tasks.marble_cloud`), which tells whether the cloud holds the answer at all.
+And one look inside: `pooled_by_marbles`, how many of the PointNet's max-pooled channels a marble's point wins.
 
     ppsmm study marble-probe --run RUN_OR_MODEL_DIR [--proxy task|reference] [--fresh] --out probe.json
 """
@@ -50,6 +51,14 @@ def layout_rows(seeds: Sequence[int]) -> dict[str, Any]:
     layouts = TASKS.get(TASK).first_layouts(list(seeds))
     obs = {k: np.stack([o[k] for o, _ in layouts]) for k in layouts[0][0]}
     return {"obs": obs, "marbles": np.stack([m for _, m in layouts]), "seed": np.array([int(s) for s in seeds])}
+
+
+def split_rows(rows: Mapping[str, Any], count: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`layout_rows` -> its first `count` rows and the rest (one environment renders both sets)."""
+    def part(cut: slice) -> dict[str, Any]:
+        return {k: ({key: v[cut] for key, v in value.items()} if isinstance(value, dict) else value[cut])
+                for k, value in rows.items()}
+    return part(slice(0, count)), part(slice(count, None))
 
 
 @torch.no_grad()
@@ -110,22 +119,43 @@ def cloud_geometry(test: Mapping[str, Any], radius: float) -> dict[str, Any]:
     return localisation(matched_errors(pred, test["marbles"]), radius)
 
 
+@torch.no_grad()
+def pooled_by_marbles(policy: FlowPolicy, rows: Mapping[str, Any], radius: float) -> dict[str, Any] | None:
+    """Why a global cloud feature may miss the marbles: the share of the PointNet's max-pooled channels (those
+    above zero, i.e. alive after its last ReLU) whose winning point lies within `2 * radius` of a marble's centre,
+    beside the share of the cloud's points that do, both averaged over `rows`. None for an encoder without a
+    per-point MLP (`point_mlp`, `encoders.pointcloud`)."""
+    encoder = policy.obs_encoder.encoders[CLOUD_KEY] if CLOUD_KEY in policy.obs_encoder.encoders else None
+    if not hasattr(encoder, "point_mlp"):
+        return None
+    clouds = torch.as_tensor(rows["obs"][CLOUD_KEY]).to(policy.device)  # (N, P, 3)
+    centres = torch.as_tensor(np.concatenate([rows["marbles"], np.full((*rows["marbles"].shape[:2], 1), radius)],
+                                             -1), dtype=clouds.dtype, device=clouds.device)  # (N, M, 3): at rest
+    near = torch.cdist(clouds, centres).min(-1).values < 2 * radius  # (N, P)
+    best = encoder.point_mlp(clouds).max(1)  # (N, C) over points
+    alive = best.values > 0
+    won = torch.gather(near, 1, best.indices) & alive
+    return {"channels_won": float((won.sum(1) / alive.sum(1).clamp_min(1)).mean()),
+            "points_near": float(near.float().mean()), "channels_alive": float(alive.float().mean())}
+
+
 def run_probe(policy: FlowPolicy, train_seeds: Sequence[int], test_seeds: Sequence[int], readout: str = "linear"
               ) -> dict[str, Any]:
     """`{"groups": {group: probe_group}, "prior", "cloud_geometry", "readout", "radius_cm", "train_seeds",
-    "test_seeds"}` for `policy`'s `pointcloud`, `all` and `no-pointcloud` token groups."""
+    "test_seeds", "pooled_by_marbles"}` for `policy`'s `pointcloud`, `all` and `no-pointcloud` token groups."""
     if readout not in READOUTS:
         raise ValueError(f"--readout: expected one of {list(READOUTS)}, got {readout!r}")
     groups = token_groups(policy, MODALITY)
     radius = float(TASKS.get(TASK).marble_radius)
-    train, test = layout_rows(train_seeds), layout_rows(test_seeds)
+    train, test = split_rows(layout_rows([*train_seeds, *test_seeds]), len(train_seeds))
     for rows in (train, test):
         rows["tokens"] = encode(policy, rows["obs"])
     return {"task": TASK, "readout": readout, "radius_cm": radius * 100,
             "train_seeds": [int(s) for s in train_seeds], "test_seeds": [int(s) for s in test_seeds],
             "order": "regressed on the marbles sorted by x; scored by the best matching of predictions to marbles",
             "groups": {g: probe_group(train, test, idx, radius, readout) for g, idx in groups.items()},
-            "prior": prior(train, test, radius), "cloud_geometry": cloud_geometry(test, radius)}
+            "prior": prior(train, test, radius), "cloud_geometry": cloud_geometry(test, radius),
+            "pooled_by_marbles": pooled_by_marbles(policy, test, radius)}
 
 
 def _line(name: str, r: Mapping[str, Any]) -> str:
@@ -167,6 +197,10 @@ def main(argv: list[str] | None = None) -> None:
         print(_line(group, r))
     print(_line("prior", result["prior"]))
     print(_line("cloud geometry", result["cloud_geometry"]))
+    pooled = result["pooled_by_marbles"]
+    if pooled is not None:
+        print(f"max-pooled channels won by a marble point: {pooled['channels_won']:.1%} (the cloud's points near a "
+              f"marble: {pooled['points_near']:.1%}; channels alive: {pooled['channels_alive']:.0%})")
 
 
 if __name__ == "__main__":
