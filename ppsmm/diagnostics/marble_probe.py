@@ -3,8 +3,9 @@
 Most failures of every learned policy on Marble close the gripper away from every marble. This asks whether the
 features the proxy conditions on know where the marbles are: each layout's first observation is encoded by the
 frozen network (`FlowPolicy.condition`, tokens `(T, D)`), and a ridge regression (or, `--readout rbf`, kernel
-ridge: `ppsmm.diagnostics.probe.fit_predict`, strength picked by 5-fold cross-validation over layouts) from a group
-of tokens to the marbles' table positions is fitted on training layouts and read on held-out ones.
+ridge: `ppsmm.diagnostics.probe.fit_predict`, its parameters picked from `GRIDS` by 5-fold cross-validation over
+layouts) from a group of tokens to the marbles' table positions is fitted on training layouts and read on held-out
+ones.
 
 Marbles are interchangeable, so the target is made order-invariant in two steps: the regression is fitted to the
 marbles sorted by x (a canonical order, a function of the set alone: `canonical_order`), and a prediction is scored
@@ -43,6 +44,10 @@ from ppsmm.versioning import commit_at_start
 MODALITY = "pointcloud"
 CLOUD_KEY = "pointcloud/front"
 BATCH = 64
+# Wider than the Phone probe's grids, which put the point-cloud token's optimum at their edge (measured on the
+# marble-1k proxies: ridge 0.01 and kernel strength 0.001 at width 4, the weakest and widest they offer).
+GRIDS = {"linear": [10.0 ** e for e in range(-5, 5)],
+         "rbf": [(10.0 ** e, scale) for e in range(-6, 1) for scale in (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)]}
 
 
 def layout_rows(seeds: Sequence[int]) -> dict[str, Any]:
@@ -99,7 +104,7 @@ def probe_group(train: Mapping[str, Any], test: Mapping[str, Any], indices: Sequ
     count = train["marbles"].shape[1]
     x_tr, x_te = (rows["tokens"][:, indices].reshape(len(rows["tokens"]), -1) for rows in (train, test))
     y_tr = canonical_order(train["marbles"]).reshape(len(x_tr), -1)
-    pred, params = fit_predict(x_tr, y_tr, train["seed"], np.concatenate([x_te, x_tr]), readout)
+    pred, params = fit_predict(x_tr, y_tr, train["seed"], np.concatenate([x_te, x_tr]), readout, GRIDS[readout])
     pred = pred.reshape(len(pred), count, 2)
     fitted = matched_errors(pred[len(x_te):], train["marbles"])
     return {**localisation(matched_errors(pred[:len(x_te)], test["marbles"]), radius), "strength": params,

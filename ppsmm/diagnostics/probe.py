@@ -172,11 +172,13 @@ def _cv_pick(x: np.ndarray, y: np.ndarray, seeds: np.ndarray, readout: Readout) 
 
 
 def fit_predict(x_train: np.ndarray, y_train: np.ndarray, seeds: np.ndarray, x_new: np.ndarray,
-                readout: str = "linear") -> tuple[np.ndarray, Any]:
+                readout: str = "linear", grid: Sequence[Any] | None = None) -> tuple[np.ndarray, Any]:
     """Fit `readout` on `(N, F)` -> `(N, K)` rows, its parameters picked by cross-validation over whole `seeds`
-    `(N,)`, and predict `(M, F)` -> `(M, K)`; returns the predictions and the parameters (JSON-ready: `strength`,
-    or `[strength, scale]` for `rbf`). Every probe of frozen features (Phone's, Marble's) fits through here."""
+    `(N,)` from `grid` (default: the readout's own; `(strength, scale)` pairs for `rbf`), and predict `(M, F)` ->
+    `(M, K)`; returns the predictions and the parameters (JSON-ready: `strength`, or `[strength, scale]` for
+    `rbf`). Every probe of frozen features (Phone's, Marble's) fits through here."""
     chosen = _readout(readout)
+    chosen = chosen if grid is None else chosen._replace(grid=list(grid))
     params = _cv_pick(x_train, y_train, seeds, chosen)
     pred = chosen.predict(chosen.prepare(*_standardise(x_train, x_new)), y_train, params)
     return pred, list(params) if isinstance(params, tuple) else params
