@@ -5,7 +5,8 @@
 For each setting (`before`: the step as it was, NHWC-strided images into the conv nets, PyTorch's default attention
 kernel and PointNet's last ReLU before its max-pool; `after`: contiguous NCHW images, the kernel choice of
 `ppsmm.models.action_expert` and the max-pool before the last ReLU, the RGB backbones fine-tuned; `frozen`: as
-`after` with the RGB backbones frozen and their features cached) and each dtype (fp32, bf16 autocast) it prints the
+`after` with the RGB backbones frozen and their features cached; `after` and `frozen` step the training loop's
+fused AdamW, `before` the parameter-by-parameter one) and each dtype (fp32, bf16 autocast) it prints the
 median ms of one step split into data (batch assembly), each encoder (forward + backward), the action expert
 (forward + backward), the optimizer, and the whole step; then the loss after 50 steps from the same initial weights
 in fp32 and bf16, which must agree to within 1%.
@@ -29,6 +30,7 @@ from ppsmm.models.action_expert import ExpertConfig
 from ppsmm.models.flow_policy import FlowPolicy, PolicyConfig
 from ppsmm.registry import ENCODERS, TASKS
 from ppsmm.specs import ActionSpec, SensorSpec
+from ppsmm.training import make_optimizer
 
 # The default proxy's shape (token width 128, a 3-layer expert), written out so the benchmark does not depend on
 # where a method keeps its defaults.
@@ -91,8 +93,14 @@ def _timed(fn: Callable[[], object]) -> float:
     return (time.perf_counter() - start) * 1000.0
 
 
+def _optimizer(policy: FlowPolicy, legacy: bool, lr: float) -> torch.optim.Optimizer:
+    """The step's AdamW: parameter by parameter as it was (`legacy`), else the training loop's own (fused)."""
+    params = [p for p in policy.parameters() if p.requires_grad]
+    return torch.optim.AdamW(params, lr=lr, foreach=False) if legacy else make_optimizer(params, lr, 1e-2)
+
+
 def profile_step(policy: FlowPolicy, bank: dict[str, torch.Tensor], batch: int, bf16: bool,
-                 g: torch.Generator) -> dict[str, float]:
+                 g: torch.Generator, legacy: bool = False) -> dict[str, float]:
     """One step, component by component: `{data, <encoder key>..., expert, optimizer, step}` in ms."""
     times: dict[str, float] = {}
     spec = policy.action_spec
@@ -117,7 +125,7 @@ def profile_step(policy: FlowPolicy, bank: dict[str, torch.Tensor], batch: int, 
             v = policy.velocity(flow.noise_actions(a, eps, k), k, cond)
         (v.float() - flow.velocity_target(a, eps)).square().mean().backward()
     times["expert"] = _timed(expert_step)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    opt = _optimizer(policy, legacy, 1e-4)
     times["optimizer"] = _timed(opt.step)
     policy.zero_grad(set_to_none=True)
     times["step"] = _timed(lambda: _full_step(policy, obs, a, eps, k, bf16, opt))
@@ -197,8 +205,9 @@ def main(argv: list[str] | None = None) -> None:
             net, frames = (frozen, cached) if setting == "frozen" else (policy, bank)
             with ctx:
                 g = torch.Generator().manual_seed(0)
-                profile_step(net, frames, args.batch, bf16, g)  # warm-up
-                samples = [profile_step(net, frames, args.batch, bf16, g) for _ in range(args.repeats)]
+                legacy = setting == "before"
+                profile_step(net, frames, args.batch, bf16, g, legacy)  # warm-up
+                samples = [profile_step(net, frames, args.batch, bf16, g, legacy) for _ in range(args.repeats)]
             rows[(setting, bf16)] = {key: statistics.median(s[key] for s in samples) for key in samples[0]}
     keys = list(next(iter(rows.values())))
     print(f"{args.task}: batch {args.batch}, {args.threads} thread(s), median ms over {args.repeats} steps")
