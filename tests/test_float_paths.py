@@ -12,13 +12,16 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = ("tests/test_machine.py", "tests/test_precision.py", "tests/test_bases.py", "tests/test_evaluation.py")
+# Run once, in the default pass, only: a killed evaluation's resume and subprocess environments step the same fp32
+# policy on either kind of CPU (13 s of this test's 39).
+NOT_AGAIN = "not sigkill and not subprocess_environments"
 
 
 @pytest.mark.parametrize("native", ["1"])
 def test_the_precision_and_machine_tests_pass_as_on_a_cpu_with_native_bf16(native, tmp_path):
     env = {**os.environ, "PPSMM_NATIVE_BF16": native, "OPENBLAS_NUM_THREADS": "1"}
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "not slow",
-                           "--basetemp", str(tmp_path / "t"), *MODULES], cwd=ROOT, env=env, capture_output=True,
+                           "-k", NOT_AGAIN, "--basetemp", str(tmp_path / "t"), *MODULES], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
     assert " passed" in done.stdout.splitlines()[-1]
