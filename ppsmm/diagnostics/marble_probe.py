@@ -35,7 +35,7 @@ import torch
 
 from ppsmm.checkpoint import write_json
 from ppsmm.diagnostics.marble_networks import PROXIES, TASK, load_network, model_dir
-from ppsmm.diagnostics.probe import READOUTS, fit_predict, seed_range, token_groups
+from ppsmm.diagnostics.probe import READOUTS, add_readout_argument, fit_predict, probe_seeds, token_groups
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.registry import TASKS
@@ -177,14 +177,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--fresh-seed", type=int, default=0, help="torch seed of the --fresh initialisation")
     p.add_argument("--train-seeds", default="0:50", help="START:STOP layouts fitted on (0:50: the demos')")
     p.add_argument("--test-seeds", default="3000:3100", help="START:STOP layouts read on (the validation ones)")
-    p.add_argument("--readout", choices=READOUTS, default="linear",
-                   help="linear: ridge regression; rbf: Gaussian-kernel ridge (a nonlinear readout)")
+    add_readout_argument(p)
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     args = p.parse_args(argv)
     commit = commit_at_start()
-    train, test = seed_range(args.train_seeds, "--train-seeds"), seed_range(args.test_seeds, "--test-seeds")
-    if set(train) & set(test):
-        p.error(f"--train-seeds and --test-seeds overlap ({args.train_seeds} vs {args.test_seeds})")
+    train, test = probe_seeds(p, args)
     if len(train) < 2:
         p.error(f"--train-seeds: expected at least 2 layouts to cross-validate, got {args.train_seeds!r}")
     torch.set_num_threads(1)

@@ -292,13 +292,26 @@ def seed_range(text: str, flag: str) -> range:
     return range(start, stop)
 
 
+def add_readout_argument(p: argparse.ArgumentParser) -> None:
+    """`--readout linear|rbf`, the probes' readout."""
+    p.add_argument("--readout", choices=READOUTS, default="linear",
+                   help="linear: ridge regression; rbf: Gaussian-kernel ridge (a nonlinear readout)")
+
+
+def probe_seeds(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[range, range]:
+    """The `--train-seeds` and `--test-seeds` ranges, refused (a usage error) where they overlap."""
+    train, test = seed_range(args.train_seeds, "--train-seeds"), seed_range(args.test_seeds, "--test-seeds")
+    if set(train) & set(test):
+        p.error(f"--train-seeds and --test-seeds overlap ({args.train_seeds} vs {args.test_seeds})")
+    return train, test
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", type=Path, required=True, help="a finished Phone PPS or Specialist run directory")
     p.add_argument("--train-seeds", default="2000:2200", help="START:STOP, seeds the probe is fitted on")
     p.add_argument("--test-seeds", default="1000:1100", help="START:STOP, seeds it is read on (the bench's)")
-    p.add_argument("--readout", choices=READOUTS, default="linear",
-                   help="linear: ridge regression; rbf: Gaussian-kernel ridge (a nonlinear readout)")
+    add_readout_argument(p)
     p.add_argument("--curve", default="", help="comma-separated training-seed counts: the probe refitted on the "
                    "first N training seeds of each, e.g. 25,50,100,200")
     p.add_argument("--single", action="store_true", help="also fit each curve point on one ringing phone per seed "
@@ -307,9 +320,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     args = p.parse_args(argv)
     commit = commit_at_start()
-    train, test = seed_range(args.train_seeds, "--train-seeds"), seed_range(args.test_seeds, "--test-seeds")
-    if set(train) & set(test):
-        p.error(f"--train-seeds and --test-seeds overlap ({args.train_seeds} vs {args.test_seeds})")
+    train, test = probe_seeds(p, args)
     curve = seed_counts(args.curve, "--curve")
     if not curve_fits(curve, len(train)):
         p.error(f"--curve: expected seed counts from 2 to {len(train)} (the --train-seeds), got {args.curve!r}")
