@@ -5,7 +5,7 @@ steering strength, ablations, the upper bound and first-chunk picks, velocity al
 from __future__ import annotations
 
 from ppsmm.bench.machines import UNRECORDED
-from ppsmm.bench.report_tables import budget_outcomes, ci, grasp_rows, outcome_table, pct, rate
+from ppsmm.bench.report_tables import budget_outcomes, grasp_rows, outcome_table, pct, rate
 from ppsmm.flops import gflops
 from ppsmm.methods.comparison import display_name
 

@@ -26,7 +26,6 @@ finds, against the 50 the demos give the task proxy.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
