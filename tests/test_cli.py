@@ -159,6 +159,7 @@ def test_help_shows_defaults_and_documents_every_option():
     assert "(default: 1000)" in text and "(default: 4)" in text
 
 
+@pytest.mark.slow  # two fresh interpreters importing peft (~11 s): a cosmetic guard, run with -m slow
 def test_the_cli_silences_peft_s_transformers_future_warning():
     code = "import sys; from ppsmm.cli import _quiet_dependencies; {} import peft"
     for call, expected in (("", True), ("_quiet_dependencies();", False)):

@@ -39,6 +39,7 @@ def test_sensitivity_is_zero_without_audio_and_positive_with_it():
     assert audio_sensitivity(_policy(("audio/mics", "state/ee")), seeds=[0], noises=2) > 1e-6
 
 
+@pytest.mark.slow  # a research study end to end (~8 s; its parts are tested in the default tier): -m slow
 def test_stage2_runs_on_tiny_settings_and_refuses_another_setup_in_the_same_folder(tmp_path, phone_demos, tiny_base,
                                                                                      monkeypatch):
     import json
@@ -317,6 +318,7 @@ def test_the_position_target_is_each_demos_ringing_phone_and_a_demo_without_its_
         episode_targets(bad)
 
 
+@pytest.mark.slow  # retrains stage 2 of a tiny run (~14 s): a research study, run with -m slow
 def test_auxiliary_command_retrains_stage_two_and_measures_it(tiny_runs, tiny_base, phone_demos, tmp_path, capsys):
     import json
 
