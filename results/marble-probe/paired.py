@@ -6,7 +6,7 @@ from ppsmm.diagnostics.marble_networks import load_network, model_dir
 from ppsmm.diagnostics.probe import fit_predict, token_groups
 
 torch.set_num_threads(1)
-S = "/work/studies/marble-1k/"
+S = "marble-1k/"  # the stage-2 study folder (`ppsmm study stage2 --task marble --out marble-1k ...`)
 nets = {n: load_network(model_dir(S + n)[0]) for n in ("reference", "lr3-aug", "copy-aug", "anchor0.01-aug")}
 nets["fresh"] = load_network(model_dir(S + "reference")[0], fresh=True)
 for n_train in (50, 500):

@@ -1,10 +1,10 @@
 #!/bin/bash
 # The Marble probe on the marble-1k proxies (the commit is in each JSON). Sequential, niced, one thread.
-export PYTHONPATH=/work/h3 OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MUJOCO_GL=egl
-PY=/work/h3/.venv/bin/python
-S=/work/studies/marble-1k
-O=/work/h3-out/final  # then copied into results/marble-probe
-cd /work/h3
+# From the repository root, with the stage-2 study folder marble-1k beside it (results/recipe-validation).
+export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MUJOCO_GL=egl
+PY=.venv/bin/python
+S=marble-1k
+O=results/marble-probe
 probe() {  # _ OUT ARGS...: skips a result already written
   local out=$O/$2.json; [ -f $out ] && return; shift 2
   echo "== $out"; date
