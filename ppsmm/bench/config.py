@@ -204,9 +204,9 @@ class BenchConfig:
         """The training config of `method`'s run: `train`, plus snapshots at the budget steps before the last for
         a run the budget axis or the validation protocol evaluates (the last is the final model itself)."""
         owner = run_owner(method)
-        validated = self.methods if self.validation_episodes else ()
-        snapshotted = {run_owner(m) for m in (*self.budget_labels(), *validated)
-                       if m in METHODS and METHODS.get(m).loads_snapshots} | {run_owner(m) for m in self.budget_labels()}
+        validated = [m for m in self.methods if m in METHODS and METHODS.get(m).loads_snapshots
+                     ] if self.validation_episodes else []
+        snapshotted = {run_owner(m) for m in (*self.budget_labels(), *validated)}
         if owner not in snapshotted:
             return self.train
         return dataclasses.replace(self.train, snapshot_steps=tuple(s for s in self.budget_points()

@@ -73,7 +73,8 @@ def _validate(bench: Bench, task: str, method: str, candidate: Candidate) -> dic
 def choose(results: dict[Candidate, dict]) -> Candidate:
     """The candidate with the most successes; ties go to the earliest in `candidates` order (fewer steps, then the
     smaller gamma). `results`: `{candidate: its validation result}` in that order."""
-    return max(results, key=lambda c: (results[c]["successes"], -list(results).index(c)))
+    order = {c: i for i, c in enumerate(results)}
+    return max(results, key=lambda c: (results[c]["successes"], -order[c]))
 
 
 def evaluate_choice(bench: Bench, task: str, method: str) -> dict:

@@ -115,9 +115,9 @@ def _steered(base, task: str, device: torch.device, schedule: str, paired: bool 
                    schedule=schedule)
 
 
-def _observation(task: str, batch: int) -> dict[str, np.ndarray]:
-    policy = _proxy(task, 0)
-    return {k: v.numpy() for k, v in fake_bank(policy, batch, seed=3).items()}
+def _observation(proxy: FlowPolicy, batch: int) -> dict[str, np.ndarray]:
+    """`batch` synthetic observations of every sensor `proxy` reads (its encoders' `fake_input`, seed 3)."""
+    return {k: v.cpu().numpy() for k, v in fake_bank(proxy, batch, seed=3).items()}
 
 
 def checks(base_dir: Path, device: torch.device) -> dict[str, float]:
@@ -127,10 +127,10 @@ def checks(base_dir: Path, device: torch.device) -> dict[str, float]:
 
     out: dict[str, float] = {}
     for task in SPECS:
-        obs = _observation(task, 4)
+        cpu_proxy, dev_proxy = _proxy(task, 1), _proxy(task, 1).to(device)
+        obs = _observation(cpu_proxy, 4)
         noise = torch.randn(4, 15, 4, generator=torch.Generator().manual_seed(5))
         x, k = noise, torch.full((4,), 0.7)
-        cpu_proxy, dev_proxy = _proxy(task, 1), _proxy(task, 1).to(device)
         with torch.no_grad():
             v_cpu = cpu_proxy.velocity(x, k, cpu_proxy.condition(obs))
             v_dev = dev_proxy.velocity(x, k, dev_proxy.condition(obs)).cpu()
@@ -159,7 +159,7 @@ def chunk_ms(base_dir: Path, device: torch.device, batches: tuple[int, ...], rep
         for schedule in ("constant", "interval:0.5,1"):
             steered, row = _steered(base, task, device, schedule), {}
             for batch in batches:
-                obs = _observation(task, batch)
+                obs = _observation(steered.task_proxy, batch)
                 noise = torch.randn(batch, 15, 4, generator=torch.Generator().manual_seed(batch))
                 t_base = _median_ms(lambda: alone.act(obs, noise), repeats, device)
                 t_pps = _median_ms(lambda: steered.act(obs, noise), repeats, device)
