@@ -21,7 +21,7 @@ from ppsmm.methods import RunContext, load_run, train_run
 from ppsmm.methods.comparison import PRIMARY as METHOD  # the demo: the comparison's method against the base
 from ppsmm.policies import BaseAlone
 from ppsmm.plots.figures import success_bars
-from ppsmm.plots.frames import EpisodeVideos
+from ppsmm.plots.video import EpisodeVideos, VideoTitle
 from ppsmm.steering import check_strength
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
@@ -69,11 +69,13 @@ def run(args: argparse.Namespace) -> int:
     seeds_from = 1000
     results = []
     for method, policy in (("base", BaseAlone(base, data.instruction)), (METHOD, pps)):
-        video = EpisodeVideos([seeds_from] if method == METHOD else [])
+        steered = method == METHOD
+        schedule = args.steering_schedule if steered else "constant"
+        video = EpisodeVideos([seeds_from] if steered else [],
+                              VideoTitle(args.task, method, args.gamma if steered else None, schedule))
         results.append(evaluate(args.task, policy, method, args.episodes, seeds_from, out / "eval" / f"{method}.json",
-                                args.gamma, num_envs=8, on_frame=video,
-                                steering_schedule=args.steering_schedule if method == METHOD else "constant"))
-        video.write(lambda seed: out / f"{args.task}-pps-episode.mp4")
+                                args.gamma, num_envs=8, on_frame=video, steering_schedule=schedule))
+        video.write(lambda seed: out / f"{args.task}-pps-episode.mp4", results[-1]["per_episode"])
     steering = f"gamma {args.gamma:g}" + ("" if args.steering_schedule == "constant" else f", {args.steering_schedule}")
     success_bars(results, f"{args.task}: base vs PPS ({steering}), seeds {seeds_from}+", out / "demo.png")
     _print_table(args.task, results)

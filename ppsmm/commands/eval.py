@@ -17,7 +17,7 @@ from ppsmm.lerobot_policy import is_lerobot_spec, load_lerobot_policy
 from ppsmm.methods import load_run
 from ppsmm.methods.common import run_label
 from ppsmm.overrides import parse_sets
-from ppsmm.plots.frames import EpisodeVideos
+from ppsmm.plots.video import EpisodeVideos, VideoTitle
 from ppsmm.policies import BaseAlone, base_device
 from ppsmm.precision import resolve_device
 from ppsmm.provenance import base_fingerprint
@@ -133,15 +133,14 @@ def _run(args: argparse.Namespace, gamma: float) -> int:
         method, run_fingerprint = info["method"], info["fingerprint"]
     else:
         policy, method = BaseAlone(base, make_task(args.task, **overrides).instruction), "base"
-    videos = EpisodeVideos(range(args.seed_start, args.seed_start + min(args.videos, args.episodes)))
     label = run_label(method, args.checkpoint, args.diagnostic)  # in the key: a snapshot's episodes never mix
+    videos = _videos(args, label, _steered_gamma(args, method, gamma))
     result = evaluate(args.task, policy, label, args.episodes, args.seed_start, args.out, gamma, args.num_envs,
                       overrides, args.perturb_at, on_frame=videos if args.videos else None,
                       run_fingerprint=run_fingerprint, base_fingerprint=base_fingerprint(base), restart=args.restart,
-                      rerun_seeds=list(videos.frames),  # recorded episodes must actually run
+                      rerun_seeds=videos.seeds,  # recorded episodes must actually run
                       steering_schedule=args.steering_schedule)
-    for path in videos.write(lambda seed: args.out.with_name(f"{args.out.stem}-seed{seed}.mp4")):
-        print(f"video: {path}")
+    _write_videos(args, videos, result)
     _print(args, method, gamma, result)
     return 0
 
@@ -155,15 +154,34 @@ def _run_policy(args: argparse.Namespace, gamma: float, overrides: dict, device)
                                      device)
     finally:
         task.close()
-    videos = EpisodeVideos(range(args.seed_start, args.seed_start + min(args.videos, args.episodes)))
+    videos = _videos(args, policy.method, None)
     result = evaluate(args.task, policy, policy.method, args.episodes, args.seed_start, args.out, gamma,
                       args.num_envs, overrides, args.perturb_at, on_frame=videos if args.videos else None,
-                      run_fingerprint=policy.fingerprint, restart=args.restart, rerun_seeds=list(videos.frames),
+                      run_fingerprint=policy.fingerprint, restart=args.restart, rerun_seeds=videos.seeds,
                       record=policy.record())
-    for path in videos.write(lambda seed: args.out.with_name(f"{args.out.stem}-seed{seed}.mp4")):
-        print(f"video: {path}")
+    _write_videos(args, videos, result)
     _print(args, policy.method, gamma, result)
     return 0
+
+
+def _videos(args: argparse.Namespace, label: str, gamma: float | None) -> EpisodeVideos:
+    """The recorder of the first `--videos` episodes, titled with what this evaluation is."""
+    seeds = range(args.seed_start, args.seed_start + min(args.videos, args.episodes))
+    return EpisodeVideos(seeds, VideoTitle(args.task, label, gamma, args.steering_schedule))
+
+
+def _write_videos(args: argparse.Namespace, videos: EpisodeVideos, result: dict) -> None:
+    """`OUT-seed<S>.mp4` per recorded episode, its outcome from the evaluation's rows."""
+    for path in videos.write(lambda seed: args.out.with_name(f"{args.out.stem}-seed{seed}.mp4"),
+                             result["per_episode"]):
+        print(f"video: {path}")
+
+
+def _steered_gamma(args: argparse.Namespace, method: str, gamma: float) -> float | None:
+    """`gamma` where it acts (a steering method, not one of its diagnostics), else None."""
+    steers = (method in METHODS and args.diagnostic is None
+              and getattr(METHODS.get(method), "uses_steering_strength", False))
+    return gamma if steers else None
 
 
 def _print(args: argparse.Namespace, method: str, gamma: float, result: dict) -> None:
@@ -171,8 +189,7 @@ def _print(args: argparse.Namespace, method: str, gamma: float, result: dict) ->
         print(f"note: {result['rows_ignored']} rows of {args.out.with_suffix('.jsonl')} failed validation "
               "(edited or damaged) and were run again")
     lo, hi = result["ci95"]
-    steered = (f" (gamma {gamma})" if method in METHODS and args.diagnostic is None
-               and getattr(METHODS.get(method), "uses_steering_strength", False) else "")
+    steered = "" if _steered_gamma(args, method, gamma) is None else f" (gamma {gamma})"
     label = run_label(method, args.checkpoint, args.diagnostic)
     print(f"{args.task} {label}{steered}: {result['successes']}/{result['episodes']} = "
           f"{100 * result['success_rate']:.0f}% [95% CI {100 * lo:.0f}-{100 * hi:.0f}%] -> {args.out}")

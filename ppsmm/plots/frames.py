@@ -1,9 +1,23 @@
-"""Every sensor stream of one observation as one RGB picture (video frames): cameras, cloud, spectrogram."""
+"""Every sensor stream of one observation as one RGB picture (video frames): cameras, cloud, spectrogram, each
+under a caption, the whole under a title bar. Pure numpy + Pillow (its built-in bitmap font: no font files)."""
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
+from PIL import Image, ImageDraw, ImageFont
 
 PANEL = 160  # pixels per panel side
+LINE = 13  # pixels per text line of Pillow's built-in bitmap font (11 px glyphs + 2 px leading)
+PAD = 4  # pixels of margin around text
+CLOUD_BACKGROUND = (236, 236, 236)  # light grey: viridis's dark low end stays visible on it
+CLOUD_DOT = 3  # px side of a point's square: single pixels vanish when 512 points spread over 160 x 160
+TEXT = (20, 20, 20)
+BAR = (250, 250, 250)
+SUCCESS, FAILURE = (0, 120, 40), (190, 20, 20)
+
+Bounds = tuple[np.ndarray, np.ndarray]
+"""(lo, hi), each `(3,)`: the world box a cloud panel shows (x, y) and colours by (z)."""
 
 
 def _upscale(img: np.ndarray, size: int = PANEL) -> np.ndarray:
@@ -19,15 +33,35 @@ def _colormap(values: np.ndarray) -> np.ndarray:
     return (colormaps["viridis"](np.clip(values, 0, 1))[..., :3] * 255).astype(np.uint8)
 
 
-def cloud_panel(points: np.ndarray, size: int = PANEL) -> np.ndarray:
-    """Top-down view of a world-frame cloud `(N, 3)`, coloured by height."""
-    img = np.zeros((size, size, 3), np.uint8)
-    xy = points[:, :2]
-    lo, hi = xy.min(0), xy.max(0)
-    uv = ((xy - lo) / np.maximum(hi - lo, 1e-6) * (size - 1)).astype(int)
-    z = points[:, 2]
-    colours = _colormap((z - z.min()) / max(float(np.ptp(z)), 1e-6))
-    img[size - 1 - uv[:, 1], uv[:, 0]] = colours
+def cloud_bounds(clouds: Sequence[np.ndarray]) -> Bounds:
+    """The box holding every point of `clouds` (each `(N, 3)`), x and y widened to a common square so that one
+    metre is as many pixels along both axes. One box for a whole episode keeps its frames from jumping."""
+    points = np.concatenate([np.asarray(c, np.float64).reshape(-1, 3) for c in clouds])
+    lo, hi = points.min(0), points.max(0)
+    centre, half = (lo + hi) / 2, max(float(np.max(hi[:2] - lo[:2])), 1e-6) / 2 * 1.05  # 5%: dots off the edge
+    lo[:2], hi[:2] = centre[:2] - half, centre[:2] + half
+    return lo, hi
+
+
+def cloud_panel(points: np.ndarray, bounds: Bounds | None = None, size: int = PANEL) -> np.ndarray:
+    """Top-down (x right, y up) view of a world-frame cloud `(N, 3)` inside `bounds` (default: its own,
+    `cloud_bounds`), each point a `CLOUD_DOT` px square coloured by height (viridis: low dark, high yellow).
+    Returns `(size, size, 3)` uint8."""
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    lo, hi = cloud_bounds([points]) if bounds is None else bounds
+    img = np.empty((size, size, 3), np.uint8)
+    img[:] = CLOUD_BACKGROUND
+    if not len(points):
+        return img
+    points = points[np.argsort(points[:, 2])]  # higher points drawn last: they hide what is below, as seen from above
+    uv = (points[:, :2] - lo[:2]) / np.maximum(hi[:2] - lo[:2], 1e-6) * (size - 1)
+    cols, rows = uv[:, 0].round().astype(int), (size - 1 - uv[:, 1]).round().astype(int)
+    colours = _colormap((points[:, 2] - lo[2]) / max(float(hi[2] - lo[2]), 1e-6))
+    for dr in range(-(CLOUD_DOT // 2), CLOUD_DOT - CLOUD_DOT // 2):
+        for dc in range(-(CLOUD_DOT // 2), CLOUD_DOT - CLOUD_DOT // 2):
+            r, c = rows + dr, cols + dc
+            inside = (r >= 0) & (r < size) & (c >= 0) & (c < size)
+            img[r[inside], c[inside]] = colours[inside]
     return img
 
 
@@ -42,40 +76,43 @@ def spectrogram_panel(wave: np.ndarray, size: int = PANEL, n_fft: int = 400, hop
     return _upscale(_colormap(np.concatenate(rows, axis=0)), size)
 
 
-def observation_frame(obs: dict[str, np.ndarray]) -> np.ndarray:
-    """Panels left to right: every RGB camera, then clouds, then spectrograms. `(PANEL, n * PANEL, 3)` uint8."""
-    panels = [_upscale(v) for k, v in sorted(obs.items()) if k.startswith("rgb/")]
-    panels += [cloud_panel(v) for k, v in sorted(obs.items()) if k.startswith("pointcloud/")]
-    panels += [spectrogram_panel(v) for k, v in sorted(obs.items()) if k.startswith("audio/")]
+def text_bar(lines: Sequence[tuple[str, tuple[int, int, int]]], width: int) -> np.ndarray:
+    """`(text, colour)` lines left-aligned on a light bar `(PAD * 2 + LINE * len(lines), width, 3)` uint8; text
+    wider than the bar is cut at its right edge."""
+    height = 2 * PAD + LINE * len(lines)
+    image = Image.new("RGB", (width, height + height % 2), BAR)  # even: H.264's yuv420p halves both sides
+    draw, font = ImageDraw.Draw(image), ImageFont.load_default_imagefont()
+    for i, (text, colour) in enumerate(lines):
+        draw.text((PAD, PAD + i * LINE), text, fill=colour, font=font)
+    return np.asarray(image)
+
+
+def _captioned(panel: np.ndarray, caption: str) -> np.ndarray:
+    return np.concatenate([text_bar([(caption, TEXT)], panel.shape[1]), panel], axis=0)
+
+
+def observation_frame(obs: dict[str, np.ndarray], cloud_box: dict[str, Bounds] | None = None) -> np.ndarray:
+    """Captioned panels left to right: every RGB camera, then clouds (in `cloud_box[key]`, default: their own
+    bounds), then spectrograms. `(PANEL + caption, n * PANEL, 3)` uint8."""
+    box = cloud_box or {}
+    panels = [_captioned(_upscale(v), k) for k, v in sorted(obs.items()) if k.startswith("rgb/")]
+    panels += [_captioned(cloud_panel(v, box.get(k)), f"{k} (top-down)")
+               for k, v in sorted(obs.items()) if k.startswith("pointcloud/")]
+    panels += [_captioned(spectrogram_panel(v), k) for k, v in sorted(obs.items()) if k.startswith("audio/")]
     return np.concatenate(panels, axis=1)
 
 
-def write_video(path, frames: list[np.ndarray], fps: int = 15) -> None:
-    """mp4 (H.264 via the ffmpeg binary bundled with imageio-ffmpeg)."""
-    import imageio.v2 as imageio
+def outcome_line(success: bool | None, outcome: str | None) -> tuple[str, tuple[int, int, int]]:
+    """How an episode ended, as a title line: "success", or "failure: <the task's label>" in red; `success`
+    None: not known (the episode never ended)."""
+    if success is None:
+        return "outcome unknown", TEXT
+    label = outcome or ("success" if success else "failure")
+    if success:
+        return label, SUCCESS
+    return (label if label == "failure" else f"failure: {label}"), FAILURE
 
-    with imageio.get_writer(str(path), fps=fps, codec="libx264", quality=6, macro_block_size=16) as writer:
-        for frame in frames:
-            writer.append_data(frame)
 
-
-class EpisodeVideos:
-    """An `EpisodeHooks.on_frame` hook that keeps the frames (every sensor stream, `observation_frame`) of the
-    episodes with the given seeds, and writes one mp4 per seed."""
-
-    def __init__(self, seeds):
-        self.frames: dict[int, list[np.ndarray]] = {int(s): [] for s in seeds}
-
-    def __call__(self, env_index: int, seed: int, obs: dict[str, np.ndarray]) -> None:
-        if seed in self.frames:
-            self.frames[seed].append(observation_frame(obs))
-
-    def write(self, path_for_seed) -> list:
-        """Write `path_for_seed(seed)` for every recorded episode; returns the paths written."""
-        written = []
-        for seed, frames in self.frames.items():
-            if frames:
-                path = path_for_seed(seed)
-                write_video(path, frames)
-                written.append(path)
-        return written
+def titled(frame: np.ndarray, lines: Sequence[tuple[str, tuple[int, int, int]]]) -> np.ndarray:
+    """`frame` `(H, W, 3)` under a title bar of `lines`: `(H + bar, W, 3)` uint8."""
+    return np.concatenate([text_bar(lines, frame.shape[1]), frame], axis=0)
