@@ -86,5 +86,6 @@ def test_the_demo_runs_end_to_end_on_its_smoke_preset(tiny_base, tmp_path, capsy
     assert main(["demo", "--preset", "smoke", "--base", str(tiny_base), "--out", str(tmp_path / "demo")]) == 0
     out = capsys.readouterr().out
     assert "phone    base" in out and "phone    pps" in out and (tmp_path / "demo" / "demo.png").is_file()
+    assert (tmp_path / "demo" / "phone-pps-episode.mp4").is_file()  # PPS's first episode, titled
     pps = json.loads((tmp_path / "demo" / "eval" / "pps.json").read_text())
     assert pps["steering_schedule"] == "interval:0.5,1" and pps["gamma"] == 2.0 and pps["episodes"] == 2

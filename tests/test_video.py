@@ -4,7 +4,8 @@ import av
 import numpy as np
 import pytest
 
-from ppsmm.plots.frames import CLOUD_BACKGROUND, PANEL, cloud_bounds, cloud_panel, observation_frame, outcome_line
+from ppsmm.plots.frames import (CLOUD_BACKGROUND, PANEL, SCALE_BAR, cloud_bounds, cloud_panel, observation_frame,
+                                outcome_line)
 from ppsmm.plots.video import EpisodeVideos, VideoTitle, write_video
 
 
@@ -36,13 +37,16 @@ def test_cloud_panel_draws_dots_coloured_by_height_in_fixed_bounds():
     points = np.array([[0.0, 0.0, 0.0], [0.1, 0.1, 0.2]], np.float32)
     bounds = (np.array([-0.2, -0.2, 0.0]), np.array([0.2, 0.2, 0.2]))
     img = cloud_panel(points, bounds)
-    drawn = np.any(img != CLOUD_BACKGROUND, axis=-1)
-    assert img.shape == (PANEL, PANEL, 3) and 2 * 4 <= drawn.sum() <= 2 * 9  # two dots of a few pixels each
-    row, col = int((0.2 - 0.1) / 0.4 * (PANEL - 1)), int(0.3 / 0.4 * (PANEL - 1))  # (0.1, 0.1) in the box
-    centre, corner = img[PANEL // 2, PANEL // 2], img[row, col]
-    assert centre.sum() < corner.sum()  # viridis: low dark, high bright
-    shifted = cloud_panel(points[:1], bounds)  # the same box: a point stays where it was
-    assert np.array_equal(shifted[PANEL // 2, PANEL // 2], centre)
+    area = img[:, :PANEL - SCALE_BAR - 2]  # the points' square, left of the height scale
+    rows, cols = np.nonzero(np.any(area != CLOUD_BACKGROUND, axis=-1))
+    assert img.shape == (PANEL, PANEL, 3) and 2 * 4 <= len(rows) <= 2 * 9  # two dots of a few pixels each
+    high = cols > area.shape[1] / 2  # (0.1, 0.1): +y is right of the centre, +x (the near side) below it
+    assert np.all(rows[high] > area.shape[0] / 2)
+    assert area[rows[~high], cols[~high]].sum(-1).max() < area[rows[high], cols[high]].sum(-1).min()  # dark: low
+    alone = cloud_panel(points[:1], bounds)  # the same box: a point stays where it was
+    assert np.array_equal(alone[rows[~high], cols[~high]], img[rows[~high], cols[~high]])
+    scale = img[:, -SCALE_BAR:].sum(-1)
+    assert scale[0].min() > scale[-1].max()  # the scale's top is the bright (high) end
 
 
 def test_cloud_bounds_are_square_in_xy_and_hold_every_point():

@@ -12,6 +12,7 @@ LINE = 13  # pixels per text line of Pillow's built-in bitmap font (11 px glyphs
 PAD = 4  # pixels of margin around text
 CLOUD_BACKGROUND = (236, 236, 236)  # light grey: viridis's dark low end stays visible on it
 CLOUD_DOT = 3  # px side of a point's square: single pixels vanish when 512 points spread over 160 x 160
+SCALE_BAR = 4  # px width of the cloud panel's height scale
 TEXT = (20, 20, 20)
 BAR = (250, 250, 250)
 SUCCESS, FAILURE = (0, 120, 40), (190, 20, 20)
@@ -44,23 +45,26 @@ def cloud_bounds(clouds: Sequence[np.ndarray]) -> Bounds:
 
 
 def cloud_panel(points: np.ndarray, bounds: Bounds | None = None, size: int = PANEL) -> np.ndarray:
-    """Top-down (x right, y up) view of a world-frame cloud `(N, 3)` inside `bounds` (default: its own,
-    `cloud_bounds`), each point a `CLOUD_DOT` px square coloured by height (viridis: low dark, high yellow).
-    Returns `(size, size, 3)` uint8."""
+    """Top-down view of a world-frame cloud `(N, 3)` inside `bounds` (default: its own, `cloud_bounds`), turned
+    as the front camera sees the table (far side, -x, at the top; +y to the right; as `tasks.pictures` draws it),
+    each point a `CLOUD_DOT` px square coloured by height (viridis: low dark, high yellow), with that colour scale
+    as a bar along the right edge (bottom: the box's floor, top: its ceiling). Returns `(size, size, 3)` uint8."""
     points = np.asarray(points, np.float64).reshape(-1, 3)
     lo, hi = cloud_bounds([points]) if bounds is None else bounds
     img = np.empty((size, size, 3), np.uint8)
     img[:] = CLOUD_BACKGROUND
+    img[:, -SCALE_BAR:] = _colormap(np.linspace(1, 0, size))[:, None]
+    side = size - SCALE_BAR - 2  # the points' square, clear of the bar
     if not len(points):
         return img
     points = points[np.argsort(points[:, 2])]  # higher points drawn last: they hide what is below, as seen from above
-    uv = (points[:, :2] - lo[:2]) / np.maximum(hi[:2] - lo[:2], 1e-6) * (size - 1)
-    cols, rows = uv[:, 0].round().astype(int), (size - 1 - uv[:, 1]).round().astype(int)
+    xy = (points[:, :2] - lo[:2]) / np.maximum(hi[:2] - lo[:2], 1e-6) * (side - 1)
+    rows, cols = xy[:, 0].round().astype(int) + (size - side) // 2, xy[:, 1].round().astype(int)
     colours = _colormap((points[:, 2] - lo[2]) / max(float(hi[2] - lo[2]), 1e-6))
     for dr in range(-(CLOUD_DOT // 2), CLOUD_DOT - CLOUD_DOT // 2):
         for dc in range(-(CLOUD_DOT // 2), CLOUD_DOT - CLOUD_DOT // 2):
             r, c = rows + dr, cols + dc
-            inside = (r >= 0) & (r < size) & (c >= 0) & (c < size)
+            inside = (r >= 0) & (r < size) & (c >= 0) & (c < side)
             img[r[inside], c[inside]] = colours[inside]
     return img
 
@@ -96,7 +100,7 @@ def observation_frame(obs: dict[str, np.ndarray], cloud_box: dict[str, Bounds] |
     bounds), then spectrograms. `(PANEL + caption, n * PANEL, 3)` uint8."""
     box = cloud_box or {}
     panels = [_captioned(_upscale(v), k) for k, v in sorted(obs.items()) if k.startswith("rgb/")]
-    panels += [_captioned(cloud_panel(v, box.get(k)), f"{k} (top-down)")
+    panels += [_captioned(cloud_panel(v, box.get(k)), f"{k} (top)")
                for k, v in sorted(obs.items()) if k.startswith("pointcloud/")]
     panels += [_captioned(spectrogram_panel(v), k) for k, v in sorted(obs.items()) if k.startswith("audio/")]
     return np.concatenate(panels, axis=1)
