@@ -85,12 +85,8 @@ class ObjectTask(TableTopTask):
 
     # ---- layout ---------------------------------------------------------------------------------------------
     def place(self, rng: np.random.Generator, names: list[str], max_yaw: float = 0.2) -> None:
-        """Put the cup (if any) and then the named objects at non-overlapping random spots, at rest."""
-        occupied = []
-        if self.has_cup:
-            cup_xy = sample_xy(rng, [CUP_FOOTPRINT])[0]
-            self.model.body_pos[self.cup_id] = (*cup_xy, scene.TABLE_Z)
-            occupied.append((cup_xy, CUP_FOOTPRINT))
+        """Put the fixtures (`place_fixtures`) and then the named objects at non-overlapping random spots, at rest."""
+        occupied = self.place_fixtures(rng)
         radii = [self.footprint(self.objects[n]) for n in names]
         for name, xy in zip(names, sample_xy(rng, radii, occupied, gap=OBJECT_GAP)):
             obj = self.objects[name]
@@ -99,6 +95,14 @@ class ObjectTask(TableTopTask):
         # Body positions (`xpos`) are stale until kinematics run; a layout that reads them next (the push goal
         # keeps its distance from the pucks) must see these poses, not the last episode's.
         mujoco.mj_kinematics(self.model, self.data)
+
+    def place_fixtures(self, rng: np.random.Generator) -> list[tuple[np.ndarray, float]]:
+        """Place what the objects are laid out around (the cup, if any); return its (xy, radius) footprints."""
+        if not self.has_cup:
+            return []
+        cup_xy = sample_xy(rng, [CUP_FOOTPRINT])[0]
+        self.model.body_pos[self.cup_id] = (*cup_xy, scene.TABLE_Z)
+        return [(cup_xy, CUP_FOOTPRINT)]
 
     def set_rgb(self, name: str, rgb: tuple[float, float, float]) -> None:
         """Recolour an object's (own) material for this episode."""
