@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from ppsmm.registry import TASKS  # noqa: E402
 from ppsmm.envs import make_task as make  # noqa: E402
 from tasks.tabletop import TableTopTask, TaskConfig  # noqa: E402
-from tasks import marble, phone, suite  # noqa: F401,E402  (registrations)
+from tasks import marble, mug, phone, suite  # noqa: F401,E402  (registrations)
 from tasks.suite import PRETRAIN_TASKS  # noqa: E402
 from tasks.gym_envs import gym_ids, register_gym_envs  # noqa: E402
 
