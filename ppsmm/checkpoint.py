@@ -114,6 +114,14 @@ def load_state(module: torch.nn.Module, path: Path) -> None:
     module.load_state_dict({n: t.to(own[n].dtype) for n, t in tensors.items()})
 
 
+def saved_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """What a saved model or a snapshot holds of `module`: its `saved_state()` where it defines one (a FlowPolicy
+    with a low-rank task delta saves it merged into plain weights), else its `state_dict()`. Checkpoints for
+    resuming always hold the `state_dict()`."""
+    own = getattr(module, "saved_state", None)
+    return own() if callable(own) else module.state_dict()
+
+
 TIMINGS = "timings.json"
 
 

@@ -36,8 +36,9 @@ def save_policy(directory: Path, policy: FlowPolicy, normalizer: ActionNormalize
 
 
 def save_policy_weights(directory: Path, policy: FlowPolicy, dtype: torch.dtype | None = None) -> None:
-    """`model.safetensors` alone (atomic); the caller writes `config.json` after it, which marks the save done."""
-    save_tensors(Path(directory) / "model.safetensors", policy.state_dict(), dtype=dtype)
+    """`model.safetensors` alone (atomic); the caller writes `config.json` after it, which marks the save done.
+    A low-rank task delta is saved merged (`FlowPolicy.saved_state`): the file loads as a plain FlowPolicy."""
+    save_tensors(Path(directory) / "model.safetensors", policy.saved_state(), dtype=dtype)
 
 
 def build_policy(cfg: Mapping[str, Any]) -> tuple[FlowPolicy, ActionNormalizer]:

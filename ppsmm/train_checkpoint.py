@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import torch
 
 from ppsmm.checkpoint import (CheckpointError, atomic_write_bytes, load_state, load_tensors, read_json,
-                              save_tensors, tensor_metadata, write_json)
+                              save_tensors, saved_state, tensor_metadata, write_json)
 from ppsmm.provenance import file_sha256
 
 MANIFEST = "progress.json"
@@ -125,10 +125,12 @@ def _snapshot_manifest(out_dir: Path) -> dict[str, dict]:
 
 
 def write_snapshot(model: torch.nn.Module, step: int, out_dir: Path) -> None:
-    """The weights file first, then the manifest naming it (atomic each): a kill never lists a torn file."""
+    """The weights file first, then the manifest naming it (atomic each): a kill never lists a torn file. It holds
+    what a save of `model` holds (`ppsmm.checkpoint.saved_state`: a low-rank task delta merged), so a snapshot loads
+    into what the stage's saved model loads into."""
     folder = Path(out_dir) / SNAPSHOTS
     name = f"weights-{step:07d}.safetensors"
-    save_tensors(folder / name, model.state_dict(), metadata={"step": str(step)})
+    save_tensors(folder / name, saved_state(model), metadata={"step": str(step)})
     manifest = _snapshot_manifest(out_dir)
     manifest[str(step)] = {"name": name, "step": step, "sha256": file_sha256(folder / name)}
     write_json(folder / SNAPSHOT_MANIFEST, manifest)

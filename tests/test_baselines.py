@@ -151,7 +151,8 @@ def test_conv_adapters_compute_peft_s_conv_lora_and_load_its_saved_adapters():
     from peft import LoraConfig, inject_adapter_in_model
     from torch.nn.utils import parametrize
 
-    from ppsmm.methods.lora_mm.lora import LowRankDelta, upgrade_peft_conv_names
+    from ppsmm.layers import LowRankDelta
+    from ppsmm.methods.lora_mm.lora import upgrade_peft_conv_names
 
     def net():
         torch.manual_seed(0)

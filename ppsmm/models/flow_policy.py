@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from ppsmm.fusion import DEFAULT_ENCODERS, ObservationEncoder, to_tensors
+from ppsmm.layers import merged_state_dict
 from ppsmm.models.action_expert import MAX_WIDTH, ActionExpert, ExpertConfig
 from ppsmm.registry import ENCODERS
 from ppsmm.specs import ActionSpec, FlowSchedule, SensorSpec, SpecError
@@ -122,3 +123,11 @@ class FlowPolicy(nn.Module):
 
     def trainable_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def saved_state(self) -> dict[str, torch.Tensor]:
+        """What a save or a snapshot of this policy holds (`ppsmm.checkpoint.saved_state`): the weights a plain
+        FlowPolicy of the same config loads. A parametrized weight (PPS's low-rank task delta,
+        `ppsmm.methods.pps.recipes`) is saved as its value `W + scale B A`, the very tensor its forward uses, so the
+        loaded policy's velocities are the trained one's; without parametrizations this is `state_dict()`. A resume
+        checkpoint keeps `state_dict()` itself (W, A and B), from which training continues."""
+        return merged_state_dict(self)

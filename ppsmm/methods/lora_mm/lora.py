@@ -8,7 +8,7 @@ What wraps what (measured with peft 0.22 on torch's `nn.TransformerEncoderLayer`
   peft's `lora.MultiheadAttention` merges the adapter into the base weights before every forward and subtracts it
   after, so the frozen weights drift by rounding (`(W + dW) - dW != W`); a peft LoRA on `out_proj` alone gets no
   gradient at all. Both are measured in tests/test_baselines.py. The attention therefore gets a low-rank
-  parametrization of our own (`LowRankDelta` on `in_proj_weight` and `out_proj.weight`, via
+  parametrization of our own (`ppsmm.layers.LowRankDelta` on `in_proj_weight` and `out_proj.weight`, via
   `torch.nn.utils.parametrize`): the effective weight is `W + (alpha / r) B A`, computed at each access, and `W`
   itself is never written.
 - The encoders' `nn.Conv2d`: the same parametrization of the kernel. peft's conv adapter runs a second
@@ -23,32 +23,14 @@ Adapters start at zero (B = 0), so before training the adapted policy is the bas
 """
 from __future__ import annotations
 
-import math
 from typing import Mapping
 
 import torch
 from torch import nn
-from torch.nn.utils import parametrize
+
+from ppsmm.layers import add_low_rank
 
 ATTENTION_WEIGHTS = ("in_proj_weight", "out_proj.weight")
-
-
-class LowRankDelta(nn.Module):
-    """Parametrization `W -> W + scale * B A` of a weight of shape `(out, *rest)`: A `(r, *rest)`, B `(out, r)` for a
-    matrix, `(out, r, 1, 1)` for a conv kernel (peft's shapes); the product is taken over the flattened `rest`.
-    B starts at zero and A as peft / nn.Linear initialise it (Kaiming-uniform over fan-in `prod(rest)`)."""
-
-    def __init__(self, shape: tuple[int, ...], rank: int, alpha: float):
-        super().__init__()
-        out_features, rest = shape[0], tuple(shape[1:])
-        self.lora_A = nn.Parameter(torch.empty(rank, *rest))
-        nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
-        self.lora_B = nn.Parameter(torch.zeros(out_features, rank, *(1,) * (len(rest) - 1)))
-        self.scale = alpha / rank
-
-    def forward(self, weight: torch.Tensor) -> torch.Tensor:
-        delta = self.lora_B.flatten(1) @ self.lora_A.flatten(1)
-        return weight + delta.view_as(weight).to(weight.dtype) * self.scale
 
 
 def peft_targets(policy: nn.Module) -> list[str]:
@@ -74,7 +56,7 @@ def _parametrize_attention(attention: nn.MultiheadAttention, rank: int, alpha: f
     if not attention._qkv_same_embed_dim:
         raise ValueError("LoRA on attention: expected a packed in-projection (same q/k/v width), got separate ones")
     for owner, name in ((attention, "in_proj_weight"), (attention.out_proj, "weight")):
-        parametrize.register_parametrization(owner, name, LowRankDelta(tuple(getattr(owner, name).shape), rank, alpha))
+        add_low_rank(owner, name, rank, alpha)
 
 
 def add_lora(policy: nn.Module, rank: int, alpha: float | None = None) -> nn.Module:
@@ -95,7 +77,7 @@ def add_lora(policy: nn.Module, rank: int, alpha: float | None = None) -> nn.Mod
     for _, attention in attention_modules(policy):
         _parametrize_attention(attention, rank, alpha)
     for _, conv in convs:
-        parametrize.register_parametrization(conv, "weight", LowRankDelta(tuple(conv.weight.shape), rank, alpha))
+        add_low_rank(conv, "weight", rank, alpha)
     for name, p in policy.named_parameters():
         p.requires_grad_(is_adapter(name))
     return policy
