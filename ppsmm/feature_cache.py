@@ -55,6 +55,12 @@ def frozen_encoders(policy: nn.Module) -> dict[str, nn.Module]:
     return {k: e for k, e in encoders.items() if getattr(e, "freeze_backbone", False)}
 
 
+def frozen_backbone_ids(policy: nn.Module) -> set[int]:
+    """`id()` of every parameter of the frozen backbones: they never get a gradient (their features are cached),
+    whatever their `requires_grad` says."""
+    return {id(p) for e in frozen_encoders(policy).values() for p in e.backbone.parameters()}
+
+
 def weights_fingerprint(backbone: nn.Module) -> str:
     """`ppsmm.backbones.backbone_fingerprint` of a backbone wherever it lives (it reads the weights as numpy,
     so a GPU backbone is hashed through a CPU copy; the float32 bytes, hence the hash, are the same)."""

@@ -84,7 +84,7 @@ def test_a_recipe_from_the_command_line_is_recorded_and_a_bad_one_is_named(tiny_
     assert main([*args, "--out", str(tmp_path / "r"), "--set", "pps.task.recipe=pathway"]) == 0
     assert json.loads((tmp_path / "r" / "run.json").read_text())["method_config"]["task"] == {"recipe": "pathway"}
     assert main([*args, "--out", str(tmp_path / "bad"), "--set", "pps.task.recipe=partial"]) == 2
-    assert "pps.task.recipe: expected one of full, pathway, got 'partial'" in capsys.readouterr().err
+    assert "pps.task.recipe: expected one of full, pathway, lowrank, got 'partial'" in capsys.readouterr().err
 
 
 def test_the_anchor_leaves_a_frozen_backbone_untouched(tiny, tmp_path):
@@ -93,3 +93,154 @@ def test_the_anchor_leaves_a_frozen_backbone_untouched(tiny, tmp_path):
     weights = _run(tiny, tmp_path / "held", {"task.anchor": 1.0})
     backbone = [n for n in weights["task"] if ".backbone." in n]
     assert backbone and all(torch.equal(weights["task"][n], weights["reference"][n]) for n in backbone)
+
+
+# ----- `lowrank`: the reference plus a low-rank delta on the expert and the token projections
+
+LOWRANK = TaskStageConfig(recipe="lowrank")
+
+
+def _random_observation(policy, batch: int, seed: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for key in policy.obs_encoder.keys:
+        spec = policy.specs[key]
+        out[key] = (torch.randint(0, 256, (batch, *spec.shape), generator=g, dtype=torch.uint8)
+                    if spec.dtype == "uint8" else torch.randn(batch, *spec.shape, generator=g))
+    return out
+
+
+def _velocity(policy, seed: int = 0, batch: int = 3, grad: bool = False) -> torch.Tensor:
+    """On random inputs; `grad`: with autograd on, as in a training step (torch's matmul picks its kernel by
+    whether the weight requires a gradient, so a no-grad call of a training-mode policy is no training step)."""
+    g = torch.Generator().manual_seed(seed + 1)
+    spec = policy.action_spec
+    x, k = torch.randn(batch, spec.horizon, spec.dim, generator=g), torch.rand(batch, generator=g)
+    with torch.set_grad_enabled(grad):
+        return policy.velocity(x, k, policy.condition(_random_observation(policy, batch, seed))).detach()
+
+
+@pytest.fixture(scope="module")
+def reference(tiny):
+    base, data = tiny
+    torch.manual_seed(0)
+    return build_proxy(data.sensor_specs, base).eval()
+
+
+def _lowrank(reference, config: TaskStageConfig = LOWRANK):
+    return apply_recipe(copy_proxy(reference), config, ["audio/mics"]).eval()
+
+
+def _move_the_delta(policy) -> None:
+    """B = 0 at the start: random B so the delta is not zero."""
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for name, p in policy.named_parameters():
+            if name.endswith("lora_B"):
+                p.copy_(0.05 * torch.randn(p.shape, generator=g))
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(rank=0), "pps.task.rank: expected an integer from 1 to 1024, got 0"),
+    (dict(rank=2.5), "pps.task.rank: expected an integer from 1 to 1024, got 2.5"),
+    (dict(rank=True), "pps.task.rank: expected an integer from 1 to 1024, got True"),
+    (dict(alpha=-1.0), "pps.task.alpha: expected a number > 0 (or null: the rank), got -1.0"),
+    (dict(recipe="lora"), "pps.task.recipe: expected one of full, pathway, lowrank, got 'lora'"),
+])
+def test_a_bad_lowrank_setting_names_the_key_what_it_expects_and_what_it_got(bad, message):
+    with pytest.raises(ValueError) as err:
+        TaskStageConfig(**{"recipe": "lowrank", **bad})
+    assert str(err.value) == message
+
+
+@pytest.mark.parametrize("config, message", [
+    (TaskStageConfig(rank=16), "pps.task.rank: read by pps.task.recipe=lowrank only; expected the default 8 with "
+                               "recipe 'full', got 16"),
+    (TaskStageConfig(recipe="pathway", alpha=4), "pps.task.alpha: read by pps.task.recipe=lowrank only"),
+    (TaskStageConfig(recipe="lowrank", anchor=0.01), "pps.task.anchor: expected 0 with pps.task.recipe=lowrank"),
+])
+def test_a_lowrank_option_on_another_recipe_or_an_anchor_on_lowrank_is_refused(config, message):
+    """Checked across fields only when the recipe is applied, so `--set` may give recipe and rank in any order."""
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        config.check()
+
+
+def test_only_a_set_rank_or_alpha_enters_the_run_key():
+    from ppsmm.provenance import config_key
+
+    assert config_key(LOWRANK) == {"recipe": "lowrank"} and config_key(TaskStageConfig()) == {}
+    assert config_key(TaskStageConfig(recipe="lowrank", rank=4, alpha=16)) == {"recipe": "lowrank", "rank": 4,
+                                                                                 "alpha": 16.0}
+
+
+def test_the_lowrank_task_proxy_starts_as_the_reference_bit_for_bit(reference):
+    task = _lowrank(reference)
+    try:
+        for training in (False, True):  # eval: the inference path; training: the path the first step takes
+            task.train(training), reference.train(training)
+            for seed in range(3):
+                assert torch.equal(_velocity(task, seed, grad=training), _velocity(reference, seed, grad=training))
+    finally:
+        reference.eval()
+
+
+def test_lowrank_trains_only_its_delta_and_the_new_sensor_s_encoder(reference):
+    from ppsmm.methods.pps.recipes import is_task_delta, low_rank_targets
+    from ppsmm.methods.shared import trained_parameters
+
+    task = _lowrank(reference)
+    trained = {n for n, p in task.named_parameters() if p.requires_grad}
+    deltas = {n for n in trained if is_task_delta(n)}
+    adapted = {f"{name}.parametrizations.{weight}" for name, _, weight in low_rank_targets(task)}
+    assert {n.rsplit(".", 2)[0] for n in deltas} == adapted and len(deltas) == 2 * len(adapted)  # an A and a B each
+    assert any(".self_attn" in n for n in adapted) and any(".linear1" in n for n in adapted)
+    assert trained - deltas and all(n.startswith("obs_encoder.encoders.audio/mics.") for n in trained - deltas)
+    size = {n: p.numel() for n, p in task.named_parameters()}
+    audio = sum(v for n, v in size.items() if n.startswith("obs_encoder.encoders.audio/mics."))
+    assert trained_parameters(task) == audio + sum(size[n] for n in deltas) < trained_parameters(copy_proxy(reference))
+
+
+def test_a_saved_lowrank_task_proxy_and_its_snapshot_load_as_plain_flow_policies(reference, tmp_path):
+    from ppsmm.models.flow_policy import ActionNormalizer
+    from ppsmm.policy_io import load_policy, save_policy
+    from ppsmm.train_checkpoint import load_snapshot, write_snapshot
+
+    task = _lowrank(reference)
+    _move_the_delta(task)
+    before = _velocity(task)
+    assert not torch.allclose(before, _velocity(reference))
+    save_policy(tmp_path / "model", task, ActionNormalizer(torch.zeros(4), torch.ones(4)))
+    loaded = load_policy(tmp_path / "model")[0]
+    assert not any("lora_" in n or "parametrizations" in n for n in loaded.state_dict())
+    assert torch.allclose(_velocity(loaded), before, rtol=0, atol=1e-6)
+    write_snapshot(task, 5, tmp_path / "stage")  # the budget axis's snapshots are merged too
+    plain = load_snapshot(copy_proxy(reference).eval(), tmp_path / "stage", 5)
+    assert torch.allclose(_velocity(plain), before, rtol=0, atol=1e-6)
+    assert any("lora_B" in n for n in task.state_dict())  # while a resume checkpoint keeps the delta itself
+
+
+def test_ppsmm_train_with_the_lowrank_recipe_records_it_and_its_trained_parameters(tiny, tiny_base, phone_demos,
+                                                                                   tmp_path, capsys):
+    """Tiny end to end from the command line; the task stage's snapshot loads as the plain proxy too."""
+    from ppsmm.methods.pps.method import PPS
+    from ppsmm.methods.pps.recipes import low_rank_targets
+    from ppsmm.policy_io import load_policy
+
+    args = ["train", "--task", "phone", "--method", "pps", "--data", str(phone_demos), "--base", str(tiny_base),
+            "--steps", "2", "--set", "train.batch_size=4", "--set", "train.snapshot_steps=[1]"]
+    run = tmp_path / "r"
+    assert main([*args, "--out", str(run), "--set", "pps.task.recipe=lowrank", "--set", "pps.task.rank=4"]) == 0
+    assert json.loads((run / "run.json").read_text())["method_config"]["task"] == {"recipe": "lowrank", "rank": 4}
+    counts = PPS().trainable_parameters(run)
+    assert counts["task"] < counts["reference"]
+    assert json.loads((run / "task" / "model" / "config.json").read_text())["meta"]["trainable_parameters"] == \
+        counts["task"]
+    weights = {stage: load_tensors(run / stage / "model" / "model.safetensors") for stage in ("reference", "task")}
+    changed = _changed(weights)  # the merged delta moved the adapted weights; no bias, norm or other encoder
+    adapted = {f"{name}.{weight}" for name, _, weight in low_rank_targets(load_policy(run / "task" / "model")[0])}
+    audio = {n for n in changed if n.startswith("obs_encoder.encoders.audio/mics.")}
+    assert audio and changed - audio and changed - audio <= adapted, sorted(changed - audio - adapted)
+    task, _ = PPS().proxies(run, tiny[0], checkpoint=1)
+    assert not torch.equal(task.state_dict()["expert.action_out.weight"], weights["task"]["expert.action_out.weight"])
+    assert main([*args, "--out", str(tmp_path / "bad"), "--set", "pps.task.rank=0"]) == 2
+    assert "pps.task.rank: expected an integer from 1 to 1024, got 0" in capsys.readouterr().err

@@ -15,11 +15,11 @@ from torch import nn
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm import distributed, flow
 from ppsmm.bases.interface import BasePolicy
-from ppsmm.checkpoint import write_json
+from ppsmm.checkpoint import read_json, write_json
 from ppsmm.methods.context import DEFAULT_PROXY, RunContext
 from ppsmm.data import DemoData
 from ppsmm.distributed import shard
-from ppsmm.feature_cache import frozen_features, with_features
+from ppsmm.feature_cache import frozen_backbone_ids, frozen_features, with_features
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
 from ppsmm.policies import ChunkPolicy, Obs
@@ -167,12 +167,21 @@ def train_stage(ctx: RunContext, name: str, build: Callable[[], M], loss: Callab
     return module
 
 
+def trained_parameters(policy: FlowPolicy) -> int:
+    """The parameters a stage trains: those that take gradients, frozen backbones left out (their features are
+    cached, so they never get one, whatever their flag). PPS's `lowrank` task proxy trains its delta and the new
+    sensors' encoders only, which its saved (merged) weights no longer tell: the count is recorded at the save."""
+    frozen = frozen_backbone_ids(policy)
+    return sum(p.numel() for p in policy.parameters() if p.requires_grad and id(p) not in frozen)
+
+
 def train_policy_stage(ctx: RunContext, name: str, build: Callable[[], FlowPolicy],
                        loss: Callable[[FlowPolicy], LossFn], train_cfg: TrainConfig | None = None) -> FlowPolicy:
-    """`train_stage` for a plain FlowPolicy, saved with the run's action normaliser (`ppsmm.policy_io`)."""
+    """`train_stage` for a FlowPolicy, saved with the run's action normaliser (`ppsmm.policy_io`; a low-rank
+    delta merged) and the count of the parameters it trained (`meta.trainable_parameters`)."""
     def save(model_dir: Path, policy: FlowPolicy) -> dict:
         save_policy_weights(model_dir, policy)
-        return policy_config_json(policy, ctx.normalizer, {})
+        return policy_config_json(policy, ctx.normalizer, {"trainable_parameters": trained_parameters(policy)})
 
     return train_stage(ctx, name, build, loss, save, lambda d: load_policy(d)[0], train_cfg)
 
@@ -190,11 +199,14 @@ def load_proxy(model_dir: Path, base: BasePolicy, name: str) -> FlowPolicy:
 
 
 def flow_policy_parameters(run_dir: Path, stages: Sequence[str]) -> dict[str, int]:
-    """Trainable parameters of each finished FlowPolicy stage of a run (`stage -> count`)."""
+    """Trainable parameters of each finished FlowPolicy stage of a run (`stage -> count`): as recorded when it was
+    saved, else (a stage saved before counts were recorded) counted on the loaded policy."""
     out = {}
     for stage in stages:
-        if stage_done(Path(run_dir) / stage / "model"):
-            out[stage] = load_policy(Path(run_dir) / stage / "model")[0].trainable_parameters()
+        model_dir = Path(run_dir) / stage / "model"
+        if stage_done(model_dir):
+            recorded = read_json(model_dir / STAGE_CONFIG).get("meta", {}).get("trainable_parameters")
+            out[stage] = int(recorded) if recorded is not None else load_policy(model_dir)[0].trainable_parameters()
     return out
 
 

@@ -81,7 +81,8 @@ class _PPSFamily(Method):
         return copy_proxy(reference)
 
     def train(self, ctx: RunContext) -> None:
-        reference, recipe = self._reference(ctx), self.config.task
+        recipe = self.config.task.check()  # before stage 1: a bad combination must not cost a reference first
+        reference = self._reference(ctx)
         new_keys = new_sensor_keys(ctx.proxy_specs(), ctx.base.sensor_specs)
         train_policy_stage(ctx, TASK_STAGE, lambda: apply_recipe(self._task_init(ctx, reference), recipe, new_keys),
                            lambda p: anchored(flow_matching_loss(p, ctx.data, ctx.train.batch_size, ctx.normalizer,
