@@ -31,7 +31,7 @@ from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.methods.pps.policy import Steered
 from ppsmm.methods.pps.recipes import TaskStageConfig, anchored, apply_recipe, new_sensor_keys
 from ppsmm.methods.pps.stages import base_trajectories, distillation_loss
-from ppsmm.methods.shared import ProxyAlone, build_proxy, copy_proxy, flow_matching_loss
+from ppsmm.methods.shared import ProxyAlone, build_proxy, copy_proxy, flow_matching_loss, trained_parameters
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
 from ppsmm.overrides import apply_all, parse_sets
 from ppsmm.policies import ChunkPolicy
@@ -49,13 +49,18 @@ SENSITIVITY_SEEDS = range(2000, 2012)
 @dataclass(frozen=True)
 class Variant:
     """A stage-2 recipe: start from the reference (`copy`) or from scratch, learning-rate factor, augmentation, and
-    PPS's own recipe switches (`pps.task.recipe`, `pps.task.anchor`: `ppsmm.methods.pps.recipes`)."""
+    PPS's own recipe switches (`pps.task.recipe`, `.anchor`, `.rank`: `ppsmm.methods.pps.recipes`)."""
 
     init: str = "copy"
     lr_factor: float = 1.0
     augment: AugmentConfig = NO_AUGMENTATION
     recipe: str = "full"
     anchor: float = 0.0
+    rank: int = TaskStageConfig.rank
+
+    @property
+    def task_stage(self) -> TaskStageConfig:
+        return TaskStageConfig(recipe=self.recipe, anchor=self.anchor, rank=self.rank)
 
 
 VARIANTS = {
@@ -67,6 +72,9 @@ VARIANTS = {
     "pathway-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION, recipe="pathway"),
     "anchor0.01-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION, anchor=0.01),
     "anchor0.1-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION, anchor=0.1),
+    # Between the two: the expert may move, along 8 (32) directions per linear map (`pps.task.recipe=lowrank`).
+    "lowrank-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION, recipe="lowrank"),
+    "lowrank32-aug": Variant(lr_factor=3.0, augment=DEFAULT_AUGMENTATION, recipe="lowrank", rank=32),
     "specialist": Variant(init="scratch"),
     "specialist-aug": Variant(init="scratch", augment=DEFAULT_AUGMENTATION),
     "specialist-lr3": Variant(init="scratch", lr_factor=3.0),
@@ -124,7 +132,8 @@ def closed_loop(policy: ChunkPolicy, out: Path, key: dict, seeds=EVAL_SEEDS, num
 def _train_stage(policy: FlowPolicy, loss, cfg: TrainConfig, out: Path, normalizer: ActionNormalizer) -> FlowPolicy:
     if not (out / "model" / "config.json").exists():
         progress = train(policy, loss, cfg, out, desc=out.name)
-        save_policy(out / "model", policy, normalizer, {"stage": out.name, "final_loss": progress["final_loss"]})
+        save_policy(out / "model", policy, normalizer, {"stage": out.name, "final_loss": progress["final_loss"],
+                                                        "trainable_parameters": trained_parameters(policy)})
     return load_policy(out / "model")[0]
 
 
@@ -134,7 +143,7 @@ def _variant_policy(name: str, reference: FlowPolicy, ctx: dict) -> FlowPolicy:
     start = build_proxy(ctx["specs"], ctx["base"], ctx["proxy"], name) if v.init == "scratch" \
         else copy_proxy(reference)
     new_keys = new_sensor_keys(ctx["specs"], ctx["base"].sensor_specs)
-    start = apply_recipe(start, TaskStageConfig(recipe=v.recipe, anchor=v.anchor), new_keys)
+    start = apply_recipe(start, v.task_stage, new_keys)
     loss = anchored(flow_matching_loss(start, ctx["data"], cfg.batch_size, ctx["normalizer"], augmentation=v.augment),
                     start, reference, v.anchor)
     stage_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, seed=cfg.seed, lr=cfg.lr * v.lr_factor)
@@ -161,6 +170,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="proxy override for every proxy, e.g. proxy.encoder_kwargs.rgb/front.backbone=suite/front")
     args = p.parse_args(argv)
+    unknown = [name for name in args.variants.split(",") if name not in VARIANTS]
+    if unknown:
+        raise ValueError(f"--variants: expected names from {', '.join(VARIANTS)}, got {', '.join(unknown)}")
     torch.set_num_threads(1)
     from ppsmm.bases import make_base
     from ppsmm.data import load_dataset
@@ -190,6 +202,8 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.variants.split(","):
         policy = _variant_policy(name, reference, ctx)
         entry = results.setdefault(name, {})
+        meta = read_json(args.out / name / "model" / "config.json")["meta"]  # None below: saved before the count
+        entry.setdefault("trainable_parameters", meta.get("trainable_parameters"))
         entry.setdefault("sensitivity", sensitivity(policy))
         seeds = range(args.seed_start, args.seed_start + args.episodes)
         key = {"diagnostic": "stage2", "variant": name, "steps": args.steps, "data": str(args.data),
