@@ -2,6 +2,7 @@
 reference, checked on trained tiny runs, and set from the command line."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -219,15 +220,41 @@ def test_a_saved_lowrank_task_proxy_and_its_snapshot_load_as_plain_flow_policies
     assert any("lora_B" in n for n in task.state_dict())  # while a resume checkpoint keeps the delta itself
 
 
+def test_a_killed_lowrank_stage_resumes_from_its_checkpointed_delta(reference, tmp_path):
+    """The resume checkpoint holds W, A and B (not the merged weights): a stage killed after step 1 ends as one
+    that never stopped."""
+    from ppsmm.training import train
+
+    g = torch.Generator().manual_seed(7)
+    x, k = torch.randn(2, reference.action_spec.horizon, reference.action_spec.dim, generator=g), torch.rand(2)
+    cond = torch.randn(2, reference.obs_encoder.token_count, reference.config.token_dim, generator=g)  # the expert's
+
+    def fresh():
+        torch.manual_seed(11)  # the same A for every build, as `train_stage` seeds before building
+        task = _lowrank(reference)
+        return task, lambda step, g: (task.velocity(x, k, cond).pow(2).mean(), {})
+
+    cfg = TrainConfig(steps=2, batch_size=2, warmup=1, checkpoint_every=1, log_every=1, lr=1e-2)
+    straight, loss = fresh()
+    train(straight, loss, cfg, tmp_path / "straight")
+    killed, loss = fresh()
+    train(killed, loss, dataclasses.replace(cfg, steps=1), tmp_path / "killed")
+    resumed, loss = fresh()
+    train(resumed, loss, cfg, tmp_path / "killed")
+    ours, theirs = resumed.saved_state(), straight.saved_state()
+    assert set(ours) == set(theirs) and all(torch.equal(ours[n], theirs[n]) for n in ours)
+    assert not all(torch.equal(ours[n], t) for n, t in reference.state_dict().items())
+
+
 def test_ppsmm_train_with_the_lowrank_recipe_records_it_and_its_trained_parameters(tiny, tiny_base, phone_demos,
                                                                                    tmp_path, capsys):
-    """Tiny end to end from the command line; the task stage's snapshot loads as the plain proxy too."""
+    """Tiny end to end from the command line; the task stage's snapshot loads as the plain proxy too, and is it."""
     from ppsmm.methods.pps.method import PPS
     from ppsmm.methods.pps.recipes import low_rank_targets
     from ppsmm.policy_io import load_policy
 
     args = ["train", "--task", "phone", "--method", "pps", "--data", str(phone_demos), "--base", str(tiny_base),
-            "--steps", "2", "--set", "train.batch_size=4", "--set", "train.snapshot_steps=[1]"]
+            "--steps", "1", "--set", "train.batch_size=4", "--set", "train.snapshot_steps=[1]"]
     run = tmp_path / "r"
     assert main([*args, "--out", str(run), "--set", "pps.task.recipe=lowrank", "--set", "pps.task.rank=4"]) == 0
     assert json.loads((run / "run.json").read_text())["method_config"]["task"] == {"recipe": "lowrank", "rank": 4}
@@ -240,7 +267,7 @@ def test_ppsmm_train_with_the_lowrank_recipe_records_it_and_its_trained_paramete
     adapted = {f"{name}.{weight}" for name, _, weight in low_rank_targets(load_policy(run / "task" / "model")[0])}
     audio = {n for n in changed if n.startswith("obs_encoder.encoders.audio/mics.")}
     assert audio and changed - audio and changed - audio <= adapted, sorted(changed - audio - adapted)
-    task, _ = PPS().proxies(run, tiny[0], checkpoint=1)
-    assert not torch.equal(task.state_dict()["expert.action_out.weight"], weights["task"]["expert.action_out.weight"])
+    task, _ = PPS().proxies(run, tiny[0], checkpoint=1)  # the snapshot of the last step: the saved model
+    assert all(torch.equal(t, weights["task"][n]) for n, t in task.state_dict().items())
     assert main([*args, "--out", str(tmp_path / "bad"), "--set", "pps.task.rank=0"]) == 2
     assert "pps.task.rank: expected an integer from 1 to 1024, got 0" in capsys.readouterr().err
