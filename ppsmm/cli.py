@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train a method (PPS, ablations, baselines) on demos; resumable"),
     "eval": ("eval", "evaluate a trained run or the base alone on fixed seeds"),
     "pretrain-base": ("pretrain_base", "pretrain a base like the shipped one: collect the suite, train, export"),
+    "make-tiny-vlm": ("make_tiny_vlm", "write a tiny SmolVLM folder (random weights) for offline SmolVLA training"),
     "serve-base": ("serve_base", "serve the frozen base for velocity queries over websockets (loopback)"),
     "bench": ("bench", "the whole comparison on Marble and Phone, resumable; writes REPORT.md and summary.json"),
     "demo": ("demo", "the main job: Phone demos -> PPS proxies -> base vs PPS table, figure and video"),

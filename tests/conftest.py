@@ -50,3 +50,14 @@ def server(local):
     running = ServerThread(local)
     yield running
     running.stop()
+
+
+@pytest.fixture(scope="session")
+def vlm_dir(tmp_path_factory):
+    """The SmolVLM folder `ppsmm make-tiny-vlm` writes (config, processor, tokenizer, random weights), in ~2 s."""
+    pytest.importorskip("num2words", reason="SmolVLA's processor needs num2words (lerobot[smolvla])")
+    from ppsmm.bases.tiny_vlm import write_tiny_vlm
+
+    out = tmp_path_factory.mktemp("smolvlm")
+    write_tiny_vlm(out)
+    return out

@@ -1,8 +1,9 @@
 """`lerobot:PATH` bases: a lerobot SmolVLA saved offline with random weights, steered through ppsmm's interface.
 
-The policy is lerobot's own SmolVLA code on a reduced configuration (a 2-layer SmolVLM backbone with a tiny vision
-tower and a word-level tokenizer made here, since nothing can be downloaded), on the full model's code path:
-lerobot's preprocessor, the VLM prefix with its KV cache, the cross-attention action expert, its postprocessor.
+The policy is lerobot's own SmolVLA code on a reduced configuration (the 2-layer SmolVLM backbone with a tiny vision
+tower and a byte-level tokenizer of `ppsmm make-tiny-vlm`, the `vlm_dir` fixture, since nothing can be downloaded), on
+the full model's code path: lerobot's preprocessor, the VLM prefix with its KV cache, the cross-attention action
+expert, its postprocessor.
 """
 import hashlib
 import json
@@ -22,37 +23,7 @@ from ppsmm.specs import ActionSpec, SpecError, check_compatible  # noqa: E402
 # STEPS: lerobot's default 10, whose grid 1 + i*dt differs from ppsmm's linspace by rounding only.
 ACTION_DIM, STATE_DIM, HORIZON, STEPS = 4, 7, 6, 10
 IMAGE_HW = (32, 40)  # not square: lerobot resizes with padding to its 32x32 input
-WORDS = "pick up the red blue cube phone marble lift push it".split()
-SPECIAL = ["<unk>", "<pad>", "<fake_token_around_image>", "<global-img>", "<image>", "<end_of_utterance>", "<video>"]
 INSTRUCTIONS = ["pick up the red cube", "lift the phone"]
-
-
-@pytest.fixture(scope="module")
-def vlm_dir(tmp_path_factory):
-    """A SmolVLM repository folder (config + processor) small enough to build in a second."""
-    pytest.importorskip("num2words", reason="SmolVLA's processor needs num2words (lerobot[smolvla])")
-    from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor
-    from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
-
-    out = tmp_path_factory.mktemp("smolvlm")
-    vocab = {w: i for i, w in enumerate(SPECIAL + WORDS)}
-    word_level = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
-    word_level.pre_tokenizer = pre_tokenizers.Whitespace()
-    tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=word_level, unk_token="<unk>", pad_token="<pad>",
-        extra_special_tokens={"fake_image_token": "<fake_token_around_image>", "global_image_token": "<global-img>",
-                              "image_token": "<image>", "end_of_utterance_token": "<end_of_utterance>"})
-    SmolVLMProcessor(SmolVLMImageProcessor(), tokenizer, SmolVLMVideoProcessor(), image_seq_len=4).save_pretrained(out)
-    SmolVLMConfig(vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                                     image_size=32, patch_size=8),
-                  text_config=dict(model_type="llama", hidden_size=64, intermediate_size=128, num_hidden_layers=2,
-                                   num_attention_heads=4, num_key_value_heads=2, head_dim=16, vocab_size=len(vocab),
-                                   max_position_embeddings=256),
-                  scale_factor=2, image_token_id=vocab["<image>"], pad_token_id=vocab["<pad>"]).save_pretrained(out)
-    return out
-
-
 STATS = {"observation.state": {"mean": torch.linspace(-1, 1, STATE_DIM), "std": torch.linspace(0.5, 2, STATE_DIM)},
          "action": {"mean": torch.tensor([0.1, -0.2, 0.3, 1.0]), "std": torch.tensor([0.5, 2.0, 1.5, 0.25])}}
 

@@ -19,7 +19,6 @@ pytest.importorskip("lerobot", reason="lerobot is not installed")
 from ppsmm.cli import main  # noqa: E402
 from ppsmm.dataset_files import hub_offline  # noqa: E402
 from ppsmm.specs import SpecError  # noqa: E402
-from tests.test_lerobot_base import vlm_dir  # noqa: E402,F401  (a fixture: a SmolVLM config folder)
 
 TINY = ["--set", "image_size=16"]
 EVAL_TASK = {"image_size": 16, "max_steps": 8}
@@ -261,7 +260,7 @@ def save_sighted_smolvla(out: Path, vlm: Path, phone: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def sighted(vlm_dir, phone, tmp_path_factory) -> str:  # noqa: F811
+def sighted(vlm_dir, phone, tmp_path_factory) -> str:
     return f"lerobot:{save_sighted_smolvla(tmp_path_factory.mktemp('smolvla'), vlm_dir, phone)}?vlm={vlm_dir}"
 
 
