@@ -30,8 +30,10 @@ def stage_mtimes(out):
 
 @pytest.fixture(scope="module")
 def tiny_bench(tiny_base, tmp_path_factory):
+    """The bench on tiny settings, its curves logged (`--log tensorboard`; the reruns below go without it, and
+    find every stage done: logging is no part of a key)."""
     out = tmp_path_factory.mktemp("bench")
-    assert main(bench_args(out, tiny_base)) == 0
+    assert main([*bench_args(out, tiny_base), "--log", "tensorboard"]) == 0
     return out, tiny_base
 
 
@@ -104,6 +106,16 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     for fig in ("success-phone", "gamma-phone", "robustness-phone", "steering-phone", "budget-phone",
                 "budget-outcomes-phone", "limits-phone"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000, fig
+
+
+def test_bench_log_tensorboard_gives_every_trained_stage_its_event_files(tiny_bench):
+    out, _ = tiny_bench
+    stages = {run.name: sorted(p.parent.name for p in run.glob("*/losses.jsonl"))
+              for run in (out / "runs" / "phone").iterdir() if run.is_dir()}
+    assert stages["pps"] == ["reference", "task"]
+    for run, trained in stages.items():
+        logged = sorted(p.parent.name for p in (out / "runs" / "phone" / run).glob("tensorboard/*/events.out.tfevents.*"))
+        assert logged == trained, run
 
 
 def test_bench_counts_failures_by_grasp_stage_on_the_evaluations_own_episodes(tiny_bench):
@@ -279,7 +291,7 @@ def test_bench_rerun_reuses_stages_and_a_changed_setting_reruns_its_dependants(t
     out, base = tiny_bench
     before = stage_mtimes(out)
     assert main(bench_args(out, base)) == 0
-    assert stage_mtimes(out) == before  # nothing reran
+    assert stage_mtimes(out) == before  # nothing reran, though the first run logged its curves and this one not
     # 3 episodes for the data, the trainings and two evaluations: the state halfway through a full rerun, where
     # some evaluations cover 3 seeds and the rest still 2 (a full rerun redoes every evaluation, ~3x slower)
     only = ["--only", "data/,train/,eval/phone/pps,eval/phone/base"]

@@ -124,3 +124,17 @@ def test_the_curves_study_plots_a_run_and_refuses_a_folder_without_losses(logged
     assert main(["study", "curves", str(phone_demos)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(phone_demos) in err and "losses.jsonl" in err
+
+
+
+def _event_stages(run) -> list[str]:
+    """The stages of `run` with TensorBoard event files under `run/tensorboard/<stage>/`."""
+    return sorted(p.parent.name for p in (run / "tensorboard").glob("*/events.out.tfevents.*"))
+
+
+@pytest.mark.slow  # the demo's smoke preset: 2 demos, 2 steps per stage, then a full-length episode per method
+def test_demo_log_tensorboard_writes_each_pps_stage_s_curves(tiny_base, tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--preset", "smoke", "--episodes", "1", "--base", str(tiny_base), "--out", str(out),
+                 "--log", "tensorboard"]) == 0
+    assert _event_stages(out / "runs" / "phone-pps") == ["reference", "task"]

@@ -18,10 +18,11 @@ from ppsmm.versioning import commit_at_start
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
               only: Callable[[list[str]], list[str]] | None = None, executor: Any = None,
-              device: torch.device | str | None = None) -> dict:
+              device: torch.device | str | None = None, log: str = "none") -> dict:
     """Run (or continue) every stage, rewriting the report after each; a failed stage is reported and retried on
     the next run while the others go on. Returns the summary. `only`: the plan's stage names to run, given all of
-    them (None: every stage).
+    them (None: every stage). `log` (`--log`, `ppsmm.curves`): where every trained stage's curves go besides its
+    `losses.jsonl`; no key depends on it.
 
     `executor`: None runs the stages here, in plan order; otherwise an object with
     `run(bench, base_path, stage_names, after_each)` that runs them elsewhere and records failures in
@@ -30,7 +31,7 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    bench = Bench(cfg, out, base_path, command, device)
+    bench = Bench(cfg, out, base_path, command, device, log)
     if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run does not restart the record
         write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": commit_at_start(),
                                         "inference_precision": bench.precision,

@@ -76,7 +76,7 @@ class RayExecutor:
     def _submit_and_wait(self, ray: Any, bench: Any, base: str | None, stages: list[str],
                          after_each: Callable[[], Any]) -> None:
         spec = {"config": bench.cfg, "out": str(Path(bench.out).resolve()), "base": _absolute(base),
-                "command": bench.command, "plugins": list(self.plugins), "device": self.device,
+                "command": bench.command, "plugins": list(self.plugins), "device": self.device, "log": bench.log,
                 "threads": self.cpus_per_stage}
         task = ray.remote(_run_stage)
         needs, refs = dependencies(stages), {}
@@ -150,6 +150,7 @@ def _bench(spec: dict, bench_class: type) -> Any:
         load_entry_points()
         load_plugins(spec["plugins"])
         # Ray made the stage's GPU the visible one; a movable base is placed there.
-        bench = bench_class(spec["config"], Path(spec["out"]), spec["base"], spec["command"], spec["device"])
+        bench = bench_class(spec["config"], Path(spec["out"]), spec["base"], spec["command"], spec["device"],
+                            spec["log"])
         _BENCHES[key] = bench
     return _BENCHES[key]

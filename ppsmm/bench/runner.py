@@ -27,6 +27,7 @@ from ppsmm.policies import ChunkPolicy, base_device
 from ppsmm.precision import precision_name
 from ppsmm.provenance import KeyMismatch, data_fingerprint, weights_fingerprint
 from ppsmm.registry import METHODS
+from ppsmm.curves import check_log
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
 
@@ -35,8 +36,11 @@ class Bench:
     """One benchmark directory: `data/`, `runs/`, `evals/`, `stages/`, `figures/`, `REPORT.md`, `summary.json`."""
 
     def __init__(self, cfg: BenchConfig, out: Path, base_path: Path | None, command: str = "ppsmm bench",
-                 device: torch.device | str | None = None):
+                 device: torch.device | str | None = None, log: str = "none"):
         self.cfg, self.out, self.command = cfg, Path(out), command
+        # Where the trained stages' curves go (`--log`, `ppsmm.curves`): outside the config, as `device` is,
+        # so that no stage key, run key or evaluation key depends on it.
+        self.log = check_log(log)
         # A movable base is placed on `device`; every stage's networks then run there too.
         self.base = make_base(base_path, cfg.precision, device or "cpu", allow_sighted_base=cfg.allow_sighted_base)
         self.base_sha = self.base.fingerprint()
@@ -189,7 +193,7 @@ class Bench:
         data = self.dataset(task)
         ctx = RunContext(task=task, data=data, base=self.base, run_dir=run_dir, train=train, proxy=self.cfg.proxy,
                          augment=self.cfg.augment,
-                         device=base_device(self.base))
+                         device=base_device(self.base), log=self.log)
         self._adopt_or_set_aside(ctx, method)
         # A stage another of the bench's runs trains identically (PPS's reference for pps-no-tune) is copied from
         # it when that run has finished it under the same key (`run_record.adoptable`), not trained twice; a donor

@@ -17,7 +17,9 @@ from ppsmm.output_lock import output_lock
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.commands.errors import CommandError
-from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_device_argument, add_precision_argument
+from ppsmm.commands.options import (add_base_argument, add_config_arguments, add_device_argument, add_log_argument,
+                                    add_precision_argument, check_schedule)
+from ppsmm.curves import check_log
 from ppsmm.precision import resolve_device, resolve_precision
 from ppsmm.registry import METHODS, TASKS
 from ppsmm.specs import SpecError
@@ -109,6 +111,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="with --executor ray: CPUs (and torch threads) of each stage task")
     add_device_argument(parser)
     add_precision_argument(parser)
+    add_log_argument(parser, "OUT/runs/<task>/<method>")
     add_config_arguments(parser, "bench")
 
 
@@ -233,6 +236,7 @@ def build_executor(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
+    check_log(args.log)  # a missing tensorboard package fails here, not after the first stage
     if args.status:
         return _print_status(cfg, args)
     executor = build_executor(args)
@@ -243,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
         for task in sorted(cfg.tasks):
             locks.enter_context(output_lock(args.out / f"task-{task}", what=f"bench task {task!r} in --out"))
         summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor,
-                            device if executor is None else None)
+                            device if executor is None else None, args.log)
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
             lo, hi = r["ci95"]

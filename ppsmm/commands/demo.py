@@ -10,7 +10,9 @@ import argparse
 import time
 from pathlib import Path
 
-from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_precision_argument
+from ppsmm.commands.options import (add_base_argument, add_config_arguments, add_log_argument, add_precision_argument,
+                                    check_schedule)
+from ppsmm.curves import check_log
 from ppsmm.precision import resolve_precision
 from ppsmm.methods import run_record
 from ppsmm.bases import make_base
@@ -46,6 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--steering-schedule", default=DEMO_SCHEDULE, metavar="SPEC",
                         help="gamma over denoising time (`ppsmm eval --help`; constant is the paper's rule)")
     add_precision_argument(parser)
+    add_log_argument(parser, "OUT/runs/<task>-pps")
     add_config_arguments(parser, "demo")
 
 
@@ -53,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.time()
     check_strength(args.gamma)
     check_schedule(args.steering_schedule)  # a bad schedule fails here, not after training
+    check_log(args.log)  # as does a missing tensorboard package
     # before any work: a missing base or server is a one-line error
     base = make_base(args.base, args.precision, allow_sighted_base=args.allow_sighted_base)
     out = args.out
@@ -61,8 +65,8 @@ def run(args: argparse.Namespace) -> int:
         print(collect(args.task, args.demos, data_dir, seed=0, command="ppsmm demo").line())
     data = load_dataset(data_dir)
     if not run_record.is_done(run_dir):
-        ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, train=TrainConfig(steps=args.steps,
-                         bf16=resolve_precision(args.precision)))
+        ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, log=args.log,
+                         train=TrainConfig(steps=args.steps, bf16=resolve_precision(args.precision)))
         train_run(METHOD, ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
                                "command": "ppsmm demo", "commit": commit_at_start()})
     pps, _ = load_run(run_dir, base, args.gamma, task=args.task, steering_schedule=args.steering_schedule)

@@ -34,14 +34,15 @@ def add_config_arguments(parser: argparse.ArgumentParser, command: str) -> None:
                              "measures nothing); a --config file and the command line win")
 
 
-def add_log_argument(parser: argparse.ArgumentParser) -> None:
+def add_log_argument(parser: argparse.ArgumentParser, run: str = "RUN") -> None:
     """`--log none|tensorboard` (`ppsmm.curves`): where a run's training curves go besides each stage's
-    `losses.jsonl`. Not part of the run's key: the same run with and without it is the same run."""
+    `losses.jsonl`; `run` names the run folders of the command in its help. Not part of any key: the same run
+    with and without it is the same run."""
     from ppsmm.curves import CURVE_LOGS
 
     parser.add_argument("--log", default="none", choices=CURVE_LOGS,
-                        help="training curves besides each stage's losses.jsonl: none, or tensorboard (event files "
-                             "under RUN/tensorboard/<stage>/; `tensorboard --logdir RUN/tensorboard`)")
+                        help=f"training curves besides each stage's losses.jsonl: none, or tensorboard (event files "
+                             f"under {run}/tensorboard/<stage>/; `tensorboard --logdir {run}/tensorboard`)")
 
 
 BASE_HELP = ("base: a checkpoint folder, ws://HOST:PORT (a base served by `ppsmm serve-base`) or lerobot:PATH (a "
