@@ -159,6 +159,15 @@ def test_help_shows_defaults_and_documents_every_option():
     assert "(default: 1000)" in text and "(default: 4)" in text
 
 
+def test_every_base_option_names_the_lerobot_scheme():
+    from ppsmm.cli import build_parser
+
+    commands = build_parser()._subparsers._group_actions[0].choices
+    helps = {name: a.help for name, sub in commands.items() for a in sub._actions if "--base" in a.option_strings}
+    assert {"train", "eval", "bench", "demo", "serve-base"} <= set(helps)
+    assert {name: h for name, h in helps.items() if "lerobot:PATH" not in h} == {}
+
+
 @pytest.mark.slow  # two fresh interpreters importing peft (~11 s): a cosmetic guard, run with -m slow
 def test_the_cli_silences_peft_s_transformers_future_warning():
     code = "import sys; from ppsmm.cli import _quiet_dependencies; {} import peft"

@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="allow a non-loopback --host (the base is then reachable from other machines)")
     parser.add_argument("--port", type=int, default=8765, help="TCP port in 1..65535 (0: any free port, printed)")
     parser.add_argument("--base", default=None,
-                        help="base to serve: a checkpoint folder (default: the shipped base)")
+                        help="base to serve: a checkpoint folder or lerobot:PATH (a lerobot flow-matching VLA); "
+                             "default: the shipped base")
     add_allow_sighted_argument(parser)
     parser.add_argument("--token-file", default=None, metavar="FILE",
                         help=f"file holding the token clients must present (default: ${TOKEN_ENV} if set)")
