@@ -343,7 +343,9 @@ def evaluate(task: str, policy: ChunkPolicy, method: str, episodes: int, seed_st
     log.forget(rerun_seeds)
     seeds = list(range(seed_start, seed_start + episodes))
     rows = episodes_of(task, policy, seeds, num_envs, task_overrides or {}, log, EpisodeHooks(perturb_at, on_frame))
-    result = summarize(rows, task=task, method=method, gamma=gamma, steering_schedule=steering_schedule,
+    # The result's gamma is the policy's own (None where nothing steers); the key keeps the gamma asked for, as
+    # it always has, so that evaluations recorded before (the bench's committed ones among them) still resume.
+    result = summarize(rows, task=task, method=method, gamma=policy.gamma, steering_schedule=steering_schedule,
                        seed_start=seed_start,
                        task_overrides=task_overrides or {}, perturb_at=perturb_at, commit=commit_at_start(), key=key,
                        key_id=log.id, rows_ignored=log.ignored, precision=precision_name(enabled=policy.bf16),

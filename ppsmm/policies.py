@@ -22,6 +22,9 @@ class ChunkPolicy(abc.ABC):
     action_spec: ActionSpec
     bf16: bool = False
     """Whether the policy's own networks run under bf16 autocast (`ppsmm.precision`; the command's --precision)."""
+    gamma: float | None = None
+    """The steering strength of a policy that steers its base (PPS); None for one that does not (the base alone,
+    a baseline, a proxy alone), whose evaluation then records no gamma."""
 
     @abc.abstractmethod
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray: ...

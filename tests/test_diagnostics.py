@@ -125,8 +125,9 @@ def test_eval_runs_a_snapshot_and_a_diagnostic_and_records_which(tiny_runs, tiny
 
     assert evaluate("specialist", "s1.json", "--checkpoint", "1") == 0
     assert evaluate("pps", "tp1.json", "--diagnostic", "task-proxy", "--checkpoint", "1") == 0
-    assert json.loads((tmp_path / "s1.json").read_text())["method"] == "specialist@1"
-    assert json.loads((tmp_path / "tp1.json").read_text())["method"] == "pps/task-proxy@1"
+    specialist, task_proxy = (json.loads((tmp_path / f).read_text()) for f in ("s1.json", "tp1.json"))
+    assert specialist["method"] == "specialist@1" and task_proxy["method"] == "pps/task-proxy@1"
+    assert specialist["gamma"] is None and task_proxy["gamma"] is None  # neither steers a base
     assert "phone pps/task-proxy@1: " in capsys.readouterr().out  # no gamma: the task proxy is not steered
     # the final weights into the same file: another key, refused before any episode
     assert evaluate("specialist", "s1.json") == 2

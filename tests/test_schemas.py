@@ -33,6 +33,7 @@ def evaluation(tmp_path_factory):
 def test_a_real_evaluation_and_its_episode_log_validate_against_the_schema(validator, evaluation):
     result = json.loads(evaluation.read_text())
     assert [e.message for e in validator.iter_errors(result)] == []
+    assert result["gamma"] is None and result["key"]["gamma"] == 0.4  # the base steers nothing; the key is as ever
     header, *rows = (json.loads(line) for line in evaluation.with_suffix(".jsonl").read_text().splitlines())
     definitions = validator.schema["$defs"]
     for row in rows:  # the streamed rows are the result's `per_episode` rows, each tagged with the key and checked

@@ -100,6 +100,7 @@ def test_a_steered_policy_with_a_schedule_acts_as_its_field_and_eval_records_it(
                  "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["steering_schedule"] == "interval:0.5,1" and result["key"]["steering_schedule"] == "interval:0.5,1"
+    assert result["gamma"] == result["key"]["gamma"] == 0.4  # PPS records the gamma it steered with
     assert main(["eval", "--task", "phone", "--method", "base", "--episodes", "1", "--steering-schedule", "ramp",
                  "--out", str(tmp_path / "b.json")]) == 2
     assert "needs --run" in capsys.readouterr().err
