@@ -33,7 +33,8 @@ import numpy as np
 import torch
 
 from ppsmm.bases.lerobot_vla import (PROCESSOR_FILES, SCHEME, _check_pi_transformers, _tokenizer, _vlm_folder,
-                                     check_folder, check_loaded, lerobot_batch, parse_spec, saved_files)
+                                     check_folder, check_loaded, computes_in_bf16, lerobot_batch, parse_spec,
+                                     saved_files)
 from ppsmm.dataset_layout import IMAGES, feature_name, sensor_key
 from ppsmm.policies import ChunkPolicy, Obs
 from ppsmm.provenance import files_fingerprint
@@ -129,6 +130,7 @@ class LerobotPolicy(ChunkPolicy):
         self.inputs, self.action_spec, self.instruction = inputs, action_spec, instruction
         self.device = device
         self.kind = str(policy.config.type)
+        self.bf16 = computes_in_bf16(policy.config)  # recorded as the evaluation's precision
         self.method = f"{SCHEME}:{self.kind}"
         self.fingerprint = checkpoint_fingerprint(folder)
 

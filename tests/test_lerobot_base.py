@@ -238,3 +238,19 @@ def test_action_map_is_read_off_lerobots_unnormalizer():
     np.testing.assert_allclose(std, ((hi - lo) / 2).numpy(), rtol=1e-6)
     with pytest.raises(SpecError, match="step AddBatchDimensionProcessorStep"):
         affine_action_map(pipeline(unnorm, AddBatchDimensionProcessorStep()), 2)
+
+
+def test_its_precision_is_the_checkpoints_and_another_is_refused(saved, vlm_dir):
+    """SmolVLA computes in float32 whatever --precision says: recorded so (eval JSON, serve-base, its machine), and
+    `--precision bf16` is refused by name rather than ignored; auto follows the checkpoint."""
+    from types import SimpleNamespace
+
+    from ppsmm.bases.lerobot_vla import computes_in_bf16
+
+    spec = f"lerobot:{saved}?vlm={vlm_dir}"
+    with pytest.raises(SpecError, match=r"the checkpoint \(lerobot's config `dtype`.*\) computes in fp32, this "
+                                        r"command asks for --precision bf16 \(bf16\); pass --precision fp32"):
+        make_base(spec, "bf16")
+    base = make_base(spec, "auto")
+    assert base.bf16 is False and base.machine()["precision"] == "fp32"
+    assert computes_in_bf16(SimpleNamespace(dtype="bfloat16")) and not computes_in_bf16(SimpleNamespace())

@@ -86,11 +86,11 @@ def check_blind(base: BasePolicy, allow_sighted_base: bool) -> None:
 
 
 def check_served_precision(base: BasePolicy, precision: str, bf16: bool) -> None:
-    """A base computing elsewhere (`base.serves_own_precision`) must compute in the precision asked for, unless
-    `precision` is `auto`."""
+    """A base with a precision of its own (`base.serves_own_precision`: a served base, a lerobot VLA) must compute
+    in the precision asked for, unless `precision` is `auto`: what a result records is what ran."""
     if not base.serves_own_precision or precision == "auto" or base.bf16 == bf16:
         return
     theirs, ours = precision_name(enabled=base.bf16), precision_name(enabled=bf16)
-    raise SpecError(f"--base {base.source}: the server computes in {theirs}, this command asks for --precision "
-                    f"{precision} ({ours}); restart it with `ppsmm serve-base --precision {precision}`, or pass "
-                    f"--precision {theirs} (or auto, to follow the server)")
+    remedy = base.precision_remedy.format(precision=precision)
+    raise SpecError(f"--base {base.source}: {base.precision_owner} computes in {theirs}, this command asks for "
+                    f"--precision {precision} ({ours}); {remedy}pass --precision {theirs} (or auto, to follow it)")

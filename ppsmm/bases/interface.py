@@ -40,7 +40,12 @@ class BasePolicy(abc.ABC):
     """Whether the base computes under bf16 autocast (a served base: as its server does, read from its metadata).
     Methods that wrap the base run their own networks in the same precision (`ppsmm.precision`)."""
     serves_own_precision: bool = False
-    """True for a base whose precision is its server's (`bf16` is read from it, not set by `from_spec`)."""
+    """True for a base whose precision is its own, not the command's: a served base's is its server's, a lerobot
+    VLA's its checkpoint's (`bf16` is read from it, not set by `from_spec`; `make_base` refuses another)."""
+    precision_owner: str = "the server"
+    """Who sets a `serves_own_precision` base's precision, as `make_base`'s refusal names it."""
+    precision_remedy: str = "restart it with `ppsmm serve-base --precision {precision}`, or "
+    """How such a base would compute in `{precision}`, for the same refusal ("" where it cannot)."""
     movable: bool = False
     """Whether `to(device)` moves the base's networks (a local checkpoint): `make_base` then places it on the
     command's `--device`. A served base computes where its server put it, a lerobot VLA where its config says."""

@@ -180,10 +180,14 @@ class LerobotBase(BasePolicy):
 
     Observations use ppsmm's keys (`rgb/<camera>`, `state/ee`, ...), mapped to lerobot features by
     `ppsmm.dataset_layout`; cameras are uint8 `(B, H, W, 3)`. Precision is the checkpoint's own (lerobot's config
-    `dtype`); the `bf16` flag of `make_base` does not apply.
+    `dtype`), recorded as `bf16`; `make_base` refuses a `--precision` other than that one or auto.
     """
 
     schemes = (SCHEME,)
+    # Its precision is the checkpoint's, whatever --precision says: recorded as such, another one refused.
+    serves_own_precision = True
+    precision_owner = "the checkpoint (lerobot's config `dtype`; float32 where it has none, as SmolVLA)"
+    precision_remedy = ""
 
     def __init__(self, spec: str):
         self.source = spec
@@ -194,6 +198,7 @@ class LerobotBase(BasePolicy):
         self.policy, self.preprocessor, postprocessor = _load(spec, self.folder, options, self.device)
         config = self.policy.config
         self.kind = config.type
+        self.bf16 = computes_in_bf16(config)
         self.adapter = ADAPTERS[self.kind]
         self.max_action_dim = int(config.max_action_dim)
         dim = int(config.output_features["action"].shape[0])
@@ -230,6 +235,12 @@ class LerobotBase(BasePolicy):
         t = k.to(self.device, torch.float32).reshape(-1).expand(x.shape[0])
         v = self.adapter.step(self.policy, context, padded, t)
         return v[..., :self.action_spec.dim].float().to(x.device)
+
+
+def computes_in_bf16(config) -> bool:
+    """Whether a lerobot policy config computes in bf16: its `dtype` (pi0 / pi0.5 cast their weights to it); a
+    config without one (SmolVLA, ACT, Diffusion) computes in float32."""
+    return getattr(config, "dtype", "float32") == "bfloat16"
 
 
 def sensor_specs(input_features: Mapping[str, Any], hz: float) -> dict[str, SensorSpec]:
