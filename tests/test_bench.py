@@ -114,8 +114,8 @@ def test_bench_log_tensorboard_gives_every_trained_stage_its_event_files(tiny_be
               for run in (out / "runs" / "phone").iterdir() if run.is_dir()}
     assert stages["pps"] == ["reference", "task"]
     for run, trained in stages.items():
-        logged = sorted(p.parent.name for p in (out / "runs" / "phone" / run).glob("tensorboard/*/events.out.tfevents.*"))
-        assert logged == trained, run
+        events = (out / "runs" / "phone" / run).glob("tensorboard/*/events.out.tfevents.*")
+        assert sorted(p.parent.name for p in events) == trained, run
 
 
 def test_bench_counts_failures_by_grasp_stage_on_the_evaluations_own_episodes(tiny_bench):
