@@ -35,6 +35,7 @@ import torch
 from ppsmm.bases.lerobot_vla import (PROCESSOR_FILES, SCHEME, _check_pi_transformers, _tokenizer, _vlm_folder,
                                      check_folder, check_loaded, lerobot_batch, parse_spec, saved_files)
 from ppsmm.dataset_layout import IMAGES, feature_name, sensor_key
+from ppsmm.envs import make_task
 from ppsmm.policies import ChunkPolicy, Obs
 from ppsmm.provenance import files_fingerprint
 from ppsmm.specs import ActionSpec, SensorSpec, SpecError
@@ -42,6 +43,10 @@ from ppsmm.specs import ActionSpec, SensorSpec, SpecError
 POLICY_OPTIONS = ("vlm", "tokenizer")
 """`lerobot:PATH?vlm=DIR&tokenizer=DIR`: the offline assets of a VLA, as for `--base lerobot:PATH`."""
 PI_TYPES = ("pi0", "pi05", "pi0_fast")
+TRAIN_CONFIG = "train_config.json"
+"""lerobot-train's `TrainPipelineConfig`, saved beside the policy in `pretrained_model/` (lerobot 0.4.4)."""
+TRAINING_STEP = Path("training_state") / "training_step.json"
+"""`{"step": N}`, beside `pretrained_model/` in the checkpoint's step folder (lerobot 0.4.4's `save_training_state`)."""
 
 
 def is_lerobot_spec(text: str) -> bool:
@@ -138,6 +143,10 @@ class LerobotPolicy(ChunkPolicy):
                            "fingerprint": self.fingerprint, "n_action_steps": self.action_spec.execute_steps,
                            "inputs": [feature_name(key) for key in self.inputs]}}
 
+    def trainable_parameters(self) -> int:
+        """Parameters the policy's training updates (those its config leaves unfrozen: SmolVLA's VLM is not)."""
+        return sum(p.numel() for p in self.policy.parameters() if p.requires_grad)
+
     @torch.no_grad()
     def act(self, obs: Obs, noise: torch.Tensor) -> np.ndarray:
         return np.stack([self._chunk({k: obs[k][b:b + 1] for k in self.inputs}, noise[b]) for b in range(len(noise))])
@@ -191,6 +200,58 @@ def load_lerobot_policy(spec: str, task: str, task_specs: Mapping[str, SensorSpe
         postprocessor_overrides=_device_override(path, PROCESSOR_FILES[1], "cpu"))
     action_spec = ActionSpec(dim=dim, horizon=steps, execute_steps=steps, control_hz=task_action.control_hz)
     return LerobotPolicy(spec, path, policy, pre, post, inputs, action_spec, instruction, device)
+
+
+def load_for_task(spec: str, task: str, overrides: Mapping[str, Any],
+                  device: torch.device | str = "cpu") -> LerobotPolicy:
+    """`load_lerobot_policy` on registered `task` built with `overrides` (its sensors, action and instruction)."""
+    env = make_task(task, **overrides)
+    try:
+        return load_lerobot_policy(spec, task, env.sensor_specs, env.action_spec, env.instruction, device)
+    finally:
+        env.close()
+
+
+def policy_type(path: Path) -> str:
+    """lerobot's policy type (`act`, `diffusion`, `smolvla`, ...) as the checkpoint's `config.json` names it."""
+    return str(_json_file(path / "config.json").get("type"))
+
+
+def training_record(path: Path) -> dict[str, Any]:
+    """What lerobot-train left about the training of the checkpoint `path` (a `pretrained_model` folder): `step`,
+    the step it was saved at (`../training_state/training_step.json`), and the configured `steps`, `batch_size`
+    and `dataset` (`train_config.json`); None where the file is absent (a policy saved with `save_pretrained`
+    alone). `seconds` is always None: lerobot 0.4.4 records no training wall time in a checkpoint (its train
+    config holds the configuration, `training_state/` the optimizer, scheduler, RNG state and step), and a time is
+    not guessed from file dates."""
+    config = _json_file(path / TRAIN_CONFIG) if (path / TRAIN_CONFIG).is_file() else {}
+    step_file = path.parent / TRAINING_STEP
+    step = _json_file(step_file).get("step") if step_file.is_file() else None
+    dataset = config.get("dataset") or {}
+    record = {"step": _count(step, step_file, "step"),
+              "steps": _count(config.get("steps"), path / TRAIN_CONFIG, "steps"),
+              "batch_size": _count(config.get("batch_size"), path / TRAIN_CONFIG, "batch_size"),
+              "dataset": dataset.get("repo_id") if isinstance(dataset, dict) else None, "seconds": None}
+    if record["dataset"] is not None and not isinstance(record["dataset"], str):
+        raise SpecError(f"{path / TRAIN_CONFIG}: expected dataset.repo_id a string, got {record['dataset']!r}")
+    return record
+
+
+def _count(value: Any, where: Path, key: str) -> int | None:
+    if value is not None and (type(value) is not int or value < 0):
+        raise SpecError(f"{where}: expected {key} an integer >= 0, got {value!r}")
+    return value
+
+
+def _json_file(path: Path) -> dict[str, Any]:
+    """A JSON object file of a checkpoint, or a one-line SpecError naming it."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise SpecError(f"{path}: expected a JSON file lerobot wrote, got {type(err).__name__}: {err}") from None
+    if not isinstance(value, dict):
+        raise SpecError(f"{path}: expected a JSON object, got {type(value).__name__}")
+    return value
 
 
 def _offline_assets(spec: str, path: Path, config: Any, options: dict[str, str]) -> dict[str, Any]:

@@ -59,7 +59,8 @@ def test_every_field_of_the_schema_is_described(validator):
                    if not prop.get("description")
                    and not definitions.get(prop.get("$ref", "").removeprefix("#/$defs/"), {}).get("description")]
     assert undescribed == []
-    assert set(validator.schema["required"]) == set(validator.schema["properties"])  # every top-level field is written
+    # every top-level field is written, but `policy`: only for a lerobot checkpoint (`--policy`, `--extra-policies`)
+    assert set(validator.schema["required"]) == set(validator.schema["properties"]) - {"policy"}
 
 
 @pytest.mark.parametrize("edit, field", [

@@ -13,7 +13,7 @@ from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.envs import make_task
 from ppsmm.evaluation import check_request, evaluate
-from ppsmm.lerobot_policy import is_lerobot_spec, load_lerobot_policy
+from ppsmm.lerobot_policy import is_lerobot_spec, load_for_task
 from ppsmm.methods import load_run
 from ppsmm.methods.common import run_label
 from ppsmm.overrides import parse_sets
@@ -149,12 +149,7 @@ def _run(args: argparse.Namespace, gamma: float) -> int:
 def _run_policy(args: argparse.Namespace, gamma: float, overrides: dict, device) -> int:
     """`--policy lerobot:PATH`: its method is `lerobot:<type>` and the checkpoint's fingerprint keys the episodes
     (the key's `run`), so a changed checkpoint never resumes another's evaluation."""
-    task = make_task(args.task, **overrides)
-    try:
-        policy = load_lerobot_policy(args.policy, args.task, task.sensor_specs, task.action_spec, task.instruction,
-                                     device)
-    finally:
-        task.close()
+    policy = load_for_task(args.policy, args.task, overrides, device)
     videos = EpisodeVideos(range(args.seed_start, args.seed_start + min(args.videos, args.episodes)))
     result = evaluate(args.task, policy, policy.method, args.episodes, args.seed_start, args.out, gamma,
                       args.num_envs, overrides, args.perturb_at, on_frame=videos if args.videos else None,
