@@ -4,10 +4,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from ppsmm.augment import DEFAULT_AUGMENTATION, AugmentConfig
+from ppsmm.bases.lerobot_vla import parse_spec
+from ppsmm.lerobot_policy import POLICY_OPTIONS, is_lerobot_spec
 from ppsmm.methods.context import DEFAULT_PROXY
 from ppsmm.provenance import config_key
 from ppsmm.models.flow_policy import PolicyConfig
@@ -32,6 +35,8 @@ VALIDATION_SEED = 3000
 # A rebuilt run whose weights cannot be shown to be the recorded ones is evaluated again under this suffix on the
 # recorded evaluation's seeds (`Bench._replay`): the spread of one retraining under the same key.
 REBUILT_SUFFIX = "-rebuilt"
+# An external policy's row label (`extra_policies`): a file and stage name part, so no '/', ':', '=' or ','.
+EXTRA_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 def diagnostic_owner(label: str) -> str | None:
@@ -112,6 +117,9 @@ class BenchConfig:
             collected on the task's defaults.
         allow_sighted_base: `--allow-sighted-base`: a base reading a sensor beyond cameras and robot state is used
             rather than refused (`ppsmm.bases.make_base`); its runs' and evaluations' keys name what it reads.
+        extra_policies: `{task: {NAME: "lerobot:PATH"}}`: checkpoints of lerobot's own policies (trained with
+            `lerobot-train` on ppsmm data) evaluated as rows NAME of that task's comparison
+            (`ppsmm.bench.extra_policies`); a NAME is no registered method's or diagnostic's.
     """
 
     tasks: tuple[str, ...] = ("marble", "phone")
@@ -141,9 +149,11 @@ class BenchConfig:
     validation_episodes: int = 100
     validation_seed_start: int = VALIDATION_SEED
     allow_sighted_base: bool = False
+    extra_policies: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.check_validation_seeds()
+        check_extra_policies(self.extra_policies, self.tasks)
 
     def check_validation_seeds(self) -> None:
         """The validation layouts are none of the demos', the evaluation's or the alignment study's."""
@@ -211,6 +221,37 @@ class BenchConfig:
             return self.train
         return dataclasses.replace(self.train, snapshot_steps=tuple(s for s in self.budget_points()
                                                                     if s < self.train.steps))
+
+
+def check_extra_policies(extra: Any, tasks: tuple[str, ...]) -> None:
+    """`extra` is `{task of the bench: {NAME: "lerobot:PATH[?vlm=DIR&tokenizer=DIR]"}}` with every NAME a row label
+    of its own (`EXTRA_NAME`, not a registered method or diagnostic); else a SpecError naming the key."""
+    if not isinstance(extra, Mapping):
+        raise SpecError(f"extra_policies: expected a mapping {{task: {{NAME: 'lerobot:PATH'}}}}, got {extra!r}")
+    for task, policies in extra.items():
+        if task not in tasks:
+            raise SpecError(f"extra_policies[{task!r}]: expected a task of the bench ({', '.join(tasks)}), got "
+                            f"{task!r}")
+        if not isinstance(policies, Mapping):
+            raise SpecError(f"extra_policies[{task!r}]: expected a mapping {{NAME: 'lerobot:PATH'}}, got {policies!r}")
+        for name, spec in policies.items():
+            check_extra_policy(f"extra_policies[{task!r}][{name!r}]", name, spec)
+
+
+def check_extra_policy(where: str, name: Any, spec: Any) -> None:
+    """One external policy: its row label and its `lerobot:PATH` spec (`check_extra_policies`)."""
+    if not isinstance(name, str) or not EXTRA_NAME.fullmatch(name):
+        raise SpecError(f"{where}: expected a NAME of up to 64 letters, digits, '_', '.' or '-' (starting with a "
+                        f"letter or digit), got {name!r}")
+    if name in METHODS or diagnostic_owner(name) is not None:
+        what = "a registered method" if name in METHODS else f"a diagnostic of {diagnostic_owner(name)!r}"
+        raise SpecError(f"{where}: expected a NAME apart from the bench's rows, got {name!r}, {what}")
+    if not isinstance(spec, str) or not is_lerobot_spec(spec):
+        raise SpecError(f"{where}: expected lerobot:PATH (a pretrained_model folder lerobot-train saved), got {spec!r}")
+    try:
+        parse_spec(spec, POLICY_OPTIONS, what="policy")
+    except ValueError as err:
+        raise SpecError(f"{where}: {err}") from None
 
 
 def stage_key(**parts: Any) -> str:

@@ -1,9 +1,9 @@
 """The bench's stages in order: `[(name, run)]`, a plan over TASKS x METHODS. For every method of the main table
 (in `cfg.methods` order, and the owners of the robustness rows): its training, main evaluation and latency on every
-task, then the studies it registered for right after (`ppsmm.bench.contrib`, phase `main`); then the robustness
-evaluations, the methods' `late` studies, the training cost, the budget axis, the validation protocol
-(`ppsmm.bench.validation`) and the grasp studies. The names are
-the ledger's (`stages/*.json`) and `--only`'s, so a change here renames recorded stages: keep them stable."""
+task, then the studies it registered for right after (`ppsmm.bench.contrib`, phase `main`); then the external
+policies' evaluations (`ppsmm.bench.extra_policies`), the robustness evaluations, the methods' `late` studies, the
+training cost, the budget axis, the validation protocol (`ppsmm.bench.validation`) and the grasp studies. The names
+are the ledger's (`stages/*.json`) and `--only`'s, so a change here renames recorded stages: keep them stable."""
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from ppsmm.bench import studies
 from ppsmm.bench.config import budget_label, flop_methods, needs_training, run_owner
 from ppsmm.bench.contrib import Stage, studies_of
+from ppsmm.bench.extra_policies import extra_stages
 from ppsmm.bench.validation import validation_stages
 
 if TYPE_CHECKING:
@@ -27,6 +28,8 @@ def bench_plan(bench: Bench) -> list[Stage]:
         _method_stages(bench, m, stages)
         if m in cfg.methods:
             _study_stages(bench, m, "main", stages)
+    for t in tasks:  # the external policies' rows (`ppsmm.bench.extra_policies`): one evaluation each
+        stages += extra_stages(bench, t)
     _robustness_stages(bench, list(cfg.robustness), stages)
     for m in cfg.methods:
         _study_stages(bench, m, "late", stages)

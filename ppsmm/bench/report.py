@@ -10,8 +10,8 @@ from ppsmm.bench.report_glance import glance_table
 from ppsmm.bench.plan import bench_plan
 from ppsmm.bench.report_sections import (budget_section, cost_section, grasp_section, robustness_section,
                                          stage_lr_text, validated_section)
-from ppsmm.bench.report_tables import (against_base_table, budget_outcomes, grasp_rows, main_table, outcome_table,
-                                       rebuilt_lines, verdict)
+from ppsmm.bench.report_tables import (against_base_table, budget_outcomes, external_lines, grasp_rows, main_table,
+                                       outcome_table, rebuilt_lines, verdict)
 from ppsmm.bench.summary import summarize
 from ppsmm.checkpoint import atomic_write_bytes, read_json, write_json
 from ppsmm.plots.budget import budget_curves, outcome_bars
@@ -54,7 +54,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
               "process. `pps-no-ref` uses PPS's trained proxies (its training is identical); `pps-no-tune` adopts PPS's "
               "reference (the same stage 1) and counts its training time as its own; `task-proxy` is a diagnostic, "
               "not a method: PPS's task proxy sampled on its own, which tells a proxy that cannot do the task from "
-              "steering that does not transfer what it can do.", ""]
+              "steering that does not transfer what it can do.", "", *external_lines(summary)]
     for task, entry in summary["tasks"].items():
         lines += main_table(task, entry, cfg.latency_batches) + verdict(task, entry["methods"], entry.get("paired"),
                                                                          cfg.primary_method())

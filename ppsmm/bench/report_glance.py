@@ -3,7 +3,7 @@
 holds to the committed summary, so the README cannot drift from the measured numbers."""
 from __future__ import annotations
 
-from ppsmm.bench.report_tables import best_gamma, rate
+from ppsmm.bench.report_tables import best_gamma, rate, row_title
 from ppsmm.bench.summary import is_diagnostic
 from ppsmm.methods.comparison import PAPER, PRIMARY, REPORT_ORDER, display_name
 
@@ -33,7 +33,8 @@ def glance_table(summary: dict, gamma: float, primary: str = PRIMARY) -> list[st
     lines = ["| method | " + " | ".join(t.capitalize() for t in tasks) + " |", "|---|" + "---|" * len(tasks)]
     for m in order:
         steers = m == primary and swept
-        name = f"{display_name(m)}, gamma {gamma:g}" if steers else display_name(m)
+        own = next((e["methods"][m] for e in tasks.values() if m in e["methods"]), None)
+        name = f"{display_name(m)}, gamma {gamma:g}" if steers else row_title(display_name(m), own)
         cells = [_cell(entry["methods"].get(m), bold=best[t] == m) for t, entry in tasks.items()]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
         if steers:

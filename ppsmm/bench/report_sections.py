@@ -5,7 +5,7 @@ steering strength, ablations, the upper bound and first-chunk picks, velocity al
 from __future__ import annotations
 
 from ppsmm.bench.machines import UNRECORDED
-from ppsmm.bench.report_tables import budget_outcomes, grasp_rows, outcome_table, pct, rate
+from ppsmm.bench.report_tables import budget_outcomes, grasp_rows, outcome_table, pct, rate, row_title
 from ppsmm.flops import gflops
 from ppsmm.methods.comparison import display_name
 
@@ -170,14 +170,17 @@ def validated_section(summary: dict, primary: str) -> list[str]:
              f"{first['validation_seed_start']}+, none a demo's or an evaluation seed; ties go to fewer steps, "
              "then the smaller gamma), then evaluated once on the evaluation seeds: one rule for every method, "
              "nothing chosen on the evaluation seeds (`ppsmm.bench.validation`). The paper's fixed protocol "
-             "(the last step, the bench's gamma) is the main comparison below.", "",
+             "(the last step, the bench's gamma) is the main comparison below. An external policy is one "
+             "checkpoint, not validated: its row is its one evaluation (steps: its lerobot training step).", "",
              "| task | method | success | steps | gamma | validation success |", "|---|---|---|---|---|---|"]
     for task, block in blocks.items():
         for m, r in block["methods"].items():
             steps = "-" if r["steps"] is None else f"{r['steps']:,}"
             gamma = "-" if r["gamma"] is None else f"{r['gamma']:g}"
             valid = "-" if r["validation_success_rate"] is None else pct(r["validation_success_rate"])
-            lines.append(f"| {task} | {m} | {rate(r)} | {steps} | {gamma} | {valid} |")
+            valid = "not validated (one checkpoint)" if r.get("external") else valid
+            lines.append(f"| {task} | {row_title(m, summary['tasks'][task]['methods'].get(m))} | {rate(r)} | {steps} "
+                         f"| {gamma} | {valid} |")
     lines.append("")
     for task, block in blocks.items():
         pairs = block.get("paired") or {}

@@ -84,13 +84,56 @@ def main_table(task: str, entry: dict, batches: tuple[int, ...]) -> list[str]:
     for m, r in entry["methods"].items():
         lat, base_lat = r["chunk_latency_ms"] or {}, r["base_chunk_latency_ms_same_run"] or {}
         train = "-" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
+        train = external_train(r["external"]) if r.get("external") else train
         shared = f" ({owner_of(m)}'s)" if owner_of(m) != m else ""
-        timed = not is_diagnostic(m)  # a diagnostic evaluation: no latency stage of its own
+        timed = not is_diagnostic(m) and not r.get("external")  # a diagnostic, an external policy: no latency stage
         ms = " | ".join(_ms(lat, b, timed) for b in batches)
         base_ms = " / ".join(_ms(base_lat, b, timed) for b in batches)
-        lines.append(f"| {m} | {pct(r['success_rate'])} | {ci(r)} | {r['episodes']} | {train}{shared} | "
+        lines.append(f"| {row_title(m, r)} | {pct(r['success_rate'])} | {ci(r)} | {r['episodes']} | {train}{shared} | "
                      f"{r['trainable_parameters']:,}{shared} | {ms} | {base_ms} |")
     return lines + [""]
+
+
+def row_title(m: str, r: dict | None) -> str:
+    """A row's label in the report's tables: an external policy's says what it is (`act (external: lerobot act)`)."""
+    own = (r or {}).get("external")
+    return f"{m} (external: {own['kind']} {own['type']})" if isinstance(own, dict) else m
+
+
+def external_train(own: dict) -> str:
+    """An external policy's training cell: its wall time is unknown (lerobot records none), its step where known."""
+    step = own["training"]["step"]
+    return "unknown" + ("" if step is None else f" (step {step:,})")
+
+
+def _training_text(t: dict) -> str:
+    """`saved at step 2 of 2, batch 2, dataset ppsmm/phone`: what lerobot-train recorded of a training."""
+    of = f" of {t['steps']:,}" if t["steps"] else ""
+    parts = [] if t["step"] is None else [f"saved at step {t['step']:,}{of}"]
+    parts += [] if t["batch_size"] is None else [f"batch {t['batch_size']}"]
+    parts += [] if t["dataset"] is None else [f"dataset `{t['dataset']}`"]
+    return ", ".join(parts) or "lerobot recorded no training state beside it"
+
+
+def external_lines(summary: dict) -> list[str]:
+    """One line per external policy (`ppsmm.bench.extra_policies`): its checkpoint and what lerobot-train recorded
+    of its training, and that it is evaluated as it is, not validated and not timed."""
+    lines = []
+    for task, entry in summary["tasks"].items():
+        for m, r in entry["methods"].items():
+            if not r.get("external"):
+                continue
+            own = r["external"]
+            lines.append(f"- `{m}` on {task}: an external {own['kind']} `{own['type']}` policy, `{own['spec']}` "
+                         f"(fingerprint `{own['fingerprint'][:12]}`), trained outside the bench "
+                         f"({_training_text(own['training'])}); training time unknown (lerobot records none in a "
+                         "checkpoint).")
+    if not lines:
+        return []
+    return ["External policies: checkpoints trained outside the bench (`--extra-policies`), each evaluated once "
+            "on the evaluation seeds through its own pre- and post-processors; nothing is chosen for them on "
+            "validation layouts, so the same evaluation is their row in the validated comparison, and they have "
+            "no latency or cost rows.", "", *lines, ""]
 
 
 def _same_replay_clause(r: dict) -> str:

@@ -6,7 +6,7 @@ training and the evaluations; its studies are in `ppsmm.bench.studies`, the orde
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import torch
 from filelock import FileLock
@@ -29,6 +29,9 @@ from ppsmm.provenance import KeyMismatch, data_fingerprint, weights_fingerprint
 from ppsmm.registry import METHODS
 from ppsmm.training import TrainConfig
 from ppsmm.versioning import commit_at_start
+
+if TYPE_CHECKING:
+    from ppsmm.lerobot_policy import LerobotPolicy
 
 
 class Bench:
@@ -249,10 +252,13 @@ class Bench:
     def episode_stage(self, stage: str, task: str, method: str, make_policy: Callable[[], ChunkPolicy],
                       gamma: float, parts: dict, perturb_at: int | None = None,
                       checkpoint: int | None = None, seeds: tuple[int, int] | None = None,
-                      extra: dict | None = None) -> dict:
+                      extra: dict | None = None, external: Callable[["LerobotPolicy"], dict] | None = None) -> dict:
         """The closed-loop evaluation stage `stage` (`<kind>/<task>/<label>`) of the policy `make_policy()` builds:
         `cfg.episodes` episodes from `cfg.seed_start` (or `seeds` = (first seed, episodes)), resumable in
-        `evals/<task>/<label>.jsonl` (a validation stage's in `evals/<task>/validate/`)."""
+        `evals/<task>/<label>.jsonl` (a validation stage's in `evals/<task>/validate/`). `external`: for a checkpoint
+        from outside the bench (`ppsmm.lerobot_policy.LerobotPolicy`), what the stage records of it
+        (`external(policy)`); its fingerprint then keys the episodes and its `record()` goes into the evaluation
+        JSON, as `ppsmm eval --policy` writes them."""
         from ppsmm.evaluation import evaluate
 
         kind, _, label = stage.split("/", 2)
@@ -271,9 +277,10 @@ class Bench:
 
         def work() -> dict:
             policy = make_policy()
+            own = {} if external is None else {"run_fingerprint": policy.fingerprint, "record": policy.record()}
             run = lambda: evaluate(task, policy, method, episodes, seed_start, path, gamma,
                                    self.cfg.num_envs, dict(self.cfg.task_overrides), perturb_at,
-                                   steering_schedule=schedule)
+                                   steering_schedule=schedule, **own)
             try:
                 result = run()
             except KeyMismatch as err:  # this stage never finished: its partial episodes are another key's
@@ -282,7 +289,8 @@ class Bench:
                 result = run()
             return {k: result[k] for k in ("task", "method", "gamma", "episodes", "successes", "success_rate",
                                            "ci95", "perturb_at", "seed_start", "commit", "outcomes", "machine")} | {
-                "file": str(path.relative_to(self.out / "evals" / task)), "checkpoint": checkpoint, **(extra or {})}
+                "file": str(path.relative_to(self.out / "evals" / task)), "checkpoint": checkpoint, **(extra or {})} | (
+                {} if external is None else {"external": external(policy)})
 
         return self.ledger.run(stage, key, work, on_stale=clear)
 

@@ -8,6 +8,7 @@ from typing import Sequence
 
 from ppsmm.bench.config import needs_training, run_owner
 from ppsmm.bench.contrib import study_needs
+from ppsmm.bench.extra_policies import PREFIX as EXTRA_PREFIX
 from ppsmm.bench.validation import SUFFIX as VALIDATED
 from ppsmm.registry import METHODS, RegistryError
 
@@ -63,8 +64,8 @@ def _needs(name: str) -> list[str] | None:
         return data + [f"train/{task}/{owner}" for owner in _adopted_from(label)]
     if kind in ("eval", "latency", "grasps", "validate"):  # a grasp study compares with its row's evaluation
         owner = label_owner(label)
-        if owner is None:
-            return None
+        if owner is None:  # an external checkpoint's evaluation reads nothing the bench makes
+            return [] if kind == "eval" and label.startswith(EXTRA_PREFIX) else None
         return (data + ([f"train/{task}/{owner}"] if needs_training(owner) else [])
                 + ([f"eval/{task}/{label}"] if kind == "grasps" else []))
     owned = study_needs(kind, task, label)  # a method's own study (`ppsmm.bench.contrib.BenchStudy.needs`)

@@ -1,11 +1,13 @@
 """`summary.json`: the bench's machine-readable result, read off the ledger's stage records (success and
-intervals per method, the gamma sweep, robustness, alignment, same-seed pairings, the budget axis, the upper bound
-and first-chunk picks, grasp studies, rebuilt runs, stage budgets and machines). `ppsmm.bench.report` renders it."""
+intervals per method and external policy, the gamma sweep, robustness, alignment, same-seed pairings, the budget
+axis, the upper bound and first-chunk picks, grasp studies, rebuilt runs, stage budgets and machines).
+`ppsmm.bench.report` renders it."""
 from __future__ import annotations
 
 from typing import Any
 
 from ppsmm.bench.config import ALL_METHODS, budget_label, diagnostic_owner, run_owner
+from ppsmm.bench.extra_policies import extra_episodes, extra_rows
 from ppsmm.bench.lineage import weights_differ
 from ppsmm.bench.machines import replay_machine_note, stage_machines, train_machines
 from ppsmm.bench.plan import bench_plan
@@ -104,7 +106,10 @@ def summarize(bench) -> dict[str, Any]:
         if cosine:
             entry["alignment"] = {pair: v["mean"] for pair, v in cosine.items()}
             entry["alignment_per_step"] = {pair: v["per_step"] for pair, v in cosine.items()}
-        rows = _episode_rows(bench, task, list(entry["methods"]))
+        extras = extra_rows(cfg, results, task)  # external policies (`ppsmm.bench.extra_policies`), by NAME
+        entry["methods"].update(extras)
+        rows = {**_episode_rows(bench, task, [m for m in entry["methods"] if m not in extras]),
+                **extra_episodes(bench, task, list(extras))}
         entry["paired"] = _paired(rows, cfg.primary_method())
         entry["against_base"] = _paired(rows, "base", reverse=True)
         entry["validated"] = _validated(bench, results, task, rows)
@@ -143,8 +148,9 @@ def _validated(bench, results: dict, task: str, rows: dict[str, list[dict]]) -> 
     primary = bench.cfg.primary_method()
     mine = rows.get(f"{primary}{VALIDATED}")
     block["paired"] = {} if mine is None else {
-        m: pair for m in block["methods"] if m != primary
-        for pair in [_pair_or_none(mine, rows.get(m if m == "base" else f"{m}{VALIDATED}"))] if pair}
+        m: pair for m, r in block["methods"].items() if m != primary  # base and external rows: their own evaluation
+        for pair in [_pair_or_none(mine, rows.get(m if m == "base" or r.get("external") else f"{m}{VALIDATED}"))]
+        if pair}
     return block
 
 

@@ -6,7 +6,8 @@ each training step it keeps a snapshot of (the budget axis's steps and the last)
 each gamma > 0 of the sweep (gamma 0 is the base, a row of its own). The candidate with the most validation
 successes is kept (ties: fewer steps, then the smaller gamma: the cheaper choice, and the one nearer the base), and
 only that choice is evaluated on the evaluation seeds, as `eval/<task>/<method>-validated`. Nothing is chosen on the
-evaluation seeds.
+evaluation seeds. An external policy (`ppsmm.bench.extra_policies`: one lerobot checkpoint) has nothing to choose:
+its one evaluation on the evaluation seeds is its row here too, marked as not validated.
 
 Stage names: `validate/<task>/<method>@<step>` and `validate/<task>/<method>-g<gamma>@<step>` (their episode logs
 under `evals/<task>/validate/`), then `eval/<task>/<method>-validated`.
@@ -17,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from ppsmm.bench.config import needs_training
 from ppsmm.bench.contrib import Stage
+from ppsmm.bench.extra_policies import stage_label
 from ppsmm.registry import METHODS
 
 if TYPE_CHECKING:
@@ -94,8 +96,8 @@ def evaluate_choice(bench: Bench, task: str, method: str) -> dict:
 
 def validated_block(bench: Bench, results: dict[str, dict], task: str, rows: dict[str, list[dict]]) -> dict | None:
     """The summary's `validated` block of `task`: each validated method's choice and its evaluation-seed result
-    (`episode_successes`: 0/1 in seed order, from which the paired tests are computed), the base's own evaluation
-    beside them; None with validation off."""
+    (`episode_successes`: 0/1 in seed order, from which the paired tests are computed), the base's and the external
+    policies' own evaluations beside them; None with validation off."""
     cfg = bench.cfg
     methods = validated_methods(cfg)
     if not methods:
@@ -108,8 +110,21 @@ def validated_block(bench: Bench, results: dict[str, dict], task: str, rows: dic
         r = results.get(f"eval/{task}/{m}{SUFFIX}")
         if r is not None and f"{m}{SUFFIX}" in rows:
             out[m] = _row(r, rows[f"{m}{SUFFIX}"], r["validated"])
+    out.update(_external_rows(cfg, results, task, rows))
     return {"validation_seed_start": cfg.validation_seed_start, "validation_episodes": cfg.validation_episodes,
             "methods": out}
+
+
+def _external_rows(cfg: BenchConfig, results: dict[str, dict], task: str, rows: dict[str, list[dict]]) -> dict:
+    """The external policies' rows (`ppsmm.bench.extra_policies`): one checkpoint each, nothing to choose, so their
+    one evaluation on the evaluation seeds, marked `external` (not validated); `steps`: the checkpoint's lerobot
+    training step (None where lerobot recorded none)."""
+    out = {}
+    for name in cfg.extra_policies.get(task, {}):
+        r = results.get(f"eval/{task}/{stage_label(name)}")
+        if r is not None and "external" in r and name in rows:
+            out[name] = {**_row(r, rows[name], None), "steps": r["external"]["training"]["step"], "external": True}
+    return out
 
 
 def _row(result: dict, episodes: list[dict], chosen: dict | None) -> dict:

@@ -16,6 +16,7 @@ from ppsmm import overrides
 from ppsmm.output_lock import output_lock
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
+from ppsmm.bench.extra_policies import check_folders, parse_extra_policies
 from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import add_base_argument, check_schedule, add_config_arguments, add_device_argument, add_precision_argument
 from ppsmm.precision import resolve_device, resolve_precision
@@ -88,6 +89,10 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="expert episodes (seeds 200000..) collected for the alignment study only")
     parser.add_argument("--latency-chunks", type=int, default=10, help="timed chunks per latency measurement")
     parser.add_argument("--latency-batches", default="1,100", help="batch sizes of the chunk-latency measurement")
+    parser.add_argument("--extra-policies", default="", metavar="NAME=lerobot:PATH,...",
+                        help="lerobot policy checkpoints (a pretrained_model folder lerobot-train saved: ACT, "
+                        "Diffusion, SmolVLA, ...) evaluated as rows NAME of the comparison on the evaluation seeds: "
+                        "NAME=lerobot:PATH on every task, TASK:NAME=lerobot:PATH on TASK alone (docs/benchmark.md)")
     parser.add_argument("--only", default="", help="comma-separated stage names or groups to run, e.g. 'eval/' (every "
                         "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only: a stage's own name "
                         "never selects the stages below it; end it with '/' for those)")
@@ -138,6 +143,7 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
         gammas = tuple(check_strength(float(g)) for g in _names(args.gammas))
     except ValueError as err:
         raise CommandError(f"--gammas: {err}") from err
+    extra = _extra_policies(args.extra_policies, tasks)
     try:
         cfg = BenchConfig(tasks=tasks, methods=methods, robustness=robust, demos=args.demos, episodes=args.episodes,
                           seed_start=args.seed_start, gamma=check_strength(args.gamma), gammas=gammas,
@@ -146,7 +152,7 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
                           latency_chunks=args.latency_chunks, latency_batches=_batches(args.latency_batches),
                           budget_steps=_steps(args.budget_steps), budget_methods=budget_methods,
                           validation_episodes=args.validation_episodes,
-                          validation_seed_start=args.validation_seed_start)
+                          validation_seed_start=args.validation_seed_start, extra_policies=extra)
     except SpecError as err:
         raise CommandError(f"--validation-episodes / --validation-seed-start: {err}") from None
     sets = overrides.parse_sets(args.sets)
@@ -166,6 +172,17 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
     cfg.proxy.check()  # the proxy's widths agree: refused here, not when the first stage builds it
     cfg.budget_labels()  # every budget-axis method must load snapshots: refused here, not after training
     return cfg
+
+
+def _extra_policies(value: str | list[str], tasks: tuple[str, ...]) -> dict[str, dict[str, str]]:
+    """`--extra-policies` (or a config file's `extra_policies`, a string or a list) per task, each checkpoint's
+    folder checked here rather than when its stage runs, after hours of training."""
+    try:
+        extra = parse_extra_policies(value, tasks)
+        check_folders(extra)
+    except (SpecError, FileNotFoundError) as err:
+        raise CommandError(f"--extra-policies: {err}") from None
+    return extra
 
 
 def _stage_filter(items: tuple[str, ...]) -> Callable[[Sequence[str]], list[str]] | None:
