@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import pytest
 import torch
@@ -18,6 +19,7 @@ pytest.importorskip("lerobot", reason="lerobot is not installed")
 
 from ppsmm.cli import main  # noqa: E402
 from ppsmm.dataset_files import hub_offline  # noqa: E402
+from ppsmm.schemas import EVAL_RESULT, load_schema  # noqa: E402
 from ppsmm.specs import SpecError  # noqa: E402
 from tests.test_lerobot_base import vlm_dir  # noqa: E402,F401  (a fixture: a SmolVLM config folder)
 
@@ -82,6 +84,12 @@ def read(path: Path) -> dict:
     return json.loads(Path(path).read_text())
 
 
+def schema_errors(result: dict) -> list[str]:
+    """What the shipped eval-result schema (`ppsmm.schemas`) finds wrong in `result`."""
+    validator = jsonschema.Draft202012Validator(load_schema(EVAL_RESULT))
+    return [error.message for error in validator.iter_errors(result)]
+
+
 # ----- 1. any lerobot policy in our evaluation
 
 def test_eval_runs_a_lerobot_act_on_our_seeds(act, tmp_path, capsys):
@@ -98,6 +106,7 @@ def test_eval_runs_a_lerobot_act_on_our_seeds(act, tmp_path, capsys):
     assert result["key"]["base"] is None and "sighted_base" not in result["key"]
     assert result["policy"]["inputs"] == ["observation.images.front", "observation.images.wrist",
                                           "observation.state", "observation.audio.mics"]
+    assert schema_errors(result) == []  # its `policy` entry as the shipped schema describes it
 
     # The same checkpoint resumes (nothing reruns); a changed one is refused, naming the key's `run`.
     assert main(["eval", "--task", "phone", "--policy", f"lerobot:{act}", "--episodes", "2", "--out", str(out),
@@ -326,19 +335,70 @@ def test_policy_refuses_base_options(act, capsys):
 
 # ----- the slow tier: lerobot-train itself
 
-@pytest.mark.slow  # lerobot-train's full-width ACT for 2 steps, then 2 episodes of 8 steps: ~30 s on 2 cores
-def test_eval_runs_what_lerobot_train_saved(phone, tmp_path):
+def lerobot_train_act(data: Path, output: Path) -> Path:
+    """The README's lerobot-train command (`tests.test_collect.LEROBOT_TRAIN_ACT`: the full ACT) for 2 steps of
+    batch 2 on `data`, into `output`; returns its last `pretrained_model` folder."""
     from tests.test_collect import LEROBOT_TRAIN_ACT
 
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TORCH_HOME": str(tmp_path / "torch-home")}
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TORCH_HOME": str(output.parent / "torch-home")}
     done = subprocess.run([sys.executable, "-m", "lerobot.scripts.lerobot_train", *LEROBOT_TRAIN_ACT,
-                           f"--dataset.root={phone}", f"--output_dir={tmp_path / 'act'}", "--steps=2",
-                           "--batch_size=2"], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=540)
+                           f"--dataset.root={data}", f"--output_dir={output}", "--steps=2", "--batch_size=2"],
+                          env=env, cwd=output.parent, capture_output=True, text=True, timeout=540)
     assert done.returncode == 0, (done.stdout + done.stderr)[-3000:]
-    model = tmp_path / "act" / "checkpoints" / "last" / "pretrained_model"
+    return output / "checkpoints" / "last" / "pretrained_model"
+
+
+@pytest.mark.slow  # lerobot-train's full-width ACT for 2 steps, then 2 episodes of 8 steps: ~30 s on 2 cores
+def test_eval_runs_what_lerobot_train_saved(phone, tmp_path):
+    model = lerobot_train_act(phone, tmp_path / "act")
     out = tmp_path / "act.json"
     assert main(["eval", "--task", "phone", "--policy", f"lerobot:{model}", "--episodes", "2", "--out", str(out),
                  *EVAL]) == 0
     result = read(out)
     assert result["method"] == "lerobot:act" and result["policy"]["n_action_steps"] == 8
     assert [r["steps"] for r in result["per_episode"]] == [8, 8]
+
+
+@pytest.mark.slow  # the bench's data, lerobot-train on it, the tiny bench and two reruns: 390 s on 2 shared cores
+def test_a_bench_compares_what_lerobot_train_saved_as_an_extra_policy(tiny_base, tmp_path):
+    """`ppsmm bench --extra-policies`: an ACT that lerobot-train trained on the bench's own demos is a row of the
+    summary and the report beside PPS, paired with it seed by seed, shown as not validated; a rerun reuses its
+    evaluation and a changed checkpoint is evaluated again, the earlier evaluation set aside."""
+    from safetensors.torch import load_file, save_file
+
+    from tests.test_bench import bench_args
+
+    out = tmp_path / "bench"
+    tiny = [*bench_args(out, tiny_base), "--robustness", "", "--budget-steps", ""]
+    assert main([*tiny, "--only", "data/"]) == 0  # demos collected on the task's defaults, as every method's
+    model = lerobot_train_act(out / "data" / "phone", tmp_path / "act")
+    extra = [*tiny, "--extra-policies", f"phone:act=lerobot:{model}"]
+    assert main(extra) == 0
+    summary = read(out / "summary.json")
+    assert summary["pending"] == [] and summary["errors"] == {}
+    phone = summary["tasks"]["phone"]
+    act = phone["methods"]["act"]
+    assert act["episodes"] == 2 and act["train_seconds"] is None and act["trainable_parameters"] > 0
+    assert act["external"]["type"] == "act" and act["external"]["spec"] == f"lerobot:{model}"
+    assert act["external"]["training"] == {"step": 2, "steps": 2, "batch_size": 2, "dataset": "ppsmm/phone",
+                                           "seconds": None}
+    assert phone["paired"]["act"]["episodes"] == 2 and "act" in phone["against_base"]  # PPS against it, seed by seed
+    assert phone["validated"]["methods"]["act"]["external"] and "act" in phone["validated"]["paired"]
+    report = (out / "REPORT.md").read_text()
+    assert "| act (external: lerobot act) | " in report and "| unknown (step 2) | " in report
+    assert "| phone | act (external: lerobot act) | " in report and "not validated (one checkpoint)" in report
+    assert "saved at step 2 of 2, batch 2, dataset `ppsmm/phone`); training time unknown" in report
+    evaluation = read(out / "evals" / "phone" / "extra-act.json")
+    assert evaluation["method"] == "lerobot:act" and evaluation["seeds"] == [1000, 1001]
+    assert schema_errors(evaluation) == []
+
+    record = out / "stages" / "eval__phone__extra-act.json"
+    first = read(record)
+    assert main([*extra, "--only", "eval/phone/extra-act"]) == 0 and read(record) == first  # reused: same key
+    weights = load_file(model / "model.safetensors")  # "retrained": other weights in the same folder
+    name = sorted(weights)[0]
+    save_file({**weights, name: weights[name] + 1e-3}, model / "model.safetensors", metadata={"format": "pt"})
+    assert main([*extra, "--only", "eval/phone/extra-act"]) == 0
+    again = read(record)
+    assert again["key"] != first["key"] and again["result"]["external"]["fingerprint"] != act["external"]["fingerprint"]
+    assert list((out / "evals" / "phone").glob("extra-act.json.superseded-*"))  # set aside, never deleted
