@@ -359,7 +359,7 @@ def test_eval_runs_what_lerobot_train_saved(phone, tmp_path):
     assert [r["steps"] for r in result["per_episode"]] == [8, 8]
 
 
-@pytest.mark.slow  # the bench's data, lerobot-train on it, the tiny bench and two reruns: 390 s on 2 shared cores
+@pytest.mark.slow  # the bench's data, lerobot-train on it, the tiny bench and two reruns: 216-390 s on 2 shared cores
 def test_a_bench_compares_what_lerobot_train_saved_as_an_extra_policy(tiny_base, tmp_path):
     """`ppsmm bench --extra-policies`: an ACT that lerobot-train trained on the bench's own demos is a row of the
     summary and the report beside PPS, paired with it seed by seed, shown as not validated; a rerun reuses its
