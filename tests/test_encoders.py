@@ -251,3 +251,54 @@ def test_text_encoder_offline_deterministic_cached(tmp_path: Path):
     assert np.allclose(result["norms"], 1.0, atol=1e-4)  # all-MiniLM-L6-v2 ends in a Normalize module
     assert result["cache"] == 2 and result["same"] and result["dup"]
     assert 0.0 < result["cos"] < 0.95  # different instructions, different embeddings
+
+
+def _two_clusters(offset: float = 0.0) -> torch.Tensor:
+    """`(1, 40, 3)`: 20 points within 1 cm of (-0.2, 0, 0.02) and 20 within 1 cm of (0.2 + offset, 0, 0.02)."""
+    jitter = 0.01 * (torch.rand((2, 20, 3), generator=torch.Generator().manual_seed(0)) - 0.5)
+    centres = torch.tensor([[-0.2, 0.0, 0.02], [0.2 + offset, 0.0, 0.02]])
+    return (centres[:, None] + jitter).reshape(1, 40, 3)
+
+
+def test_grouped_pointcloud_puts_each_object_in_its_own_group():
+    from encoders.pointcloud_groups import GroupedPointCloudEncoder
+
+    enc = GroupedPointCloudEncoder((40, 3), out_dim=16, groups=2, group_size=20)
+    centroids, members = enc.group(_two_clusters())
+    sides = torch.sign(members[0, :, :, 0])  # (2 groups, 20 points): the x side each member lies on
+    assert {int(sides[0, 0]), int(sides[1, 0])} == {-1, 1}
+    assert bool((sides == sides[:, :1]).all()), "a group mixed points of the two clusters"
+
+
+def test_grouped_pointcloud_token_moves_with_its_object_only():
+    # Moving one object 5 cm changes the token of its group and leaves the other object's token as it was: where
+    # each object is survives the pooling (what the global PointNet loses, results/marble-probe).
+    from encoders.pointcloud_groups import GroupedPointCloudEncoder
+
+    torch.manual_seed(0)
+    enc = GroupedPointCloudEncoder((40, 3), out_dim=16, groups=2, group_size=20).eval()
+    with torch.no_grad():
+        before, after = enc(_two_clusters()), enc(_two_clusters(offset=0.05))
+    left = [int(i) for i in torch.argsort(enc.group(_two_clusters())[0][0, :, 0])]  # group order by x
+    moved = [int(i) for i in torch.argsort(enc.group(_two_clusters(0.05))[0][0, :, 0])]
+    torch.testing.assert_close(before[0, left[0]], after[0, moved[0]], rtol=0, atol=1e-6)
+    assert (before[0, left[1]] - after[0, moved[1]]).abs().max() > 1e-3
+
+
+def test_grouped_pointcloud_is_invariant_to_point_order():
+    from encoders.pointcloud_groups import GroupedPointCloudEncoder
+
+    torch.manual_seed(0)
+    enc = GroupedPointCloudEncoder((512, 3), out_dim=32).eval()
+    x = enc.fake_input(3)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(x), enc(x[:, torch.randperm(512)]), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("option,value", [("groups", 0), ("groups", 600), ("group_size", 1.5), ("scale", -1.0),
+                                          ("groups", True)])
+def test_grouped_pointcloud_refuses_bad_options_by_name(option, value):
+    from encoders.pointcloud_groups import GroupedPointCloudEncoder
+
+    with pytest.raises(SpecError, match=f"{option} must be .*got {value!r}"):
+        GroupedPointCloudEncoder((512, 3), **{option: value})
