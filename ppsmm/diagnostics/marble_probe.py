@@ -5,7 +5,8 @@ features the proxy conditions on know where the marbles are: each layout's first
 frozen network (`FlowPolicy.condition`, tokens `(T, D)`), and a ridge regression (or, `--readout rbf`, kernel
 ridge: `ppsmm.diagnostics.probe.fit_predict`, its parameters picked from `GRIDS` by 5-fold cross-validation over
 layouts) from a group of tokens to the marbles' table positions is fitted on training layouts and read on held-out
-ones.
+ones; `--readout attention` pools over the group's tokens as a set (`ppsmm.diagnostics.set_readout`), for
+encoders whose tokens come in no fixed order (`pointcloud-groups`).
 
 Marbles are interchangeable, so the target is made order-invariant in two steps: the regression is fitted to the
 marbles sorted by x (a canonical order, a function of the set alone: `canonical_order`), and a prediction is scored
@@ -35,13 +36,16 @@ import torch
 
 from ppsmm.checkpoint import write_json
 from ppsmm.diagnostics.marble_networks import PROXIES, TASK, load_network, model_dir
-from ppsmm.diagnostics.probe import READOUTS, add_readout_argument, fit_predict, probe_seeds, token_groups
+from ppsmm.diagnostics.probe import READOUTS, fit_predict, probe_seeds, token_groups
+from ppsmm.diagnostics.set_readout import fit_predict_sets
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import FlowPolicy
 from ppsmm.registry import TASKS
 from ppsmm.versioning import commit_at_start
 
 MODALITY = "pointcloud"
+MARBLE_READOUTS = (*READOUTS, "attention")
+"""the ridge readouts of a fixed vector, and attention pooling over a token set (`ppsmm.diagnostics.set_readout`)."""
 CLOUD_KEY = "pointcloud/front"
 BATCH = 64
 # Wider than the Phone probe's grids, which put the point-cloud token's optimum at their edge (measured on the
@@ -102,12 +106,16 @@ def probe_group(train: Mapping[str, Any], test: Mapping[str, Any], indices: Sequ
     """Fit on `train`'s tokens `indices` (`{"tokens": (N, T, D), "marbles", "seed"}`), read on `test`'s:
     `localisation` of the test rows, plus the cross-validated `strength` and the training rows' `train_mean_cm`."""
     count = train["marbles"].shape[1]
-    x_tr, x_te = (rows["tokens"][:, indices].reshape(len(rows["tokens"]), -1) for rows in (train, test))
-    y_tr = canonical_order(train["marbles"]).reshape(len(x_tr), -1)
-    pred, params = fit_predict(x_tr, y_tr, train["seed"], np.concatenate([x_te, x_tr]), readout, GRIDS[readout])
-    pred = pred.reshape(len(pred), count, 2)
-    fitted = matched_errors(pred[len(x_te):], train["marbles"])
-    return {**localisation(matched_errors(pred[:len(x_te)], test["marbles"]), radius), "strength": params,
+    if readout == "attention":  # over the token set, order-free in the tokens and in the marbles
+        t_tr, t_te = (rows["tokens"][:, indices] for rows in (train, test))
+        pred, params = fit_predict_sets(t_tr, train["marbles"], train["seed"], np.concatenate([t_te, t_tr]))
+    else:
+        x_tr, x_te = (rows["tokens"][:, indices].reshape(len(rows["tokens"]), -1) for rows in (train, test))
+        y_tr = canonical_order(train["marbles"]).reshape(len(x_tr), -1)
+        pred, params = fit_predict(x_tr, y_tr, train["seed"], np.concatenate([x_te, x_tr]), readout, GRIDS[readout])
+    pred, tested = pred.reshape(len(pred), count, 2), len(test["tokens"])
+    fitted = matched_errors(pred[tested:], train["marbles"])
+    return {**localisation(matched_errors(pred[:tested], test["marbles"]), radius), "strength": params,
             "train_mean_cm": float(fitted.mean() * 100)}
 
 
@@ -148,8 +156,8 @@ def run_probe(policy: FlowPolicy, train_seeds: Sequence[int], test_seeds: Sequen
               ) -> dict[str, Any]:
     """`{"groups": {group: probe_group}, "prior", "cloud_geometry", "readout", "radius_cm", "train_seeds",
     "test_seeds", "pooled_by_marbles"}` for `policy`'s `pointcloud`, `all` and `no-pointcloud` token groups."""
-    if readout not in READOUTS:
-        raise ValueError(f"--readout: expected one of {list(READOUTS)}, got {readout!r}")
+    if readout not in MARBLE_READOUTS:
+        raise ValueError(f"--readout: expected one of {list(MARBLE_READOUTS)}, got {readout!r}")
     groups = token_groups(policy, MODALITY)
     radius = float(TASKS.get(TASK).marble_radius)
     train, test = split_rows(layout_rows([*train_seeds, *test_seeds]), len(train_seeds))
@@ -177,7 +185,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--fresh-seed", type=int, default=0, help="torch seed of the --fresh initialisation")
     p.add_argument("--train-seeds", default="0:50", help="START:STOP layouts fitted on (0:50: the demos')")
     p.add_argument("--test-seeds", default="3000:3100", help="START:STOP layouts read on (the validation ones)")
-    add_readout_argument(p)
+    p.add_argument("--readout", choices=MARBLE_READOUTS, default="linear",
+                   help="linear: ridge regression; rbf: Gaussian-kernel ridge; attention: learned queries pooling "
+                        "over the token set (for an encoder of several tokens, e.g. pointcloud-groups)")
     p.add_argument("--out", type=Path, required=True, help="result JSON")
     args = p.parse_args(argv)
     commit = commit_at_start()
