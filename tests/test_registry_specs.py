@@ -49,7 +49,8 @@ def test_builtins_are_listed_on_first_access_in_a_fresh_interpreter(tmp_path):
             "print(ENCODERS.names(), TASKS.names('pho*'), 'pps' in METHODS, len(BASES) >= 1)")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split("\n")[-2] == "['audio', 'pointcloud', 'rgb', 'state', 'text'] ['phone'] True True"
+    builtins = ['audio', 'pointcloud', 'pointcloud-groups', 'rgb', 'state', 'text']
+    assert out.stdout.split("\n")[-2] == f"{builtins} ['phone'] True True"
 
 
 def test_make_task_builds_a_registered_task_in_a_fresh_interpreter_without_importing_the_test_bed(tmp_path):
