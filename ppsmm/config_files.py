@@ -35,7 +35,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
               "smoke": {"steps": 2, "demos": 2, "episodes": 1, "num_envs": 1, "robustness": "", "budget_steps": "",
                         "latency_chunks": 1, "latency_batches": "1", "held_out_demos": 1, "alignment_frames": 1,
                         "train.batch_size": 4, "train.warmup": 1}},
-    "demo": {"paper": {"steps": 20000, "episodes": 100, "gamma": 0.4, "steering_schedule": "constant"},
+    "demo": {"paper": {"steps": 20000, "episodes": 100, "gamma": 0.4, "steering_schedule": "constant", "recipe": "full"},
              "demo": {},
              "smoke": {"steps": 2, "demos": 2, "episodes": 2}},
 }

@@ -88,4 +88,6 @@ def test_the_demo_runs_end_to_end_on_its_smoke_preset(tiny_base, tmp_path, capsy
     assert "phone    base" in out and "phone    pps" in out and (tmp_path / "demo" / "demo.png").is_file()
     assert (tmp_path / "demo" / "phone-pps-episode.mp4").is_file()  # PPS's first episode, titled
     pps = json.loads((tmp_path / "demo" / "eval" / "pps.json").read_text())
-    assert pps["steering_schedule"] == "interval:0.5,1" and pps["gamma"] == 2.0 and pps["episodes"] == 2
+    assert pps["steering_schedule"] == "constant" and pps["gamma"] == 2.0 and pps["episodes"] == 2
+    recorded = json.loads((tmp_path / "demo" / "runs" / "phone-pps" / "run.json").read_text())
+    assert "lowrank" in json.dumps(recorded), "the demo's stage-2 recipe is not recorded in its run"

@@ -20,8 +20,10 @@ from ppsmm.collection import collect
 from ppsmm.evaluation import evaluate
 from ppsmm.data import load_dataset
 from ppsmm.methods import RunContext, load_run, train_run
+from ppsmm.methods.common import create_method
 from ppsmm.methods.comparison import PRIMARY as METHOD  # the demo: the comparison's method against the base
 from ppsmm.policies import BaseAlone
+from ppsmm.methods.pps.recipes import RECIPES
 from ppsmm.plots.figures import success_bars
 from ppsmm.plots.video import EpisodeVideos, VideoTitle
 from ppsmm.steering import check_strength
@@ -30,11 +32,11 @@ from ppsmm.versioning import commit_at_start
 
 
 # The demo's recipe, chosen on the validation seeds 3000-3099 by the one rule (the best success; ties: the cheaper)
-# among what was measured there (results/recipe-validation): 1,000 steps per stage beat 5,000 for every variant,
-# and steering with gamma 2 during the high-noise half of the denoising steps (`interval:0.5,1`) 68% beat gamma 1
-# at every step (66%), gamma 0.4 (49%) and the base (38%). The paper's fixed gamma 0.4 is `--gamma 0.4
-# --steering-schedule constant`.
-DEMO_STEPS, DEMO_GAMMA, DEMO_SCHEDULE = 1000, 2.0, "interval:0.5,1"
+# among what was measured there (results/recipe-validation): 1,000 steps per stage beat 5,000 for every variant;
+# the low-rank task delta (`pps.task.recipe=lowrank`) steering with gamma 2 at every step, 74%, beat the full
+# fine-tune at gamma 2 (68%, also 68% with `interval:0.5,1`), gamma 1 (64-66%), gamma 0.4 (49%) and the base (38%).
+# The paper's rule is `--preset paper` (20,000 steps, the full fine-tune, gamma 0.4 at every step).
+DEMO_STEPS, DEMO_GAMMA, DEMO_SCHEDULE, DEMO_RECIPE = 1000, 2.0, "constant", "lowrank"
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -45,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument("--steps", type=int, default=DEMO_STEPS, help="gradient steps per PPS stage")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method")
     parser.add_argument("--gamma", type=float, default=DEMO_GAMMA, help="steering strength")
+    parser.add_argument("--recipe", default=DEMO_RECIPE, choices=RECIPES,
+                        help="stage 2's recipe (`pps.task.recipe`; full is the paper's fine-tune)")
     parser.add_argument("--steering-schedule", default=DEMO_SCHEDULE, metavar="SPEC",
                         help="gamma over denoising time (`ppsmm eval --help`; constant is the paper's rule)")
     add_precision_argument(parser)
@@ -68,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
         ctx = RunContext(task=args.task, data=data, base=base, run_dir=run_dir, log=args.log,
                          train=TrainConfig(steps=args.steps, bf16=resolve_precision(args.precision)))
         train_run(METHOD, ctx, {"instruction": data.instruction, "data": str(data_dir), "base": base.source,
-                               "command": "ppsmm demo", "commit": commit_at_start()})
+                               "command": "ppsmm demo", "commit": commit_at_start()},
+                  method=create_method(METHOD, {"task.recipe": args.recipe}))
     pps, _ = load_run(run_dir, base, args.gamma, task=args.task, steering_schedule=args.steering_schedule)
     seeds_from = 1000
     results = []
