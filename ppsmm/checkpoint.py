@@ -25,6 +25,12 @@ def _create_temporary(path: Path) -> tuple[int, Path]:
             continue
 
 
+def cache_root() -> Path:
+    """The user-level cache every derived file without a folder of its own goes under: `$PPSMM_CACHE_DIR`, else
+    `~/.cache/ppsmm` (a read-only dataset's feature caches, processed mesh objects)."""
+    return Path(os.environ.get("PPSMM_CACHE_DIR") or Path.home() / ".cache" / "ppsmm")
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write to a temporary file beside `path`, fsync, then rename: a crash never leaves a half-written file."""
     path = Path(path)

@@ -32,6 +32,7 @@ from torch import nn
 
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.backbones import backbone_fingerprint
+from ppsmm.checkpoint import cache_root
 from ppsmm.precision import module_device
 from ppsmm.provenance import config_key, data_fingerprint
 
@@ -205,8 +206,7 @@ def _read_verified(path: Path, expected: tuple[int, ...]) -> torch.Tensor | None
 def fallback_root(data_sha: str) -> Path:
     """Where the caches of a dataset whose folder cannot be written (read-only) go: `$PPSMM_CACHE_DIR` or
     `~/.cache/ppsmm`, in a folder of the data's fingerprint."""
-    base = Path(os.environ.get("PPSMM_CACHE_DIR") or Path.home() / ".cache" / "ppsmm")
-    return base / "datasets" / data_sha[:16]
+    return cache_root() / "datasets" / data_sha[:16]
 
 
 def _writable(root: Path) -> bool:

@@ -31,7 +31,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from ppsmm.checkpoint import atomic_write_bytes
+from ppsmm.checkpoint import atomic_write_bytes, cache_root
 
 if TYPE_CHECKING:
     import trimesh
@@ -126,7 +126,7 @@ class MeshObject:
 
 def mesh_cache_dir() -> Path:
     """`$PPSMM_CACHE_DIR/meshes`, else `~/.cache/ppsmm/meshes` (the same root as the feature caches' fallback)."""
-    return Path(os.environ.get("PPSMM_CACHE_DIR") or Path.home() / ".cache" / "ppsmm") / "meshes"
+    return cache_root() / "meshes"
 
 
 def mesh_object(path: str | Path, name: str, options: MeshOptions = MeshOptions(),
