@@ -616,3 +616,19 @@ def test_the_readmes_stage_counts_are_the_committed_summarys():
         assert f"**Pending ({pending} stages" in readme, f"README: the pending paragraph should count {pending}"
     else:
         assert "**Pending (" not in readme, "README: nothing is pending, but the pending paragraph is still there"
+
+
+def test_the_report_is_redrawn_at_most_once_a_minute_unless_forced(monkeypatch):
+    from ppsmm.bench import driver
+
+    now, writes = [1000.0], []
+    monkeypatch.setattr(driver.time, "monotonic", lambda: now[0])
+    pace = driver.ReportPacer(lambda: writes.append(now[0]))
+    pace()
+    now[0] += driver.REPORT_EVERY_S - 1
+    pace()
+    assert writes == []  # stages that finish within a minute of the last drawing do not redraw it
+    pace(force=True)  # a failed stage is shown at once
+    now[0] += driver.REPORT_EVERY_S
+    pace()
+    assert writes == [1000.0 + driver.REPORT_EVERY_S - 1, 1000.0 + 2 * driver.REPORT_EVERY_S - 1]

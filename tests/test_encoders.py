@@ -178,26 +178,65 @@ def test_pointcloud_pools_before_its_last_relu_exactly(monkeypatch):
             torch.testing.assert_close(fast, slow, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("f_min,f_max", [(0.0, None), (20.0, 6000.0)])
-def test_mel_spectrogram_matches_librosa(f_min, f_max):
-    """Power mel spectrograms agree with librosa 0.11 configured identically (Hann, centred reflect padding,
-    Slaney mel scale and norm). Measured in float32: max relative error per bin 5.8e-5 (bins above 1e-6 of the
-    peak), max error relative to the peak 2.2e-6, max log difference 4e-4 dB; tolerance 1e-3 relative."""
-    import librosa
+MEL_SETTINGS = {"full": (0.0, None), "band": (20.0, 6000.0)}
+LIBROSA_MELS = Path(__file__).parent / "fixtures" / "librosa_mels.safetensors"
+"""librosa 0.11's power mel spectrograms of `mel_signals()` for each of MEL_SETTINGS, written by
+`librosa_mels()` (`python -c "from tests.test_encoders import write_librosa_mels; write_librosa_mels()"`): the
+fast tier compares against them without importing librosa (its import and numba compilation took 21 s of the
+default tier); `test_the_librosa_fixture_is_what_librosa_computes` (slow) recomputes them."""
 
+
+def mel_signals() -> dict[str, np.ndarray]:
+    """A tone in faint noise and loud noise, 0.2 s at 16 kHz, float32."""
     rng = np.random.default_rng(0)
     t = np.arange(3200) / 16000
     tone = 0.1 * np.sin(2 * np.pi * 1234 * t) + 1e-3 * rng.standard_normal(3200)
     noise = 0.3 * rng.standard_normal(3200)
-    for y in (tone.astype(np.float32), noise.astype(np.float32)):
-        ref = librosa.feature.melspectrogram(
-            y=y, sr=16000, n_fft=400, hop_length=160, win_length=400, window="hann", center=True,
-            pad_mode="reflect", power=2.0, n_mels=64, fmin=f_min, fmax=f_max, htk=False, norm="slaney")
+    return {"tone": tone.astype(np.float32), "noise": noise.astype(np.float32)}
+
+
+def librosa_mels() -> dict[str, np.ndarray]:
+    """librosa's power mel spectrograms (Hann, centred reflect padding, Slaney mel scale and norm), (64, 21) each."""
+    import librosa
+
+    return {f"{signal}/{setting}": librosa.feature.melspectrogram(
+                y=y, sr=16000, n_fft=400, hop_length=160, win_length=400, window="hann", center=True,
+                pad_mode="reflect", power=2.0, n_mels=64, fmin=f_min, fmax=f_max, htk=False, norm="slaney")
+            for signal, y in mel_signals().items() for setting, (f_min, f_max) in MEL_SETTINGS.items()}
+
+
+def write_librosa_mels() -> None:
+    from safetensors.numpy import save_file
+
+    save_file({k: np.ascontiguousarray(v, dtype=np.float32) for k, v in librosa_mels().items()}, str(LIBROSA_MELS))
+
+
+@pytest.mark.parametrize("setting", sorted(MEL_SETTINGS))
+def test_mel_spectrogram_matches_librosa(setting):
+    """Power mel spectrograms agree with librosa 0.11 configured identically (the committed fixture). Measured in
+    float32: max relative error per bin 5.8e-5 (bins above 1e-6 of the peak), max error relative to the peak
+    2.2e-6, max log difference 4e-4 dB; tolerance 1e-3 relative."""
+    from safetensors.numpy import load_file
+
+    refs = load_file(str(LIBROSA_MELS))
+    f_min, f_max = MEL_SETTINGS[setting]
+    for signal, y in mel_signals().items():
+        ref = refs[f"{signal}/{setting}"]
         ours = mel_spectrogram(torch.from_numpy(y), f_min=f_min, f_max=f_max).numpy()
         assert ours.shape == ref.shape == (64, 21)
         significant = ref > 1e-6 * ref.max()
         rel = np.abs(ours - ref)[significant] / ref[significant]
-        assert rel.max() < 1e-3, f"max relative error {rel.max():.2e}"
+        assert rel.max() < 1e-3, f"{signal}/{setting}: max relative error {rel.max():.2e}"
+
+
+@pytest.mark.slow
+def test_the_librosa_fixture_is_what_librosa_computes():
+    from safetensors.numpy import load_file
+
+    refs, live = load_file(str(LIBROSA_MELS)), librosa_mels()
+    assert refs.keys() == live.keys()
+    for name, ref in refs.items():
+        np.testing.assert_allclose(ref, live[name], rtol=1e-6, atol=0, err_msg=name)
 
 
 def test_log_mel_is_batched_fixed_and_level_sensitive():

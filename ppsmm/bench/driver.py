@@ -1,5 +1,5 @@
 """Running a bench: its plan's stages (`ppsmm.bench.plan`), here in plan order or through an executor, the report
-rewritten after each (`ppsmm.bench.report`)."""
+rewritten as they finish (`ppsmm.bench.report`, at most once a minute, and at the end)."""
 from __future__ import annotations
 
 import time
@@ -15,11 +15,30 @@ from ppsmm.bench.runner import Bench
 from ppsmm.checkpoint import write_json
 from ppsmm.versioning import commit_at_start
 
+REPORT_EVERY_S = 60.0
+"""The report is rewritten after a stage only when this long has passed since it last was (and always after a
+failed stage and at the end). Drawing it is ~1 s per call (its figures); bench stages take minutes to hours, so a
+real bench still sees it after every stage, while a rerun that finds its stages done, or a tiny bench, no longer
+redraws it once per stage: measured on the tests' tiny bench, 30 rewrites were 27.8 of the 31 s of a rerun that
+ran nothing."""
+
+
+class ReportPacer:
+    """Calls `write()` when `due()`: at most once per `every` seconds unless forced."""
+
+    def __init__(self, write: Callable[[], Any], every: float = REPORT_EVERY_S):
+        self.write, self.every, self.last = write, every, time.monotonic()
+
+    def __call__(self, force: bool = False) -> None:
+        if force or time.monotonic() - self.last >= self.every:
+            self.write()
+            self.last = time.monotonic()
+
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
               only: Callable[[list[str]], list[str]] | None = None, executor: Any = None,
               device: torch.device | str | None = None, log: str = "none") -> dict:
-    """Run (or continue) every stage, rewriting the report after each; a failed stage is reported and retried on
+    """Run (or continue) every stage, rewriting the report as they finish (`ReportPacer`); a failed stage is reported and retried on
     the next run while the others go on. Returns the summary. `only`: the plan's stage names to run, given all of
     them (None: every stage). `log` (`--log`, `ppsmm.curves`): where every trained stage's curves go besides its
     `losses.jsonl`; no key depends on it.
@@ -39,9 +58,9 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
     plan = bench_plan(bench)
     chosen = None if only is None else set(only([n for n, _ in plan]))  # `--only` (`commands.bench._stage_filter`)
     stages = [(n, fn) for n, fn in plan if chosen is None or n in chosen]
+    pace = ReportPacer(lambda: write_report(bench))
     if executor is not None:
-        executor.run(bench, None if base_path is None else str(base_path), [n for n, _ in stages],
-                     lambda: write_report(bench))
+        executor.run(bench, None if base_path is None else str(base_path), [n for n, _ in stages], pace)
         return write_report(bench)
     for i, (name, fn) in enumerate(stages):
         print(f"[bench] stage {i + 1}/{len(stages)}: {name}", flush=True)
@@ -53,6 +72,6 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
         except Exception as err:  # noqa: BLE001 (one failed stage must not stop the benchmark)
             bench.errors[name] = f"{type(err).__name__}: {err}"
             print(f"[bench] stage {name} failed: {bench.errors[name]}\n{traceback.format_exc()}", flush=True)
-        write_report(bench)
+        pace(force=name in bench.errors)
     return write_report(bench)
 

@@ -1,6 +1,6 @@
 """The bench: one directory of stages (data, training, evaluations, studies), each recorded in the ledger with a
 key over its inputs, so a rerun of the same command skips finished stages and a killed one continues (training and
-evaluation also resume inside a stage); the report is rewritten after each. `Bench` holds the keys, the data, the
+evaluation also resume inside a stage); the report is rewritten as they finish. `Bench` holds the keys, the data, the
 training and the evaluations; its studies are in `ppsmm.bench.studies`, the order of its stages in
 `ppsmm.bench.plan`, running them in `ppsmm.bench.driver`."""
 from __future__ import annotations
