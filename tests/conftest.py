@@ -5,11 +5,16 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from pathlib import Path  # noqa: E402
+
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
 import pytest  # noqa: E402
+
+TINY_BASE_ENV = "PPSMM_TESTS_TINY_BASE"
+"""The `tiny_base` folder a parent test run already built (`tests/test_float_paths.py`): reused, not rebuilt."""
 
 
 @pytest.fixture(scope="session")
@@ -18,6 +23,9 @@ def tiny_base(tmp_path_factory):
     architecture and code path as the shipped base, in ~15 s."""
     from ppsmm.cli import main
 
+    given = os.environ.get(TINY_BASE_ENV)
+    if given:  # a test that reruns tests in a fresh interpreter hands them its own (pretraining has one float path)
+        return Path(given)
     out = tmp_path_factory.mktemp("tiny_base")
     assert main(["pretrain-base", "--out", str(out), "--episodes-per-task", "2", "--steps", "3",
                  "--tasks", "pre-phone-lift-blue", "--workers", "1"]) == 0
