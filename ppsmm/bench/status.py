@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
 from ppsmm.bench.ledger import Ledger
+from ppsmm.bench.stage_clock import stage_seconds
 from ppsmm.bench.stage_graph import dependencies
 from ppsmm.checkpoint import read_json
 from ppsmm.episode_log import logged_seeds
@@ -24,7 +25,7 @@ from ppsmm.train_checkpoint import MANIFEST
 class StageState(NamedTuple):
     name: str
     state: str  # "done" | "running" | "pending"
-    seconds: float | None  # wall time of a done stage
+    seconds: float | None  # wall time of a done stage, over every attempt (`stage_seconds`)
     machine: str | None  # where a done stage ran, `ppsmm.machine.describe`'s line (None: not done)
     recorded: bool = False  # a running stage that has a record: running again (a changed key, or a rebuilt run)
     progress: tuple[str, ...] = ()  # a running stage: how far it has got, one line per training stage or log
@@ -89,7 +90,7 @@ def stage_states(ledger: Ledger, names: Sequence[str],
             lines = tuple(progress(name)) if progress is not None else ()
             states.append(StageState(name, "running", None, None, record is not None, lines))
         elif record is not None:
-            states.append(StageState(name, "done", record.get("seconds"), describe(record.get("machine"))))
+            states.append(StageState(name, "done", stage_seconds(record), describe(record.get("machine"))))
         else:
             states.append(StageState(name, "pending", None, None))
     return states
