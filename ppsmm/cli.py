@@ -73,7 +73,10 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command line; `only`: the one command whose options are built (the others are listed by name and help
+    alone), so a command imports its own module and not every other's (`ppsmm encoders` imported matplotlib,
+    MuJoCo and the websocket server through the demo, the tasks and serve-base: ~0.7 s of its ~3.8 s start)."""
     parser = _Parser(prog="ppsmm", description="Cross-modality Proxy Policy Steering.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module, help_text) in COMMANDS.items():
@@ -81,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
                        help="import a user module (registering encoders/tasks/methods) before anything is built")
         p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
-        _module(module).add_arguments(p, name)
+        if only is None or name == only:
+            _module(module).add_arguments(p, name)
     return parser
 
 
@@ -134,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     _set_threads()
     commit_at_start()  # before any result is written: the commit of the code this process loads
     _quiet_dependencies()
-    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(only=argv[0] if argv and argv[0] in COMMANDS else "")
     try:
         _layer_config(parser, argv)
     except (ValueError, OSError) as err:
