@@ -127,8 +127,13 @@ SUITE_SEED = 100_000  # pretraining seeds never overlap the evaluation seeds (10
 
 
 def _collect_one(task: str, episodes: int, out: Path, seed: int) -> str:
+    """One task's demos in a collection worker process (one thread: the workers share the cores)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     torch.set_num_threads(1)
+    return _collect_task(task, episodes, out, seed)
+
+
+def _collect_task(task: str, episodes: int, out: Path, seed: int) -> str:
     from ppsmm.collection import collect
     tally = collect(task, episodes, out, seed=seed, progress=False,
                     command=f"ppsmm collect --task {task} --episodes {episodes} --out {out} --seed {seed}")
@@ -139,6 +144,10 @@ def collect_suite(data_dir: Path, names: list[str], episodes: int, workers: int)
     """Each task's dataset is written atomically, so a killed collection redoes only unfinished tasks."""
     todo = [(t, i) for i, t in enumerate(names) if not (data_dir / t).exists()]
     if not todo:
+        return
+    if workers == 1:  # here, in order: a pool of one only adds a spawned interpreter's start (~3.5 s)
+        for t, i in todo:
+            print(_collect_task(t, episodes, data_dir / t, SUITE_SEED + 10_000 * i), flush=True)
         return
     ctx = multiprocessing.get_context("spawn")  # EGL contexts must be created inside each worker
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:

@@ -20,14 +20,14 @@ TINY_BASE_ENV = "PPSMM_TESTS_TINY_BASE"
 @pytest.fixture(scope="session")
 def tiny_base(tmp_path_factory):
     """A real base from `ppsmm pretrain-base` on tiny settings (2 demos of one suite task, 3 steps): the same
-    architecture and code path as the shipped base, in ~15 s."""
+    architecture and code path as the shipped base, in ~10 s."""
     from ppsmm.cli import main
 
     given = os.environ.get(TINY_BASE_ENV)
     if given:  # a test that reruns tests in a fresh interpreter hands them its own (pretraining has one float path)
         return Path(given)
     out = tmp_path_factory.mktemp("tiny_base")
-    assert main(["pretrain-base", "--out", str(out), "--episodes-per-task", "2", "--steps", "3",
+    assert main(["pretrain-base", "--out", str(out), "--episodes-per-task", "2", "--steps", "3", "--batch-size", "8",
                  "--tasks", "pre-phone-lift-blue", "--workers", "1"]) == 0
     return out / "model"
 

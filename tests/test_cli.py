@@ -72,6 +72,23 @@ def test_pretrain_base_rerun_skips_finished_work_and_more_steps_re_export(tiny_b
     assert read_json(work / "train" / "progress.json")["step"] == 4
 
 
+def test_pretrain_collection_in_worker_processes_writes_the_demos_collected_here(tiny_base, tmp_path):
+    """`--workers 1` collects in this process (the tiny base above did); more workers spawn a pool: the same
+    demos, frame for frame."""
+    import numpy as np
+
+    from ppsmm.base_pretraining import collect_suite
+    from ppsmm.data import load_dataset
+
+    collect_suite(tmp_path, ["pre-phone-lift-blue"], 2, workers=2)
+    here = load_dataset(tiny_base.parent / "data" / "pre-phone-lift-blue")
+    pooled = load_dataset(tmp_path / "pre-phone-lift-blue")
+    np.testing.assert_array_equal(pooled.actions, here.actions)
+    assert pooled.obs.keys() == here.obs.keys()
+    for key in here.obs:
+        np.testing.assert_array_equal(pooled.obs[key], here.obs[key], err_msg=key)
+
+
 def test_pretrain_base_bad_size_is_one_line_before_collection(tmp_path, capsys):
     assert main(["pretrain-base", "--out", str(tmp_path / "w"), "--width", "100"]) == 2
     err = capsys.readouterr().err
