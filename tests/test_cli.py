@@ -132,9 +132,13 @@ def test_plugin_that_fails_on_import_is_one_line_naming_it(body, expected, tmp_p
     assert "Traceback" in capsys.readouterr().err  # the plugin author can still see where it failed
 
 
-def test_plugins_are_found_through_the_entry_point_group(tmp_path):
-    """A real installed-package layout: a dist-info folder whose entry_points.txt names the plugin module."""
-    import os
+def test_plugins_are_found_through_the_entry_point_group(tmp_path, monkeypatch, capsys):
+    """A real installed-package layout: a dist-info folder whose entry_points.txt names the plugin module (found on
+    sys.path as an installed package is; in this process, its registration removed afterwards)."""
+    import importlib
+
+    from ppsmm import plugins
+    from ppsmm.registry import ENCODERS
 
     (tmp_path / "ppsmm_test_ep_plugin.py").write_text(
         "import torch\nfrom ppsmm import ENCODERS, SensorEncoder\n\n"
@@ -143,13 +147,22 @@ def test_plugins_are_found_through_the_entry_point_group(tmp_path):
     dist.mkdir()
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: ppsmm-test-ep-plugin\nVersion: 0.1\n")
     (dist / "entry_points.txt").write_text("[ppsmm.plugins]\nmine = ppsmm_test_ep_plugin\n")
-    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
-    proc = subprocess.run([sys.executable, "-m", "ppsmm.cli", "encoders"], capture_output=True, text=True, env=env)
-    assert proc.returncode == 0 and "entry_point_encoder" in proc.stdout
-    (tmp_path / "ppsmm_test_ep_plugin.py").write_text("raise RuntimeError('broken install')\n")
-    proc = subprocess.run([sys.executable, "-m", "ppsmm.cli", "encoders"], capture_output=True, text=True, env=env)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert "entry point 'mine' of group 'ppsmm.plugins'" in proc.stderr and "broken install" in proc.stderr
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(plugins, "_loaded", list(plugins._loaded))
+    try:
+        assert main(["encoders"]) == 0
+        assert "entry_point_encoder" in capsys.readouterr().out
+        ENCODERS._entries.pop("entry_point_encoder")
+        del sys.modules["ppsmm_test_ep_plugin"]
+        (tmp_path / "ppsmm_test_ep_plugin.py").write_text("raise RuntimeError('broken install')\n")
+        importlib.invalidate_caches()
+        assert main(["encoders"]) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+        assert "entry point 'mine' of group 'ppsmm.plugins'" in err and "broken install" in err
+    finally:
+        ENCODERS._entries.pop("entry_point_encoder", None)
+        sys.modules.pop("ppsmm_test_ep_plugin", None)
 
 
 def test_library_code_never_imports_the_command_line():
