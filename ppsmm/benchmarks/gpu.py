@@ -8,7 +8,7 @@ the shipped base's and the proxies' architectures, random weights. It writes `DI
 
 - `checks`: the same velocities and steered chunks on the device as on the CPU (max abs difference, fp32), and
   the paired proxy expert against two calls on the device. A check out of tolerance makes the exit code 1.
-- `train_step_ms`: median ms of one proxy training step (stage 2's flow-matching loss, batch 64) on the device, fp32
+- `train_step_ms`: median ms of one proxy training step (stage 2's flow-matching loss, batch `--train-batch`, 64 by default) on the device, fp32
   and bf16 autocast, for each task's new sensor (the RGB backbones frozen and cached, as the bench trains).
 - `chunk_ms`: p50 ms of one chunk (encodings + 10 denoising steps) of the base alone and of PPS steering it, at
   each batch size, for the constant schedule and `interval:0.5,1`, with the ratio to the base.
@@ -81,7 +81,8 @@ def _base_folder(folder: Path) -> Path:
     return folder
 
 
-def train_step_ms(task: str, device: torch.device, bf16: bool, repeats: int, batch: int = 64) -> float:
+def train_step_ms(task: str, device: torch.device, bf16: bool, repeats: int, batch: int = 64,
+                  warmup: int = 3) -> float:
     """Median ms of one frozen-backbone proxy step (forward, backward, fused AdamW) on `device`."""
     from ppsmm.precision import autocast
     from ppsmm.training import make_optimizer
@@ -105,7 +106,7 @@ def train_step_ms(task: str, device: torch.device, bf16: bool, repeats: int, bat
         loss.backward()
         opt.step()
 
-    return _median_ms(step, repeats, device)
+    return _median_ms(step, repeats, device, warmup)
 
 
 def _steered(base, task: str, device: torch.device, schedule: str, paired: bool = True):
@@ -147,7 +148,7 @@ def checks(base_dir: Path, device: torch.device) -> dict[str, float]:
     return out
 
 
-def chunk_ms(base_dir: Path, device: torch.device, batches: tuple[int, ...], repeats: int) -> dict:
+def chunk_ms(base_dir: Path, device: torch.device, batches: tuple[int, ...], repeats: int, warmup: int = 3) -> dict:
     """`{task: {schedule: {batch_B: {base, pps, ratio}}}}` p50 chunk ms on `device`."""
     from ppsmm.bases.local import LocalBase
     from ppsmm.policies import BaseAlone
@@ -161,8 +162,8 @@ def chunk_ms(base_dir: Path, device: torch.device, batches: tuple[int, ...], rep
             for batch in batches:
                 obs = _observation(steered.task_proxy, batch)
                 noise = torch.randn(batch, 15, 4, generator=torch.Generator().manual_seed(batch))
-                t_base = _median_ms(lambda: alone.act(obs, noise), repeats, device)
-                t_pps = _median_ms(lambda: steered.act(obs, noise), repeats, device)
+                t_base = _median_ms(lambda: alone.act(obs, noise), repeats, device, warmup)
+                t_pps = _median_ms(lambda: steered.act(obs, noise), repeats, device, warmup)
                 row[f"batch_{batch}"] = {"base_ms": round(t_base, 2), "pps_ms": round(t_pps, 2),
                                          "ratio": round(t_pps / t_base, 3)}
             out.setdefault(task, {})[schedule] = row
@@ -175,14 +176,17 @@ def device_line(device: torch.device) -> str:
     return f"cpu ({torch.get_num_threads()} threads), torch {torch.__version__}"
 
 
-def run(out_dir: Path, device: torch.device, repeats: int, batches: tuple[int, ...]) -> dict:
+def run(out_dir: Path, device: torch.device, repeats: int, batches: tuple[int, ...], train_batch: int = 64,
+        warmup: int = 3) -> dict:
     load_builtin_encoders()
     with tempfile.TemporaryDirectory() as tmp:
         base_dir = _base_folder(Path(tmp) / "base")
         result = {"device": device_line(device), "tolerance": TOLERANCE, "checks": checks(base_dir, device),
-                  "train_step_ms": {task: {name: round(train_step_ms(task, device, bf16, repeats), 2)
+                  "train_batch": train_batch,
+                  "train_step_ms": {task: {name: round(train_step_ms(task, device, bf16, repeats, train_batch,
+                                                                     warmup), 2)
                                            for name, bf16 in (("fp32", False), ("bf16", True))} for task in SPECS},
-                  "chunk_ms": chunk_ms(base_dir, device, batches, repeats)}
+                  "chunk_ms": chunk_ms(base_dir, device, batches, repeats, warmup)}
     result["passed"] = all(v <= TOLERANCE for v in result["checks"].values())
     write_json(out_dir / "gpu.json", result)
     return result
@@ -194,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cuda", help="cuda, cuda:N or cpu (default: cuda)")
     p.add_argument("--repeats", type=int, default=20, help="timed calls per figure (default: 20)")
     p.add_argument("--batches", default="1,100", help="chunk batch sizes (default: 1,100)")
+    p.add_argument("--train-batch", type=int, default=64, help="training step batch size (default: 64, the bench's)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed calls before each figure (default: 3)")
     args = p.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -202,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         batches = tuple(int(b) for b in args.batches.split(","))
     except ValueError:
         p.error(f"--batches: expected a comma list of integers, got {args.batches!r}")
-    result = run(args.out, device, args.repeats, batches)
+    result = run(args.out, device, args.repeats, batches, args.train_batch, args.warmup)
     print(json.dumps(result, indent=2))
     return 0 if result["passed"] else 1
 
