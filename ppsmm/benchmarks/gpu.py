@@ -8,8 +8,9 @@ the shipped base's and the proxies' architectures, random weights. It writes `DI
 
 - `checks`: the same velocities and steered chunks on the device as on the CPU (max abs difference, fp32), and
   the paired proxy expert against two calls on the device. A check out of tolerance makes the exit code 1.
-- `train_step_ms`: median ms of one proxy training step (stage 2's flow-matching loss, batch `--train-batch`, 64 by default) on the device, fp32
-  and bf16 autocast, for each task's new sensor (the RGB backbones frozen and cached, as the bench trains).
+- `train_step_ms`: median ms of one proxy training step (stage 2's flow-matching loss, batch `--train-batch`, 64
+  by default) on the device, fp32 and bf16 autocast, for each task's new sensor (the RGB backbones frozen and
+  cached, as the bench trains).
 - `chunk_ms`: p50 ms of one chunk (encodings + 10 denoising steps) of the base alone and of PPS steering it, at
   each batch size, for the constant schedule and `interval:0.5,1`, with the ratio to the base.
 
