@@ -107,9 +107,9 @@ def test_subprocess_environments_give_the_same_episodes_as_inline_ones(policy_an
     from ppsmm.vector_env import VectorTask
 
     policy, make = policy_and_env
-    for hooks in (EpisodeHooks(), EpisodeHooks(perturb_at=3)):
-        inline = run_episodes(make, policy, SEEDS, num_envs=2, hooks=hooks)
-        with VectorTask("phone", {"max_steps": 16}, num_envs=2) as pool:
+    with VectorTask("phone", {"max_steps": 16}, num_envs=2) as pool:  # one pool for both (a start is ~4 s)
+        for hooks in (EpisodeHooks(), EpisodeHooks(perturb_at=3)):
+            inline = run_episodes(make, policy, SEEDS, num_envs=2, hooks=hooks)
             assert run_episodes(pool, policy, SEEDS, pool.num_envs, hooks=hooks) == inline
 
 
