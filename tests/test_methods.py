@@ -1,5 +1,6 @@
 """Every registered method through the `Method` contract on a tiny base and dataset, a method defined in a plugin
 module through the CLI, and the bench composing methods only through METHODS."""
+import contextlib
 import json
 import os
 import shutil
@@ -115,14 +116,34 @@ def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
                           text=True, timeout=600)
 
 
-def test_a_plugin_method_is_listed_trained_and_evaluated_through_the_cli(tiny_base, phone_demos, tmp_path):
-    listed = _cli("methods", "--plugin", "state_mlp_method", cwd=tmp_path)
-    assert listed.returncode == 0 and "state-mlp " in listed.stdout, listed.stderr
+@contextlib.contextmanager
+def plugin_here(module: str, registry, name: str):
+    """`--plugin module` may be given to `main` in this process: afterwards its registration (`name` in
+    `registry`) and its import are undone, so no later test sees it."""
+    from ppsmm import plugins
+
+    loaded, path = list(plugins._loaded), str(PLUGINS)
+    sys.path.insert(0, path)
+    try:
+        yield
+    finally:
+        registry._entries.pop(name, None)
+        sys.modules.pop(module, None)
+        plugins._loaded[:] = loaded
+        sys.path.remove(path)
+
+
+def test_a_plugin_method_is_listed_trained_and_evaluated_through_the_cli(tiny_base, phone_demos, tmp_path, capsys):
+    from ppsmm.cli import main
+
     run = tmp_path / "run"
-    trained = _cli("train", "--task", "phone", "--method", "state-mlp", "--data", str(phone_demos), "--out", str(run),
-                   "--base", str(tiny_base), "--steps", "2", "--plugin", "state_mlp_method",
-                   "--set", "state-mlp.hidden=16", cwd=tmp_path)
-    assert trained.returncode == 0, trained.stderr[-2000:]
+    with plugin_here("state_mlp_method", METHODS, "state-mlp"):  # listed and trained here, evaluated afresh
+        assert main(["methods", "--plugin", "state_mlp_method"]) == 0
+        assert "state-mlp " in capsys.readouterr().out
+        assert main(["train", "--task", "phone", "--method", "state-mlp", "--data", str(phone_demos), "--out",
+                     str(run), "--base", str(tiny_base), "--steps", "2", "--plugin", "state_mlp_method",
+                     "--set", "state-mlp.hidden=16"]) == 0
+    assert "state-mlp" not in METHODS
     assert (run / "mlp" / "model" / "mlp.safetensors").exists()
     assert json.loads((run / "run.json").read_text())["method_config"] == {"hidden": 16}  # the plugin's own config
     out = tmp_path / "eval.json"
@@ -135,30 +156,35 @@ def test_a_plugin_method_is_listed_trained_and_evaluated_through_the_cli(tiny_ba
 
 
 def test_the_bench_runs_a_plugin_method(tiny_base, tmp_path):
+    from ppsmm.cli import main
+
     out = tmp_path / "bench"
-    ran = _cli("bench", "--tasks", "phone", "--out", str(out), "--base", str(tiny_base), "--methods", "base,state-mlp",
-               "--robustness", "", "--demos", "2", "--episodes", "1", "--steps", "2", "--num-envs", "1",
-               "--set", "eval.max_steps=8", "--set", "state-mlp.hidden=16", "--latency-chunks", "1",
-               "--latency-batches", "1",
-               "--only", "data/,train/phone/state-mlp,eval/phone/state-mlp", "--plugin", "state_mlp_method",
-               cwd=tmp_path)
-    assert ran.returncode == 0, ran.stderr[-2000:]
+    with plugin_here("state_mlp_method", METHODS, "state-mlp"):
+        assert main(["bench", "--tasks", "phone", "--out", str(out), "--base", str(tiny_base), "--methods",
+                     "base,state-mlp", "--robustness", "", "--demos", "2", "--episodes", "1", "--steps", "2",
+                     "--num-envs", "1", "--set", "eval.max_steps=8", "--set", "state-mlp.hidden=16",
+                     "--latency-chunks", "1", "--latency-batches", "1",
+                     "--only", "data/,train/phone/state-mlp,eval/phone/state-mlp", "--plugin", "state_mlp_method"]) == 0
     row = json.loads((out / "summary.json").read_text())["tasks"]["phone"]["methods"]["state-mlp"]
     assert row["episodes"] == 1 and row["trainable_parameters"] > 0
     run = json.loads((out / "runs" / "phone" / "state-mlp" / "run.json").read_text())
     assert run["method_config"] == {"hidden": 16}
 
 
-def test_a_plugin_task_is_listed_collected_and_evaluated_in_subprocess_environments(tiny_base, tmp_path):
-    listed = _cli("tasks", "beac*", "--plugin", "beacon_task", cwd=tmp_path)
-    assert listed.returncode == 0 and listed.stdout.startswith("beacon "), listed.stderr[-2000:]
+def test_a_plugin_task_is_listed_collected_and_evaluated_in_subprocess_environments(tiny_base, tmp_path, capsys):
+    from ppsmm.cli import main
+    from ppsmm.registry import TASKS
+
     data = tmp_path / "beacon"
-    collected = _cli("collect", "--task", "beacon", "--episodes", "2", "--out", str(data), "--plugin", "beacon_task",
-                     cwd=tmp_path)
-    assert collected.returncode == 0, collected.stderr[-2000:]
+    with plugin_here("beacon_task", TASKS, "beacon"):  # listing and collecting here: two interpreter starts fewer
+        assert main(["tasks", "beac*", "--plugin", "beacon_task"]) == 0
+        assert capsys.readouterr().out.startswith("beacon ")
+        assert main(["collect", "--task", "beacon", "--episodes", "2", "--out", str(data),
+                     "--plugin", "beacon_task"]) == 0
+    assert "beacon" not in TASKS
     info = json.loads((data / "meta" / "info.json").read_text())
     assert "observation.state.beacon" in json.dumps(info["features"])  # the sensor the base cannot see, stored
-    out = tmp_path / "eval.json"  # two spawned workers: each must import the plugin to build the task
+    out = tmp_path / "eval.json"  # a fresh interpreter and two spawned workers: each must import the plugin
     evaluated = _cli("eval", "--task", "beacon", "--method", "base", "--base", str(tiny_base), "--episodes", "2",
                      "--num-envs", "2",
                      "--set", "max_steps=8", "--out", str(out), "--plugin", "beacon_task", cwd=tmp_path)
