@@ -116,15 +116,8 @@ def _assert_close(expected: dict, path: Path) -> None:
                                    atol=1e-5, msg=name)
 
 
-def test_two_gloo_ranks_match_one_process_and_only_rank0_writes(single, tmp_path):
-    _join(_start(tmp_path))
-    _assert_close(single, tmp_path / "final-rank0.safetensors")
-    _assert_close(single, tmp_path / "final-rank1.safetensors")  # the ranks never drift apart
-    assert read_json(tmp_path / "progress.json")["step"] == CFG.steps
-    assert (tmp_path / "losses.jsonl").read_text().count("\n") == CFG.steps // CFG.log_every  # one writer
-
-
-def test_killed_ddp_run_resumes_to_the_same_weights(single, tmp_path):
+def test_killed_ddp_run_resumes_to_the_same_weights_as_one_process_and_only_rank0_writes(single, tmp_path):
+    """Two gloo ranks, killed mid-way and resumed (one start of two ranks fewer than testing both apart)."""
     procs = _start(tmp_path, delay=0.3)
     deadline = time.time() + 120
     while time.time() < deadline:  # kill -9 both ranks once a checkpoint mid-way exists
@@ -139,6 +132,8 @@ def test_killed_ddp_run_resumes_to_the_same_weights(single, tmp_path):
     _join(_start(tmp_path))
     assert read_json(tmp_path / "progress.json")["step"] == CFG.steps
     _assert_close(single, tmp_path / "final-rank0.safetensors")
+    _assert_close(single, tmp_path / "final-rank1.safetensors")  # the ranks never drift apart
+    assert (tmp_path / "losses.jsonl").read_text().count("\n") == CFG.steps // CFG.log_every  # one writer
 
 
 def test_shard_is_the_identity_alone_and_ddp_outside_torchrun_is_a_clear_error(monkeypatch):
