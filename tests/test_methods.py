@@ -16,6 +16,7 @@ from ppsmm.bases import LocalBase
 from ppsmm.bench.config import BenchConfig, diagnostic_owner, run_owner, velocity_field_owner
 from ppsmm.data import load_dataset
 from ppsmm.methods import Method, RunContext, load_method_policy, train_run
+from ppsmm.methods.common import create_method
 from ppsmm.methods.run_record import stage_done
 from ppsmm.policies import BaseAlone, ChunkPolicy
 from ppsmm.registry import METHODS
@@ -24,6 +25,8 @@ from ppsmm.training import TrainConfig
 
 TINY = TrainConfig(steps=2, batch_size=4, warmup=1, checkpoint_every=1, log_every=1, bf16=False, seed=3)
 PLUGINS = Path(__file__).parent / "plugins"
+# DSRL's base rollouts cut to 16 steps (full episodes were 5 of its 8 s here); other methods at their defaults.
+TINY_METHOD = {"dsrl": {"task_overrides": {"max_steps": 16}}}
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,8 @@ def tiny(tiny_base, phone_demos):
 def trained_actions(tiny, run_dir: Path, name: str) -> tuple[np.ndarray, Method]:
     """Train `name` for TINY's steps into `run_dir`, load it back and act on 3 demo frames from fixed noise."""
     base, data = tiny
-    train_run(name, RunContext("phone", data, base, run_dir, TINY), {"instruction": data.instruction})
+    train_run(name, RunContext("phone", data, base, run_dir, TINY), {"instruction": data.instruction},
+              method=create_method(name, TINY_METHOD.get(name)))
     method = METHODS.get(name)()
     policy = load_method_policy(method, run_dir, base, data.instruction, steering_strength=0.4)
     assert isinstance(policy, ChunkPolicy)
