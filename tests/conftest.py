@@ -13,14 +13,19 @@ torch.set_num_threads(1)
 
 import pytest  # noqa: E402
 
+TINY_BASE_SIZE = ("--width", "128", "--depth", "2")
+"""The tests' base: the shipped base's modules and code path at half its width and depth (256 wide, 4 layers):
+every evaluation and training in the tests runs its forward passes, and at full size they were ~80 s of the
+default tier's ~400. The shipped base itself is evaluated by tests/test_schemas.py and trained against by
+tests/test_marble_probe.py."""
 TINY_BASE_ENV = "PPSMM_TESTS_TINY_BASE"
 """The `tiny_base` folder a parent test run already built (`tests/test_float_paths.py`): reused, not rebuilt."""
 
 
 @pytest.fixture(scope="session")
 def tiny_base(tmp_path_factory):
-    """A real base from `ppsmm pretrain-base` on tiny settings (2 demos of one suite task, 3 steps): the same
-    architecture and code path as the shipped base, in ~10 s."""
+    """A real base from `ppsmm pretrain-base` on tiny settings (2 demos of one suite task, 3 steps, TINY_BASE_SIZE):
+    the shipped base's architecture and code path at half its size, in ~10 s."""
     from ppsmm.cli import main
 
     given = os.environ.get(TINY_BASE_ENV)
@@ -28,7 +33,7 @@ def tiny_base(tmp_path_factory):
         return Path(given)
     out = tmp_path_factory.mktemp("tiny_base")
     assert main(["pretrain-base", "--out", str(out), "--episodes-per-task", "2", "--steps", "3", "--batch-size", "8",
-                 "--tasks", "pre-phone-lift-blue", "--workers", "1"]) == 0
+                 *TINY_BASE_SIZE, "--tasks", "pre-phone-lift-blue", "--workers", "1"]) == 0
     return out / "model"
 
 

@@ -5,6 +5,7 @@ import sys
 import pytest
 
 from ppsmm.cli import main
+from tests.conftest import TINY_BASE_SIZE
 
 
 def test_help_lists_commands(capsys):
@@ -58,7 +59,7 @@ def test_pretrain_base_rerun_skips_finished_work_and_more_steps_re_export(tiny_b
     work = tmp_path / "work"
     shutil.copytree(tiny_base.parent, work)
     args = ["pretrain-base", "--out", str(work), "--episodes-per-task", "2", "--tasks", "pre-phone-lift-blue",
-            "--workers", "1"]
+            "--workers", "1", "--batch-size", "8", *TINY_BASE_SIZE]
     real_load = pretrain_base.load_suite
 
     def no_load(*a, **k):
