@@ -29,3 +29,14 @@ def make_task(name: str, **overrides: Any) -> Any:
     if unknown:
         raise SpecError(f"unknown config key(s) {unknown} for task {cls.__name__}; valid keys: {valid}")
     return cls(cls.Config(**overrides))
+
+
+def step_unobserved(env: Any, action: Any) -> tuple[None, float, bool, bool, dict]:
+    """`env.step(action)` for a step whose observation nobody reads (an evaluation step inside a chunk: a policy
+    reads only each chunk's first observation). A task with `skips_observations` steps without rendering, its
+    sensor streams advanced as observing would advance them, so the episode is the same bit for bit; any other env
+    steps as usual. Returns `(None, reward, terminated, truncated, info)`."""
+    if getattr(env, "skips_observations", False):
+        return env.step(action, observe=False)
+    _, reward, terminated, truncated, info = env.step(action)
+    return None, reward, terminated, truncated, info

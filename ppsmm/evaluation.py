@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from ppsmm import provenance
 from ppsmm.checkpoint import read_json, write_json
-from ppsmm.envs import MAX_SEED, make_task
+from ppsmm.envs import MAX_SEED, make_task, step_unobserved
 from ppsmm.episode_log import HOW, EpisodeLog
 from ppsmm.machine import float_path
 from ppsmm.policies import ChunkPolicy
@@ -103,12 +103,14 @@ class InlinePool:
             self._pending[index] = env.reset(seed=arg)
         elif command == "step":
             self._pending[index] = env.step(arg)
+        elif command == "advance":
+            self._pending[index] = step_unobserved(env, arg)
         elif command == "perturb":
             self._pending[index] = env.perturb()
         elif command == "privileged":
             self._pending[index] = env.privileged()
         else:
-            raise ValueError(f"unknown env command {command!r}; expected reset, step, perturb or privileged")
+            raise ValueError(f"unknown env command {command!r}; expected reset, step, advance, perturb or privileged")
 
     def result(self, index: int) -> Any:
         return self._pending.pop(index)
@@ -198,19 +200,23 @@ def _act(policy: ChunkPolicy, slots: list[dict]) -> np.ndarray:
 def _execute(pool, slots: list[dict | None], chunks: dict[int, np.ndarray], execute_steps: int,
              hooks: EpisodeHooks) -> list[int]:
     """Step every active environment through the first `execute_steps` actions of its chunk; returns the envs
-    whose episode ended."""
+    whose episode ended. Only the chunk's last step is observed (the next chunk's first observation), unless a
+    frame hook watches every step: the others "advance" (`ppsmm.envs.step_unobserved`: the same episode, without
+    rendering; observing was 65-77% of a Phone or Marble step, measured)."""
     live, ended = list(chunks), []
     for t in range(execute_steps):
+        command = "step" if t == execute_steps - 1 or hooks.on_frame is not None else "advance"
         for i in live:
             if hooks.perturb_at is not None and slots[i]["steps"] == hooks.perturb_at:
                 pool.submit(i, "perturb")
                 pool.result(i)
-            pool.submit(i, "step", chunks[i][t])
+            pool.submit(i, command, chunks[i][t])
         for i in list(live):
             obs, _, terminated, truncated, info = pool.result(i)
             slot = slots[i]
             slot["steps"] += 1
-            slot["obs"] = obs
+            if obs is not None:
+                slot["obs"] = obs
             if hooks.on_frame is not None:
                 hooks.on_frame(i, slot["seed"], obs)
             if info.get("success"):

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ppsmm.envs import make_task
+from ppsmm.envs import make_task, step_unobserved
 from ppsmm.plugins import load_plugins, loaded_plugins
 from ppsmm.registry import RegistryError
 
@@ -57,6 +57,8 @@ def _handle(task: Any, state: dict[str, Any], command: str, arg: Any) -> Any:
         return task.reset(seed=arg)
     if command == "step":
         return task.step(arg)
+    if command == "advance":  # a step whose observation nobody reads (`ppsmm.envs.step_unobserved`)
+        return step_unobserved(task, arg)
     if command == "perturb":
         return task.perturb()
     if command == "privileged":  # the oracle's simulator state, asked for only by a privileged policy
@@ -112,7 +114,7 @@ class VectorTask:
         return list(obs), np.array(rew, np.float32), np.array(term), np.array(trunc), list(infos)
 
     def submit(self, index: int, command: str, arg: Any = None) -> None:
-        """Send one command ("reset" with a seed, "step" with an action, "perturb", "privileged") to environment
+        """Send one command ("reset" with a seed, "step" or "advance" with an action, "perturb", "privileged") to environment
         `index` without waiting: submit to several, then collect each with `result`, and they run in parallel."""
         self._conns[index].send((command, arg))
 

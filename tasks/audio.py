@@ -131,6 +131,11 @@ class AudioSimulator:
         signal = np.einsum("pm,pmn->mn", amplitude.astype(np.float32), self._ringtone_at(t_end - delay))
         return (signal + noise).astype(np.float32)
 
+    def skip(self, num_mics: int) -> None:
+        """Draw what one `window` for `num_mics` microphones draws (its noise), computing nothing: the next window
+        is then the one a window-by-window run gives (a step whose audio nobody reads)."""
+        self.rng.standard_normal((num_mics, self.config.n_samples), dtype=np.float32)
+
     def _ringtone_at(self, t_last: np.ndarray) -> np.ndarray:
         """Ringtone over the window for each path's retarded end time `t_last` (P, M) -> (P, M, n) float32."""
         cycle = self.config.cycle_s

@@ -19,7 +19,7 @@ from tasks.tabletop import ObjectHandle, TaskConfig
 from tasks.expert import ScriptedExpert
 from tasks.marble_cloud import locate_marbles
 from tasks.objects import GRASP_DZ, MARBLE_RADIUS, ObjectTask, PickExpert
-from tasks.pointcloud import crop_points, depth_to_world_points, farthest_point_sample
+from tasks.pointcloud import crop_points, depth_to_world_points, farthest_point_sample, sample_draws
 from tasks.render import Frame
 
 MARBLE_COLORS = ("red", "blue", "yellow")
@@ -135,6 +135,10 @@ class MarbleTask(ObjectTask):
 
     def point_cloud(self, depth: np.ndarray) -> np.ndarray:
         """(H, W) front depth -> (num_points, 3) float32 world-frame cloud of what stands on the table."""
+        return farthest_point_sample(self._cropped(depth), self.config.num_points, self.sensor_rng)
+
+    def _cropped(self, depth: np.ndarray) -> np.ndarray:
+        """(N, 3) world points of the front depth inside the workspace above the table (or the table itself)."""
         cam = self._front_cam
         points = depth_to_world_points(depth, float(self.model.cam_fovy[cam]), self.data.cam_xpos[cam],
                                        self.data.cam_xmat[cam].reshape(3, 3), max_depth=5.0)
@@ -142,7 +146,13 @@ class MarbleTask(ObjectTask):
         cropped = crop_points(points, lo, scene.WORKSPACE_HI)
         if len(cropped) == 0:  # nothing stands on the table in view: fall back to the table surface itself
             cropped = crop_points(points, scene.WORKSPACE_LO - 0.01, scene.WORKSPACE_HI)
-        return farthest_point_sample(cropped, self.config.num_points, self.sensor_rng)
+        return cropped
+
+    def skip_observation(self) -> None:
+        # The cloud's sample draws depend on how many points the crop keeps, so the depth is rendered and cropped;
+        # the two RGB renders and the sampling itself are what a skipped step saves.
+        depth = self.rig.render(self.data, "front", self.config.cloud_size, depth=True).depth
+        sample_draws(len(self._cropped(depth)), self.config.num_points, self.sensor_rng)
 
 
 def _next_marble(task: MarbleTask) -> ObjectHandle:

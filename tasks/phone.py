@@ -119,6 +119,9 @@ class PhoneTask(ObjectTask):
         return {"ringing": np.array(self.ringing, np.int64),
                 "target": self.ringing_phone().pos(self.data).astype(np.float32)}
 
+    def skip_observation(self) -> None:
+        self.audio.skip(len(self.gripper.mics(self.data)[0]))  # the audio's noise stream; no render, no synthesis
+
     def extra_observations(self, front: Frame) -> dict[str, np.ndarray]:
         mic_pos, mic_axis = self.gripper.mics(self.data)
         source = self.ringing_phone().pos(self.data)

@@ -97,11 +97,20 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator) 
         raise ValueError("farthest_point_sample got an empty point cloud (nothing inside the crop box?)")
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
-    shuffled = points[rng.permutation(len(points))]
-    if len(shuffled) <= n:
-        extra = rng.integers(0, len(shuffled), size=n - len(shuffled))
+    order, extra = sample_draws(len(points), n, rng)
+    shuffled = points[order]
+    if extra is not None:
         return np.concatenate([shuffled, shuffled[extra]], axis=0)
     return _open3d_fps(shuffled, n)
+
+
+def sample_draws(num_points: int, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray | None]:
+    """What `farthest_point_sample` of `num_points` points draws from `rng`: the permutation, and with no more
+    than `n` points the repeated indices that fill the sample (None otherwise). Drawn alone, it advances `rng`
+    exactly as a sample would (a step whose cloud nobody reads, `MarbleTask.skip_observation`)."""
+    order = rng.permutation(num_points)
+    extra = rng.integers(0, num_points, size=n - num_points) if num_points <= n else None
+    return order, extra
 
 
 def _open3d_fps(points: np.ndarray, n: int) -> np.ndarray:

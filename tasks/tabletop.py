@@ -168,7 +168,10 @@ class TableTopTask(gym.Env):
         mujoco.mj_forward(self.model, self.data)
         return self.observe(), {"success": False, "seed": self.seed}
 
-    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+    def step(self, action: np.ndarray, observe: bool = True) -> tuple[dict | None, float, bool, bool, dict]:
+        """One control step. `observe=False` (`ppsmm.envs.step_unobserved`: an evaluation step inside a chunk, whose
+        observation no policy reads) returns None for the observation and only advances the sensor streams
+        (`skip_observation`), so every later observation is the one observing at every step gives, bit for bit."""
         action = self._check_action(action)
         if self._drop_left > 0:  # a "drop" perturbation overrides the gripper command
             action = action.copy()
@@ -186,7 +189,20 @@ class TableTopTask(gym.Env):
         if success or truncated:  # the episode ends: say how (evaluation tallies these)
             info["outcome"] = self.outcome()
             info["detail"] = self.episode_detail()
-        return self.observe(), float(success), success, truncated, info
+        obs = self.observe() if observe else self.skip_observation()
+        return obs, float(success), success, truncated, info
+
+    skips_observations: ClassVar[bool] = True
+    """`step(action, observe=False)` is supported (`ppsmm.envs.step_unobserved` asks for it by this flag)."""
+
+    def skip_observation(self) -> None:
+        """Advance every stream `observe()` draws from, as observing would, without building the observation. RGB
+        and state draw nothing; a task whose `extra_observations` draw from a stream overrides this with the
+        draws alone (Phone, Marble). One that does not is observed in full and the result dropped: exact, if
+        no cheaper (skipping saves the renders: observing was 1.7 of Phone's 2.6 ms per step, measured)."""
+        if type(self).extra_observations is not TableTopTask.extra_observations:
+            self.observe()
+        return None
 
     def observe(self) -> dict[str, np.ndarray]:
         """The observation dict of the current simulator state."""

@@ -102,6 +102,17 @@ def test_the_paired_comparison_counts_discordant_seeds_and_gives_the_exact_mcnem
         paired_comparison(a, b[:-1])
 
 
+def test_episodes_observed_at_every_step_are_the_episodes_observed_once_a_chunk(policy_and_env):
+    """A frame hook makes every step observed; without one the steps inside a chunk are not (`step_unobserved`)."""
+    from ppsmm.evaluation import EpisodeHooks
+
+    policy, make = policy_and_env
+    frames = []
+    watched = run_episodes(make, policy, SEEDS, num_envs=2, hooks=EpisodeHooks(on_frame=lambda *a: frames.append(a)))
+    assert len(frames) == sum(r["steps"] for r in watched)
+    assert run_episodes(make, policy, SEEDS, num_envs=2) == watched
+
+
 def test_subprocess_environments_give_the_same_episodes_as_inline_ones(policy_and_env):
     from ppsmm.evaluation import EpisodeHooks
     from ppsmm.vector_env import VectorTask
