@@ -20,6 +20,8 @@ default tier's ~400. The shipped base itself is evaluated by tests/test_schemas.
 tests/test_marble_probe.py."""
 TINY_BASE_ENV = "PPSMM_TESTS_TINY_BASE"
 """The `tiny_base` folder a parent test run already built (`tests/test_float_paths.py`): reused, not rebuilt."""
+PHONE_DEMOS_ENV = "PPSMM_TESTS_PHONE_DEMOS"
+"""The same for `phone_demos` (collecting them is no different on another float path)."""
 
 
 @pytest.fixture(scope="session")
@@ -41,6 +43,10 @@ def tiny_base(tmp_path_factory):
 def phone_demos(tmp_path_factory):
     """Two scripted Phone demos written by `ppsmm collect`."""
     from ppsmm.cli import main
+
+    given = os.environ.get(PHONE_DEMOS_ENV)
+    if given:  # as TINY_BASE_ENV: a parent run's demos, for the tests it reruns in a fresh interpreter
+        return Path(given)
 
     out = tmp_path_factory.mktemp("phone_demos") / "phone"
     assert main(["collect", "--task", "phone", "--episodes", "2", "--out", str(out)]) == 0
