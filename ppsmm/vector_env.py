@@ -114,8 +114,9 @@ class VectorTask:
         return list(obs), np.array(rew, np.float32), np.array(term), np.array(trunc), list(infos)
 
     def submit(self, index: int, command: str, arg: Any = None) -> None:
-        """Send one command ("reset" with a seed, "step" or "advance" with an action, "perturb", "privileged") to environment
-        `index` without waiting: submit to several, then collect each with `result`, and they run in parallel."""
+        """Send one command ("reset" with a seed, "step" or "advance" with an action, "perturb", "privileged") to
+        environment `index` without waiting: submit to several, then collect each with `result`, and they run in
+        parallel."""
         self._conns[index].send((command, arg))
 
     def result(self, index: int) -> Any:

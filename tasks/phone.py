@@ -120,7 +120,7 @@ class PhoneTask(ObjectTask):
                 "target": self.ringing_phone().pos(self.data).astype(np.float32)}
 
     def skip_observation(self) -> None:
-        self.audio.skip(len(self.gripper.mics(self.data)[0]))  # the audio's noise stream; no render, no synthesis
+        self.audio.skip(len(self.gripper.mic_sites))  # the audio's noise stream; no render, no synthesis
 
     def extra_observations(self, front: Frame) -> dict[str, np.ndarray]:
         mic_pos, mic_axis = self.gripper.mics(self.data)

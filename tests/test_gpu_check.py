@@ -19,8 +19,8 @@ def test_the_check_builds_each_task_s_sensors_as_the_task_declares_them(task):
 
 
 def test_the_device_check_runs_on_the_cpu_and_writes_every_figure(tmp_path, capsys):
-    assert gpu.main(["--out", str(tmp_path), "--device", "cpu", "--repeats", "1", "--batches", "1", "--train-batch", "8",
-                     "--warmup", "1"]) == 0
+    assert gpu.main(["--out", str(tmp_path), "--device", "cpu", "--repeats", "1", "--batches", "1",
+                     "--train-batch", "8", "--warmup", "1"]) == 0
     result = json.loads((tmp_path / "gpu.json").read_text())
     assert result["passed"] and result["device"].startswith("cpu") and result["train_batch"] == 8
     assert len(result["checks"]) == 3 * len(gpu.SPECS) and all(v <= gpu.TOLERANCE for v in result["checks"].values())

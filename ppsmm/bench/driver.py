@@ -24,7 +24,7 @@ ran nothing."""
 
 
 class ReportPacer:
-    """Calls `write()` when `due()`: at most once per `every` seconds unless forced."""
+    """Calls `write()` at most once per `every` seconds, unless forced."""
 
     def __init__(self, write: Callable[[], Any], every: float = REPORT_EVERY_S):
         self.write, self.every, self.last = write, every, time.monotonic()
@@ -38,10 +38,10 @@ class ReportPacer:
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
               only: Callable[[list[str]], list[str]] | None = None, executor: Any = None,
               device: torch.device | str | None = None, log: str = "none") -> dict:
-    """Run (or continue) every stage, rewriting the report as they finish (`ReportPacer`); a failed stage is reported and retried on
-    the next run while the others go on. Returns the summary. `only`: the plan's stage names to run, given all of
-    them (None: every stage). `log` (`--log`, `ppsmm.curves`): where every trained stage's curves go besides its
-    `losses.jsonl`; no key depends on it.
+    """Run (or continue) every stage, rewriting the report as they finish (`ReportPacer`); a failed stage is
+    reported and retried on the next run while the others go on. Returns the summary. `only`: the plan's stage
+    names to run, given all of them (None: every stage). `log` (`--log`, `ppsmm.curves`): where every trained
+    stage's curves go besides its `losses.jsonl`; no key depends on it.
 
     `executor`: None runs the stages here, in plan order; otherwise an object with
     `run(bench, base_path, stage_names, after_each)` that runs them elsewhere and records failures in
