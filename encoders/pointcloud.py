@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from encoders._common import require, seeded_generator
+from ppsmm.backbones import load_backbone
 from ppsmm.encoder import SensorEncoder
 from ppsmm.registry import ENCODERS
 
@@ -31,6 +32,11 @@ class PointCloudEncoder(SensorEncoder):
     Invariant to the order of the points: a shared per-point MLP followed by a max over the N axis. Points stay in
     the world frame (no per-cloud centring), because where a marble lies on the table is the information the proxy
     needs (docs/design.md section 2, Marble).
+
+    Args:
+        backbone: start the per-point MLP from pretrained weights: a shipped backbone `NAME/CAMERA`
+            (`suite-cloud/front`, made by `ppsmm.cloud_pretraining`) or a `.safetensors` file; None: random.
+        freeze_backbone: keep the per-point MLP fixed (no gradients); the projection stays trainable.
     """
 
     input_dtypes: ClassVar[tuple[torch.dtype, ...]] = (torch.float32,)
@@ -39,26 +45,43 @@ class PointCloudEncoder(SensorEncoder):
     pool_before_last_relu: ClassVar[bool] = True
     cpu_speedups: ClassVar[tuple[str, ...]] = ("pool_before_last_relu",)
 
-    def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128):
+    def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128, backbone: str | None = None,
+                 freeze_backbone: bool = False):
         super().__init__(input_shape, out_dim)
         name = type(self).__name__
         require(len(self.input_shape) == 2 and self.input_shape[1] in (3, 6), name, "input_shape",
                 "(N, 3) XYZ or (N, 6) XYZ+RGB", self.input_shape)
         require(self.input_shape[0] >= 1, name, "number of points N", ">= 1", self.input_shape[0])
         self.point_mlp = _point_mlp(self.input_shape[1])
+        self.backbone_source, self.freeze_backbone = backbone, bool(freeze_backbone)
+        if backbone is not None:
+            weights = load_backbone(backbone)
+            try:
+                self.point_mlp.load_state_dict(weights)
+            except RuntimeError as err:  # e.g. an XYZ backbone given to an XYZ+RGB cloud
+                shapes = {k: tuple(v.shape) for k, v in weights.items()}
+                raise ValueError(f"{name}: backbone {backbone!r} does not fit input_shape {self.input_shape} "
+                                 f"(its tensors: {shapes})") from err
+        if self.freeze_backbone:
+            self.point_mlp.requires_grad_(False)
         # DP3's projection head: linear + LayerNorm on the pooled global feature.
         self.proj = nn.Sequential(nn.Linear(POINT_MLP_WIDTHS[-1], self.out_dim), nn.LayerNorm(self.out_dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """`(B, N, C)` float32 -> `(B, out_dim)`."""
+        return self.proj(self.pooled(x))
+
+    def pooled(self, x: torch.Tensor) -> torch.Tensor:
+        """`(B, N, C)` float32 -> the max-pooled per-point feature `(B, 256)`, before the projection."""
         self.check_input(x, "pointcloud")
-        # The last ReLU runs after the max over points: ReLU is monotone, so max_n relu(z_n) = relu(max_n z_n)
-        # exactly (and the gradient reaches the same arg-max point), but on (B, 256) instead of (B, N, 256) --
-        # PointNet's forward+backward 12-20% faster at 64 x 512 points on one thread.
-        if not self.pool_before_last_relu:
-            return self.proj(self.point_mlp(x).max(dim=1).values)
-        per_point = self.point_mlp[:-1](x)  # (B, N, 256), before the last ReLU
-        return self.proj(self.point_mlp[-1](per_point.max(dim=1).values))
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
+            if not self.pool_before_last_relu:
+                return self.point_mlp(x).max(dim=1).values
+            # The last ReLU runs after the max over points: ReLU is monotone, so max_n relu(z_n) = relu(max_n z_n)
+            # exactly (and the gradient reaches the same arg-max point), but on (B, 256) instead of (B, N, 256) --
+            # PointNet's forward+backward 12-20% faster at 64 x 512 points on one thread.
+            per_point = self.point_mlp[:-1](x)  # (B, N, 256), before the last ReLU
+            return self.point_mlp[-1](per_point.max(dim=1).values)
 
     @classmethod
     def example_input_shape(cls) -> tuple[int, ...]:

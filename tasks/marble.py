@@ -15,7 +15,7 @@ import numpy as np
 from ppsmm.registry import TASKS
 from ppsmm.specs import SensorSpec, SpecError
 from tasks import scene
-from tasks.tabletop import ObjectHandle, TaskConfig
+from tasks.tabletop import ObjectHandle, TableTopTask, TaskConfig
 from tasks.expert import ScriptedExpert
 from tasks.marble_cloud import locate_marbles
 from tasks.objects import GRASP_DZ, MARBLE_RADIUS, ObjectTask, PickExpert
@@ -60,7 +60,6 @@ class MarbleTask(ObjectTask):
             raise SpecError(f"num_marbles must be in [1, 3], got {config.num_marbles}")
         super().__init__(config)
         self.instruction = "put the marble in the cup" if config.num_marbles == 1 else "put the marbles in the cup"
-        self._front_cam = self.model.camera("front").id
 
     @classmethod
     def specs_for(cls, config: MarbleConfig) -> dict[str, SensorSpec]:
@@ -138,21 +137,27 @@ class MarbleTask(ObjectTask):
         return farthest_point_sample(self._cropped(depth), self.config.num_points, self.sensor_rng)
 
     def _cropped(self, depth: np.ndarray) -> np.ndarray:
-        """(N, 3) world points of the front depth inside the workspace above the table (or the table itself)."""
-        cam = self._front_cam
-        points = depth_to_world_points(depth, float(self.model.cam_fovy[cam]), self.data.cam_xpos[cam],
-                                       self.data.cam_xmat[cam].reshape(3, 3), max_depth=5.0)
-        lo = scene.WORKSPACE_LO + np.array([0.0, 0.0, self.config.cloud_min_height])
-        cropped = crop_points(points, lo, scene.WORKSPACE_HI)
-        if len(cropped) == 0:  # nothing stands on the table in view: fall back to the table surface itself
-            cropped = crop_points(points, scene.WORKSPACE_LO - 0.01, scene.WORKSPACE_HI)
-        return cropped
+        return workspace_points(self, depth, self.config.cloud_min_height)
 
     def skip_observation(self) -> None:
         # The cloud's sample draws depend on how many points the crop keeps, so the depth is rendered and cropped;
         # the two RGB renders and the sampling itself are what a skipped step saves.
         depth = self.rig.render(self.data, "front", self.config.cloud_size, depth=True).depth
         sample_draws(len(self._cropped(depth)), self.config.num_points, self.sensor_rng)
+
+
+def workspace_points(task: TableTopTask, depth: np.ndarray, min_height: float) -> np.ndarray:
+    """(H, W) front depth of any table-top task -> (N, 3) world points inside the workspace from `min_height`
+    above the table (or the table itself, when nothing stands on it in view). Marble's cloud before sampling; the
+    point-cloud backbone's pretraining (`ppsmm.cloud_pretraining`) builds the suite's clouds with it."""
+    cam = task.model.camera("front").id
+    points = depth_to_world_points(depth, float(task.model.cam_fovy[cam]), task.data.cam_xpos[cam],
+                                   task.data.cam_xmat[cam].reshape(3, 3), max_depth=5.0)
+    lo = scene.WORKSPACE_LO + np.array([0.0, 0.0, min_height])
+    cropped = crop_points(points, lo, scene.WORKSPACE_HI)
+    if len(cropped) == 0:  # nothing stands on the table in view: fall back to the table surface itself
+        cropped = crop_points(points, scene.WORKSPACE_LO - 0.01, scene.WORKSPACE_HI)
+    return cropped
 
 
 def _next_marble(task: MarbleTask) -> ObjectHandle:
