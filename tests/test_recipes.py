@@ -271,3 +271,16 @@ def test_ppsmm_train_with_the_lowrank_recipe_records_it_and_its_trained_paramete
     assert all(torch.equal(t, weights["task"][n]) for n, t in task.state_dict().items())
     assert main([*args, "--out", str(tmp_path / "bad"), "--set", "pps.task.rank=0"]) == 2
     assert "pps.task.rank: expected an integer from 1 to 1024, got 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("recipe", ["lowrank", "pathway"])
+def test_a_frozen_backbone_inside_the_new_sensor_s_encoder_stays_frozen(reference, recipe):
+    # A pretrained backbone frozen by its encoder (`freeze_backbone`, e.g. the point cloud's `suite-cloud`) is not
+    # trained again by the recipes that train the new sensor's encoder in full.
+    proxy = copy_proxy(reference)
+    params = dict(proxy.named_parameters())
+    audio = sorted(n for n in params if n.startswith("obs_encoder.encoders.audio/mics."))
+    params[audio[0]].requires_grad_(False)
+    apply_recipe(proxy, TaskStageConfig(recipe=recipe), ["audio/mics"])
+    assert not params[audio[0]].requires_grad
+    assert all(params[n].requires_grad for n in audio[1:])

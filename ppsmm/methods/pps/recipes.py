@@ -133,8 +133,8 @@ def add_task_delta(policy: FlowPolicy, new_keys: Iterable[str], rank: int, alpha
     """The `lowrank` recipe on `policy` (in place; returns it): every weight frozen but the new sensors' encoders,
     then a rank-`rank` delta on each of `low_rank_targets` (B = 0: `policy` computes what it did, bit for bit)."""
     new = set(new_keys)
-    for name, p in policy.named_parameters():
-        p.requires_grad_(_in_new_encoder(name, new))
+    for name, p in policy.named_parameters():  # a frozen backbone (`freeze_backbone`) inside one stays frozen
+        p.requires_grad_(p.requires_grad and _in_new_encoder(name, new))
     for _, module, weight in low_rank_targets(policy):
         add_low_rank(module, weight, rank, float(rank if alpha is None else alpha))
     return policy
@@ -160,7 +160,7 @@ def apply_recipe(policy: FlowPolicy, config: TaskStageConfig, new_keys: Iterable
                          f"{sorted(policy.obs_encoder.keys)}")
     trained = set(pathway_parameters(policy, keys))
     for name, p in policy.named_parameters():
-        p.requires_grad_(name in trained)
+        p.requires_grad_(p.requires_grad and name in trained)
     return policy
 
 
