@@ -30,6 +30,7 @@ from torch import nn
 from ppsmm.augment import AugmentConfig, augment_pointcloud
 from ppsmm.backbones import BACKBONE_DIR, WEIGHTS
 from ppsmm.checkpoint import read_json, write_json
+from ppsmm.registry import ENCODERS, TASKS
 from ppsmm.training import TrainConfig, train
 from ppsmm.versioning import commit_at_start
 
@@ -79,11 +80,7 @@ def _labels(task) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
 
 
 def _cloud(task) -> np.ndarray:
-    from tasks.marble import workspace_points
-    from tasks.pointcloud import farthest_point_sample
-
-    depth = task.rig.render(task.data, CAMERA, CLOUD_SIZE, depth=True).depth
-    return farthest_point_sample(workspace_points(task, depth, MIN_HEIGHT), NUM_POINTS, task.sensor_rng)
+    return TASKS.get("marble").front_cloud(task, NUM_POINTS, CLOUD_SIZE, MIN_HEIGHT)
 
 
 def layout_frames(task, seed: int, frames: int) -> list[tuple]:
@@ -109,9 +106,6 @@ def collect(out: Path, layouts: int, frames: int) -> CloudData:
     from safetensors.torch import load_file, save_file
     from tqdm import tqdm
 
-    import tasks  # noqa: F401  (registers the suite)
-    from ppsmm.registry import TASKS
-
     parts = []
     for i, name in enumerate(CLOUD_TASKS):
         path = out / "data" / f"{name}.safetensors"
@@ -133,10 +127,8 @@ def collect(out: Path, layouts: int, frames: int) -> CloudData:
 
 def cell_centres() -> torch.Tensor:
     """`(GRID * GRID, 2)` table xy of the heat map's cells, row-major over (x, y)."""
-    from tasks.scene import WORKSPACE_HI, WORKSPACE_LO
-
     xs, ys = (torch.linspace(lo + (hi - lo) / (2 * GRID), hi - (hi - lo) / (2 * GRID), GRID)
-              for lo, hi in zip(WORKSPACE_LO[:2].tolist(), WORKSPACE_HI[:2].tolist()))
+              for lo, hi in TASKS.get("marble").workspace_xy)
     gx, gy = torch.meshgrid(xs, ys, indexing="ij")
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=1)
 
@@ -150,16 +142,15 @@ def heat_map(marbles: torch.Tensor, mask: torch.Tensor, cells: torch.Tensor) -> 
 
 
 class CloudLocaliser(nn.Module):
-    """The proxies' PointNet (`encoders.pointcloud`) with two linear heads on its pooled feature: heat-map logits
+    """The proxies' PointNet (the `pointcloud` encoder) with two linear heads on its pooled feature: heat-map logits
     `(B, GRID**2)` and the cup's xy `(B, 2)`."""
 
     def __init__(self):
         super().__init__()
-        from encoders.pointcloud import POINT_MLP_WIDTHS, PointCloudEncoder
-
-        self.encoder = PointCloudEncoder((NUM_POINTS, 3))
-        self.heat = nn.Linear(POINT_MLP_WIDTHS[-1], GRID * GRID)
-        self.cup = nn.Linear(POINT_MLP_WIDTHS[-1], 2)
+        self.encoder = ENCODERS.get("pointcloud")((NUM_POINTS, 3))
+        width = self.encoder.proj[0].in_features  # the pooled feature's
+        self.heat = nn.Linear(width, GRID * GRID)
+        self.cup = nn.Linear(width, 2)
 
     def forward(self, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         pooled = self.encoder.pooled(clouds)

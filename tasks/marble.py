@@ -53,6 +53,16 @@ class MarbleTask(ObjectTask):
     # The geometric readout of the front cloud (`tasks.marble_cloud`); the point-cloud probe reaches it, and
     # `first_layouts`, through the registry (`TASKS.get("marble")`), as the audio studies reach Phone's.
     locate_marbles = staticmethod(locate_marbles)
+    # What the point-cloud backbone's pretraining (`ppsmm.cloud_pretraining`) reads the same way: the cloud any
+    # table-top task would give this sensor, and the table area the cloud covers.
+    workspace_xy: ClassVar[tuple[tuple[float, float], ...]] = tuple(
+        (float(lo), float(hi)) for lo, hi in zip(scene.WORKSPACE_LO[:2], scene.WORKSPACE_HI[:2]))
+
+    @staticmethod
+    def front_cloud(task: TableTopTask, num_points: int, cloud_size: int, min_height: float) -> np.ndarray:
+        """(num_points, 3) float32: Marble's front cloud of `task`'s current scene (sampled with its sensor stream)."""
+        depth = task.rig.render(task.data, "front", cloud_size, depth=True).depth
+        return farthest_point_sample(workspace_points(task, depth, min_height), num_points, task.sensor_rng)
 
     def __init__(self, config: MarbleConfig | None = None):
         config = config if config is not None else self.Config()
