@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from encoders._common import require
+from ppsmm.backbones import load_backbone
 from encoders.pointcloud import PointCloudEncoder
 from encoders.rgb import SpatialSoftmax
 from ppsmm.encoder import SensorEncoder
@@ -41,13 +42,17 @@ class HeightMapPointCloudEncoder(SensorEncoder):
         x_range, y_range: the table area mapped (metres, world frame); points outside it are left out.
         max_height: heights are clipped to [0, max_height] metres above z = 0 (the table top).
         keypoints: spatial-softmax keypoints.
+        backbone: start the conv backbone from pretrained weights (`suite-bev/front`, made by
+            `ppsmm.cloud_pretraining --encoder pointcloud-bev`, or a `.safetensors` file); None: random.
+        freeze_backbone: keep the conv backbone fixed; the keypoints and the projection stay trainable.
     """
 
     input_dtypes: ClassVar[tuple[torch.dtype, ...]] = (torch.float32,)
 
     def __init__(self, input_shape: tuple[int, ...], out_dim: int = 128, cells: int = 32,
                  x_range: tuple[float, float] = TABLE_X, y_range: tuple[float, float] = TABLE_Y,
-                 max_height: float = MAX_HEIGHT, keypoints: int = 32):
+                 max_height: float = MAX_HEIGHT, keypoints: int = 32, backbone: str | None = None,
+                 freeze_backbone: bool = False):
         super().__init__(input_shape, out_dim)
         name = type(self).__name__
         require(len(self.input_shape) == 2 and self.input_shape[1] in (3, 6), name, "input_shape",
@@ -66,6 +71,11 @@ class HeightMapPointCloudEncoder(SensorEncoder):
             layers += [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.GroupNorm(8, c_out), nn.ReLU()]
             c_in, side = c_out, (side - 1) // stride + 1
         self.backbone = nn.Sequential(*layers)
+        self.backbone_source, self.freeze_backbone = backbone, bool(freeze_backbone)
+        if backbone is not None:
+            self.backbone.load_state_dict(load_backbone(backbone))
+        if self.freeze_backbone:
+            self.backbone.requires_grad_(False)
         self.pool = nn.Sequential(nn.Conv2d(c_in, keypoints, 1), SpatialSoftmax(side, side))
         self.proj = nn.Linear(2 * keypoints, self.out_dim)
 
@@ -88,7 +98,9 @@ class HeightMapPointCloudEncoder(SensorEncoder):
         self.check_input(x, "pointcloud")
         with torch.no_grad():  # the points are data: nothing upstream of the map is trained
             grid = self.height_map(x)
-        return self.proj(self.pool(self.backbone(grid)))
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
+            features = self.backbone(grid)  # (B, 64, cells / 2, cells / 2)
+        return self.proj(self.pool(features))
 
     @classmethod
     def example_input_shape(cls) -> tuple[int, ...]:

@@ -142,19 +142,42 @@ def heat_map(marbles: torch.Tensor, mask: torch.Tensor, cells: torch.Tensor) -> 
 
 
 class CloudLocaliser(nn.Module):
-    """The proxies' PointNet (the `pointcloud` encoder) with two linear heads on its pooled feature: heat-map logits
-    `(B, GRID**2)` and the cup's xy `(B, 2)`."""
+    """A point-cloud encoder's backbone with a marble heat-map head `(B, GRID**2)` logits and the cup's xy `(B, 2)`.
 
-    def __init__(self):
+    `pointcloud` (the DP3 PointNet): two linear heads on its max-pooled feature. `pointcloud-bev` (the height-map
+    conv net): a 1x1 conv on its 16 x 16 feature map (one cell per heat-map cell) gives the marble logits and a cup
+    map whose soft arg-max over the cells is the cup's xy."""
+
+    def __init__(self, encoder: str = "pointcloud"):
         super().__init__()
-        self.encoder = ENCODERS.get("pointcloud")((NUM_POINTS, 3))
-        width = self.encoder.proj[0].in_features  # the pooled feature's
-        self.heat = nn.Linear(width, GRID * GRID)
-        self.cup = nn.Linear(width, 2)
+        require_one_of(encoder, BACKBONE_PARTS)
+        self.kind = encoder
+        self.encoder = ENCODERS.get(encoder)((NUM_POINTS, 3))
+        if encoder == "pointcloud":
+            width = self.encoder.proj[0].in_features  # the pooled feature's
+            self.heat, self.cup = nn.Linear(width, GRID * GRID), nn.Linear(width, 2)
+        else:
+            self.maps = nn.Conv2d(self.encoder.backbone[-3].out_channels, 2, 1)
+            self.register_buffer("cells", cell_centres(), persistent=False)
 
     def forward(self, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        pooled = self.encoder.pooled(clouds)
-        return self.heat(pooled), self.cup(pooled)
+        if self.kind == "pointcloud":
+            pooled = self.encoder.pooled(clouds)
+            return self.heat(pooled), self.cup(pooled)
+        features = self.encoder.backbone(self.encoder.height_map(clouds))
+        maps = self.maps(features).flatten(2)  # (B, 2, cells): rows x, columns y, as `cell_centres`
+        if maps.shape[-1] != GRID * GRID:
+            raise ValueError(f"pointcloud-bev: expected a {GRID} x {GRID} feature map, got {maps.shape[-1]} cells")
+        return maps[:, 0], maps[:, 1].softmax(-1) @ self.cells
+
+
+# The part of each encoder a backbone file holds (`ppsmm.backbones`): what `backbone=NAME/front` loads.
+BACKBONE_PARTS = {"pointcloud": "point_mlp", "pointcloud-bev": "backbone"}
+
+
+def require_one_of(encoder: str, known) -> None:
+    if encoder not in known:
+        raise ValueError(f"--encoder: expected one of {sorted(known)}, got {encoder!r}")
 
 
 def localiser_loss(model: CloudLocaliser, data: CloudData, batch: int):
@@ -198,13 +221,13 @@ def split(data: CloudData, layouts: int) -> tuple[CloudData, CloudData]:
     return data.subset(~held), data.subset(held)
 
 
-def pretrain(out: Path, layouts: int, frames: int, cfg: TrainConfig) -> dict:
+def pretrain(out: Path, layouts: int, frames: int, cfg: TrainConfig, encoder: str = "pointcloud") -> dict:
     data = collect(out, layouts, frames)
     fit, test = split(data, layouts)
     torch.manual_seed(cfg.seed)
-    model = CloudLocaliser()
+    model = CloudLocaliser(encoder)
     progress = train(model, localiser_loss(model, fit, cfg.batch_size), cfg, out / "train", desc="cloud backbone")
-    summary = {"tasks": list(CLOUD_TASKS), "layouts_per_task": layouts, "frames_per_layout": frames,
+    summary = {"encoder": encoder, "tasks": list(CLOUD_TASKS), "layouts_per_task": layouts, "frames_per_layout": frames,
                "frames": len(data), "fit_frames": len(fit), "held_out_frames": len(test), "steps": cfg.steps,
                "batch_size": cfg.batch_size, "lr": cfg.lr, "final_loss": progress["final_loss"],
                "train_seconds": progress["seconds"], "held_out": held_out(model, test), "grid": GRID,
@@ -222,11 +245,11 @@ def _portable(argv: list[str]) -> list[str]:
 
 
 def export(run: Path, out_dir: Path, name: str) -> dict:
-    """Write `out_dir/{model.safetensors, config.json, MODEL_CARD.md}`: the per-point MLP as camera `front`."""
+    """Write `out_dir/{model.safetensors, config.json, MODEL_CARD.md}`: the encoder's backbone as camera `front`."""
     from safetensors.torch import load_file, save_file
 
     info = read_json(run / "pretrain.json")
-    prefix = "encoder.point_mlp."
+    prefix = f"encoder.{BACKBONE_PARTS[info.get('encoder', 'pointcloud')]}."
     tensors = {f"{CAMERA}.{k[len(prefix):]}": v for k, v in load_file(str(run / "model.safetensors")).items()
                if k.startswith(prefix)}
     summary = {"name": name, "cameras": [CAMERA], "source": "ppsmm.cloud_pretraining (suite layouts)",
@@ -241,18 +264,22 @@ def export(run: Path, out_dir: Path, name: str) -> dict:
 
 
 def card_text(name: str, info: dict) -> str:
-    h = info["held_out"]
+    h, encoder = info["held_out"], info.get("encoder", "pointcloud")
+    what = {"pointcloud": "The per-point MLP of the proxies' PointNet (`encoders/pointcloud.py`, 3 -> 64 -> 128 -> 256 "
+                          "with LayerNorm",
+            "pointcloud-bev": "The conv backbone of the height-map encoder (`encoders/pointcloud_bev.py`, 32 x 32 "
+                              "height map -> 64 x 16 x 16 features"}[encoder]
+    also = "" if encoder == "pointcloud" else " with `--set proxy.encoders.pointcloud=pointcloud-bev`"
     return f"""# Proxy point-cloud backbone `{name}`
 
-The per-point MLP of the proxies' PointNet (`encoders/pointcloud.py`, 3 -> 64 -> 128 -> 256 with LayerNorm,
-{info['parameters_per_camera']:,} parameters), selected with
+{what}, {info['parameters_per_camera']:,} parameters), selected{also} and
 `--set proxy.encoder_kwargs.pointcloud/front.backbone={name}/front` (frozen with `...freeze_backbone=true`).
 
 - **Data**: front clouds (512 points, Marble's crop) of the pretraining suite's {', '.join(info['tasks'])}:
   {info['layouts_per_task']} layouts per task from seed {CLOUD_SEED}, {info['frames_per_layout']} frames each (the
   first state and random steps of the scripted expert's episode); {info['frames']:,} frames. No Marble scene, no
   demo, validation or evaluation seed.
-- **Objective**: from the max-pooled feature, a {info['grid']} x {info['grid']} heat map of the marbles' table
+- **Objective**: from the backbone's features, a {info['grid']} x {info['grid']} heat map of the marbles' table
   positions (Gaussian bumps of {info['sigma'] * 100:.1f} cm) and the cup's position, from the simulator; the
   proxies' point-cloud augmentation on every batch.
 - **Training**: {info['steps']} steps of batch {info['batch_size']}, lr {info['lr']}, final loss
@@ -275,6 +302,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--encoder", default="pointcloud", choices=sorted(BACKBONE_PARTS),
+                   help="whose backbone to pretrain (default: pointcloud, the DP3 PointNet)")
     p.add_argument("--export", metavar="NAME", default=None,
                    help="export a finished run as the shipped backbone NAME instead of training")
     p.add_argument("--export-to", type=Path, default=None, help="export destination (default: shipped backbones)")
@@ -289,7 +318,7 @@ def main(argv: list[str] | None = None) -> None:
         start = time.time()
         cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=100,
                           checkpoint_every=250, log_every=50)
-        summary = pretrain(args.out, args.layouts_per_task, args.frames_per_layout, cfg)
+        summary = pretrain(args.out, args.layouts_per_task, args.frames_per_layout, cfg, args.encoder)
         summary["session_seconds"] = round(time.time() - start, 1)
     print(json.dumps(summary, indent=1))
 
