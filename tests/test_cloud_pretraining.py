@@ -11,6 +11,7 @@ from safetensors.torch import save_file
 import encoders  # noqa: F401  (registers the encoders)
 from encoders.pointcloud import PointCloudEncoder
 from ppsmm import cloud_pretraining as cp
+from ppsmm.registry import ENCODERS
 from ppsmm.specs import SpecError
 
 
@@ -56,10 +57,11 @@ def test_encoder_backbone_errors_name_the_problem(tmp_path):
         PointCloudEncoder((64, 3), backbone="no-such-backbone/front")
 
 
-def test_tiny_pretraining_round_trip(tmp_path, monkeypatch):
+@pytest.mark.parametrize("encoder", sorted(cp.BACKBONE_PARTS))
+def test_tiny_pretraining_round_trip(tmp_path, monkeypatch, encoder):
     pytest.importorskip("mujoco")
     cfg = cp.TrainConfig(steps=3, batch_size=4, warmup=1, checkpoint_every=3, log_every=1)
-    summary = cp.pretrain(tmp_path / "run", layouts=2, frames=2, cfg=cfg)
+    summary = cp.pretrain(tmp_path / "run", layouts=2, frames=2, cfg=cfg, encoder=encoder)
     assert summary["frames"] >= 2 * len(cp.CLOUD_TASKS) and summary["held_out_frames"] >= 0
     data = cp.collect(tmp_path / "run", 2, 2)  # read back, not collected again
     assert data.clouds.shape[1:] == (cp.NUM_POINTS, 3) and data.marbles.shape[1:] == (cp.MAX_MARBLES, 3)
@@ -72,8 +74,10 @@ def test_tiny_pretraining_round_trip(tmp_path, monkeypatch):
     from safetensors.torch import load_file
 
     monkeypatch.setattr(ppsmm.backbones, "BACKBONE_DIR", tmp_path / "backbones")
-    enc = PointCloudEncoder((cp.NUM_POINTS, 3), backbone="tiny-cloud/front")
+    enc = ENCODERS.get(encoder)((cp.NUM_POINTS, 3), backbone="tiny-cloud/front", freeze_backbone=True)
+    part = cp.BACKBONE_PARTS[encoder]
 
     state = load_file(str(tmp_path / "run" / "model.safetensors"))
-    for k, v in enc.point_mlp.state_dict().items():
-        assert torch.equal(v, state[f"encoder.point_mlp.{k}"]), k
+    for k, v in getattr(enc, part).state_dict().items():
+        assert torch.equal(v, state[f"encoder.{part}.{k}"]), k
+    assert not any(p.requires_grad for p in getattr(enc, part).parameters())
