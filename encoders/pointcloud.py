@@ -67,9 +67,24 @@ class PointCloudEncoder(SensorEncoder):
         # DP3's projection head: linear + LayerNorm on the pooled global feature.
         self.proj = nn.Sequential(nn.Linear(POINT_MLP_WIDTHS[-1], self.out_dim), nn.LayerNorm(self.out_dim))
 
+    @property
+    def backbone(self) -> nn.Module:
+        """The part a backbone file holds and `freeze_backbone` freezes (the feature cache's name for it)."""
+        return self.point_mlp
+
+    def feature_shape(self) -> tuple[int]:
+        return (POINT_MLP_WIDTHS[-1],)
+
+    def backbone_features(self, x: torch.Tensor) -> torch.Tensor:
+        """The pooled feature `(B, 256)`: what a frozen encoder's cache holds per frame (`ppsmm.feature_cache`)."""
+        return self.pooled(x)
+
+    def is_feature_map(self, x: torch.Tensor) -> bool:
+        return self.freeze_backbone and x.is_floating_point() and tuple(x.shape[1:]) == self.feature_shape()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """`(B, N, C)` float32 -> `(B, out_dim)`."""
-        return self.proj(self.pooled(x))
+        """`(B, N, C)` float32 (or, frozen, its pooled feature `(B, 256)`) -> `(B, out_dim)`."""
+        return self.proj(x.float() if self.is_feature_map(x) else self.pooled(x))
 
     def pooled(self, x: torch.Tensor) -> torch.Tensor:
         """`(B, N, C)` float32 -> the max-pooled per-point feature `(B, 256)`, before the projection."""

@@ -93,13 +93,29 @@ class HeightMapPointCloudEncoder(SensorEncoder):
         occupied = empty.scatter_reduce(1, flat, inside.float(), "amax", include_self=True)
         return torch.stack([tallest, occupied], 1).view(-1, 2, self.cells, self.cells)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """`(B, N, C)` float32 -> `(B, out_dim)`."""
+    def feature_shape(self) -> tuple[int, int, int]:
+        """Per-sample shape `(C, h, w)` of the backbone's feature map."""
+        side = self.cells
+        for stride in CONV_STRIDES:
+            side = (side - 1) // stride + 1
+        return (CONV_CHANNELS[-1], side, side)
+
+    def backbone_features(self, x: torch.Tensor) -> torch.Tensor:
+        """`(B, N, C)` points -> the backbone's feature map `(B, 64, cells / 2, cells / 2)` (no gradient if frozen)."""
         self.check_input(x, "pointcloud")
         with torch.no_grad():  # the points are data: nothing upstream of the map is trained
             grid = self.height_map(x)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
-            features = self.backbone(grid)  # (B, 64, cells / 2, cells / 2)
+            return self.backbone(grid)
+
+    def is_feature_map(self, x: torch.Tensor) -> bool:
+        """True when `x` is a cached feature map this frozen encoder takes in place of the cloud
+        (`ppsmm.feature_cache`, as for the RGB encoders)."""
+        return self.freeze_backbone and x.is_floating_point() and tuple(x.shape[1:]) == self.feature_shape()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """`(B, N, C)` float32 (or, frozen, the feature map) -> `(B, out_dim)`."""
+        features = x.float() if self.is_feature_map(x) else self.backbone_features(x)
         return self.proj(self.pool(features))
 
     @classmethod

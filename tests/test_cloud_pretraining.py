@@ -81,3 +81,15 @@ def test_tiny_pretraining_round_trip(tmp_path, monkeypatch, encoder):
     for k, v in getattr(enc, part).state_dict().items():
         assert torch.equal(v, state[f"encoder.{part}.{k}"]), k
     assert not any(p.requires_grad for p in getattr(enc, part).parameters())
+
+
+@pytest.mark.parametrize("encoder", sorted(cp.BACKBONE_PARTS))
+def test_a_frozen_cloud_backbone_takes_its_cached_features_in_place_of_the_cloud(encoder):
+    # The feature cache (`ppsmm.feature_cache`) computes a frozen backbone's features once per dataset frame.
+    torch.manual_seed(0)
+    enc = ENCODERS.get(encoder)((64, 3), freeze_backbone=True).eval()
+    cloud = enc.fake_input(3)
+    features = enc.backbone_features(cloud)
+    assert enc.is_feature_map(features) and not enc.is_feature_map(cloud)
+    assert torch.equal(enc(features), enc(cloud))
+    assert not ENCODERS.get(encoder)((64, 3)).is_feature_map(features)  # a trained backbone reads clouds only
