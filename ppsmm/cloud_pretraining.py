@@ -171,6 +171,8 @@ class CloudLocaliser(nn.Module):
         return maps[:, 0], maps[:, 1].softmax(-1) @ self.cells
 
 
+DETECTOR_SUFFIX = "-detector"  # as `encoders.pointcloud_peaks` reads it (the core does not import the encoders)
+
 # The part of each encoder a backbone file holds (`ppsmm.backbones`): what `backbone=NAME/front` loads.
 BACKBONE_PARTS = {"pointcloud": "point_mlp", "pointcloud-bev": "backbone"}
 
@@ -250,13 +252,17 @@ def export(run: Path, out_dir: Path, name: str) -> dict:
 
     info = read_json(run / "pretrain.json")
     prefix = f"encoder.{BACKBONE_PARTS[info.get('encoder', 'pointcloud')]}."
-    tensors = {f"{CAMERA}.{k[len(prefix):]}": v for k, v in load_file(str(run / "model.safetensors")).items()
-               if k.startswith(prefix)}
-    summary = {"name": name, "cameras": [CAMERA], "source": "ppsmm.cloud_pretraining (suite layouts)",
-               "parameters_per_camera": sum(t.numel() for t in tensors.values()), **info}
+    state = load_file(str(run / "model.safetensors"))
+    tensors = {f"{CAMERA}.{k[len(prefix):]}": v for k, v in state.items() if k.startswith(prefix)}
+    if "maps.weight" in state:  # the height map's detector head: what `pointcloud-peaks` starts from
+        tensors.update({f"{CAMERA}{DETECTOR_SUFFIX}.{k}": state[f"maps.{k}"] for k in ("weight", "bias")})
+    cameras = sorted({k.split(".", 1)[0] for k in tensors})
+    summary = {"name": name, "cameras": cameras, "source": "ppsmm.cloud_pretraining (suite layouts)",
+               "parameters_per_camera": sum(t.numel() for k, t in tensors.items() if k.startswith(CAMERA + ".")),
+               **info}
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / f".{WEIGHTS}.{os.getpid()}.tmp"
-    save_file(tensors, str(tmp), metadata={"name": name, "cameras": json.dumps([CAMERA])})
+    save_file(tensors, str(tmp), metadata={"name": name, "cameras": json.dumps(cameras)})
     os.replace(tmp, out_dir / WEIGHTS)
     write_json(out_dir / "config.json", summary)
     (out_dir / "MODEL_CARD.md").write_text(card_text(name, summary))

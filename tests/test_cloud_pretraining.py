@@ -69,7 +69,8 @@ def test_tiny_pretraining_round_trip(tmp_path, monkeypatch, encoder):
     assert marble_tasks.any() and (~marble_tasks).any()  # the block task has no marbles
     out = tmp_path / "backbones" / "tiny-cloud"
     info = cp.export(tmp_path / "run", out, "tiny-cloud")
-    assert info["cameras"] == ["front"] and (out / "MODEL_CARD.md").is_file()
+    assert info["cameras"] == (["front"] if encoder == "pointcloud" else ["front", "front-detector"])
+    assert (out / "MODEL_CARD.md").is_file()
     import ppsmm.backbones
     from safetensors.torch import load_file
 

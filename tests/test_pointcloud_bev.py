@@ -43,3 +43,47 @@ def test_a_marble_moved_moves_only_its_part_of_the_map_and_order_does_not_matter
 def test_bad_options_name_the_option_expected_and_actual(option, value, message):
     with pytest.raises(SpecError, match=message):
         HeightMapPointCloudEncoder((64, 3), **{option: value})
+
+
+def _peaks_encoder():
+    from encoders.pointcloud_peaks import PeakTokenPointCloudEncoder
+
+    enc = PeakTokenPointCloudEncoder((64, 3), peaks=2, freeze_backbone=True).eval()
+    with torch.no_grad():  # marble logits = 10 * channel 0 - 5; cup logits = 10 * channel 1
+        enc.detector.weight.zero_(), enc.detector.bias.zero_()
+        enc.detector.weight[0, 0], enc.detector.bias[0], enc.detector.weight[1, 1] = 10.0, -5.0, 10.0
+    return enc
+
+
+def test_peak_tokens_sit_on_the_detected_objects_by_hand():
+    enc = _peaks_encoder()
+    c, side, _ = enc.feature_shape()
+    features = torch.zeros(1, c, side, side)
+    features[0, 0, 3, 4], features[0, 0, 10, 12] = 1.0, 2.0   # two objects; the second one stronger
+    features[0, 0, 10, 13] = 1.0                              # its neighbour: pulls the refined y towards it
+    features[0, 1, 7, 7] = 3.0                                # the cup
+    cells, refined, score, _, cup = enc.detections(features)
+    assert cells.tolist() == [[10 * side + 12, 3 * side + 4]]  # strongest first
+    centre = enc.centres.view(side, side, 2)
+    assert torch.allclose(refined[0, 1], centre[3, 4], atol=1e-4)  # alone in its window: its own centre
+    p = torch.sigmoid(torch.tensor([15.0, 5.0]))
+    between = (p[0] * centre[10, 12] + p[1] * centre[10, 13]) / p.sum()
+    lo, hi = centre[10, 12, 1], centre[10, 13, 1]
+    assert lo < refined[0, 0, 1] < hi and torch.isclose(refined[0, 0, 0], centre[10, 12, 0], atol=1e-3)
+    assert torch.isclose(refined[0, 0, 1], between[1], atol=2e-3)  # the other 7 cells of the window weigh ~0.007 each
+    assert torch.allclose(score[0], torch.sigmoid(torch.tensor([15.0, 5.0])))
+    assert torch.linalg.norm(cup[0] - centre[7, 7]) < 0.02  # the soft arg-max sits near the cup's cell
+    tokens = enc(features)
+    assert tokens.shape == (1, 3, enc.out_dim)
+
+
+def test_peak_tokens_follow_their_objects_not_their_order():
+    enc = _peaks_encoder()
+    c, side, _ = enc.feature_shape()
+    a = torch.zeros(1, c, side, side)
+    a[0, 0, 3, 4], a[0, 0, 10, 12] = 1.0, 2.0
+    b = torch.zeros(1, c, side, side)
+    b[0, 0, 3, 4], b[0, 0, 10, 12] = 2.0, 1.0  # the same two objects, the other one stronger now
+    ta, tb = enc(a), enc(b)
+    assert not torch.allclose(ta[0, 0], tb[0, 0])  # strongest first: the first token moved
+    assert torch.allclose(enc.detections(a)[1][0].flip(0), enc.detections(b)[1][0])

@@ -49,7 +49,7 @@ def test_builtins_are_listed_on_first_access_in_a_fresh_interpreter(tmp_path):
             "print(ENCODERS.names(), TASKS.names('pho*'), 'pps' in METHODS, len(BASES) >= 1)")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    builtins = ['audio', 'pointcloud', 'pointcloud-bev', 'pointcloud-groups', 'rgb', 'state', 'text']
+    builtins = ['audio', 'pointcloud', 'pointcloud-bev', 'pointcloud-groups', 'pointcloud-peaks', 'rgb', 'state', 'text']
     assert out.stdout.split("\n")[-2] == f"{builtins} ['phone'] True True"
 
 
