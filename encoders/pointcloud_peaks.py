@@ -51,8 +51,8 @@ class PeakTokenPointCloudEncoder(HeightMapPointCloudEncoder):
                 self.detector.requires_grad_(False)
         self.register_buffer("centres", self._cell_centres(side), persistent=False)
         # token input: the cell's features, its table position (x, y over the table's half extent), its score
-        self.proj = nn.Sequential(nn.Linear(channels + 3, self.out_dim), nn.ReLU(), nn.Linear(self.out_dim, self.out_dim),
-                                  nn.LayerNorm(self.out_dim))
+        self.proj = nn.Sequential(nn.Linear(channels + 3, self.out_dim), nn.ReLU(),
+                                  nn.Linear(self.out_dim, self.out_dim), nn.LayerNorm(self.out_dim))
         self.kind_embedding = nn.Parameter(0.02 * torch.randn(2, self.out_dim))  # object token, cup token
 
     def _cell_centres(self, side: int) -> torch.Tensor:

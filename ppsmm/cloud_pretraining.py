@@ -233,7 +233,8 @@ def pretrain(out: Path, layouts: int, frames: int, cfg: TrainConfig, encoder: st
                "frames": len(data), "fit_frames": len(fit), "held_out_frames": len(test), "steps": cfg.steps,
                "batch_size": cfg.batch_size, "lr": cfg.lr, "final_loss": progress["final_loss"],
                "train_seconds": progress["seconds"], "held_out": held_out(model, test), "grid": GRID,
-               "sigma": SIGMA, "commit": commit_at_start(), "command": " ".join(["python -m ppsmm.cloud_pretraining",
+               "sigma": SIGMA, "threads": torch.get_num_threads(), "commit": commit_at_start(),
+               "command": " ".join(["python -m ppsmm.cloud_pretraining",
                                                                                   *_portable(sys.argv[1:])])}
     from safetensors.torch import save_file
 
@@ -282,17 +283,17 @@ def card_text(name: str, info: dict) -> str:
 `--set proxy.encoder_kwargs.pointcloud/front.backbone={name}/front` (frozen with `...freeze_backbone=true`).
 
 - **Data**: front clouds (512 points, Marble's crop) of the pretraining suite's {', '.join(info['tasks'])}:
-  {info['layouts_per_task']} layouts per task from seed {CLOUD_SEED}, {info['frames_per_layout']} frames each (the
+  {info['layouts_per_task']} layouts per task from seed {CLOUD_SEED}, up to {info['frames_per_layout']} frames each (the
   first state and random steps of the scripted expert's episode); {info['frames']:,} frames. No Marble scene, no
   demo, validation or evaluation seed.
 - **Objective**: from the backbone's features, a {info['grid']} x {info['grid']} heat map of the marbles' table
   positions (Gaussian bumps of {info['sigma'] * 100:.1f} cm) and the cup's position, from the simulator; the
   proxies' point-cloud augmentation on every batch.
 - **Training**: {info['steps']} steps of batch {info['batch_size']}, lr {info['lr']}, final loss
-  {info['final_loss']:.4f}, {info['train_seconds'] / 60:.0f} min on one CPU thread.
+  {info['final_loss']:.4f}, {info['train_seconds'] / 60:.0f} min on {info.get('threads', 1)} CPU thread(s).
 - **Held-out layouts** (the last tenth of each task's): heat-map BCE {h['heat_bce']:.4f}, cup error
-  {h['cup_cm_mean']:.1f} cm; {100 * h['marbles_found']:.0f}% of the marbles found (their cell's probability at least half its target),
-  {h['false_hot_cells_per_frame']:.2f} hot cells per frame more than 7.5 cm from every marble.
+  {h['cup_cm_mean']:.1f} cm; {100 * h['marbles_found']:.0f}% of the marbles found (their cell's probability at
+  least half its target), {h['false_hot_cells_per_frame']:.2f} hot cells per frame more than 7.5 cm from every marble.
 - **Made by** (commit `{info['commit']}`):
 
       {info['command']}

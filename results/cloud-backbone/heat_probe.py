@@ -72,7 +72,8 @@ def main() -> None:
                 found = peaks(model(cloud)[0][0].sigmoid(), len(marbles), cells)
         errors += matched_errors(found, marbles)
     e = np.array(errors)
-    result = {"run": args.tokens or args.run.name, "encoder": "pointcloud-peaks" if args.tokens else args.encoder, "seeds": args.seeds, "marbles": len(e),
+    result = {"run": args.tokens or args.run.name, "encoder": "pointcloud-peaks" if args.tokens else args.encoder,
+              "seeds": args.seeds, "marbles": len(e),
               "mean_cm": round(float(e.mean()), 2), "median_cm": round(float(np.median(e)), 2),
               "within_radius": round(float((e < 1.5).mean()), 3), "within_2r": round(float((e < 3.0).mean()), 3)}
     print(json.dumps(result))
