@@ -234,8 +234,7 @@ def pretrain(out: Path, layouts: int, frames: int, cfg: TrainConfig, encoder: st
                "batch_size": cfg.batch_size, "lr": cfg.lr, "final_loss": progress["final_loss"],
                "train_seconds": progress["seconds"], "held_out": held_out(model, test), "grid": GRID,
                "sigma": SIGMA, "threads": torch.get_num_threads(), "commit": commit_at_start(),
-               "command": " ".join(["python -m ppsmm.cloud_pretraining",
-                                                                                  *_portable(sys.argv[1:])])}
+               "command": " ".join(["python -m ppsmm.cloud_pretraining", *_portable(sys.argv[1:])])}
     from safetensors.torch import save_file
 
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(out / "model.safetensors"))
