@@ -192,7 +192,7 @@ def localiser_loss(model: CloudLocaliser, data: CloudData, batch: int):
         heat = nn.functional.binary_cross_entropy_with_logits(logits, heat_map(b.marbles, b.marble_mask, cells))
         cup_err = (((cup - b.cup[:, :2]) * 100) ** 2).sum(-1)
         cup_loss = (cup_err * b.has_cup).sum() / b.has_cup.sum().clamp(min=1)
-        return heat + 0.01 * cup_loss, {"heat": float(heat), "cup_cm": float(cup_loss.sqrt())}
+        return heat + 0.01 * cup_loss, {"heat": heat.item(), "cup_cm": cup_loss.detach().sqrt().item()}
 
     return loss_fn
 
