@@ -57,13 +57,23 @@ def test_encoder_backbone_errors_name_the_problem(tmp_path):
         PointCloudEncoder((64, 3), backbone="no-such-backbone/front")
 
 
-@pytest.mark.parametrize("encoder", sorted(cp.BACKBONE_PARTS))
-def test_tiny_pretraining_round_trip(tmp_path, monkeypatch, encoder):
+@pytest.fixture(scope="module")
+def tiny_clouds(tmp_path_factory):
+    """A run folder holding the collected clouds of 2 layouts per task (collected once for both encoders)."""
     pytest.importorskip("mujoco")
+    run = tmp_path_factory.mktemp("clouds")
+    cp.collect(run, 2, 2)
+    return run / "data"
+
+
+@pytest.mark.parametrize("encoder", sorted(cp.BACKBONE_PARTS))
+def test_tiny_pretraining_round_trip(tmp_path, monkeypatch, encoder, tiny_clouds):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "data").symlink_to(tiny_clouds)  # what `collect` wrote is read back, not collected again
     cfg = cp.TrainConfig(steps=3, batch_size=4, warmup=1, checkpoint_every=3, log_every=1)
     summary = cp.pretrain(tmp_path / "run", layouts=2, frames=2, cfg=cfg, encoder=encoder)
     assert summary["frames"] >= 2 * len(cp.CLOUD_TASKS) and summary["held_out_frames"] >= 0
-    data = cp.collect(tmp_path / "run", 2, 2)  # read back, not collected again
+    data = cp.collect(tmp_path / "run", 2, 2)
     assert data.clouds.shape[1:] == (cp.NUM_POINTS, 3) and data.marbles.shape[1:] == (cp.MAX_MARBLES, 3)
     marble_tasks = data.marble_mask.sum(1) > 0
     assert marble_tasks.any() and (~marble_tasks).any()  # the block task has no marbles
