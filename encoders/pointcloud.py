@@ -6,8 +6,7 @@ from typing import ClassVar
 import torch
 from torch import nn
 
-from encoders._common import require, seeded_generator
-from ppsmm.backbones import load_backbone
+from encoders._common import FrozenBackbone, require, seeded_generator
 from ppsmm.encoder import SensorEncoder
 from ppsmm.registry import ENCODERS
 
@@ -26,7 +25,7 @@ def _point_mlp(in_channels: int) -> nn.Sequential:
 
 
 @ENCODERS.register("pointcloud")
-class PointCloudEncoder(SensorEncoder):
+class PointCloudEncoder(FrozenBackbone, SensorEncoder):
     """PointNet over world-frame points `(B, N, 3)` XYZ or `(B, N, 6)` XYZ+RGB -> `(B, out_dim)`.
 
     Invariant to the order of the points: a shared per-point MLP followed by a max over the N axis. Points stay in
@@ -53,17 +52,7 @@ class PointCloudEncoder(SensorEncoder):
                 "(N, 3) XYZ or (N, 6) XYZ+RGB", self.input_shape)
         require(self.input_shape[0] >= 1, name, "number of points N", ">= 1", self.input_shape[0])
         self.point_mlp = _point_mlp(self.input_shape[1])
-        self.backbone_source, self.freeze_backbone = backbone, bool(freeze_backbone)
-        if backbone is not None:
-            weights = load_backbone(backbone)
-            try:
-                self.point_mlp.load_state_dict(weights)
-            except RuntimeError as err:  # e.g. an XYZ backbone given to an XYZ+RGB cloud
-                shapes = {k: tuple(v.shape) for k, v in weights.items()}
-                raise ValueError(f"{name}: backbone {backbone!r} does not fit input_shape {self.input_shape} "
-                                 f"(its tensors: {shapes})") from err
-        if self.freeze_backbone:
-            self.point_mlp.requires_grad_(False)
+        self.attach_backbone(self.point_mlp, backbone, freeze_backbone)
         # DP3's projection head: linear + LayerNorm on the pooled global feature.
         self.proj = nn.Sequential(nn.Linear(POINT_MLP_WIDTHS[-1], self.out_dim), nn.LayerNorm(self.out_dim))
 
@@ -78,9 +67,6 @@ class PointCloudEncoder(SensorEncoder):
     def backbone_features(self, x: torch.Tensor) -> torch.Tensor:
         """The pooled feature `(B, 256)`: what a frozen encoder's cache holds per frame (`ppsmm.feature_cache`)."""
         return self.pooled(x)
-
-    def is_feature_map(self, x: torch.Tensor) -> bool:
-        return self.freeze_backbone and x.is_floating_point() and tuple(x.shape[1:]) == self.feature_shape()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """`(B, N, C)` float32 (or, frozen, its pooled feature `(B, 256)`) -> `(B, out_dim)`."""

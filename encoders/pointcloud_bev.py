@@ -16,8 +16,7 @@ from typing import ClassVar
 import torch
 from torch import nn
 
-from encoders._common import require
-from ppsmm.backbones import load_backbone
+from encoders._common import FrozenBackbone, require
 from encoders.pointcloud import PointCloudEncoder
 from encoders.rgb import SpatialSoftmax
 from ppsmm.encoder import SensorEncoder
@@ -33,7 +32,7 @@ CONV_STRIDES = (1, 2, 1, 1)
 
 
 @ENCODERS.register("pointcloud-bev")
-class HeightMapPointCloudEncoder(SensorEncoder):
+class HeightMapPointCloudEncoder(FrozenBackbone, SensorEncoder):
     """World-frame points `(B, N, 3)` (XYZ; colour channels, if any, are ignored) -> `(B, out_dim)`.
 
     Options (`--set proxy.encoder_kwargs.pointcloud.cells=32`):
@@ -71,11 +70,7 @@ class HeightMapPointCloudEncoder(SensorEncoder):
             layers += [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.GroupNorm(8, c_out), nn.ReLU()]
             c_in, side = c_out, (side - 1) // stride + 1
         self.backbone = nn.Sequential(*layers)
-        self.backbone_source, self.freeze_backbone = backbone, bool(freeze_backbone)
-        if backbone is not None:
-            self.backbone.load_state_dict(load_backbone(backbone))
-        if self.freeze_backbone:
-            self.backbone.requires_grad_(False)
+        self.attach_backbone(self.backbone, backbone, freeze_backbone)
         self.pool = nn.Sequential(nn.Conv2d(c_in, keypoints, 1), SpatialSoftmax(side, side))
         self.proj = nn.Linear(2 * keypoints, self.out_dim)
 
@@ -107,11 +102,6 @@ class HeightMapPointCloudEncoder(SensorEncoder):
             grid = self.height_map(x)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
             return self.backbone(grid)
-
-    def is_feature_map(self, x: torch.Tensor) -> bool:
-        """True when `x` is a cached feature map this frozen encoder takes in place of the cloud
-        (`ppsmm.feature_cache`, as for the RGB encoders)."""
-        return self.freeze_backbone and x.is_floating_point() and tuple(x.shape[1:]) == self.feature_shape()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """`(B, N, C)` float32 (or, frozen, the feature map) -> `(B, out_dim)`."""

@@ -15,12 +15,28 @@ import torch
 from torch import nn
 
 from encoders.pointcloud_bev import CONV_CHANNELS, HeightMapPointCloudEncoder
-from encoders._common import require
-from ppsmm.backbones import load_backbone
+from encoders._common import load_pretrained, require
 from ppsmm.registry import ENCODERS
 
 DETECTOR_SUFFIX = "-detector"
 """a backbone file's detector is stored as camera `CAMERA-detector` beside the backbone's `CAMERA`."""
+
+
+def find_peaks(prob: torch.Tensor, centres: torch.Tensor, count: int) -> tuple[torch.Tensor, ...]:
+    """A probability map `(B, 1, s, s)` over cells whose table xy are `centres` `(s*s, 2)` (rows x, columns y) ->
+    the `count` strongest local maxima (3 x 3 non-maximum suppression), strongest first: their cells `(B, K)`, their
+    positions refined to the probability-weighted mean of their 3 x 3 window `(B, K, 2)`, and their scores `(B, K)`."""
+    side = prob.shape[-1]
+    is_peak = prob == nn.functional.max_pool2d(prob, 3, 1, 1)
+    cells = torch.where(is_peak, prob, torch.zeros_like(prob)).flatten(1).topk(count, dim=1).indices
+    windows = nn.functional.unfold(prob, 3, padding=1)  # (B, 9, s*s): each cell's 3 x 3 neighbourhood
+    neighbours = nn.functional.unfold(centres.T.reshape(1, 2, side, side), 3, padding=1)  # (1, 18, s*s)
+    w = windows.gather(2, cells[:, None].expand(-1, 9, -1)).transpose(1, 2)  # (B, K, 9)
+    xy = neighbours.view(1, 2, 9, -1).expand(len(cells), -1, -1, -1)
+    xy = xy.gather(3, cells[:, None, None].expand(-1, 2, 9, -1)).permute(0, 3, 2, 1)  # (B, K, 9, 2)
+    # padding cells have probability 0 and (0, 0) centres: they weigh nothing
+    refined = (w[..., None] * xy).sum(2) / w.sum(2, keepdim=True).clamp(min=1e-6)
+    return cells, refined, prob.flatten(1).gather(1, cells)
 
 
 @ENCODERS.register("pointcloud-peaks")
@@ -46,7 +62,7 @@ class PeakTokenPointCloudEncoder(HeightMapPointCloudEncoder):
         self.detector = nn.Conv2d(channels, 2, 1)  # marble logits, cup logits per cell
         source = options.get("backbone")
         if source is not None and not str(source).endswith(".safetensors"):
-            self.detector.load_state_dict(load_backbone(str(source) + DETECTOR_SUFFIX))
+            load_pretrained(self.detector, str(source) + DETECTOR_SUFFIX, type(self).__name__, self.input_shape)
             if self.freeze_backbone:
                 self.detector.requires_grad_(False)
         self.register_buffer("centres", self._cell_centres(side), persistent=False)
@@ -70,18 +86,7 @@ class PeakTokenPointCloudEncoder(HeightMapPointCloudEncoder):
         cup map's softmax over the cells `(B, s*s)` and the cup's xy `(B, 2)`."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
             maps = self.detector(features)  # (B, 2, s, s)
-        prob = maps[:, :1].sigmoid()  # (B, 1, s, s)
-        is_peak = prob == nn.functional.max_pool2d(prob, 3, 1, 1)
-        cells = torch.where(is_peak, prob, torch.zeros_like(prob)).flatten(1).topk(self.peaks, dim=1).indices
-        side = prob.shape[-1]
-        windows = nn.functional.unfold(prob, 3, padding=1)  # (B, 9, s*s): each cell's 3 x 3 neighbourhood
-        neighbours = nn.functional.unfold(self.centres.T.reshape(1, 2, side, side), 3, padding=1)  # (1, 18, s*s)
-        w = windows.gather(2, cells[:, None].expand(-1, 9, -1)).transpose(1, 2)  # (B, K, 9)
-        xy = neighbours.view(1, 2, 9, -1).expand(len(cells), -1, -1, -1)
-        xy = xy.gather(3, cells[:, None, None].expand(-1, 2, 9, -1)).permute(0, 3, 2, 1)  # (B, K, 9, 2)
-        # padding cells have probability 0 and (0, 0) centres: they weigh nothing
-        refined = (w[..., None] * xy).sum(2) / w.sum(2, keepdim=True).clamp(min=1e-6)
-        score = prob.flatten(1).gather(1, cells)
+        cells, refined, score = find_peaks(maps[:, :1].sigmoid(), self.centres, self.peaks)
         cup_weights = maps[:, 1].flatten(1).softmax(-1)
         return cells, refined, score, cup_weights, cup_weights @ self.centres
 

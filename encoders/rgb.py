@@ -6,8 +6,7 @@ from typing import ClassVar
 import torch
 from torch import nn
 
-from encoders._common import conv_out, require, seeded_generator
-from ppsmm.backbones import load_backbone
+from encoders._common import FrozenBackbone, conv_out, require, seeded_generator
 from ppsmm.encoder import SensorEncoder
 from ppsmm.registry import ENCODERS
 
@@ -42,7 +41,7 @@ class SpatialSoftmax(nn.Module):
 
 
 @ENCODERS.register("rgb")
-class RGBEncoder(SensorEncoder):
+class RGBEncoder(FrozenBackbone, SensorEncoder):
     """Conv net + GroupNorm over uint8 RGB `(B, H, W, 3)` -> `(B, out_dim)` or tokens `(B, T, out_dim)`.
 
     Args:
@@ -80,11 +79,7 @@ class RGBEncoder(SensorEncoder):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.backbone = self._make_backbone()
-        self.backbone_source, self.freeze_backbone = backbone, bool(freeze_backbone)
-        if backbone is not None:
-            self.backbone.load_state_dict(load_backbone(backbone))
-        if self.freeze_backbone:
-            self.backbone.requires_grad_(False)
+        self.attach_backbone(self.backbone, backbone, freeze_backbone)
         channels = CONV_LAYERS[-1][0]
         if self.tokens:
             self.pool = nn.AdaptiveAvgPool2d(self.token_grid)
@@ -125,10 +120,6 @@ class RGBEncoder(SensorEncoder):
             image = image.contiguous()
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
             return self.backbone((image - self.mean) / self.std)
-
-    def is_feature_map(self, x: torch.Tensor) -> bool:
-        """True when `x` is a cached feature map this frozen encoder takes in place of the image."""
-        return self.freeze_backbone and x.is_floating_point() and tuple(x.shape[1:]) == self.feature_shape()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """`(B, H, W, 3)` uint8 (or, frozen, the feature map `(B, C, h, w)`) -> `(B, out_dim)` or

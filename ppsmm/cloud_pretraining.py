@@ -150,7 +150,8 @@ class CloudLocaliser(nn.Module):
 
     def __init__(self, encoder: str = "pointcloud"):
         super().__init__()
-        require_one_of(encoder, BACKBONE_PARTS)
+        if encoder not in BACKBONE_PARTS:
+            raise ValueError(f"--encoder: expected one of {sorted(BACKBONE_PARTS)}, got {encoder!r}")
         self.kind = encoder
         self.encoder = ENCODERS.get(encoder)((NUM_POINTS, 3))
         if encoder == "pointcloud":
@@ -161,10 +162,9 @@ class CloudLocaliser(nn.Module):
             self.register_buffer("cells", cell_centres(), persistent=False)
 
     def forward(self, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.encoder.backbone_features(clouds)  # pooled `(B, 256)` or a map `(B, 64, 16, 16)`
         if self.kind == "pointcloud":
-            pooled = self.encoder.pooled(clouds)
-            return self.heat(pooled), self.cup(pooled)
-        features = self.encoder.backbone(self.encoder.height_map(clouds))
+            return self.heat(features), self.cup(features)
         maps = self.maps(features).flatten(2)  # (B, 2, cells): rows x, columns y, as `cell_centres`
         if maps.shape[-1] != GRID * GRID:
             raise ValueError(f"pointcloud-bev: expected a {GRID} x {GRID} feature map, got {maps.shape[-1]} cells")
@@ -175,11 +175,6 @@ DETECTOR_SUFFIX = "-detector"  # as `encoders.pointcloud_peaks` reads it (the co
 
 # The part of each encoder a backbone file holds (`ppsmm.backbones`): what `backbone=NAME/front` loads.
 BACKBONE_PARTS = {"pointcloud": "point_mlp", "pointcloud-bev": "backbone"}
-
-
-def require_one_of(encoder: str, known) -> None:
-    if encoder not in known:
-        raise ValueError(f"--encoder: expected one of {sorted(known)}, got {encoder!r}")
 
 
 def localiser_loss(model: CloudLocaliser, data: CloudData, batch: int):

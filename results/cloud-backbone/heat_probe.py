@@ -1,6 +1,6 @@
 """Read Marble's marbles off a pretrained backbone's own heat-map head (no fitting on Marble at all): the two
-highest peaks of the map (3 x 3 non-maximum suppression, refined by the probability-weighted centre of the peak's
-3 x 3 window), matched to the two marbles; error per marble in cm on the validation layouts' first frames.
+highest peaks of the map (`encoders.pointcloud_peaks.find_peaks`: 3 x 3 non-maximum suppression, refined by the
+probability-weighted centre of the peak's 3 x 3 window), matched to the two marbles; error per marble in cm on the validation layouts' first frames.
 
     python results/cloud-backbone/heat_probe.py --run RUN --encoder pointcloud-bev --seeds 3000:3100
 
@@ -18,24 +18,9 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
+from encoders.pointcloud_peaks import find_peaks
 from ppsmm import cloud_pretraining as cp
-from ppsmm.registry import TASKS
-
-
-def peaks(prob: torch.Tensor, count: int, cells: torch.Tensor) -> np.ndarray:
-    """`(G*G,)` probabilities -> `(count, 2)` table xy of the highest local maxima, refined in their window."""
-    grid = prob.view(1, 1, cp.GRID, cp.GRID)
-    local = torch.nn.functional.max_pool2d(grid, 3, 1, 1)
-    score = torch.where(grid == local, grid, torch.zeros_like(grid)).flatten()
-    out = []
-    for i in score.topk(count).indices.tolist():
-        r, c = divmod(i, cp.GRID)
-        window = [(rr, cc) for rr in range(r - 1, r + 2) for cc in range(c - 1, c + 2)
-                  if 0 <= rr < cp.GRID and 0 <= cc < cp.GRID]
-        idx = torch.tensor([rr * cp.GRID + cc for rr, cc in window])
-        w = prob[idx] / prob[idx].sum()
-        out.append((w[:, None] * cells[idx]).sum(0).numpy())
-    return np.stack(out)
+from ppsmm.registry import ENCODERS, TASKS
 
 
 def matched_errors(pred: np.ndarray, true: np.ndarray) -> list[float]:
@@ -54,8 +39,6 @@ def main() -> None:
     args = p.parse_args()
     start, stop = (int(v) for v in args.seeds.split(":"))
     if args.tokens:
-        from ppsmm.registry import ENCODERS
-
         tokens = ENCODERS.get("pointcloud-peaks")((cp.NUM_POINTS, 3), backbone=args.tokens, freeze_backbone=True).eval()
     else:
         model = cp.CloudLocaliser(args.encoder)
@@ -69,7 +52,8 @@ def main() -> None:
             if args.tokens:
                 found = tokens.detections(tokens.backbone_features(cloud))[1][0, : len(marbles)].numpy()
             else:
-                found = peaks(model(cloud)[0][0].sigmoid(), len(marbles), cells)
+                prob = model(cloud)[0].sigmoid().view(1, 1, cp.GRID, cp.GRID)
+                found = find_peaks(prob, cells, len(marbles))[1][0].numpy()
         errors += matched_errors(found, marbles)
     e = np.array(errors)
     result = {"run": args.tokens or args.run.name, "encoder": "pointcloud-peaks" if args.tokens else args.encoder,
