@@ -1,6 +1,7 @@
 """Read Marble's marbles off a pretrained backbone's own heat-map head (no fitting on Marble at all): the two
 highest peaks of the map (`encoders.pointcloud_peaks.find_peaks`: 3 x 3 non-maximum suppression, refined by the
-probability-weighted centre of the peak's 3 x 3 window), matched to the two marbles; error per marble in cm on the validation layouts' first frames.
+probability-weighted centre of the peak's 3 x 3 window), matched to the two marbles; error per marble in cm on
+the validation layouts' first frames.
 
     python results/cloud-backbone/heat_probe.py --run RUN --encoder pointcloud-bev --seeds 3000:3100
 
