@@ -329,3 +329,32 @@ def test_dsrl_augments_its_networks_training_batches_and_not_its_evaluation(tiny
     obs = first_frames(ctx)
     NoiseSteered(ctx.base, ctx.data.instruction, agent).act(obs, torch.randn(3, 15, 4))
     assert all(torch.equal(online[-1][k], torch.from_numpy(obs[k])) for k in online[-1])
+
+
+def test_lora_mm_new_encoder_takes_the_proxys_pretrained_frozen_backbone(tiny_base):
+    """LoRA-MM's new-sensor encoder reads the same options as the proxies' (Marble's cloud: the object tokens on
+    the shipped `suite-bev` backbone, frozen), so the two start from the same encoder; the frozen backbone is no part
+    of its trainable budget, and the run record rebuilds it."""
+    from ppsmm.backbones import load_backbone
+    from ppsmm.methods.context import DEFAULT_PROXY
+    from ppsmm.methods.lora_mm.method import _Builder
+    from ppsmm.registry import TASKS
+
+    cls = TASKS.get("marble")
+    specs = dict(cls.specs_for(cls.Config()))
+    base = LocalBase(tiny_base)
+    new = {k: s for k, s in specs.items() if k not in base.sensor_specs}
+    assert list(new) == ["pointcloud/front"]
+    build = _Builder(base.path.resolve(), new, dict(DEFAULT_PROXY.encoders), 32, dict(DEFAULT_PROXY.encoder_kwargs))
+    assert build.encoder_kwargs == {"pointcloud/front": {"backbone": "suite-bev/front", "freeze_backbone": True}}
+    policy = build(rank=2)
+    encoder = policy.new_encoder.encoders["pointcloud/front"]
+    shipped = load_backbone("suite-bev/front")
+    backbone = encoder.backbone.state_dict()
+    assert backbone.keys() == shipped.keys() and all(torch.equal(backbone[k], shipped[k]) for k in shipped)
+    assert not any(p.requires_grad for p in encoder.backbone.parameters())
+    trainable = sum(p.numel() for p in policy.new_encoder.parameters() if p.requires_grad)
+    assert 0 < policy.trainable_counts()["new_encoder"] == trainable < sum(p.numel() for p in policy.new_encoder.parameters())
+    rebuilt = _Builder(build.path, new, build.encoders, 32, json.loads(json.dumps(build.encoder_kwargs)))(rank=2)
+    assert torch.equal(rebuilt.new_encoder.encoders["pointcloud/front"].backbone[0].weight, encoder.backbone[0].weight)
+    assert _Builder(build.path, new, build.encoders, 32).encoder_kwargs == {}  # a run recorded before: none

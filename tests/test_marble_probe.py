@@ -45,12 +45,14 @@ def test_the_geometric_readout_finds_drawn_marbles_beside_a_cup_and_real_ones_wi
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    """A PPS run on one Marble demo, 2 steps per stage, against the shipped base."""
+    """A PPS run on one Marble demo, 2 steps per stage, against the shipped base, with the DP3-style PointNet (the
+    encoder whose max-pooled channels `pooled_by_marbles` looks into; the default's object tokens have none)."""
     from ppsmm.cli import main as cli
 
     out = tmp_path_factory.mktemp("marble_run")
     assert cli(["collect", "--task", "marble", "--episodes", "1", "--out", str(out / "data")]) == 0
     assert cli(["train", "--task", "marble", "--method", "pps", "--data", str(out / "data"), "--steps", "2",
+                "--set", "proxy.encoders.pointcloud=pointcloud", "--set", "proxy.encoder_kwargs.pointcloud/front={}",
                 "--out", str(out / "pps")]) == 0
     return out / "pps"
 

@@ -63,18 +63,27 @@ def test_the_bench_keys_of_default_configurations_are_the_recorded_benchs():
     """The 136-stage bench in results/bench was keyed before methods had configs and before the validation
     protocol: the same configuration must give the same train keys, or a resumed bench would retrain everything.
     With the protocol (the default now) only the two ablations that keep no budget snapshots otherwise change:
-    they keep snapshots to be validated at."""
+    they keep snapshots to be validated at. The recorded bench ran on the previous default proxy (the PointNet
+    point-cloud encoder): that proxy, given explicitly, keys the same; the default's object-token encoder is a new
+    key on every task (the proxy config is part of every run's key)."""
+    import dataclasses
+
     from ppsmm.bench import BenchConfig
     from ppsmm.bench.runner import Bench
+    from ppsmm.fusion import DEFAULT_ENCODERS
+    from ppsmm.methods.context import DEFAULT_PROXY, PRETRAINED_RGB
 
-    bench = Bench(BenchConfig(validation_episodes=0), Path(tempfile.mkdtemp()), None)
-    validated = Bench(BenchConfig(), Path(tempfile.mkdtemp()), None)
+    recorded_proxy = dataclasses.replace(DEFAULT_PROXY, encoders=dict(DEFAULT_ENCODERS), encoder_kwargs=PRETRAINED_RGB)
+    bench = Bench(BenchConfig(validation_episodes=0, proxy=recorded_proxy), Path(tempfile.mkdtemp()), None)
+    validated = Bench(BenchConfig(proxy=recorded_proxy), Path(tempfile.mkdtemp()), None)
+    default = Bench(BenchConfig(), Path(tempfile.mkdtemp()), None)
     for task in ("phone", "marble"):
         for method in ("pps", "specialist", "lora-mm", "dsrl", "residual", "pps-no-vel", "pps-no-tune"):
             record = json.loads((ROOT / "results" / "bench" / "stages" / f"train__{task}__{method}.json").read_text())
             assert bench.train_key(task, method) == record["key"], f"train/{task}/{method}"
             same = method not in ("pps-no-vel", "pps-no-tune")
             assert (validated.train_key(task, method) == record["key"]) == same, f"train/{task}/{method}"
+            assert default.train_key(task, method) not in (record["key"], validated.train_key(task, method))
 
 
 def test_a_bench_method_config_changes_only_that_methods_keys(tmp_path):
@@ -93,19 +102,29 @@ def test_a_bench_method_config_changes_only_that_methods_keys(tmp_path):
 def test_the_generic_plan_of_the_default_bench_names_the_recorded_benchs_stages():
     """The plan is built over TASKS x METHODS plus the methods' registered studies; for the default comparison it
     must name exactly the 136 stages recorded in results/bench (run without the validation protocol), or a resumed
-    bench would redo or lose some; the protocol adds its own stages and nothing else."""
+    bench would redo or lose some; the protocol adds its own stages and nothing else.
+    The recorded bench swept the paper's gammas; the default sweep adds gamma 2, and with it that gamma's stages."""
     from ppsmm.bench import BenchConfig
+    from ppsmm.bench.config import PAPER_GAMMAS
     from ppsmm.bench.plan import bench_plan
     from ppsmm.bench.runner import Bench
 
-    names = [n for n, _ in bench_plan(Bench(BenchConfig(validation_episodes=0), Path(tempfile.mkdtemp()), None))]
+    def plan(**cfg) -> list[str]:
+        return [n for n, _ in bench_plan(Bench(BenchConfig(**cfg), Path(tempfile.mkdtemp()), None))]
+
+    names = plan(validation_episodes=0, gammas=PAPER_GAMMAS)
     recorded = {p.stem.replace("__", "/") for p in (ROOT / "results" / "bench" / "stages").glob("*.json")}
     assert len(names) == len(set(names)) and set(names) == recorded
-    validated = [n for n, _ in bench_plan(Bench(BenchConfig(), Path(tempfile.mkdtemp()), None))]
+    validated = plan(gammas=PAPER_GAMMAS)
     added = set(validated) - recorded
     assert set(validated) >= recorded and all(n.startswith("validate/") or n.endswith("-validated") for n in added)
     # 8 trained methods a task: 4 steering ones x 3 steps x 5 gammas, 3 others x 3 steps, DSRL 1; and 8 choices
     assert len(added) == 2 * (4 * 15 + 3 * 3 + 1 + 8)
+    default = plan()
+    assert set(default) >= set(validated)
+    assert {n for n in set(default) - set(validated)} == {n for n in default if "-g2@" in n or n.endswith("-g2")}
+    # gamma 2's validation candidates (4 steering methods x 3 steps) and PPS's sweep evaluation at gamma 2
+    assert len(set(default) - set(validated)) == 2 * (4 * 3 + 1)
 
 
 def test_a_bench_of_the_base_and_another_method_plans_no_pps_stage(tmp_path):

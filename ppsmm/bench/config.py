@@ -24,7 +24,13 @@ from ppsmm.training import TrainConfig
 # The default comparison, the paper's (a preset: `--methods` takes any registered method, a plugin's included);
 # the robustness rows are evaluated again under the task's perturbation, the budget rows at earlier steps.
 ALL_METHODS, ROBUSTNESS_METHODS, BUDGET_METHODS = comparison.METHODS, comparison.ROBUSTNESS, comparison.BUDGET
-GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+# The paper's sweep (0 to 1) and gamma 2: on the validation layouts PPS at gamma 2 was the best of its rows on Phone
+# (74%, low-rank delta) and on Marble (32%, object tokens), and 0.4 cannot override this base on Marble even with a
+# privileged task proxy (results/recipe-validation, results/cloud-backbone). The validation protocol chooses among
+# these, so the grid is what it can choose.
+GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 2.0)
+PAPER_GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+"""the sweep of the recorded bench (results/bench)."""
 BUDGET_STEPS = (1000, 5000, 20000)
 # First seed of the held-out expert episodes of the alignment study: apart from the demos (0..), the evaluation
 # seeds (1000..) and the base's closed-loop stage-1 episodes (500,000..), so no method has trained on its frames.

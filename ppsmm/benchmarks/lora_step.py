@@ -81,7 +81,6 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--batch and --repeats: expected >= 1, got {args.batch} and {args.repeats}")
     torch.set_num_threads(args.threads)
     from ppsmm.bases import make_base
-    from ppsmm.fusion import DEFAULT_ENCODERS
     from ppsmm.methods.lora_mm.method import _Builder, base_path
     from ppsmm.methods.context import DEFAULT_PROXY
     from ppsmm.methods.shared import build_proxy
@@ -89,7 +88,8 @@ def main(argv: list[str] | None = None) -> None:
     cls = TASKS.get(args.task)
     specs, base = dict(cls.specs_for(cls.Config())), make_base(args.base)
     new = {k: s for k, s in specs.items() if k not in base.sensor_specs} if args.method == "lora-mm" else {}
-    build = _Builder(base_path(base), new, dict(DEFAULT_ENCODERS), DEFAULT_PROXY.token_dim)
+    build = _Builder(base_path(base), new, dict(DEFAULT_PROXY.encoders), DEFAULT_PROXY.token_dim,
+                     dict(DEFAULT_PROXY.encoder_kwargs))
     rank = build.matched_rank(build_proxy(specs, base, DEFAULT_PROXY, "budget").trainable_parameters())
     torch.manual_seed(0)
     with peft_convs():

@@ -26,9 +26,17 @@ from ppsmm.training import TrainConfig
 PRETRAINED_RGB = {"rgb": {"freeze_backbone": True}, "rgb/front": {"backbone": "suite/front"},
                   "rgb/wrist": {"backbone": "suite/wrist"}}
 
+# The point cloud: one token per marble the shipped height-map backbone detects (`pointcloud-peaks` on `suite-bev`,
+# pretrained on suite layouts, no Marble scene), frozen and cached like the RGB backbones. On Marble's validation
+# layouts at 5,000 steps the task proxy places both marbles in 36% of episodes with it and 10% with the DP3-style
+# PointNet it replaces (paired, p = 3e-6; results/cloud-backbone). `--set proxy.encoders.pointcloud=pointcloud`
+# brings the PointNet back.
+PRETRAINED_CLOUD = {"pointcloud/front": {"backbone": "suite-bev/front", "freeze_backbone": True}}
+PROXY_ENCODERS = {**DEFAULT_ENCODERS, "pointcloud": "pointcloud-peaks"}
+
 # Default proxy: ~1/5 of our 4M-parameter base, as the authors' proxies are a small fraction of pi0.5.
-DEFAULT_PROXY = PolicyConfig(encoders=dict(DEFAULT_ENCODERS), token_dim=128, expert=ExpertConfig(width=128, depth=3),
-                             encoder_kwargs=PRETRAINED_RGB)
+DEFAULT_PROXY = PolicyConfig(encoders=dict(PROXY_ENCODERS), token_dim=128, expert=ExpertConfig(width=128, depth=3),
+                             encoder_kwargs={**PRETRAINED_RGB, **PRETRAINED_CLOUD})
 
 
 

@@ -28,7 +28,7 @@ from ppsmm.policies import ChunkPolicy, policy_device
 from ppsmm.policy_io import load_policy
 from ppsmm.registry import METHODS
 from ppsmm.train_checkpoint import load_snapshot, snapshot_steps
-from ppsmm.specs import SensorSpec, SpecError
+from ppsmm.specs import SensorSpec, SpecError, modality_of
 
 STAGE, WEIGHTS, FORMAT = "lora_mm", "adapters.safetensors", "ppsmm.lora_mm.v2"
 READS = ("ppsmm.lora_mm.v1", FORMAT)  # v1: the encoders' conv adapters saved by peft (renamed on load, lora.py)
@@ -68,11 +68,16 @@ def new_modality_specs(ctx: RunContext, new_keys: tuple[str, ...] = ()) -> dict[
 class _Builder:
     """Builds LoRA-MM policies for one run from a fresh copy of the base checkpoint each time."""
 
-    def __init__(self, path: Path, new_specs: dict[str, SensorSpec], encoders: dict[str, str], width: int):
+    def __init__(self, path: Path, new_specs: dict[str, SensorSpec], encoders: dict[str, str], width: int,
+                 encoder_kwargs: dict[str, dict] | None = None):
         self.path, self.new_specs, self.encoders, self.width = path, new_specs, encoders, width
+        # only the new sensors' options: the base's own encoders are the base checkpoint's
+        self.encoder_kwargs = {k: dict(v) for k, v in (encoder_kwargs or {}).items()
+                               if any(k in (key, modality_of(key)) for key in new_specs)}
 
     def __call__(self, rank: int, alpha: float | None = None) -> LoRAMMPolicy:
-        return LoRAMMPolicy(load_policy(self.path)[0], self.new_specs, self.encoders, self.width, rank, alpha)
+        return LoRAMMPolicy(load_policy(self.path)[0], self.new_specs, self.encoders, self.width, rank, alpha,
+                            self.encoder_kwargs)
 
     def matched_rank(self, budget: int) -> int:
         """The rank whose adapters plus the new encoder come closest to `budget` (adapters are linear in r)."""
@@ -95,7 +100,7 @@ class LoRAMM(Method):
 
     def builder(self, ctx: RunContext) -> _Builder:
         return _Builder(base_path(ctx.base), self.new_specs(ctx), dict(ctx.proxy.encoders),
-                        self.config.encoder_width or ctx.proxy.token_dim)
+                        self.config.encoder_width or ctx.proxy.token_dim, dict(ctx.proxy.encoder_kwargs or {}))
 
     def train(self, ctx: RunContext) -> None:
         if finished_stage(ctx.run_dir / STAGE / "model"):
@@ -107,6 +112,7 @@ class LoRAMM(Method):
         record = {"format": FORMAT, "base_path": str(build.path),
                   "base_sha256": ctx.base.fingerprint(), "rank": rank,
                   "alpha": self.config.alpha, "encoder_width": build.width, "encoders": build.encoders,
+                  "encoder_kwargs": build.encoder_kwargs,
                   "new_specs": {k: s.to_dict() for k, s in build.new_specs.items()},
                   "action_mean": normalizer.mean.tolist(), "action_std": normalizer.std.tolist(),
                   "proxy_budget": budget}
@@ -170,6 +176,8 @@ def load_lora_mm(model_dir: Path) -> tuple[LoRAMMPolicy, dict]:
         raise CheckpointError(f"{path / 'model.safetensors'}: sha256 must be {cfg['base_sha256']} (the base this "
                               f"LoRA-MM run was trained on), got {digest}")
     specs = {k: SensorSpec.from_dict(d) for k, d in cfg["new_specs"].items()}
-    policy = _Builder(path, specs, cfg["encoders"], cfg["encoder_width"])(cfg["rank"], cfg["alpha"])
+    # runs recorded before the new encoders took the proxy's options have none (`encoder_kwargs` absent)
+    policy = _Builder(path, specs, cfg["encoders"], cfg["encoder_width"], cfg.get("encoder_kwargs"))(
+        cfg["rank"], cfg["alpha"])
     load_state(policy, model_dir / WEIGHTS)
     return policy.eval(), cfg

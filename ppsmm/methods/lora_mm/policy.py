@@ -16,7 +16,7 @@ from ppsmm import flow
 from ppsmm.augment import NO_AUGMENTATION, AugmentConfig, augment
 from ppsmm.data import DemoData
 from ppsmm.distributed import shard
-from ppsmm.fusion import ObservationEncoder, to_tensors
+from ppsmm.fusion import ObservationEncoder, resolve_encoder_kwargs, to_tensors
 from ppsmm.methods.lora_mm.lora import add_lora, adapter_count, is_adapter, upgrade_peft_conv_names
 from ppsmm.methods.shared import action_batch, masked_mse, observation_batch, random_frames
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy
@@ -40,10 +40,14 @@ class LoRAMMPolicy(nn.Module):
         encoders: modality -> encoder name (the proxy's mapping).
         encoder_width: the new encoders' feature width, projected to the base's token width D.
         rank, alpha: LoRA rank and scale numerator (alpha / rank).
+        encoder_kwargs: modality or key -> the new encoders' options (the proxy's: the same pretrained, frozen
+            backbone the proxies start from, e.g. `suite-bev/front` for Marble's cloud); `out_dim` is
+            `encoder_width`.
     """
 
     def __init__(self, base: FlowPolicy, new_specs: Mapping[str, SensorSpec], encoders: Mapping[str, str],
-                 encoder_width: int, rank: int, alpha: float | None = None):
+                 encoder_width: int, rank: int, alpha: float | None = None,
+                 encoder_kwargs: Mapping[str, Mapping[str, Any]] | None = None):
         super().__init__()
         clash = sorted(set(new_specs) & set(base.specs))
         if clash:
@@ -51,8 +55,9 @@ class LoRAMMPolicy(nn.Module):
                             f"(the base already reads {clash})")
         self.base = add_lora(base, rank, alpha)
         self.rank = rank
+        options = {k: {**resolve_encoder_kwargs(k, encoder_kwargs or {}), "out_dim": encoder_width} for k in new_specs}
         self.new_encoder = ObservationEncoder(new_specs, encoders, sorted(new_specs), base.config.token_dim,
-                                              {k: {"out_dim": encoder_width} for k in new_specs}) if new_specs else None
+                                              options) if new_specs else None
         self.action_spec, self.schedule = base.action_spec, base.schedule
 
     @property
@@ -70,7 +75,8 @@ class LoRAMMPolicy(nn.Module):
         return self.base.velocity(x, k, cond)
 
     def trainable_counts(self) -> dict[str, int]:
-        encoder = sum(p.numel() for p in self.new_encoder.parameters()) if self.new_encoder else 0
+        # a frozen pretrained backbone inside the new encoder is not trained: it is no part of the budget
+        encoder = sum(p.numel() for p in self.new_encoder.parameters() if p.requires_grad) if self.new_encoder else 0
         return {"adapters": adapter_count(self.base), "new_encoder": encoder,
                 "total": sum(p.numel() for p in self.parameters() if p.requires_grad)}
 
