@@ -10,12 +10,14 @@ def test_fp32_only_run_prints_every_component_and_setting(capsys):
     train_step.main(["--task", "marble", "--batch", "2", "--repeats", "1", "--dtypes", "fp32"])
     lines = capsys.readouterr().out.splitlines()
     header = next(line for line in lines if line.startswith("component"))
-    assert header.split()[1:] == ["before", "fp32", "after", "fp32", "frozen", "fp32"]
+    assert header.split()[1:] == ["before", "fp32", "after", "fp32", "frozen", "fp32", "default", "fp32"]
     rows = {line.split()[0]: [float(v) for v in line.split()[1:]] for line in lines
             if line.split() and line.split()[0] in ("pointcloud/front", "expert", "step") and "speed-up" not in line}
     assert set(rows) == {"pointcloud/front", "expert", "step"}
-    assert all(len(v) == 3 and all(ms > 0 for ms in v) for v in rows.values())
-    assert any(line.startswith("step speed-up (fp32)") for line in lines)
+    assert all(len(v) == 4 and all(ms > 0 for ms in v) for v in rows.values())
+    # the default proxy's cloud backbone is frozen and cached: its encoder row is the token head alone
+    assert rows["pointcloud/front"][3] < rows["pointcloud/front"][2]
+    assert any(line.startswith("step speed-up (fp32)") and "the default proxy" in line for line in lines)
     assert "loss after 50 steps: skipped" in lines[-1]
 
 

@@ -5,7 +5,10 @@
 For each setting (`before`: the step as it was, NHWC-strided images into the conv nets, PyTorch's default attention
 kernel and PointNet's last ReLU before its max-pool; `after`: contiguous NCHW images, the kernel choice of
 `ppsmm.models.action_expert` and the max-pool before the last ReLU, the RGB backbones fine-tuned; `frozen`: as
-`after` with the RGB backbones frozen and their features cached; `after` and `frozen` step the training loop's
+`after` with the RGB backbones frozen and their features cached; `default`: the proxy every method of the bench
+trains (`ppsmm.methods.context.DEFAULT_PROXY`: the pretrained RGB backbones and, on a point cloud, the object tokens'
+height-map backbone, all frozen and cached; its encoder rows are its own encoders); `after`, `frozen` and
+`default` step the training loop's
 fused AdamW, `before` the parameter-by-parameter one) and each dtype (fp32, bf16 autocast) it prints the
 median ms of one step split into data (batch assembly), each encoder (forward + backward), the action expert
 (forward + backward), the optimizer, and the whole step; then the loss after 50 steps from the same initial weights
@@ -195,14 +198,23 @@ def main(argv: list[str] | None = None) -> None:
         torch.manual_seed(0)
         return FlowPolicy(specs, action, FROZEN)
 
-    policy, frozen = make(), make_frozen()
+    def make_default() -> FlowPolicy:
+        from ppsmm.methods.context import DEFAULT_PROXY  # what every method of the bench trains
+
+        torch.manual_seed(0)
+        return FlowPolicy(specs, action, DEFAULT_PROXY)
+
+    policy, frozen, default = make(), make_frozen(), make_default()
     bank = fake_bank(policy, 256)
     cached = cached_bank(frozen, bank)
+    default_bank = cached_bank(default, fake_bank(default, 256))
+    nets = {"before": (policy, bank), "after": (policy, bank), "frozen": (frozen, cached),
+            "default": (default, default_bank)}
     rows = {}
-    for setting in ("before", "after", "frozen"):
+    for setting in nets:
         for bf16 in dtypes:
             ctx = legacy_step() if setting == "before" else contextlib.nullcontext()
-            net, frames = (frozen, cached) if setting == "frozen" else (policy, bank)
+            net, frames = nets[setting]
             with ctx:
                 g = torch.Generator().manual_seed(0)
                 legacy = setting == "before"
@@ -217,7 +229,8 @@ def main(argv: list[str] | None = None) -> None:
     for bf16 in dtypes:
         name = "bf16" if bf16 else "fp32"
         print(f"step speed-up ({name}): fine-tuned {rows[('before', bf16)]['step'] / rows[('after', bf16)]['step']:.2f}x,"
-              f" frozen cached backbone {rows[('before', bf16)]['step'] / rows[('frozen', bf16)]['step']:.2f}x")
+              f" frozen cached backbone {rows[('before', bf16)]['step'] / rows[('frozen', bf16)]['step']:.2f}x,"
+              f" the default proxy {rows[('before', bf16)]['step'] / rows[('default', bf16)]['step']:.2f}x")
     if len(dtypes) < 2:
         print("loss after 50 steps: skipped (needs both dtypes)")
         return
