@@ -272,3 +272,14 @@ def test_a_torchrun_run_records_the_train_command(monkeypatch):
     assert command_line() == "ppsmm train --task phone"
     monkeypatch.setattr(sys, "argv", ["ppsmm", "train", "--task", "phone"])
     assert command_line() == "ppsmm train --task phone"
+
+
+def test_a_bench_task_is_refused_to_a_second_whole_run_but_shared_by_only_runs(tmp_path, capsys):
+    """A whole run holds its tasks; `--only` runs take their stages' own locks, so `--only train/` beside
+    `--only eval/` of one task share two cores (docs/benchmark.md)."""
+    out = tmp_path / "bench"
+    with output_lock(out / "task-phone"):
+        assert main(["bench", "--tasks", "phone", "--out", str(out), "--demos", "1"]) == 2
+        assert "bench task 'phone' in --out" in capsys.readouterr().err and not (out / "stages").exists()
+        assert main(["bench", "--tasks", "phone", "--out", str(out), "--demos", "1", "--only", "data/phone"]) == 0
+    assert (out / "stages" / "data__phone.json").is_file()

@@ -260,8 +260,10 @@ def run(args: argparse.Namespace) -> int:
     only = _stage_filter(_names(args.only))
     device = resolve_device(args.device)  # in-process stages run there; Ray workers get it through the executor
     with contextlib.ExitStack() as locks:
-        # One process per task of a bench folder (`--tasks marble` and `--tasks phone` may run side by side).
-        for task in sorted(cfg.tasks):
+        # One whole run per task of a bench folder (`--tasks marble` and `--tasks phone` may run side by side). An
+        # `--only` run takes its stages' own locks alone (`ppsmm.bench.ledger`), so `--only train/` and `--only
+        # eval/` of one task share the folder (docs/benchmark.md); a whole run beside them waits stage by stage.
+        for task in sorted(cfg.tasks) if only is None else ():
             locks.enter_context(output_lock(args.out / f"task-{task}", what=f"bench task {task!r} in --out"))
         summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor,
                             device if executor is None else None, args.log)
