@@ -53,6 +53,10 @@ class FrozenBackbone:
         if self.freeze_backbone:
             module.requires_grad_(False)
 
+    def frozen_modules(self) -> list[nn.Module]:
+        """What `freeze_backbone` holds fixed: the backbone (an encoder that ships more with it adds those parts)."""
+        return [self.backbone] if self.freeze_backbone else []
+
     def is_feature_map(self, x: torch.Tensor) -> bool:
         """True when `x` is a cached feature map this frozen encoder takes in place of its sensor."""
         return self.freeze_backbone and x.is_floating_point() and tuple(x.shape[1:]) == tuple(self.feature_shape())

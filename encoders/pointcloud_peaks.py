@@ -71,6 +71,10 @@ class PeakTokenPointCloudEncoder(HeightMapPointCloudEncoder):
                                   nn.Linear(self.out_dim, self.out_dim), nn.LayerNorm(self.out_dim))
         self.kind_embedding = nn.Parameter(0.02 * torch.randn(2, self.out_dim))  # object token, cup token
 
+    def frozen_modules(self) -> list[nn.Module]:
+        """The backbone and, frozen with it, the shipped detector."""
+        return super().frozen_modules() + ([self.detector] if self.freeze_backbone else [])
+
     def _cell_centres(self, side: int) -> torch.Tensor:
         """`(side * side, 2)` table xy of the feature map's cells, rows x and columns y."""
         steps = (torch.arange(side) + 0.5) / side

@@ -284,3 +284,26 @@ def test_a_frozen_backbone_inside_the_new_sensor_s_encoder_stays_frozen(referenc
     apply_recipe(proxy, TaskStageConfig(recipe=recipe), ["audio/mics"])
     assert not params[audio[0]].requires_grad
     assert all(params[n].requires_grad for n in audio[1:])
+
+
+def test_stage_two_keeps_what_an_encoder_froze_frozen():
+    """The task proxy trains every weight but those its encoders hold frozen: the RGB backbones and, on a point
+    cloud, the object tokens' backbone and the detector shipped with it, as in stage 1 and every other method."""
+    from ppsmm.methods.context import DEFAULT_PROXY
+    from ppsmm.models.flow_policy import FlowPolicy
+    from ppsmm.registry import TASKS
+    from ppsmm.specs import ActionSpec
+
+    cls = TASKS.get("marble")
+    reference = FlowPolicy(dict(cls.specs_for(cls.Config())), ActionSpec(), DEFAULT_PROXY)
+    cloud = reference.obs_encoder.encoders["pointcloud/front"]
+    assert not any(p.requires_grad for p in cloud.detector.parameters())  # frozen with its backbone
+    reference.requires_grad_(False)  # e.g. as loaded for evaluation
+    task = copy_proxy(reference)
+    frozen = {id(p) for e in task.obs_encoder.encoders.values() if getattr(e, "freeze_backbone", False)
+              for m in e.frozen_modules() for p in m.parameters()}
+    encoders = task.obs_encoder.encoders
+    assert {id(p) for p in encoders["pointcloud/front"].detector.parameters()} <= frozen
+    assert {id(p) for p in encoders["rgb/front"].backbone.parameters()} <= frozen
+    assert all(p.requires_grad == (id(p) not in frozen) for p in task.parameters())
+    assert any(p.requires_grad for p in encoders["pointcloud/front"].proj.parameters())

@@ -19,7 +19,7 @@ from ppsmm.checkpoint import read_json, write_json
 from ppsmm.methods.context import DEFAULT_PROXY, RunContext
 from ppsmm.data import DemoData
 from ppsmm.distributed import shard
-from ppsmm.feature_cache import frozen_backbone_ids, frozen_features, with_features
+from ppsmm.feature_cache import frozen_backbone_ids, frozen_encoders, frozen_features, with_features
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
 from ppsmm.policies import ChunkPolicy, Obs
@@ -44,10 +44,15 @@ def build_proxy(task_specs: Mapping[str, SensorSpec], base: BasePolicy, config: 
 
 
 def copy_proxy(reference: FlowPolicy) -> FlowPolicy:
-    """Stage 2 starts from an exact copy of the reference (paper Alg. 1, line 2)."""
+    """Stage 2 starts from an exact copy of the reference (paper Alg. 1, line 2), every weight trainable but what
+    an encoder holds frozen (`freeze_backbone`: its backbone and what ships with it, such as the object tokens'
+    detector), which stays as it was in stage 1 and in every other method."""
     task = copy.deepcopy(reference)
     for p in task.parameters():
         p.requires_grad_(True)
+    for encoder in frozen_encoders(task).values():
+        for module in getattr(encoder, "frozen_modules", lambda e=encoder: [e.backbone])():
+            module.requires_grad_(False)
     return task
 
 
