@@ -52,3 +52,21 @@ def test_a_validated_evaluation_waits_for_its_own_candidates_and_its_run():
     assert sorted(needs["eval/phone/pps-validated"]) == ["data/phone", "train/phone/pps",
                                                          "validate/phone/pps-g0.4@1000", "validate/phone/pps-g1@20000"]
     assert needs["validate/phone/specialist@1000"] == ["data/phone", "train/phone/specialist"]
+
+
+def test_each_methods_validation_follows_its_own_training_before_the_next_method_trains(tmp_path):
+    """A bench cut short has the validated row of every method it trained: a method's candidates and its validated
+    evaluation come after its run's training and before the next method of the table trains."""
+    from ppsmm.bench.config import run_owner
+    from ppsmm.bench.plan import bench_plan
+    from ppsmm.bench.runner import Bench
+
+    cfg = BenchConfig(tasks=("phone",))
+    names = [n for n, _ in bench_plan(Bench(cfg, tmp_path, None))]
+    methods = validated_methods(cfg)
+    for j, m in enumerate(methods):
+        ours = [names.index(f"validate/phone/{label(m, c)}") for c in candidates(cfg, m)]
+        choice = names.index(f"eval/phone/{m}-validated")
+        assert names.index(f"train/phone/{run_owner(m)}") < min(ours) and max(ours) < choice
+        later = [names.index(f"train/phone/{n}") for n in methods[j + 1:] if run_owner(n) == n]
+        assert all(choice < i for i in later), (m, names[min(later)])

@@ -1,8 +1,9 @@
 """The bench's stages in order: `[(name, run)]`, a plan over TASKS x METHODS. For every method of the main table
 (in `cfg.methods` order, and the owners of the robustness rows): its training, main evaluation and latency on every
-task, then the studies it registered for right after (`ppsmm.bench.contrib`, phase `main`); then the external
-policies' evaluations (`ppsmm.bench.extra_policies`), the robustness evaluations, the methods' `late` studies, the
-training cost, the budget axis, the validation protocol (`ppsmm.bench.validation`) and the grasp studies. The names
+task, then the studies it registered for right after (`ppsmm.bench.contrib`, phase `main`), then its validation
+protocol (`ppsmm.bench.validation`: its candidates on the validation seeds and its validated evaluation); then the
+external policies' evaluations (`ppsmm.bench.extra_policies`), the robustness evaluations, the methods' `late`
+studies, the training cost, the budget axis and the grasp studies. The names
 are the ledger's (`stages/*.json`) and `--only`'s, so a change here renames recorded stages: keep them stable."""
 from __future__ import annotations
 
@@ -28,6 +29,10 @@ def bench_plan(bench: Bench) -> list[Stage]:
         _method_stages(bench, m, stages)
         if m in cfg.methods:
             _study_stages(bench, m, "main", stages)
+            # its validated row as soon as its run is trained: a bench cut short (a week on two cores) has the
+            # validated comparison of every method it trained, not of none
+            for t in tasks:
+                stages += validation_stages(bench, t, m)
     for t in tasks:  # the external policies' rows (`ppsmm.bench.extra_policies`): one evaluation each
         stages += extra_stages(bench, t)
     _robustness_stages(bench, list(cfg.robustness), stages)
@@ -36,8 +41,6 @@ def bench_plan(bench: Bench) -> list[Stage]:
     if flop_methods(cfg):
         stages += [(f"cost/{t}", lambda t=t: studies.cost(bench, t)) for t in tasks]
     _budget_stages(bench, stages)
-    for t in tasks:
-        stages += validation_stages(bench, t)
     _grasp_stages(bench, stages)
     return stages
 

@@ -54,10 +54,13 @@ def label(method: str, candidate: Candidate) -> str:
     return f"{method}@{step}" if gamma is None else f"{method}-g{gamma:g}@{step}"
 
 
-def validation_stages(bench: Bench, task: str) -> list[Stage]:
-    """Every validated method's candidates on the validation seeds, each followed by its validated evaluation."""
+def validation_stages(bench: Bench, task: str, method: str | None = None) -> list[Stage]:
+    """Every validated method's (or `method`'s alone: none if it is not validated) candidates on the validation
+    seeds, each method's followed by its validated evaluation."""
     stages: list[Stage] = []
     for m in validated_methods(bench.cfg):
+        if method is not None and m != method:
+            continue
         for c in candidates(bench.cfg, m):
             stages.append((f"validate/{task}/{label(m, c)}", lambda m=m, c=c: _validate(bench, task, m, c)))
         stages.append((f"eval/{task}/{m}{SUFFIX}", lambda m=m: evaluate_choice(bench, task, m)))
