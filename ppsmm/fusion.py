@@ -155,9 +155,11 @@ class ObservationEncoder(nn.Module):
         name = self.encoder_names[key]
         try:
             encoder = ENCODERS.get(name)(self.specs[key].shape, **{"out_dim": self.token_dim, **kwargs})
-        except TypeError as err:  # an option the encoder does not take: named, not a traceback from its __init__
+        except (TypeError, ValueError) as err:  # an option it does not take, or a value it refuses (a backbone
+            # made for another encoder): named with the key, not a traceback from its __init__
             raise SpecError(f"encoder {name!r} for {key!r}: {err} (options given: {sorted(kwargs)}; set them with "
-                            f"--set proxy.encoder_kwargs.<modality or key>.<option>=...)") from err
+                            f"--set proxy.encoder_kwargs.<modality or key>.<option>=..., or clear a key's with "
+                            f"--set proxy.encoder_kwargs.{key}={{}})") from err
         out_shape = tuple(encoder.output_shape(self.specs[key].shape))
         if len(out_shape) not in (1, 2):
             raise SpecError(f"encoder {name!r} for {key!r}: expected output shape (D,) or (T, D), got {out_shape}")

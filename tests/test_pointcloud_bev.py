@@ -87,3 +87,24 @@ def test_peak_tokens_follow_their_objects_not_their_order():
     ta, tb = enc(a), enc(b)
     assert not torch.allclose(ta[0, 0], tb[0, 0])  # strongest first: the first token moved
     assert torch.allclose(enc.detections(a)[1][0].flip(0), enc.detections(b)[1][0])
+
+
+def test_another_point_cloud_encoder_under_the_defaults_backbone_names_the_key_and_the_way_out():
+    """`--set proxy.encoders.pointcloud=pointcloud` alone keeps the default's `suite-bev` options for the cloud:
+    a clear error naming the key, the options and how to clear them, not a traceback from the encoder."""
+    import dataclasses
+
+    from ppsmm.methods.context import DEFAULT_PROXY
+    from ppsmm.models.flow_policy import FlowPolicy
+    from ppsmm.registry import TASKS
+    from ppsmm.specs import ActionSpec, SpecError
+
+    cls = TASKS.get("marble")
+    specs = dict(cls.specs_for(cls.Config()))
+    pointnet = dataclasses.replace(DEFAULT_PROXY, encoders={**DEFAULT_PROXY.encoders, "pointcloud": "pointcloud"})
+    with pytest.raises(SpecError, match=r"encoder 'pointcloud' for 'pointcloud/front': PointCloudEncoder: backbone "
+                                        r"'suite-bev/front' does not fit .*proxy\.encoder_kwargs\.pointcloud/front=\{\}"):
+        FlowPolicy(specs, ActionSpec(), pointnet)
+    cleared = dataclasses.replace(pointnet, encoder_kwargs={**DEFAULT_PROXY.encoder_kwargs, "pointcloud/front": {}})
+    assert type(FlowPolicy(specs, ActionSpec(), cleared).obs_encoder.encoders["pointcloud/front"]).__name__ == \
+        "PointCloudEncoder"
