@@ -50,6 +50,14 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
 
     assert list(summary["machines"]) == [describe(host())]  # every stage ran here, and says so
     assert summary["machines"][describe(host())]["stages"] == len(list((out / "stages").glob("*.json")))
+    from ppsmm.bench.stage_clock import stage_seconds  # what the bench cost, kind by kind
+
+    records = {p.stem: json.loads(p.read_text()) for p in (out / "stages").glob("*.json")}
+    here = summary["machines"][describe(host())]
+    assert here["hours"] == pytest.approx(sum(stage_seconds(r) for r in records.values()) / 3600)
+    assert here["kind_hours"]["train"] == pytest.approx(
+        sum(stage_seconds(r) for n, r in records.items() if n.startswith("train__")) / 3600)
+    assert f"| {describe(host())} | {len(records)} | {here['hours']:.1f} | " in (out / "REPORT.md").read_text()
     assert phone["train_machines"]["pps"] == [describe(host())]  # both stages' steps ran here
     assert f"Trained on: phone: PPS on {describe(host())}." in report
     for method, row in phone["methods"].items():
@@ -206,7 +214,10 @@ def test_status_lists_each_stage_as_done_running_or_pending_and_writes_nothing(t
     capsys.readouterr()
     assert main(bench_args(out, base) + ["--status"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[-1] == f"{len(before)} of {len(before)} stages done, 0 running, 0 pending"
+    from ppsmm.bench.stage_clock import stage_seconds
+
+    spent = sum(stage_seconds(json.loads(p.read_text())) for p in (out / "stages").glob("*.json")) / 3600
+    assert lines[-1] == f"{len(before)} of {len(before)} stages done ({spent:.1f} h of stage time), 0 running, 0 pending"
     assert any(line.split()[:2] == ["done", "train/phone/pps"] for line in lines)
     assert stage_mtimes(out) == before and (out / "REPORT.md").stat().st_mtime_ns == report
     # another worker rerunning a stage (e.g. after a changed setting) holds its lock: running, not done
@@ -214,7 +225,8 @@ def test_status_lists_each_stage_as_done_running_or_pending_and_writes_nothing(t
         assert main(bench_args(out, base) + ["--status", "--only", "eval/phone/pps"]) == 0
     assert capsys.readouterr().out.splitlines() == ["  running  eval/phone/pps  (recorded before: running again)",
                                                     "             2 of 2 episodes logged",  # its log as it stands
-                                                    "0 of 1 stages done, 1 running (1 recorded before), 0 pending"]
+                                                    "0 of 1 stages done (0.0 h of stage time), 1 running "
+                                                    "(1 recorded before), 0 pending"]
     assert main(["bench", "--tasks", "phone", "--out", str(tmp_path), "--status"]) == 2
     assert "--status: expected a bench directory" in capsys.readouterr().err
     # a stage never recorded, held by a worker now: running, not "running again"

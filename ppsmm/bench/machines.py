@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+from ppsmm.bench.stage_clock import stage_seconds
 from ppsmm.machine import UNRECORDED, describe, same_float_path
 
 SAME, ELSEWHERE, UNKNOWN = "same machine", "another machine", "recording's machine not recorded"
@@ -12,14 +13,20 @@ SAME, ELSEWHERE, UNKNOWN = "same machine", "another machine", "recording's machi
 
 
 def stage_machines(records: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """`{machine line: {"stages": n, "kinds": {"eval": n, "train": n, ...}}}`, most stages first; records from
-    before machines were kept count under "not recorded"."""
+    """`{machine line: {"stages": n, "kinds": {"eval": n, "train": n, ...}, "hours": h, "kind_hours": {...}}}`,
+    most stages first; `hours`: the stages' wall time over every attempt (`stage_clock.stage_seconds`), which is
+    what the bench cost in one-thread process hours; records from before machines were kept count under "not
+    recorded"."""
     out: dict[str, dict[str, Any]] = {}
     for name, record in records.items():
-        entry = out.setdefault(describe(record.get("machine")), {"stages": 0, "kinds": {}})
+        entry = out.setdefault(describe(record.get("machine")),
+                               {"stages": 0, "kinds": {}, "hours": 0.0, "kind_hours": {}})
         kind = name.split("/", 1)[0]
+        hours = stage_seconds(record) / 3600.0
         entry["stages"] += 1
         entry["kinds"][kind] = entry["kinds"].get(kind, 0) + 1
+        entry["hours"] += hours
+        entry["kind_hours"][kind] = entry["kind_hours"].get(kind, 0.0) + hours
     return dict(sorted(out.items(), key=lambda kv: (kv[0] == UNRECORDED, -kv[1]["stages"], kv[0])))
 
 
@@ -29,10 +36,15 @@ def machines_section(machines: Mapping[str, Mapping[str, Any]]) -> list[str]:
     lines = ["## Machines", "", "Where each stage ran (`machine` in `stages/*.json`). The same weights evaluated on "
              "another machine can end a few closed-loop episodes differently (the shipped base's Phone evaluation "
              "replayed 93 of 100 episodes exactly on a second machine of the same kind), and wall times and latencies "
-             "compare only within one machine.", "", "| machine | stages | by kind |", "|---|---|---|"]
+             "compare only within one machine. Stage hours: each stage's wall time over every attempt, one torch "
+             "thread per process (`stage_clock.stage_seconds`).", "",
+             "| machine | stages | stage hours | by kind (stages, hours) |", "|---|---|---|---|"]
     for machine, entry in machines.items():
-        kinds = ", ".join(f"{k} {n}" for k, n in sorted(entry["kinds"].items()))
-        lines.append(f"| {machine} | {entry['stages']} | {kinds} |")
+        spent = entry.get("kind_hours", {})
+        kinds = ", ".join(f"{k} {n}" + (f" ({spent[k]:.1f} h)" if k in spent else "")
+                          for k, n in sorted(entry["kinds"].items()))
+        hours = "" if "hours" not in entry else f"{entry['hours']:.1f}"
+        lines.append(f"| {machine} | {entry['stages']} | {hours} | {kinds} |")
     return lines + [""]
 
 

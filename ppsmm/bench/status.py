@@ -109,8 +109,10 @@ def format_status(states: Sequence[StageState]) -> str:
             lines += [f"             {line}" for line in s.progress]
     counts = Counter(s.state for s in states)
     again = sum(s.recorded for s in states)
-    lines.append(f"{counts['done']} of {len(states)} stages done, {counts['running']} running"
-                 f"{f' ({again} recorded before)' if again else ''}, {counts['pending']} pending")
+    spent = sum(s.seconds or 0.0 for s in states if s.state == "done") / 3600.0
+    lines.append(f"{counts['done']} of {len(states)} stages done ({spent:.1f} h of stage time), "
+                 f"{counts['running']} running{f' ({again} recorded before)' if again else ''}, "
+                 f"{counts['pending']} pending")
     return "\n".join(lines)
 
 
