@@ -358,3 +358,22 @@ def test_lora_mm_new_encoder_takes_the_proxys_pretrained_frozen_backbone(tiny_ba
     rebuilt = _Builder(build.path, new, build.encoders, 32, json.loads(json.dumps(build.encoder_kwargs)))(rank=2)
     assert torch.equal(rebuilt.new_encoder.encoders["pointcloud/front"].backbone[0].weight, encoder.backbone[0].weight)
     assert _Builder(build.path, new, build.encoders, 32).encoder_kwargs == {}  # a run recorded before: none
+
+
+def test_lora_mm_can_leave_the_bases_encoders_unadapted_and_matches_the_budget_over_the_rest(tiny, tmp_path):
+    """`lora-mm.adapt_encoders=false`: adapters in the transformer layers only (openpi's LoRA leaves the vision
+    tower frozen), the rank matched to the same budget over fewer layers, recorded and rebuilt from the run."""
+    from ppsmm.methods.lora_mm.method import LoRAMMConfig
+
+    ctx = context(tiny, tmp_path / "run")
+    method = LoRAMM(LoRAMMConfig(adapt_encoders=False))
+    method.train(ctx)
+    policy, cfg = load_lora_mm(ctx.run_dir / "lora_mm" / "model")
+    assert cfg["adapt_encoders"] is False
+    adapters = [n for n, p in policy.named_parameters() if is_adapter(n)]
+    assert adapters and not [n for n in adapters if n.startswith("base.obs_encoder.")]
+    assert not any(p.requires_grad for p in policy.base.obs_encoder.parameters())
+    budget = build_proxy(ctx.proxy_specs(), ctx.base, ctx.proxy).trainable_parameters()
+    assert abs(policy.trainable_counts()["total"] - budget) <= 0.1 * budget
+    assert cfg["rank"] > LoRAMM().builder(ctx).matched_rank(budget)  # fewer layers: a higher rank
+    check_chunk(method.load(ctx.run_dir, ctx.base, ctx.data.instruction).act(first_frames(ctx), torch.randn(3, 15, 4)))

@@ -33,8 +33,8 @@ def test_lora_step_benchmark_times_both_conv_layouts_and_they_compute_the_same_l
 
     lora_step.main(["--task", "phone", "--batch", "2", "--repeats", "1"])
     lines = capsys.readouterr().out.splitlines()
-    times = {line.split()[0]: float(line.split()[1]) for line in lines if line.endswith("ms per step")}
-    assert set(times) == {"peft-conv", "merged"} and all(ms > 0 for ms in times.values())
+    times = {line.split()[0]: float(line.split()[-4]) for line in lines if line.endswith("ms per step")}
+    assert set(times) == {"peft-conv", "merged", "frozen-encoders"} and all(ms > 0 for ms in times.values())
     assert float(lines[-1].rsplit(" ", 1)[-1]) < 1e-4  # same adapters, same function: rounding only
 
 

@@ -4,7 +4,8 @@
 
 `peft-conv` is the layout of ppsmm.lora_mm.v1: peft wraps each encoder `nn.Conv2d` and runs a second, r-channel
 convolution beside the frozen one. `merged` is today's (`ppsmm/methods/lora_mm/lora.py`): the kernel is
-parametrized as `W + (alpha / r) B A` and runs as one convolution. Both at the rank LoRA-MM matches to a proxy's
+parametrized as `W + (alpha / r) B A` and runs as one convolution. `frozen-encoders` is `lora-mm.adapt_encoders=false`
+(adapters in the transformer layers only, at the rank matched to the same budget over them). Both at the rank LoRA-MM matches to a proxy's
 budget, from the same adapter values (B drawn non-zero, copied across by the names `upgrade_peft_conv_names` gives), so the benchmark also
 prints how far apart their losses are (the same function: rounding only). Median ms of a whole step (forward,
 backward, AdamW) on synthetic observations (each encoder's `fake_input`); the maths is `lora_mm_loss`'s flow matching.
@@ -31,8 +32,8 @@ def peft_convs() -> Iterator[None]:
     """`add_lora` as in ppsmm.lora_mm.v1: the encoders' convolutions wrapped by peft, none parametrized."""
     targets, convs = lora.peft_targets, lora.encoder_convs
 
-    def with_convs(policy: nn.Module) -> list[str]:
-        return targets(policy) + [n for n, _ in convs(policy)]
+    def with_convs(policy: nn.Module, encoders: bool = True) -> list[str]:
+        return targets(policy, encoders) + ([n for n, _ in convs(policy)] if encoders else [])
 
     lora.peft_targets, lora.encoder_convs = with_convs, lambda policy: []
     try:
@@ -90,7 +91,8 @@ def main(argv: list[str] | None = None) -> None:
     new = {k: s for k, s in specs.items() if k not in base.sensor_specs} if args.method == "lora-mm" else {}
     build = _Builder(base_path(base), new, dict(DEFAULT_PROXY.encoders), DEFAULT_PROXY.token_dim,
                      dict(DEFAULT_PROXY.encoder_kwargs))
-    rank = build.matched_rank(build_proxy(specs, base, DEFAULT_PROXY, "budget").trainable_parameters())
+    budget = build_proxy(specs, base, DEFAULT_PROXY, "budget").trainable_parameters()
+    rank = build.matched_rank(budget)
     torch.manual_seed(0)
     with peft_convs():
         peft = build(rank).train()
@@ -104,9 +106,13 @@ def main(argv: list[str] | None = None) -> None:
         gap = abs(step_loss(merged, obs, text, torch.Generator().manual_seed(1)).item()
                   - step_loss(peft, obs, text, torch.Generator().manual_seed(1)).item())
     rows = {"peft-conv": time_steps(peft, obs, text, args.repeats), "merged": time_steps(merged, obs, text, args.repeats)}
+    # `lora-mm.adapt_encoders=false`: adapters in the transformer layers only, at the rank matched over them
+    unadapted = _Builder(build.path, build.new_specs, build.encoders, build.width, build.encoder_kwargs, False)
+    frozen_rank = unadapted.matched_rank(budget)
+    rows[f"frozen-encoders (rank {frozen_rank})"] = time_steps(unadapted(frozen_rank).train(), obs, text, args.repeats)
     print(f"{args.task}: {args.method} rank {rank}, batch {args.batch}, {args.threads} thread(s), median of {args.repeats}")
     for name, ms in rows.items():
-        print(f"{name:<10} {ms:>10.1f} ms per step")
+        print(f"{name:<28} {ms:>10.1f} ms per step")
     print(f"merged speed-up {rows['peft-conv'] / rows['merged']:.2f}x; loss gap with the same adapters {gap:.2e}")
 
 

@@ -33,11 +33,12 @@ from ppsmm.layers import add_low_rank
 ATTENTION_WEIGHTS = ("in_proj_weight", "out_proj.weight")
 
 
-def peft_targets(policy: nn.Module) -> list[str]:
-    """Full names of the modules peft wraps: encoder Linear layers and the transformer MLP linears."""
+def peft_targets(policy: nn.Module, encoders: bool = True) -> list[str]:
+    """Full names of the modules peft wraps: encoder Linear layers (unless `encoders` is False) and the
+    transformer MLP linears."""
     names = []
     for name, module in policy.named_modules():
-        encoder = name.startswith("obs_encoder.") and isinstance(module, nn.Linear)
+        encoder = encoders and name.startswith("obs_encoder.") and isinstance(module, nn.Linear)
         mlp = name.startswith("expert.blocks.") and name.rsplit(".", 1)[-1] in ("linear1", "linear2")
         if encoder or mlp:
             names.append(name)
@@ -59,9 +60,11 @@ def _parametrize_attention(attention: nn.MultiheadAttention, rank: int, alpha: f
         add_low_rank(owner, name, rank, alpha)
 
 
-def add_lora(policy: nn.Module, rank: int, alpha: float | None = None) -> nn.Module:
+def add_lora(policy: nn.Module, rank: int, alpha: float | None = None, encoders: bool = True) -> nn.Module:
     """Freeze every weight of `policy`, then add rank-`rank` adapters (scale alpha / r, alpha defaults to r) to
-    its encoders and transformer layers (see the module docstring). Returns the same module, modified in place."""
+    its encoders (unless `encoders` is False: the observation encoders stay the base's, as openpi's LoRA leaves
+    the vision tower frozen) and its transformer layers (see the module docstring). Returns the same module,
+    modified in place."""
     from peft import LoraConfig, inject_adapter_in_model  # peft only where LoRA is used (docs/design.md section 3)
 
     if rank < 1:
@@ -69,8 +72,8 @@ def add_lora(policy: nn.Module, rank: int, alpha: float | None = None) -> nn.Mod
     alpha = float(rank if alpha is None else alpha)
     for p in policy.parameters():
         p.requires_grad_(False)
-    convs = encoder_convs(policy)  # before peft, which wraps layers in new modules
-    targets = peft_targets(policy)
+    convs = encoder_convs(policy) if encoders else []  # before peft, which wraps layers in new modules
+    targets = peft_targets(policy, encoders)
     if targets:
         inject_adapter_in_model(LoraConfig(r=rank, lora_alpha=alpha, target_modules=targets, lora_dropout=0.0),
                                 policy)

@@ -38,12 +38,16 @@ READS = ("ppsmm.lora_mm.v1", FORMAT)  # v1: the encoders' conv adapters saved by
 class LoRAMMConfig:
     """Attributes: rank (None: matched to the budget), alpha (None: = rank, scale 1), encoder_width (None: the
     proxy's token_dim), new_keys (observation keys wired into the base; empty: every task sensor the base does not
-    read and the proxy config can encode)."""
+    read and the proxy config can encode), adapt_encoders (True: adapters in the base's observation encoders too,
+    the recorded bench's LoRA-MM; False: in its transformer layers only, the base's encoders frozen, as openpi's
+    LoRA fine-tuning of pi0 leaves the vision tower frozen: no gradient through the RGB convolutions, about a
+    third of the step, and the rank matched to the budget again over the fewer layers)."""
 
     rank: int | None = None
     alpha: float | None = None
     encoder_width: int | None = None
     new_keys: tuple[str, ...] = ()
+    adapt_encoders: bool = True
 
 
 def base_path(base: BasePolicy) -> Path:
@@ -69,15 +73,16 @@ class _Builder:
     """Builds LoRA-MM policies for one run from a fresh copy of the base checkpoint each time."""
 
     def __init__(self, path: Path, new_specs: dict[str, SensorSpec], encoders: dict[str, str], width: int,
-                 encoder_kwargs: dict[str, dict] | None = None):
+                 encoder_kwargs: dict[str, dict] | None = None, adapt_encoders: bool = True):
         self.path, self.new_specs, self.encoders, self.width = path, new_specs, encoders, width
+        self.adapt_encoders = bool(adapt_encoders)
         # only the new sensors' options: the base's own encoders are the base checkpoint's
         self.encoder_kwargs = {k: dict(v) for k, v in (encoder_kwargs or {}).items()
                                if any(k in (key, modality_of(key)) for key in new_specs)}
 
     def __call__(self, rank: int, alpha: float | None = None) -> LoRAMMPolicy:
         return LoRAMMPolicy(load_policy(self.path)[0], self.new_specs, self.encoders, self.width, rank, alpha,
-                            self.encoder_kwargs)
+                            self.encoder_kwargs, self.adapt_encoders)
 
     def matched_rank(self, budget: int) -> int:
         """The rank whose adapters plus the new encoder come closest to `budget` (adapters are linear in r)."""
@@ -100,7 +105,8 @@ class LoRAMM(Method):
 
     def builder(self, ctx: RunContext) -> _Builder:
         return _Builder(base_path(ctx.base), self.new_specs(ctx), dict(ctx.proxy.encoders),
-                        self.config.encoder_width or ctx.proxy.token_dim, dict(ctx.proxy.encoder_kwargs or {}))
+                        self.config.encoder_width or ctx.proxy.token_dim, dict(ctx.proxy.encoder_kwargs or {}),
+                        self.config.adapt_encoders)
 
     def train(self, ctx: RunContext) -> None:
         if finished_stage(ctx.run_dir / STAGE / "model"):
@@ -112,7 +118,7 @@ class LoRAMM(Method):
         record = {"format": FORMAT, "base_path": str(build.path),
                   "base_sha256": ctx.base.fingerprint(), "rank": rank,
                   "alpha": self.config.alpha, "encoder_width": build.width, "encoders": build.encoders,
-                  "encoder_kwargs": build.encoder_kwargs,
+                  "encoder_kwargs": build.encoder_kwargs, "adapt_encoders": build.adapt_encoders,
                   "new_specs": {k: s.to_dict() for k, s in build.new_specs.items()},
                   "action_mean": normalizer.mean.tolist(), "action_std": normalizer.std.tolist(),
                   "proxy_budget": budget}
@@ -177,7 +183,7 @@ def load_lora_mm(model_dir: Path) -> tuple[LoRAMMPolicy, dict]:
                               f"LoRA-MM run was trained on), got {digest}")
     specs = {k: SensorSpec.from_dict(d) for k, d in cfg["new_specs"].items()}
     # runs recorded before the new encoders took the proxy's options have none (`encoder_kwargs` absent)
-    policy = _Builder(path, specs, cfg["encoders"], cfg["encoder_width"], cfg.get("encoder_kwargs"))(
-        cfg["rank"], cfg["alpha"])
+    policy = _Builder(path, specs, cfg["encoders"], cfg["encoder_width"], cfg.get("encoder_kwargs"),
+                      cfg.get("adapt_encoders", True))(cfg["rank"], cfg["alpha"])
     load_state(policy, model_dir / WEIGHTS)
     return policy.eval(), cfg

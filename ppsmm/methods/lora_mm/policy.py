@@ -43,17 +43,19 @@ class LoRAMMPolicy(nn.Module):
         encoder_kwargs: modality or key -> the new encoders' options (the proxy's: the same pretrained, frozen
             backbone the proxies start from, e.g. `suite-bev/front` for Marble's cloud); `out_dim` is
             `encoder_width`.
+        adapt_encoders: False -> adapters in the transformer layers only, the base's observation encoders frozen
+            as they are (no gradient flows through them: a cheaper step).
     """
 
     def __init__(self, base: FlowPolicy, new_specs: Mapping[str, SensorSpec], encoders: Mapping[str, str],
                  encoder_width: int, rank: int, alpha: float | None = None,
-                 encoder_kwargs: Mapping[str, Mapping[str, Any]] | None = None):
+                 encoder_kwargs: Mapping[str, Mapping[str, Any]] | None = None, adapt_encoders: bool = True):
         super().__init__()
         clash = sorted(set(new_specs) & set(base.specs))
         if clash:
             raise SpecError(f"LoRA-MM new modality: expected sensors the base lacks, got {sorted(new_specs)} "
                             f"(the base already reads {clash})")
-        self.base = add_lora(base, rank, alpha)
+        self.base = add_lora(base, rank, alpha, encoders=adapt_encoders)
         self.rank = rank
         options = {k: {**resolve_encoder_kwargs(k, encoder_kwargs or {}), "out_dim": encoder_width} for k in new_specs}
         self.new_encoder = ObservationEncoder(new_specs, encoders, sorted(new_specs), base.config.token_dim,
