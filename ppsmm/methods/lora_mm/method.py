@@ -40,8 +40,9 @@ class LoRAMMConfig:
     proxy's token_dim), new_keys (observation keys wired into the base; empty: every task sensor the base does not
     read and the proxy config can encode), adapt_encoders (True: adapters in the base's observation encoders too,
     the recorded bench's LoRA-MM; False: in its transformer layers only, the base's encoders frozen, as openpi's
-    LoRA fine-tuning of pi0 leaves the vision tower frozen: no gradient through the RGB convolutions, about a
-    third of the step, and the rank matched to the budget again over the fewer layers)."""
+    LoRA fine-tuning of pi0 leaves the vision tower frozen: no gradient through the RGB convolutions, the rank
+    matched to the budget again over the fewer layers, so higher; measured on Phone 1.08x cheaper a step for
+    LoRA-MM, results/perf)."""
 
     rank: int | None = None
     alpha: float | None = None
