@@ -34,13 +34,18 @@ def test_two_float_paths_compare_on_what_both_record():
 def test_stage_machines_count_stages_by_machine_and_kind_with_unrecorded_ones_last():
     a = {"cpu": "A", "cpu_capability": "AVX2", "cpu_flags": "1", "cores": 2, "torch": "2"}
     b = {**a, "cpu": "B"}
-    records = {"train/phone/pps": {"machine": a}, "eval/phone/pps": {"machine": a}, "eval/phone/base": {"machine": b},
-               "eval/marble/base": {}, "data/phone": {"machine": a}}
+    records = {"train/phone/pps": {"machine": a, "seconds": 7200.0}, "eval/phone/pps": {"machine": a, "seconds": 360.0},
+               "eval/phone/base": {"machine": b}, "eval/marble/base": {}, "data/phone": {"machine": a, "seconds": 36.0}}
     got = stage_machines(records)
     assert list(got) == [machine.describe(a), machine.describe(b), "not recorded"]
-    assert got[machine.describe(a)] == {"stages": 3, "kinds": {"train": 1, "eval": 1, "data": 1}}
+    assert got[machine.describe(a)] == {"stages": 3, "kinds": {"train": 1, "eval": 1, "data": 1},
+                                        "hours": pytest.approx(2.11), "kind_hours": {
+                                            "train": 2.0, "eval": pytest.approx(0.1), "data": pytest.approx(0.01)}}
     lines = machines_section(got)
-    assert lines[0] == "## Machines" and f"| {machine.describe(a)} | 3 | data 1, eval 1, train 1 |" in lines
+    assert lines[0] == "## Machines"
+    assert f"| {machine.describe(a)} | 3 | 2.1 | data 1 (0.0 h), eval 1 (0.1 h), train 1 (2.0 h) |" in lines
+    # a summary written before the hours were kept: the counts alone
+    assert f"| x | 1 |  | eval 1 |" in machines_section({"x": {"stages": 1, "kinds": {"eval": 1}}})
     assert machines_section({}) == []
 
 
