@@ -56,10 +56,20 @@ def frozen_encoders(policy: nn.Module) -> dict[str, nn.Module]:
     return {k: e for k, e in encoders.items() if getattr(e, "freeze_backbone", False)}
 
 
+def frozen_parameters(policy: nn.Module) -> list[nn.Parameter]:
+    """Every parameter a frozen encoder holds fixed: its backbone and what ships with it (`frozen_modules`, e.g.
+    the object tokens' detector; an encoder without it: its `backbone`)."""
+    out = []
+    for e in frozen_encoders(policy).values():
+        modules = e.frozen_modules() if hasattr(e, "frozen_modules") else [e.backbone]
+        out += [p for m in modules for p in m.parameters()]
+    return out
+
+
 def frozen_backbone_ids(policy: nn.Module) -> set[int]:
-    """`id()` of every parameter of the frozen backbones: they never get a gradient (their features are cached),
-    whatever their `requires_grad` says."""
-    return {id(p) for e in frozen_encoders(policy).values() for p in e.backbone.parameters()}
+    """`id()` of every parameter the frozen encoders hold fixed: they never get a gradient (their features are
+    cached), whatever their `requires_grad` says."""
+    return {id(p) for p in frozen_parameters(policy)}
 
 
 def weights_fingerprint(backbone: nn.Module) -> str:

@@ -28,9 +28,9 @@ ALL_METHODS, ROBUSTNESS_METHODS, BUDGET_METHODS = comparison.METHODS, comparison
 # (74%, low-rank delta) and on Marble (32%, object tokens), and 0.4 cannot override this base on Marble even with a
 # privileged task proxy (results/recipe-validation, results/cloud-backbone). The validation protocol chooses among
 # these, so the grid is what it can choose.
-GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 2.0)
 PAPER_GAMMAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 """the sweep of the recorded bench (results/bench)."""
+GAMMAS = (*PAPER_GAMMAS, 2.0)
 BUDGET_STEPS = (1000, 5000, 20000)
 # First seed of the held-out expert episodes of the alignment study: apart from the demos (0..), the evaluation
 # seeds (1000..) and the base's closed-loop stage-1 episodes (500,000..), so no method has trained on its frames.

@@ -19,7 +19,7 @@ from ppsmm.checkpoint import read_json, write_json
 from ppsmm.methods.context import DEFAULT_PROXY, RunContext
 from ppsmm.data import DemoData
 from ppsmm.distributed import shard
-from ppsmm.feature_cache import frozen_backbone_ids, frozen_encoders, frozen_features, with_features
+from ppsmm.feature_cache import frozen_backbone_ids, frozen_features, frozen_parameters, with_features
 from ppsmm.fusion import to_tensors
 from ppsmm.models.flow_policy import ActionNormalizer, FlowPolicy, PolicyConfig
 from ppsmm.policies import ChunkPolicy, Obs
@@ -50,9 +50,8 @@ def copy_proxy(reference: FlowPolicy) -> FlowPolicy:
     task = copy.deepcopy(reference)
     for p in task.parameters():
         p.requires_grad_(True)
-    for encoder in frozen_encoders(task).values():
-        for module in getattr(encoder, "frozen_modules", lambda e=encoder: [e.backbone])():
-            module.requires_grad_(False)
+    for p in frozen_parameters(task):
+        p.requires_grad_(False)
     return task
 
 
