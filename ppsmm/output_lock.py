@@ -37,6 +37,21 @@ def _holder(path: Path) -> str:
         return "another process"
 
 
+def holder_of(output: Path) -> str:
+    """Who holds `output`'s lock: `pid N (command)`, or "another process" when it wrote nothing beside it."""
+    return _holder(lock_path(output))
+
+
+def holder_note(output: Path) -> dict:
+    """What the holder of `output`'s lock said of its work (`output_lock(note=...)`); {} if it said nothing, or
+    if nobody holds it, or if the holder has not written it yet (a new holder writes it just after locking)."""
+    try:
+        note = json.loads(lock_path(output).with_name(lock_path(output).name + ".holder").read_text()).get("note")
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return note if isinstance(note, dict) else {}
+
+
 def make_folder(folder: Path, what: str) -> None:
     """`folder` and its parents created; a file where a folder must be is an OSError naming that file (not
     `[Errno 17] File exists`)."""
@@ -49,9 +64,10 @@ def make_folder(folder: Path, what: str) -> None:
 
 
 @contextlib.contextmanager
-def output_lock(output: Path, what: str = "--out") -> Iterator[None]:
+def output_lock(output: Path, what: str = "--out", note: dict | None = None) -> Iterator[None]:
     """Hold `output`'s lock for the block, or raise OutputBusy at once naming the holder (commands take it, once,
-    around all they write to `output`)."""
+    around all they write to `output`). `note`: JSON that a second command may read (`holder_note`) to decide
+    whether it can share the output (a bench run of the same configuration)."""
     path = lock_path(output)
     make_folder(path.parent, f"{what} {output}")
     lock = FileLock(str(path), timeout=0)
@@ -62,7 +78,8 @@ def output_lock(output: Path, what: str = "--out") -> Iterator[None]:
                          f"another {what}") from None
     holder = path.with_name(path.name + ".holder")
     try:
-        holder.write_text(json.dumps({"pid": os.getpid(), "command": " ".join(["ppsmm", *sys.argv[1:]])[:300]}))
+        holder.write_text(json.dumps({"pid": os.getpid(), "command": " ".join(["ppsmm", *sys.argv[1:]])[:300],
+                                      **({} if note is None else {"note": note})}))
         yield
     finally:
         # Removed while still held, so a command leaves nothing beside its output (a process that opened the old

@@ -49,6 +49,8 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     from ppsmm.machine import describe, host
 
     assert list(summary["machines"]) == [describe(host())]  # every stage ran here, and says so
+    assert len(summary["stage_commits"]) == 1 and 0 < sum(summary["stage_commits"].values()) <= len(
+        list((out / "stages").glob("*.json")))  # one checkout ran it; stages without a commit are not counted
     assert summary["machines"][describe(host())]["stages"] == len(list((out / "stages").glob("*.json")))
     from ppsmm.bench.stage_clock import stage_seconds  # what the bench cost, kind by kind
 

@@ -275,8 +275,9 @@ def test_a_torchrun_run_records_the_train_command(monkeypatch):
 
 
 def test_a_bench_task_is_refused_to_a_second_whole_run_but_shared_by_only_runs(tmp_path, capsys):
-    """A whole run holds its tasks; `--only` runs take their stages' own locks, so `--only train/` beside
-    `--only eval/` of one task share two cores (docs/benchmark.md)."""
+    """A whole run holds its tasks (a holder that recorded no configuration is not joined; one of the same
+    configuration is: tests/test_bench_sharing.py); `--only` runs take their stages' own locks, so `--only train/`
+    beside `--only eval/` of one task share two cores (docs/benchmark.md)."""
     out = tmp_path / "bench"
     with output_lock(out / "task-phone"):
         assert main(["bench", "--tasks", "phone", "--out", str(out), "--demos", "1"]) == 2

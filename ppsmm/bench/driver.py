@@ -1,5 +1,6 @@
-"""Running a bench: its plan's stages (`ppsmm.bench.plan`), here in plan order or through an executor, the report
-rewritten as they finish (`ppsmm.bench.report`, at most once a minute, and at the end)."""
+"""Running a bench: its plan's stages (`ppsmm.bench.plan`), here in plan order (leaving for later what another
+process sharing the folder runs now: `ppsmm.bench.sharing`) or through an executor, the report rewritten as they
+finish (`ppsmm.bench.report`, at most once a minute, and at the end)."""
 from __future__ import annotations
 
 import time
@@ -12,6 +13,8 @@ import torch
 from ppsmm.bench.config import BenchConfig
 from ppsmm.bench.plan import bench_plan
 from ppsmm.bench.runner import Bench
+from ppsmm.bench.sharing import shared_order
+from ppsmm.bench.stage_graph import dependencies
 from ppsmm.checkpoint import write_json
 from ppsmm.versioning import commit_at_start
 
@@ -37,11 +40,13 @@ class ReportPacer:
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
               only: Callable[[list[str]], list[str]] | None = None, executor: Any = None,
-              device: torch.device | str | None = None, log: str = "none") -> dict:
+              device: torch.device | str | None = None, log: str = "none", joined: bool = False) -> dict:
     """Run (or continue) every stage, rewriting the report as they finish (`ReportPacer`); a failed stage is
     reported and retried on the next run while the others go on. Returns the summary. `only`: the plan's stage
     names to run, given all of them (None: every stage). `log` (`--log`, `ppsmm.curves`): where every trained
-    stage's curves go besides its `losses.jsonl`; no key depends on it.
+    stage's curves go besides its `losses.jsonl`; no key depends on it. `joined`: this run shares the folder
+    with a whole run of the same configuration that started it (`ppsmm bench` run twice), so the record of
+    that run (`bench.json`) is left as it is.
 
     `executor`: None runs the stages here, in plan order; otherwise an object with
     `run(bench, base_path, stage_names, after_each)` that runs them elsewhere and records failures in
@@ -51,7 +56,8 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     bench = Bench(cfg, out, base_path, command, device, log)
-    if only is None or not (out / "bench.json").exists():  # a partial (`--only`) run does not restart the record
+    # a partial (`--only`) or joined run does not restart the record
+    if (only is None and not joined) or not (out / "bench.json").exists():
         write_json(out / "bench.json", {"config": cfg.to_dict(), "command": command, "commit": commit_at_start(),
                                         "inference_precision": bench.precision,
                                         "base_sha256": bench.base_sha, "started": time.strftime("%Y-%m-%d %H:%M:%S")})
@@ -62,7 +68,8 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
     if executor is not None:
         executor.run(bench, None if base_path is None else str(base_path), [n for n, _ in stages], pace)
         return write_report(bench)
-    for i, (name, fn) in enumerate(stages):
+    needs = dependencies([n for n, _ in plan])  # over the whole plan: an `--only eval/` stage waits on a training
+    for i, (name, fn) in enumerate(shared_order(stages, needs, bench.ledger.running)):
         print(f"[bench] stage {i + 1}/{len(stages)}: {name}", flush=True)
         try:
             fn()

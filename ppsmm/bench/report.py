@@ -18,6 +18,14 @@ from ppsmm.plots.budget import budget_curves, outcome_bars
 from ppsmm.plots.figures import success_bars
 
 
+def _commits_text(summary: dict) -> str:
+    """`: 40 at abc1234, 3 at def5678` when the stages ran at more than one commit (their keys agreed)."""
+    commits = summary.get("stage_commits") or {}
+    if len(commits) < 2:
+        return ""
+    return ": " + ", ".join(f"{n} at `{c[:7]}`" for c, n in commits.items())
+
+
 def render(bench, summary: dict, figs: list[str]) -> str:
     cfg = bench.cfg
     info = read_json(bench.out / "bench.json")
@@ -29,7 +37,7 @@ def render(bench, summary: dict, figs: list[str]) -> str:
              f"Cross-modality comparison on {', '.join(cfg.tasks)}: the frozen RGB-only base, PPS and its ablations, "
              "and the baselines, each trained on the same demos with the same budget and evaluated on the same seeds.",
              "", f"- Command: `{info.get('command')}`", f"- Started at commit `{info.get('commit')}`; every stage "
-             f"records the commit it ran at (`stages/*.json`, `evals/*/*.json`). Report written "
+             f"records the commit it ran at (`stages/*.json`, `evals/*/*.json`){_commits_text(summary)}. Report written "
              f"{time.strftime('%Y-%m-%d %H:%M')}.",
              f"- Base: sha256 `{bench.base_sha[:16]}...`; demos: {cfg.demos} per task (seeds 0..{cfg.demos - 1}); "
              f"evaluation: {cfg.episodes} episodes, episode i uses seed {cfg.seed_start} + i for every method.",

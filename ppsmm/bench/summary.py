@@ -4,7 +4,7 @@ axis, the upper bound and first-chunk picks, grasp studies, rebuilt runs, stage 
 `ppsmm.bench.report` renders it."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Mapping
 
 from ppsmm.bench.config import ALL_METHODS, budget_label, diagnostic_owner, run_owner
 from ppsmm.bench.extra_policies import extra_episodes, extra_rows
@@ -57,6 +57,19 @@ def _paired(rows: dict[str, list[dict]], against: str, reverse: bool = False) ->
         except ValueError:  # different seeds: not yet comparable
             continue
     return out
+
+
+def stage_commits(records: Mapping[str, Mapping[str, Any]]) -> dict[str, int]:
+    """`{commit: stages recorded at it}` over the stages whose result names its commit (trainings, evaluations,
+    studies of them), most first: a bench resumed across sessions, or shared by processes started from different
+    checkouts, may mix commits whose stage keys agree (`bench.json`'s `commit` is only where its record began)."""
+    counts: dict[str, int] = {}
+    for record in records.values():
+        result = record.get("result")
+        commit = result.get("commit") if isinstance(result, Mapping) else None
+        if isinstance(commit, str):
+            counts[commit] = counts.get(commit, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
 def summarize(bench) -> dict[str, Any]:
@@ -133,6 +146,7 @@ def summarize(bench) -> dict[str, Any]:
                                    for m in entry["stages"]}
         summary["tasks"][task] = entry
     summary["machines"] = stage_machines(records)
+    summary["stage_commits"] = stage_commits(records)
     return summary
 
 

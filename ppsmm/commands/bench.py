@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from ppsmm import overrides
-from ppsmm.output_lock import output_lock
+from ppsmm.output_lock import OutputBusy, holder_note, holder_of, output_lock
+from ppsmm.provenance import differences
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.bench.extra_policies import check_folders, parse_extra_policies
@@ -251,6 +252,33 @@ def build_executor(args: argparse.Namespace):
                        gpus_per_stage=1 if device.type == "cuda" else 0, device=device.type)
 
 
+def _hold_tasks(locks: contextlib.ExitStack, out: Path, cfg: BenchConfig, base: Path | None) -> list[str]:
+    """Take each task's lock of the bench folder `out` (held until `locks` closes), or join the whole run that
+    holds it when that run has this configuration (every setting but the task list, and the same `--base`).
+    Returns the tasks joined. Another configuration would rerun the holder's stages under its own keys, each run
+    undoing the other's: refused, naming what differs."""
+    note = {"bench_config": {k: v for k, v in cfg.to_dict().items() if k != "tasks"},
+            "base": None if base is None else str(base)}
+    joined = []
+    for task in sorted(cfg.tasks):
+        target = out / f"task-{task}"
+        try:
+            locks.enter_context(output_lock(target, what=f"bench task {task!r} in --out", note=note))
+        except OutputBusy as busy:
+            theirs = holder_note(target)
+            if not theirs:
+                raise CommandError(f"{busy} (it recorded no configuration to share: a run from before sharing, or "
+                                   "one starting this instant; try again in a moment)") from None
+            diff = differences(theirs, note)
+            if diff:
+                raise CommandError(f"{busy}; it runs another configuration (its setting -> this run's: "
+                                   f"{'; '.join(diff)}), and the two would undo each other's stages") from None
+            print(f"[bench] task {task!r}: joining {holder_of(target)}, which holds it; the two share its stages",
+                  flush=True)
+            joined.append(task)
+    return joined
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     check_log(args.log)  # a missing tensorboard package fails here, not after the first stage
@@ -260,13 +288,13 @@ def run(args: argparse.Namespace) -> int:
     only = _stage_filter(_names(args.only))
     device = resolve_device(args.device)  # in-process stages run there; Ray workers get it through the executor
     with contextlib.ExitStack() as locks:
-        # One whole run per task of a bench folder (`--tasks marble` and `--tasks phone` may run side by side). An
-        # `--only` run takes its stages' own locks alone (`ppsmm.bench.ledger`), so `--only train/` and `--only
-        # eval/` of one task share the folder (docs/benchmark.md); a whole run beside them waits stage by stage.
-        for task in sorted(cfg.tasks) if only is None else ():
-            locks.enter_context(output_lock(args.out / f"task-{task}", what=f"bench task {task!r} in --out"))
+        # A whole run holds its tasks of a bench folder; a second whole run of the same configuration joins it
+        # (the two split the stages: `ppsmm.bench.sharing`), one of another configuration is refused. An `--only`
+        # run takes its stages' own locks alone (`ppsmm.bench.ledger`), so `--only train/` and `--only eval/` of
+        # one task share the folder too (docs/benchmark.md).
+        joined = _hold_tasks(locks, args.out, cfg, args.base) if only is None else []
         summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor,
-                            device if executor is None else None, args.log)
+                            device if executor is None else None, args.log, joined=bool(joined))
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
             lo, hi = r["ci95"]
