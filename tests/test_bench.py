@@ -43,6 +43,7 @@ def test_bench_writes_report_summary_and_figures(tiny_bench):
     for section in SECTIONS:
         assert section in report, section
     assert "Stages finished: " in report and "Pending" not in report and "Failed" not in report
+    assert "| method | Phone, validated | Phone, paper protocol (2 steps, gamma 0.4) |" in report  # validated first
     summary = json.loads((out / "summary.json").read_text())
     phone = summary["tasks"]["phone"]
     assert set(phone["methods"]) == {"base", "pps", "task-proxy"} and summary["pending"] == [] and summary["errors"] == {}

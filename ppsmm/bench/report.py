@@ -52,8 +52,12 @@ def render(bench, summary: dict, figs: list[str]) -> str:
     if summary["errors"]:
         lines += ["**Failed stages (retried on the next run):**", ""]
         lines += [f"- `{name}`: {msg}" for name, msg in summary["errors"].items()] + [""]
+    validated = any((e.get("validated") or {}).get("methods") for e in summary["tasks"].values())
     lines += ["## At a glance", "", f"Success with Wilson 95% intervals, {cfg.episodes} episodes per method (the "
-              "best trained method of each task in bold; the rows' details below).", "",
+              "best trained method of each column in bold; the rows' details below)"
+              + ("; *validated*: at the training step and gamma each method's validation layouts chose (in "
+                 "brackets), the main comparison; *paper protocol*: the last step at the bench's gamma."
+                 if validated else "."), "",
               *glance_table(summary, cfg.gamma, cfg.primary_method()), ""]
     lines += validated_section(summary, cfg.primary_method() or "base")
     lines += ["## Main comparison", "", "The paper's fixed protocol (the last training step, the bench's gamma). "
