@@ -163,3 +163,27 @@ def test_the_summary_counts_the_commits_the_stages_ran_at():
     assert stage_commits(records) == {"a" * 40: 2, "b" * 40: 1}
     assert _commits_text({"stage_commits": stage_commits(records)}) == ": 2 at `aaaaaaa`, 1 at `bbbbbbb`"
     assert _commits_text({"stage_commits": {"a" * 40: 3}}) == ""  # one commit: the start line says it
+
+
+def test_a_joined_run_holds_the_task_once_the_run_it_joined_has_ended(tmp_path: Path, capsys):
+    import argparse
+    import contextlib
+
+    from ppsmm.commands.bench import _take_over, add_arguments, build_config
+    from ppsmm.commands.errors import CommandError
+
+    out = tmp_path / "bench"
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, "bench")
+    args = parser.parse_args(["--tasks", "phone", "--out", str(out), "--demos", "1"])
+    cfg = build_config(args)
+    with contextlib.ExitStack() as joiner:
+        with contextlib.ExitStack() as first:
+            assert _hold(first, out) == []
+            joined = _hold(joiner, out)
+            _take_over(joiner, out, cfg, args.base, joined)  # its holder still runs: nothing to take
+            assert joined == ["phone"]
+        _take_over(joiner, out, cfg, args.base, joined)  # the first has ended
+        assert joined == [] and "this one holds it now" in capsys.readouterr().out
+        with contextlib.ExitStack() as other, pytest.raises(CommandError, match="another configuration"):
+            _hold(other, out, "--episodes", "7")  # refused again, as by the first

@@ -40,13 +40,15 @@ class ReportPacer:
 
 def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, command: str = "ppsmm bench",
               only: Callable[[list[str]], list[str]] | None = None, executor: Any = None,
-              device: torch.device | str | None = None, log: str = "none", joined: bool = False) -> dict:
+              device: torch.device | str | None = None, log: str = "none", joined: bool = False,
+              between_stages: Callable[[], Any] | None = None) -> dict:
     """Run (or continue) every stage, rewriting the report as they finish (`ReportPacer`); a failed stage is
     reported and retried on the next run while the others go on. Returns the summary. `only`: the plan's stage
     names to run, given all of them (None: every stage). `log` (`--log`, `ppsmm.curves`): where every trained
     stage's curves go besides its `losses.jsonl`; no key depends on it. `joined`: this run shares the folder
     with a whole run of the same configuration that started it (`ppsmm bench` run twice), so the record of
-    that run (`bench.json`) is left as it is.
+    that run (`bench.json`) is left as it is. `between_stages`: called after each stage run here (the command
+    takes over the locks of a run it joined once that run has ended).
 
     `executor`: None runs the stages here, in plan order; otherwise an object with
     `run(bench, base_path, stage_names, after_each)` that runs them elsewhere and records failures in
@@ -80,5 +82,7 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
             bench.errors[name] = f"{type(err).__name__}: {err}"
             print(f"[bench] stage {name} failed: {bench.errors[name]}\n{traceback.format_exc()}", flush=True)
         pace(force=name in bench.errors)
+        if between_stages is not None:
+            between_stages()
     return write_report(bench)
 

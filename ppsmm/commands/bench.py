@@ -252,14 +252,18 @@ def build_executor(args: argparse.Namespace):
                        gpus_per_stage=1 if device.type == "cuda" else 0, device=device.type)
 
 
+def _note(cfg: BenchConfig, base: Path | None) -> dict:
+    """What a whole run says of itself beside its task locks: every setting but the task list, and `--base`."""
+    return {"bench_config": {k: v for k, v in cfg.to_dict().items() if k != "tasks"},
+            "base": None if base is None else str(base)}
+
+
 def _hold_tasks(locks: contextlib.ExitStack, out: Path, cfg: BenchConfig, base: Path | None) -> list[str]:
     """Take each task's lock of the bench folder `out` (held until `locks` closes), or join the whole run that
-    holds it when that run has this configuration (every setting but the task list, and the same `--base`).
-    Returns the tasks joined. Another configuration would rerun the holder's stages under its own keys, each run
-    undoing the other's: refused, naming what differs."""
-    note = {"bench_config": {k: v for k, v in cfg.to_dict().items() if k != "tasks"},
-            "base": None if base is None else str(base)}
-    joined = []
+    holds it when that run has this configuration (`_note`). Returns the tasks joined. Another configuration
+    would rerun the holder's stages under its own keys, each run undoing the other's: refused, naming what
+    differs."""
+    note, joined = _note(cfg, base), []
     for task in sorted(cfg.tasks):
         target = out / f"task-{task}"
         try:
@@ -279,6 +283,20 @@ def _hold_tasks(locks: contextlib.ExitStack, out: Path, cfg: BenchConfig, base: 
     return joined
 
 
+def _take_over(locks: contextlib.ExitStack, out: Path, cfg: BenchConfig, base: Path | None,
+               joined: list[str]) -> None:
+    """Hold each joined task whose holder has ended (called between stages; `joined` shrinks), so that once the
+    run this one joined is gone, a run of another configuration is refused again rather than starting beside it."""
+    for task in list(joined):
+        try:
+            locks.enter_context(output_lock(out / f"task-{task}", what=f"bench task {task!r} in --out",
+                                            note=_note(cfg, base)))
+        except OutputBusy:
+            continue
+        joined.remove(task)
+        print(f"[bench] task {task!r}: the run this one joined has ended; this one holds it now", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     check_log(args.log)  # a missing tensorboard package fails here, not after the first stage
@@ -294,7 +312,8 @@ def run(args: argparse.Namespace) -> int:
         # one task share the folder too (docs/benchmark.md).
         joined = _hold_tasks(locks, args.out, cfg, args.base) if only is None else []
         summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor,
-                            device if executor is None else None, args.log, joined=bool(joined))
+                            device if executor is None else None, args.log, joined=bool(joined),
+                            between_stages=lambda: _take_over(locks, args.out, cfg, args.base, joined))
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
             lo, hi = r["ci95"]
