@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from ppsmm.bench.ledger import Ledger
-from ppsmm.bench.sharing import closure, shared_order
+from ppsmm.bench.sharing import TaskLocks, closure, shared_order
 from ppsmm.bench.stage_graph import dependencies
-from ppsmm.output_lock import holder_note, output_lock
+from ppsmm.output_lock import OutputBusy, holder_note, output_lock
 
 PLAN = ["data/phone", "train/phone/pps", "eval/phone/pps", "grasps/phone/pps", "train/phone/specialist",
         "eval/phone/specialist", "eval/phone/base"]
@@ -81,48 +81,52 @@ def test_the_order_reads_real_stage_locks(tmp_path: Path):
     assert ledger.run("train/phone/pps", "k", lambda: pytest.fail("ran twice")) == {"by": "worker"}
 
 
-def _hold(stack, out: Path, *setting: str) -> list[str]:
-    """What a whole `ppsmm bench --tasks phone [setting] --out OUT` run takes of the folder (`_hold_tasks`)."""
+def _locks(out: Path, *setting: str) -> TaskLocks:
+    """What a whole `ppsmm bench --tasks phone [setting] --out OUT` run takes of the folder."""
     import argparse
 
-    from ppsmm.commands.bench import _hold_tasks, add_arguments, build_config
+    from ppsmm.commands.bench import add_arguments, build_config, run_note
 
     parser = argparse.ArgumentParser()
     add_arguments(parser, "bench")
     args = parser.parse_args(["--tasks", "phone", "--out", str(out), "--demos", "1", *setting])
-    return _hold_tasks(stack, out, build_config(args), args.base)
+    return TaskLocks(out, build_config(args).tasks, run_note(build_config(args), args.base))
 
 
 def test_a_second_whole_run_of_the_same_configuration_joins_and_another_is_refused(tmp_path: Path, capsys):
-    import contextlib
-
-    from ppsmm.commands.errors import CommandError
-
     out = tmp_path / "bench"
-    with contextlib.ExitStack() as first:
-        assert _hold(first, out) == []  # the first run holds the task and says what it runs
+    with _locks(out) as first:
+        assert first.joined == []  # the first run holds the task and says what it runs
         assert holder_note(out / "task-phone")["bench_config"]["demos"] == 1
-        with contextlib.ExitStack() as second:
-            assert _hold(second, out) == ["phone"]
+        with _locks(out) as second:
+            assert second.joined == ["phone"]
         assert "[bench] task 'phone': joining pid" in capsys.readouterr().out
-        with contextlib.ExitStack() as other, pytest.raises(CommandError) as err:
-            _hold(other, out, "--episodes", "7")
+        with pytest.raises(OutputBusy) as err, _locks(out, "--episodes", "7"):
+            pass
         assert "bench task 'phone' in --out" in str(err.value) and "episodes: " in str(err.value)
         assert "-> 7" in str(err.value)
-    with contextlib.ExitStack() as later:  # released with its holder: the next run holds it again
-        assert _hold(later, out, "--episodes", "7") == []
+    with _locks(out, "--episodes", "7") as later:  # released with its holder: the next run holds it again
+        assert later.joined == []
 
 
 def test_a_holder_that_recorded_no_configuration_is_not_joined(tmp_path: Path):
-    import contextlib
-
-    from ppsmm.commands.errors import CommandError
-
     out = tmp_path / "bench"
-    with output_lock(out / "task-phone"), contextlib.ExitStack() as stack, pytest.raises(CommandError,
-                                                                                         match="no configuration"):
-        _hold(stack, out)
+    with output_lock(out / "task-phone"), pytest.raises(OutputBusy, match="no configuration"), _locks(out):
+        pass
     assert holder_note(out / "task-phone") == {}
+
+
+def test_a_joined_run_holds_the_task_once_the_run_it_joined_has_ended(tmp_path: Path, capsys):
+    out = tmp_path / "bench"
+    with _locks(out) as first, _locks(out) as second:
+        assert first.joined == [] and second.joined == ["phone"]
+        second.take_over()  # its holder still runs: nothing to take
+        assert second.joined == ["phone"]
+        first.__exit__(None, None, None)  # the run it joined ends
+        second.take_over()
+        assert second.joined == [] and "this one holds it now" in capsys.readouterr().out
+        with pytest.raises(OutputBusy, match="another configuration"), _locks(out, "--episodes", "7"):
+            pass  # refused again, as by the first
 
 
 @pytest.mark.slow
@@ -163,27 +167,3 @@ def test_the_summary_counts_the_commits_the_stages_ran_at():
     assert stage_commits(records) == {"a" * 40: 2, "b" * 40: 1}
     assert _commits_text({"stage_commits": stage_commits(records)}) == ": 2 at `aaaaaaa`, 1 at `bbbbbbb`"
     assert _commits_text({"stage_commits": {"a" * 40: 3}}) == ""  # one commit: the start line says it
-
-
-def test_a_joined_run_holds_the_task_once_the_run_it_joined_has_ended(tmp_path: Path, capsys):
-    import argparse
-    import contextlib
-
-    from ppsmm.commands.bench import _take_over, add_arguments, build_config
-    from ppsmm.commands.errors import CommandError
-
-    out = tmp_path / "bench"
-    parser = argparse.ArgumentParser()
-    add_arguments(parser, "bench")
-    args = parser.parse_args(["--tasks", "phone", "--out", str(out), "--demos", "1"])
-    cfg = build_config(args)
-    with contextlib.ExitStack() as joiner:
-        with contextlib.ExitStack() as first:
-            assert _hold(first, out) == []
-            joined = _hold(joiner, out)
-            _take_over(joiner, out, cfg, args.base, joined)  # its holder still runs: nothing to take
-            assert joined == ["phone"]
-        _take_over(joiner, out, cfg, args.base, joined)  # the first has ended
-        assert joined == [] and "this one holds it now" in capsys.readouterr().out
-        with contextlib.ExitStack() as other, pytest.raises(CommandError, match="another configuration"):
-            _hold(other, out, "--episodes", "7")  # refused again, as by the first

@@ -1,13 +1,20 @@
-"""Stage order for processes that share one bench folder: each takes, in plan order, the first stage that neither
-it nor anything it needs (`ppsmm.bench.stage_graph.dependencies`, followed through) is being run by another
-process now (`Ledger.running`), so two `ppsmm bench` commands of one configuration split the plan between them
-instead of one waiting on every stage the other holds. A process never waits while it holds a stage, so two of
-them cannot wait on each other; when every stage it has left needs one that runs elsewhere, it polls until one is
-free (the other process finishes it, and this one then finds it recorded)."""
+"""Processes that share one bench folder. A whole run holds its tasks of the folder (`TaskLocks`) and says
+beside each lock what it runs; a second whole run of the same configuration joins it, one of another is refused.
+Each takes, in plan order, the first stage that neither it nor anything it needs
+(`ppsmm.bench.stage_graph.dependencies`, followed through) is being run by another process now
+(`Ledger.running`; `shared_order`), so two `ppsmm bench` commands of one configuration split the plan between
+them instead of one waiting on every stage the other holds. A process never waits while it holds a stage, so two
+of them cannot wait on each other; when every stage it has left needs one that runs elsewhere, it polls until one
+is free (the other process finishes it, and this one then finds it recorded)."""
 from __future__ import annotations
 
+import contextlib
 import time
-from typing import Callable, Iterator, Mapping, Sequence, TypeVar
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Sequence, TypeVar
+
+from ppsmm.output_lock import OutputBusy, holder_note, holder_of, output_lock
+from ppsmm.provenance import differences
 
 Stage = TypeVar("Stage")
 
@@ -62,3 +69,61 @@ def _looked(seen: dict[str, bool], name: str, running: Callable[[str], bool]) ->
     if name not in seen:
         seen[name] = running(name)
     return seen[name]
+
+
+class TaskLocks:
+    """A whole run's hold on its tasks of the bench folder `out` (a context manager): each task's lock taken
+    (`ppsmm.output_lock`, with `note` beside it: what the run is, e.g. its configuration but the task list), or the
+    run that holds it joined when its note is `note`; `joined` lists those tasks. Another note is refused with an
+    OutputBusy naming the holder and each setting that differs: it would rerun the holder's stages under its own
+    keys, each run undoing the other's. `take_over()` (between stages) holds each joined task whose holder ended."""
+
+    def __init__(self, out: Path, tasks: Sequence[str], note: Mapping[str, Any]):
+        self.out, self.tasks, self.note = Path(out), sorted(tasks), dict(note)
+        self.joined: list[str] = []
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self) -> TaskLocks:
+        try:
+            for task in self.tasks:
+                if not self._take(task):
+                    self._join(task)
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stack.close()
+
+    def _what(self, task: str) -> str:
+        return f"bench task {task!r} in --out"
+
+    def _take(self, task: str) -> bool:
+        try:
+            self._stack.enter_context(output_lock(self.out / f"task-{task}", what=self._what(task), note=self.note))
+        except OutputBusy:
+            return False
+        return True
+
+    def _join(self, task: str) -> None:
+        target = self.out / f"task-{task}"
+        theirs, holder = holder_note(target), holder_of(target)
+        busy = f"{self._what(task)} {self.out / f'task-{task}'}: {holder} is writing it"
+        if not theirs:
+            raise OutputBusy(f"{busy} and recorded no configuration to share (a run from before sharing, or one "
+                             "starting this instant: try again in a moment)")
+        diff = differences(theirs, self.note)
+        if diff:
+            raise OutputBusy(f"{busy} with another configuration (its setting -> this run's: {'; '.join(diff)}); "
+                             "the two would undo each other's stages: wait for it, or choose another --out")
+        print(f"[bench] task {task!r}: joining {holder}, which holds it; the two share its stages", flush=True)
+        self.joined.append(task)
+
+    def take_over(self) -> None:
+        """Hold each joined task whose holder has ended, so that once the run this one joined is gone, a run of
+        another configuration is refused again rather than starting beside this one."""
+        for task in list(self.joined):
+            if self._take(task):
+                self.joined.remove(task)
+                print(f"[bench] task {task!r}: the run this one joined has ended; this one holds it now", flush=True)

@@ -6,18 +6,16 @@ continues. Writes DIR/REPORT.md, DIR/summary.json and DIR/figures/.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import shlex
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
 from ppsmm import overrides
-from ppsmm.output_lock import OutputBusy, holder_note, holder_of, output_lock
-from ppsmm.provenance import differences
 from ppsmm.bench import ALL_METHODS, BenchConfig, run_bench
 from ppsmm.bench.config import BUDGET_METHODS, BUDGET_STEPS, GAMMAS, ROBUSTNESS_METHODS, run_owner
 from ppsmm.bench.extra_policies import check_folders, parse_extra_policies
+from ppsmm.bench.sharing import TaskLocks
 from ppsmm.commands.errors import CommandError
 from ppsmm.commands.options import (add_base_argument, add_config_arguments, add_device_argument, add_log_argument,
                                     add_precision_argument, check_schedule)
@@ -252,49 +250,11 @@ def build_executor(args: argparse.Namespace):
                        gpus_per_stage=1 if device.type == "cuda" else 0, device=device.type)
 
 
-def _note(cfg: BenchConfig, base: Path | None) -> dict:
-    """What a whole run says of itself beside its task locks: every setting but the task list, and `--base`."""
+def run_note(cfg: BenchConfig, base: Path | None) -> dict:
+    """What a whole run says of itself beside its task locks (`TaskLocks`): every setting but the task list, and
+    `--base`; a second whole run with the same note joins it."""
     return {"bench_config": {k: v for k, v in cfg.to_dict().items() if k != "tasks"},
             "base": None if base is None else str(base)}
-
-
-def _hold_tasks(locks: contextlib.ExitStack, out: Path, cfg: BenchConfig, base: Path | None) -> list[str]:
-    """Take each task's lock of the bench folder `out` (held until `locks` closes), or join the whole run that
-    holds it when that run has this configuration (`_note`). Returns the tasks joined. Another configuration
-    would rerun the holder's stages under its own keys, each run undoing the other's: refused, naming what
-    differs."""
-    note, joined = _note(cfg, base), []
-    for task in sorted(cfg.tasks):
-        target = out / f"task-{task}"
-        try:
-            locks.enter_context(output_lock(target, what=f"bench task {task!r} in --out", note=note))
-        except OutputBusy as busy:
-            theirs = holder_note(target)
-            if not theirs:
-                raise CommandError(f"{busy} (it recorded no configuration to share: a run from before sharing, or "
-                                   "one starting this instant; try again in a moment)") from None
-            diff = differences(theirs, note)
-            if diff:
-                raise CommandError(f"{busy}; it runs another configuration (its setting -> this run's: "
-                                   f"{'; '.join(diff)}), and the two would undo each other's stages") from None
-            print(f"[bench] task {task!r}: joining {holder_of(target)}, which holds it; the two share its stages",
-                  flush=True)
-            joined.append(task)
-    return joined
-
-
-def _take_over(locks: contextlib.ExitStack, out: Path, cfg: BenchConfig, base: Path | None,
-               joined: list[str]) -> None:
-    """Hold each joined task whose holder has ended (called between stages; `joined` shrinks), so that once the
-    run this one joined is gone, a run of another configuration is refused again rather than starting beside it."""
-    for task in list(joined):
-        try:
-            locks.enter_context(output_lock(out / f"task-{task}", what=f"bench task {task!r} in --out",
-                                            note=_note(cfg, base)))
-        except OutputBusy:
-            continue
-        joined.remove(task)
-        print(f"[bench] task {task!r}: the run this one joined has ended; this one holds it now", flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -305,15 +265,14 @@ def run(args: argparse.Namespace) -> int:
     executor = build_executor(args)
     only = _stage_filter(_names(args.only))
     device = resolve_device(args.device)  # in-process stages run there; Ray workers get it through the executor
-    with contextlib.ExitStack() as locks:
-        # A whole run holds its tasks of a bench folder; a second whole run of the same configuration joins it
-        # (the two split the stages: `ppsmm.bench.sharing`), one of another configuration is refused. An `--only`
-        # run takes its stages' own locks alone (`ppsmm.bench.ledger`), so `--only train/` and `--only eval/` of
-        # one task share the folder too (docs/benchmark.md).
-        joined = _hold_tasks(locks, args.out, cfg, args.base) if only is None else []
+    # A whole run holds its tasks of a bench folder; a second whole run of the same configuration joins it (the two
+    # split the stages), one of another configuration is refused (`ppsmm.bench.sharing`). An `--only` run takes its
+    # stages' own locks alone (`ppsmm.bench.ledger`), so `--only train/` and `--only eval/` of one task share the
+    # folder too (docs/benchmark.md).
+    with TaskLocks(args.out, cfg.tasks if only is None else (), run_note(cfg, args.base)) as locks:
         summary = run_bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]), only, executor,
-                            device if executor is None else None, args.log, joined=bool(joined),
-                            between_stages=lambda: _take_over(locks, args.out, cfg, args.base, joined))
+                            device if executor is None else None, args.log, joined=bool(locks.joined),
+                            between_stages=locks.take_over)
     for task, entry in summary["tasks"].items():
         for method, r in entry["methods"].items():
             lo, hi = r["ci95"]
