@@ -5,11 +5,10 @@ per task of the fixed protocol. The report opens with it and the README's benchm
 lines, which a test holds to the committed summary, so the README cannot drift from the measured numbers."""
 from __future__ import annotations
 
-from ppsmm.bench.config import needs_training
 from ppsmm.bench.report_tables import best_gamma, rate, row_title
 from ppsmm.bench.summary import is_diagnostic
+from ppsmm.bench.validation import chosen_for
 from ppsmm.methods.comparison import PAPER, PRIMARY, REPORT_ORDER, display_name
-from ppsmm.registry import METHODS
 
 
 def _cell(r: dict | None, bold: bool = False) -> str:
@@ -47,21 +46,13 @@ def _choice(r: dict) -> str:
     return f" ({steps} steps{gamma})"
 
 
-def _validated_labels(config: dict) -> set[str]:
-    """The methods the validation protocol chooses for (`ppsmm.bench.validation.validated_methods`), from a
-    summary's config."""
-    if not config.get("validation_episodes"):
-        return set()
-    return {m for m in config.get("methods", ()) if m in METHODS and needs_training(m)}
-
-
 def _validated_table(summary: dict, gamma: float, primary: str) -> list[str]:
     """Per task the validated cell (with the step and gamma chosen) and the fixed protocol's cell beside it."""
     tasks = summary["tasks"]
     blocks = {t: (e.get("validated") or {}).get("methods", {}) for t, e in tasks.items()}
     labels = list(dict.fromkeys(m for t, e in tasks.items() for m in (*blocks[t], *e["methods"])))
     best = {t: (_best(blocks[t]), _best(e["methods"])) for t, e in tasks.items()}
-    chosen_for = _validated_labels(summary["config"])
+    chosen = set(chosen_for(summary["config"].get("methods", ()), summary["config"].get("validation_episodes")))
     fixed = f"paper protocol ({_steps(summary['steps_per_stage'])} steps, gamma {gamma:g})"
     head = " | ".join(f"{t.capitalize()}, validated | {t.capitalize()}, {fixed}" for t in tasks)
     lines = [f"| method | {head} |", "|---|" + "---|---|" * len(tasks)]
@@ -69,7 +60,7 @@ def _validated_table(summary: dict, gamma: float, primary: str) -> list[str]:
         cells = []
         for t, e in tasks.items():
             v = blocks[t].get(m)
-            if v is None and m not in chosen_for and m != "base":
+            if v is None and m not in chosen and m != "base":
                 cells.append("-")  # nothing to choose: a diagnostic, an external policy the task lacks
             else:
                 cells.append(_cell(v, best[t][0] == m) + ("" if v is None else _choice(v)))

@@ -34,9 +34,14 @@ Candidate = tuple[int, float | None]
 
 def validated_methods(cfg: BenchConfig) -> list[str]:
     """The main table's trained methods (diagnostics and the base have nothing to choose), none with validation off."""
-    if cfg.validation_episodes == 0:
+    return chosen_for(cfg.methods, cfg.validation_episodes)
+
+
+def chosen_for(methods, validation_episodes: int) -> list[str]:
+    """`validated_methods` from the settings alone (a summary's `config` has them as plain values)."""
+    if not validation_episodes:
         return []
-    return [m for m in cfg.methods if m in METHODS and needs_training(m)]
+    return [m for m in methods if m in METHODS and needs_training(m)]
 
 
 def candidates(cfg: BenchConfig, method: str) -> list[Candidate]:
