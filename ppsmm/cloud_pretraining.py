@@ -30,6 +30,7 @@ from torch import nn
 from ppsmm.augment import AugmentConfig, augment_pointcloud
 from ppsmm.backbones import BACKBONE_DIR, WEIGHTS
 from ppsmm.checkpoint import read_json, write_json
+from ppsmm.envs import make_task
 from ppsmm.registry import ENCODERS, TASKS
 from ppsmm.training import TrainConfig, train
 from ppsmm.versioning import commit_at_start
@@ -110,7 +111,9 @@ def collect(out: Path, layouts: int, frames: int) -> CloudData:
     for i, name in enumerate(CLOUD_TASKS):
         path = out / "data" / f"{name}.safetensors"
         if not path.is_file():
-            task = TASKS.get(name)()
+            # The task renders at the cloud's size so that its offscreen buffer holds the depth image (the suite's
+            # own 64 px would leave a third of each side of the 96 px depth unread: before the fix, every frame).
+            task = make_task(name, image_size=CLOUD_SIZE)
             rows = []
             for j in tqdm(range(layouts), desc=f"clouds {name}", dynamic_ncols=True, leave=False):
                 rows += [(*r, j) for r in layout_frames(task, CLOUD_SEED + 10_000 * i + j, frames)]

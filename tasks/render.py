@@ -44,6 +44,9 @@ class CameraRig:
         extent = model.stat.extent
         self._near = np.float32(model.vis.map.znear * extent)
         self._far = np.float32(model.vis.map.zfar * extent)
+        # The offscreen buffer is the model's `<global offwidth/offheight>` (the task's render_size()); a larger
+        # read is not an error to OpenGL: the pixels outside it are left as they were (uninitialised memory).
+        self.max_size = min(max_size, int(model.vis.global_.offwidth), int(model.vis.global_.offheight))
 
     def camera_id(self, name: str) -> int:
         cam = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_CAMERA, name)
@@ -54,6 +57,9 @@ class CameraRig:
     def render(self, data: mujoco.MjData, camera: str, size: int, depth: bool = False,
                segmentation: bool = False) -> Frame:
         """Render `camera` at (size, size). Segmentation replaces colour in that pass (flat id colours)."""
+        if not 1 <= size <= self.max_size:
+            raise ValueError(f"render size of camera {camera!r}: expected 1 to {self.max_size} (the offscreen "
+                             f"buffer, the task's render_size()), got {size}")
         self._gl.make_current()
         self._camera.fixedcamid = self.camera_id(camera)
         mujoco.mjv_updateScene(self._model, data, self._option, None, self._camera,

@@ -183,6 +183,21 @@ def test_make_rejects_unknown_names_and_bad_input() -> None:
         task.close()
 
 
+def test_a_render_larger_than_the_offscreen_buffer_is_refused() -> None:
+    # OpenGL reads a larger rectangle without complaint and leaves the pixels outside the buffer as they were
+    # (uninitialised memory): the point-cloud pretraining once read a 96 px depth image of the suite's 64 px scenes.
+    task = tasks.make("pre-marble-cup-red")
+    try:
+        task.reset(seed=0)
+        assert task.rig.max_size == task.render_size() == 64
+        with pytest.raises(ValueError, match=r"camera 'front'.*expected 1 to 64.*got 96"):
+            task.rig.render(task.data, "front", 96, depth=True)
+        depth = task.rig.render(task.data, "front", 64, depth=True).depth
+        assert np.isfinite(depth).all() and depth.min() > 0
+    finally:
+        task.close()
+
+
 @pytest.mark.slow  # ~9 s: each spawned worker imports ppsmm, whose __init__ imports torch
 def test_vector_task_matches_single_process_and_runs_experts() -> None:
     from ppsmm.vector_env import VectorTask
