@@ -60,7 +60,8 @@ class MarbleTask(ObjectTask):
 
     @staticmethod
     def front_cloud(task: TableTopTask, num_points: int, cloud_size: int, min_height: float) -> np.ndarray:
-        """(num_points, 3) float32: Marble's front cloud of `task`'s current scene (sampled with its sensor stream)."""
+        """(num_points, 3) float32: Marble's front cloud of `task`'s current scene (sampled with its sensor stream).
+        `task` must render at `cloud_size` or more (its `render_size()`: the offscreen buffer), else the rig refuses."""
         depth = task.rig.render(task.data, "front", cloud_size, depth=True).depth
         return farthest_point_sample(workspace_points(task, depth, min_height), num_points, task.sensor_rng)
 
