@@ -16,22 +16,14 @@ import torch
 from safetensors.torch import load_file
 
 from ppsmm import cloud_pretraining as cp
-from ppsmm.backbones import BACKBONE_DIR, WEIGHTS
+from ppsmm.backbones import load_backbone
 
 
 def shipped_localiser(name: str) -> cp.CloudLocaliser:
     """The localiser with a shipped backbone: camera `front` is the conv backbone, `front-detector` the 1x1 head."""
     model = cp.CloudLocaliser("pointcloud-bev")
-    state = {}
-    for key, value in load_file(str(BACKBONE_DIR / name / WEIGHTS)).items():
-        camera, rest = key.split(".", 1)
-        state[("maps." if camera.endswith(cp.DETECTOR_SUFFIX) else "encoder.backbone.") + rest] = value
-    # The encoder's pooling and token projection are not read by the localiser (`backbone_features`): every other
-    # tensor must come from the file, the detector head included.
-    missing = [k for k in model.load_state_dict(state, strict=False).missing_keys
-               if k.startswith(("maps.", "encoder.backbone."))]
-    if missing:
-        raise ValueError(f"backbone {name!r}: expected the conv backbone and its detector head, missing {missing}")
+    model.encoder.backbone.load_state_dict(load_backbone(f"{name}/{cp.CAMERA}"))
+    model.maps.load_state_dict(load_backbone(f"{name}/{cp.CAMERA}{cp.DETECTOR_SUFFIX}"))
     return model
 
 
