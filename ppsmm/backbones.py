@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 from functools import lru_cache
 from pathlib import Path
+from typing import Any, Mapping
 
 import torch
 
@@ -64,3 +65,26 @@ def backbone_fingerprint(module: torch.nn.Module) -> str:
         digest.update(f"{name}:{array.shape}".encode())
         digest.update(memoryview(array).cast("B"))
     return digest.hexdigest()
+
+
+def backbone_files(encoder_kwargs: Mapping[str, Mapping[str, Any]]) -> dict[str, str]:
+    """`{spec: sha256 of the file}` for every backbone that `encoder_kwargs` (modality or key -> options) names by
+    a `.safetensors` path, for a run's key: a user's file can be rewritten under the same path, and a run trained on
+    its earlier bytes must not be taken for one trained on the new. A shipped `NAME/CAMERA` is not listed: it is
+    part of the code (new weights come with a commit, which every record holds), keyed by its name as before."""
+    files = {}
+    for options in encoder_kwargs.values():
+        spec = options.get("backbone") if isinstance(options, Mapping) else None
+        if isinstance(spec, str) and spec.endswith(".safetensors"):
+            path, _ = _split(spec)  # a missing file: FileNotFoundError naming it
+            stat = path.stat()
+            files[spec] = _file_digest(str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    return files
+
+
+@lru_cache(maxsize=64)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    """sha256 of a file's bytes, read once per (path, size, modification time): a bench keys hundreds of stages."""
+    from ppsmm.provenance import file_sha256
+
+    return file_sha256(Path(path))

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import encoders  # noqa: F401  (registers the built-in encoders)
-from ppsmm.backbones import backbone_fingerprint, load_backbone, shipped_backbones
+from ppsmm.backbones import backbone_files, backbone_fingerprint, load_backbone, shipped_backbones
 from encoders.rgb import RGBEncoder
 from ppsmm.data import DemoData
 from ppsmm.feature_cache import CACHE_DIR, frozen_features, with_features
@@ -164,6 +164,26 @@ def test_shipped_backbone_loads_for_each_camera():
         torch.testing.assert_close(encoder.backbone.state_dict(), state)
     with pytest.raises(SpecError, match="camera"):
         load_backbone(f"{name}/side")
+
+
+def test_a_backbone_file_is_keyed_by_its_bytes_and_a_shipped_name_by_its_name(tmp_path):
+    from safetensors.torch import save_file
+
+    name = shipped_backbones()[0]
+    state = load_backbone(f"{name}/front")
+    path = tmp_path / "mine.safetensors"
+    save_file(state, str(path))
+    kwargs = {"rgb": {"freeze_backbone": True}, "rgb/front": {"backbone": str(path)},
+              "rgb/wrist": {"backbone": f"{name}/wrist"}}
+    first = backbone_files(kwargs)
+    assert list(first) == [str(path)] and len(first[str(path)]) == 64  # the shipped name is not listed
+    assert backbone_files(kwargs) == first
+    changed = {k: v + 1e-3 if v.is_floating_point() else v for k, v in state.items()}
+    save_file(changed, str(path))
+    assert backbone_files(kwargs)[str(path)] != first[str(path)]
+    assert backbone_files({"rgb/front": {"backbone": f"{name}/front"}}) == {}
+    with pytest.raises(FileNotFoundError, match="gone.safetensors"):
+        backbone_files({"rgb/front": {"backbone": str(tmp_path / "gone.safetensors")}})
 
 
 def test_steering_shares_the_frozen_backbone_and_acts_the_same(local):

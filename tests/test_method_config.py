@@ -86,6 +86,37 @@ def test_the_bench_keys_of_default_configurations_are_the_recorded_benchs():
             assert default.train_key(task, method) not in (record["key"], validated.train_key(task, method))
 
 
+def test_the_bench_keys_of_the_default_configuration_are_the_running_benchs():
+    """The bench in results/bench-running runs across sessions from a snapshot of the code; main must key its
+    training stages as the snapshot did, or the bench continued from main would retrain every method."""
+    from ppsmm.bench import BenchConfig
+    from ppsmm.bench.runner import Bench
+
+    bench = Bench(BenchConfig(), Path(tempfile.mkdtemp()), None)
+    records = sorted((ROOT / "results" / "bench-running" / "stages").glob("train__*.json"))
+    assert records, "results/bench-running holds no training record"
+    for path in records:
+        _, task, method = path.stem.split("__")
+        assert bench.train_key(task, method) == json.loads(path.read_text())["key"], f"train/{task}/{method}"
+
+
+def test_a_backbone_file_enters_the_bench_keys_only_where_one_is_named(tmp_path):
+    from safetensors.torch import save_file
+
+    from ppsmm.backbones import load_backbone
+    from ppsmm.bench import BenchConfig
+    from ppsmm.bench.runner import Bench
+    from ppsmm.methods.context import DEFAULT_PROXY
+
+    path = tmp_path / "front.safetensors"
+    save_file(load_backbone("suite/front"), str(path))
+    kwargs = {**DEFAULT_PROXY.encoder_kwargs, "rgb/front": {"backbone": str(path)}}
+    mine = BenchConfig(proxy=dataclasses.replace(DEFAULT_PROXY, encoder_kwargs=kwargs))
+    first = Bench(mine, tmp_path / "a", None).train_key("phone", "pps")
+    save_file({k: v * 0.5 for k, v in load_backbone("suite/front").items()}, str(path))
+    assert Bench(mine, tmp_path / "b", None).train_key("phone", "pps") != first
+
+
 def test_a_bench_method_config_changes_only_that_methods_keys(tmp_path):
     from ppsmm.bench import BenchConfig
     from ppsmm.bench.runner import Bench

@@ -61,6 +61,25 @@ def test_rerun_with_other_data_is_refused(trained, tiny_base, phone_demos, tmp_p
     assert "data: " in capsys.readouterr().err
 
 
+def test_rerun_on_a_rewritten_backbone_file_is_refused(tiny_base, phone_demos, tmp_path, capsys):
+    """A backbone named by a file is keyed by its bytes: the same path with other weights is another run."""
+    from safetensors.torch import save_file
+
+    from ppsmm.backbones import load_backbone
+
+    state = load_backbone("suite/front")
+    path = tmp_path / "front.safetensors"
+    save_file(state, str(path))
+    run, option = tmp_path / "run", ["--set", f"proxy.encoder_kwargs.rgb/front.backbone={path}"]
+    assert _train(tiny_base, phone_demos, run, "--seed", "3", *option) == 0
+    assert str(path) in read_json(run / "run.json")["key"]["backbone_files"]
+    save_file({k: v * 0.5 if v.is_floating_point() else v for k, v in state.items()}, str(path))
+    capsys.readouterr()
+    assert _train(tiny_base, phone_demos, run, "--seed", "3", *option) == 2
+    err = capsys.readouterr().err
+    assert "backbone_files" in err and "--restart" in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("bad, message", [
     (["--steps", "0"], "--steps: expected an integer >= 1, got 0"),
     (["--steps", "-5"], "--steps: expected an integer >= 1, got -5"),

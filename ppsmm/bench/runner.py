@@ -12,6 +12,7 @@ import torch
 from filelock import FileLock
 
 from ppsmm.augment import DEFAULT_AUGMENTATION
+from ppsmm.backbones import backbone_files
 from ppsmm.bases import make_base
 from ppsmm.bench.config import (HELD_OUT_SEED, REBUILT_SUFFIX, BenchConfig, budget_label, diagnostic_owner,
                                 needs_training, run_owner, stage_key)
@@ -66,9 +67,11 @@ class Bench:
         # bench could change it stay valid.
         augment = {} if self.cfg.augment == DEFAULT_AUGMENTATION else {"augment": self.cfg.augment}
         own = self.cfg.method_configs.get(method)  # a method's own config, keyed only where it is not the default
+        files = backbone_files(self.cfg.proxy.encoder_kwargs or {})  # a backbone file's bytes, only where one is named
         return stage_key(data=self.data_key(task), method=method, train=self.cfg.run_train(method),
                          proxy=self.cfg.proxy, base=self.base_sha, **augment,
-                         **({"method_config": own} if own is not None else {}))
+                         **({"method_config": own} if own is not None else {}),
+                         **({"backbone_files": files} if files else {}))
 
     def run_dir(self, task: str, method: str) -> Path:
         return self.out / "runs" / task / run_owner(method)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 from ppsmm import distributed
+from ppsmm.backbones import backbone_files
 from ppsmm.checkpoint import CheckpointError, read_json, write_json
 from ppsmm.plugins import load_plugins, loaded_plugins
 from ppsmm.train_checkpoint import MANIFEST
@@ -74,9 +75,12 @@ def train_key(method_name: str, ctx: "RunContext", method_config: Any) -> dict[s
     train = {k: v for k, v in config_key(ctx.train).items() if k not in UNKEYED_TRAIN}
     # A base let through by --allow-sighted-base is keyed by what it sees (only then, so earlier keys hold).
     sighted = sighted_base(ctx.base)
+    # Backbones given as files are keyed by their bytes (only then, so earlier keys hold).
+    files = backbone_files(ctx.proxy.encoder_kwargs or {})
     return {"method": method_name, "task": ctx.task, "data": data_fingerprint(ctx.data), "train": train,
             "proxy": ctx.proxy.to_dict(), "base": base_fingerprint(ctx.base), "augment": config_key(ctx.augment),
-            "method_config": config_key(method_config), **({"sighted_base": sighted} if sighted else {})}
+            "method_config": config_key(method_config), **({"sighted_base": sighted} if sighted else {}),
+            **({"backbone_files": files} if files else {})}
 
 
 def _legacy_key(old: Mapping[str, Any]) -> dict[str, Any]:
