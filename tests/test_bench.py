@@ -523,6 +523,9 @@ def test_a_bench_whose_records_survived_but_not_its_data_or_runs_rebuilds_them_u
     again = bench.data("phone")
     assert again["fingerprint"] == data_record["result"]["fingerprint"] and again["same_as_recorded"] is True
     assert "data/phone: collected again; its content is identical to the recorded one" in capsys.readouterr().out
+    # The plan's own training stage takes the record as done; the run is rebuilt when a stage reads it.
+    assert bench.train("phone", "pps", need_run=False) == old["result"]
+    assert not bench.run_dir("phone", "pps").exists()
     rebuilt = bench.train("phone", "pps")
     printed = capsys.readouterr().out
     assert "train/phone/pps: recorded as done but its outputs are gone" in printed

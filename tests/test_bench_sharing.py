@@ -9,7 +9,7 @@ import pytest
 
 from ppsmm.bench.ledger import Ledger
 from ppsmm.bench.sharing import TaskLocks, closure, shared_order
-from ppsmm.bench.stage_graph import dependencies
+from ppsmm.bench.stage_graph import dependencies, run_grouped
 from ppsmm.output_lock import OutputBusy, holder_note, output_lock
 
 PLAN = ["data/phone", "train/phone/pps", "eval/phone/pps", "grasps/phone/pps", "train/phone/specialist",
@@ -46,6 +46,28 @@ def test_what_another_process_runs_and_what_needs_it_come_last():
                      "train/phone/pps", "eval/phone/pps", "grasps/phone/pps"]
     assert "[bench] grasps/phone/pps: later, another process runs train/phone/pps" in said
     assert len([s for s in said if s.startswith("[bench] eval/phone/pps")]) == 1  # said once per stage
+
+
+def test_each_runs_readers_follow_its_training_so_a_finished_group_needs_its_folder_no_more():
+    # The plan puts the budget axis, robustness rows and grasp studies at its end, where they would read every run
+    # again: a folder lost before then would retrain them all. Grouped, each follows its run's training.
+    plan = ["data/phone", "train/phone/pps", "eval/phone/pps", "train/phone/lora-mm", "eval/phone/lora-mm",
+            "eval/phone/base-perturbed", "eval/phone/pps-perturbed", "eval/phone/lora-mm-perturbed",
+            "eval/phone/pps@1000", "eval/phone/lora-mm@1000", "grasps/phone/base", "grasps/phone/pps@1000",
+            "grasps/phone/lora-mm@1000", "probe/phone/pps"]
+    assert run_grouped(plan, dependencies(plan)) == [
+        "data/phone", "train/phone/pps", "eval/phone/pps", "eval/phone/pps-perturbed", "eval/phone/pps@1000",
+        "grasps/phone/pps@1000", "train/phone/lora-mm", "eval/phone/lora-mm", "eval/phone/lora-mm-perturbed",
+        "eval/phone/lora-mm@1000", "grasps/phone/lora-mm@1000",
+        "eval/phone/base-perturbed", "grasps/phone/base",  # they read no run: in place
+        "probe/phone/pps"]  # a kind the graph does not know waits on every stage before it: in place
+    # A stage reading two runs follows the later one's training, after the stages it needs.
+    two = ["data/phone", "train/phone/pps", "train/phone/pps-no-tune", "eval/phone/pps-no-tune",
+           "eval/phone/pps@1000"]
+    assert run_grouped(two, dependencies(two)) == two[:2] + ["eval/phone/pps@1000", *two[2:4]]
+    # A partial plan (`--only`) is ordered among its own stages: what it does not run is not added.
+    only = ["eval/phone/pps", "grasps/phone/pps@1000", "eval/phone/pps@1000"]
+    assert run_grouped(only, dependencies(plan)) == ["eval/phone/pps", "eval/phone/pps@1000", "grasps/phone/pps@1000"]
 
 
 def test_when_every_stage_left_waits_it_polls_and_says_so_once():

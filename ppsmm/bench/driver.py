@@ -1,6 +1,7 @@
-"""Running a bench: its plan's stages (`ppsmm.bench.plan`), here in plan order (leaving for later what another
-process sharing the folder runs now: `ppsmm.bench.sharing`) or through an executor, the report rewritten as they
-finish (`ppsmm.bench.report`, at most once a minute, and at the end)."""
+"""Running a bench: its plan's stages (`ppsmm.bench.plan`), here in plan order with each run's readers moved up to
+follow its training (`ppsmm.bench.stage_graph.run_grouped`), leaving for later what another process sharing the
+folder runs now (`ppsmm.bench.sharing`), or through an executor; the report is rewritten as they finish
+(`ppsmm.bench.report`, at most once a minute, and at the end)."""
 from __future__ import annotations
 
 import time
@@ -14,7 +15,7 @@ from ppsmm.bench.config import BenchConfig
 from ppsmm.bench.plan import bench_plan
 from ppsmm.bench.runner import Bench
 from ppsmm.bench.sharing import shared_order
-from ppsmm.bench.stage_graph import dependencies
+from ppsmm.bench.stage_graph import dependencies, run_grouped
 from ppsmm.checkpoint import write_json
 from ppsmm.versioning import commit_at_start
 
@@ -71,6 +72,9 @@ def run_bench(cfg: BenchConfig, out: Path, base_path: Path | None = None, comman
         executor.run(bench, None if base_path is None else str(base_path), [n for n, _ in stages], pace)
         return write_report(bench)
     needs = dependencies([n for n, _ in plan])  # over the whole plan: an `--only eval/` stage waits on a training
+    by_name = dict(stages)
+    # each run's readers right after its training: a lost folder costs the runs under way (`run_grouped`)
+    stages = [(n, by_name[n]) for n in run_grouped([n for n, _ in stages], needs)]
     for i, (name, fn) in enumerate(shared_order(stages, needs, bench.ledger.running)):
         print(f"[bench] stage {i + 1}/{len(stages)}: {name}", flush=True)
         try:

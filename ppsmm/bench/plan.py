@@ -56,7 +56,7 @@ def _method_stages(bench: Bench, method: str, stages: list[Stage]) -> None:
     """`method`'s training (if it owns a run), main evaluation and latency on every task."""
     for t in bench.cfg.tasks:
         if run_owner(method) == method and needs_training(method):
-            stages.append((f"train/{t}/{method}", lambda t=t: bench.train(t, method)))
+            stages.append((f"train/{t}/{method}", lambda t=t: bench.train(t, method, need_run=False)))
         if method in bench.cfg.methods:
             stages.append((f"eval/{t}/{method}", lambda t=t: bench.evaluate(t, method)))
             if needs_training(method):

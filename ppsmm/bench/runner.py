@@ -130,7 +130,11 @@ class Bench:
             self._data[task] = load_dataset(self.out / "data" / task)
         return self._data[task]
 
-    def train(self, task: str, method: str) -> dict:
+    def train(self, task: str, method: str, need_run: bool = True) -> dict:
+        """`method`'s training on `task` (recorded: not repeated under the same key). `need_run`: the caller reads
+        the run, so a recorded training whose run is gone (a new machine) is trained again under its key; False
+        (the plan's own training stage) takes the record as done, and the run is rebuilt only when a stage that
+        reads it runs (`ppsmm.bench.stage_graph.run_grouped` puts those right after it)."""
         method = run_owner(method)
         run_dir, key = self.run_dir(task, method), self.train_key(task, method)
         recorded = self.ledger.get(f"train/{task}/{method}", key)
@@ -157,7 +161,7 @@ class Bench:
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         with FileLock(str(run_dir.parent / f".{method}.lock")):
             return self.ledger.run(f"train/{task}/{method}", key, work, on_stale=lambda: self._set_aside(run_dir),
-                                   outputs_present=lambda: run_record.is_done(run_dir))
+                                   outputs_present=(lambda: run_record.is_done(run_dir)) if need_run else None)
 
     def _replay(self, task: str, method: str) -> dict | None:
         """`method`'s recorded main evaluation run again, on its seeds, with the rebuilt run (kept in

@@ -4,7 +4,7 @@ order (`ppsmm.bench.ray_executor`) waits on these; the ledger still decides what
 from __future__ import annotations
 
 import re
-from typing import Sequence
+from typing import Mapping, Sequence
 
 from ppsmm.bench.config import needs_training, run_owner
 from ppsmm.bench.contrib import study_needs
@@ -96,3 +96,36 @@ def dependency_order(names: Sequence[str], needs: dict[str, list[str]]) -> list[
     for name in names:
         place(name)
     return order
+
+
+def run_grouped(names: Sequence[str], needs: Mapping[str, Sequence[str]]) -> list[str]:
+    """`names` in `dependency_order`, except that every stage that loads a trained run is moved up to follow that
+    run's training (the latest of the trainings it needs), as soon as what else it needs has run: a run's budget
+    points, robustness row and grasp studies run beside its main evaluation, not at the end of the plan. So once a
+    run's group has run, no later stage reads its folder, and a bench folder lost half-way (a machine that ends with
+    its session; the records are committed, the runs are not) retrains only the runs whose groups were under way,
+    not every run the late stages would read again. Stages of unknown needs (which wait on all before them) and
+    stages that read no run keep their places; nothing runs before a stage it needs."""
+    chosen = set(names)  # a partial plan (`--only`) orders only its own stages
+    needs = {n: [d for d in needs[n] if d in chosen] for n in names}
+    order = dependency_order(names, needs)
+    position = {n: i for i, n in enumerate(order)}
+    followers: dict[str, list[str]] = {}
+    for name in order:
+        trainings = [n for n in needs[name] if n.startswith("train/")]
+        if not name.startswith("train/") and trainings and _needs(name) is not None:
+            followers.setdefault(max(trainings, key=position.__getitem__), []).append(name)
+    placed: set[str] = set()
+    out: list[str] = []
+
+    def place(name: str) -> None:
+        placed.add(name)
+        out.append(name)
+        for follower in followers.get(name, ()):
+            if follower not in placed and all(n in placed for n in needs[follower]):
+                place(follower)
+
+    for name in order:
+        if name not in placed:
+            place(name)
+    return out

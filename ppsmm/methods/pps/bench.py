@@ -129,7 +129,7 @@ def _alignment(bench: Bench, task: str) -> list[Stage]:
 def _tuned_alignment(bench: Bench, task: str) -> list[Stage]:
     """The base LoRA-tuned on the same demos without the new sensor (paper: tuned-base 0.890), and its cosines."""
     tuned = velocity_field_owner("tuned")
-    return [(f"train/{task}/{tuned}", lambda: bench.train(task, tuned)),
+    return [(f"train/{task}/{tuned}", lambda: bench.train(task, tuned, need_run=False)),
             (f"alignment/{task}/tuned", lambda: alignment(bench, task, tuned=True))]
 
 
