@@ -98,7 +98,8 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         "evaluation), 'train/phone' (Phone's training), 'latency/phone/pps' (that stage only: a stage's own name "
                         "never selects the stages below it; end it with '/' for those)")
     parser.add_argument("--status", action="store_true",
-                        help="print each planned stage (of --only's selection) as done, running or pending, and exit "
+                        help="print each planned stage (of --only's selection), in the order a run takes them, as done, "
+                        "running or pending, and exit "
                         "without running or writing anything")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="config override: proxy.<key>, train.<key>, augment.<key>, eval.<task option> "
@@ -219,6 +220,7 @@ def _command_without_only(argv: list[str]) -> str:
 def _print_status(cfg: BenchConfig, args: argparse.Namespace) -> int:
     from ppsmm.bench.plan import bench_plan
     from ppsmm.bench.runner import Bench
+    from ppsmm.bench.stage_graph import dependencies, run_grouped
     from ppsmm.bench.status import bench_progress, format_status, stage_states
 
     if not (args.out / "stages").is_dir():
@@ -227,7 +229,7 @@ def _print_status(cfg: BenchConfig, args: argparse.Namespace) -> int:
     bench = Bench(cfg, args.out, args.base, _command_without_only(sys.argv[1:]))
     names = [n for n, _ in bench_plan(bench)]
     only = _stage_filter(_names(args.only))
-    shown = names if only is None else only(names)
+    shown = run_grouped(names if only is None else only(names), dependencies(names))  # the order a run takes
     print(format_status(stage_states(bench.ledger, shown, bench_progress(bench, names))))
     return 0
 
